@@ -1,0 +1,38 @@
+# Two commands for a newcomer: `make demo` and `make test`. Every target sets itself up
+# through scripts/bootstrap.sh (idempotent) and runs inside scripts/env.sh.
+SHELL := /bin/bash
+.SHELLFLAGS := -eu -o pipefail -c
+ENV := source scripts/env.sh
+PYTEST_ARGS ?=
+FAULT ?= motor
+SPEED ?= 1
+BAG ?=
+# Unique domain per invocation unless the caller chose one (DDS stays on loopback).
+export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
+export ROS_DOMAIN_ID ?= $(shell echo $$(( 20 + $$$$ % 60 )))
+
+.PHONY: setup build test unit demo replay bench dataset clean
+setup build:
+	bash scripts/bootstrap.sh
+
+test: build
+	$(ENV) && python -m pytest test $(PYTEST_ARGS)
+
+unit: build
+	$(ENV) && python -m pytest test/unit $(PYTEST_ARGS)
+
+demo: build
+	$(ENV) && bash scripts/demo.sh "$(FAULT)" "$(SPEED)"
+
+replay: build
+	@test -n "$(BAG)" || { echo "usage: make replay BAG=bags/motor_trial1 [SPEED=1]"; exit 2; }
+	$(ENV) && bash scripts/replay.sh "$(BAG)" "$(SPEED)"
+
+bench: build
+	$(ENV) && for b in bench/bench_*.py; do echo "== $$b"; python "$$b"; done
+
+dataset: build
+	$(ENV) && python scripts/make_dataset.py bags
+
+clean:
+	rm -rf build install log

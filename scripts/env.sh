@@ -1,0 +1,17 @@
+# Source me: the one place the project's environment is set (venv, overlay, DDS range/domain).
+# Used by the Makefile, the tests and CI.  Usage: source scripts/env.sh
+_STR_ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+# shellcheck disable=SC1091
+source "$_STR_ROOT/.venv/bin/activate"
+export AMENT_PREFIX_PATH="$_STR_ROOT/.venv${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}"
+# local_setup.bash reads unset variables; relax nounset while sourcing it
+case $- in *u*) _str_u=1; set +u;; *) _str_u=0;; esac
+# shellcheck disable=SC1091
+source "$_STR_ROOT/install/local_setup.bash"
+[ "$_str_u" = 1 ] && set -u
+unset _str_u
+# DDS stays on loopback unless the user widens it deliberately (see README "Networking")
+export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
+export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-42}"
+export RMW_IMPLEMENTATION="${RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}"
+export STR_ROOT="$_STR_ROOT"

@@ -1,0 +1,29 @@
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = 'str_dl_estimator'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config', glob('config/*.yaml')),
+        ('share/' + package_name + '/launch', glob('launch/*.py')),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='STR fault monitor team',
+    maintainer_email='str-team@example.com',
+    description='Deterministic learning (RBF lattice, Eqs. 3-5) of the trunk dynamics, the train command and the real-time estimator node (Eq. 6).',
+    license='Apache-2.0',
+    entry_points={
+        'console_scripts': [
+            'train = str_dl_estimator.train_cli:main',
+            'estimator = str_dl_estimator.estimator_node:main',
+        ],
+    },
+)

@@ -1,0 +1,439 @@
+"""Reading and writing rosbag2 bags (MCAP storage) of the STR graph, without ROS.
+
+Bags are written and read with `rosbags` (rosbag2 format, MCAP storage), so training,
+evaluation and the dataset need no running ROS graph. The str_msgs definitions are taken
+from the installed package (``share/str_msgs/msg``, found through AMENT_PREFIX_PATH) or,
+in a source checkout, from ``src/str_msgs``.
+
+A bag whose recorder was killed has no MCAP summary/footer and no ``metadata.yaml``;
+:func:`read_messages` then falls back to a tolerant sequential scan of the ``.mcap``
+file (every complete record is read), and :func:`recover_bag` rewrites such a bag into a
+complete one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import os
+import pathlib
+from typing import Iterable, Iterator
+
+import numpy as np
+
+TOPIC_STATE = 'str/state'
+TOPIC_ESTIMATE = 'str/estimate'
+TOPIC_NORM_ERROR = 'str/norm_error'
+TOPIC_FAULT = 'str/fault'
+TOPIC_FAULT_INJECTION = 'str/fault_injection'
+
+T_TRUNK_STATE = 'str_msgs/msg/TrunkState'
+T_STATE_ESTIMATE = 'str_msgs/msg/StateEstimate'
+T_NORM_ERROR = 'str_msgs/msg/NormError'
+T_FAULT_EVENT = 'str_msgs/msg/FaultEvent'
+T_FAULT_INJECTION = 'str_msgs/msg/FaultInjection'
+STR_MSG_NAMES = ('TrunkState', 'StateEstimate', 'NormError', 'FaultEvent', 'FaultInjection')
+
+# The rosbag2 format version written (Jazzy's rosbag2 writes 9).
+BAG_VERSION = 9
+
+
+class BagError(ValueError):
+    """A bag that cannot be read or written as asked; the message says which and why."""
+
+
+def _msg_dirs() -> list[pathlib.Path]:
+    dirs = []
+    for prefix in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep):
+        if prefix:
+            dirs.append(pathlib.Path(prefix) / 'share' / 'str_msgs' / 'msg')
+    # source checkout: src/str_driver/str_driver/bagio.py -> src/str_msgs/msg
+    dirs.append(pathlib.Path(__file__).resolve().parents[2] / 'str_msgs' / 'msg')
+    return dirs
+
+
+def str_msgs_definitions() -> dict[str, str]:
+    """Return {'str_msgs/msg/Name': msg text} from the first folder that has them all."""
+    for d in _msg_dirs():
+        if all((d / f'{n}.msg').is_file() for n in STR_MSG_NAMES):
+            return {f'str_msgs/msg/{n}': (d / f'{n}.msg').read_text() for n in STR_MSG_NAMES}
+    raise BagError('str_msgs message definitions not found: build the workspace '
+                   '(make build) and source scripts/env.sh, or run from a source checkout')
+
+
+@functools.lru_cache(maxsize=1)
+def typestore():
+    """rosbags typestore of ROS 2 Jazzy plus the str_msgs types."""
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    types = {}
+    for name, text in str_msgs_definitions().items():
+        types.update(get_types_from_msg(text, name))
+    store.register(types)
+    return store
+
+
+# ---------------------------------------------------------------------------- QoS
+
+def qos_profile(reliable: bool = True, transient_local: bool = False, depth: int = 10):
+    """A rosbags Qos tuple for the offered_qos_profiles of a connection."""
+    from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness,
+                                    QosReliability, QosTime)
+    zero = QosTime(0, 0)
+    return Qos(QosHistory.KEEP_LAST, depth,
+               QosReliability.RELIABLE if reliable else QosReliability.BEST_EFFORT,
+               QosDurability.TRANSIENT_LOCAL if transient_local else QosDurability.VOLATILE,
+               zero, zero, QosLiveliness.AUTOMATIC, zero, False)
+
+
+# Topic -> (type, Qos kwargs), as the nodes offer them.
+GRAPH_TOPICS = {
+    TOPIC_STATE: (T_TRUNK_STATE, dict(reliable=True, depth=100)),
+    TOPIC_ESTIMATE: (T_STATE_ESTIMATE, dict(reliable=True, depth=100)),
+    TOPIC_NORM_ERROR: (T_NORM_ERROR, dict(reliable=True, depth=100)),
+    TOPIC_FAULT: (T_FAULT_EVENT, dict(reliable=True, transient_local=True, depth=100)),
+    TOPIC_FAULT_INJECTION: (T_FAULT_INJECTION, dict(reliable=True, transient_local=True,
+                                                    depth=10)),
+}
+
+
+# ---------------------------------------------------------------------------- writing
+
+class BagWriter:
+    """Write a rosbag2 MCAP bag: ``with BagWriter(path) as w: w.write(topic, t_ns, msg)``.
+
+    ``msg`` may be a rosbags message object (serialized here) or CDR bytes as received
+    from a raw subscription. ``flush()`` closes the pending MCAP chunk and pushes it to
+    disk, so a recorder that is killed later loses only what came after the flush.
+    """
+
+    def __init__(self, path: str | os.PathLike):
+        from rosbags.rosbag2 import StoragePlugin, Writer
+
+        self.path = pathlib.Path(path)
+        if self.path.exists():
+            raise BagError(f'{self.path}: exists already; refusing to overwrite a bag')
+        self._writer = Writer(self.path, version=BAG_VERSION, storage_plugin=StoragePlugin.MCAP)
+        self._writer.open()
+        self._conns: dict[str, object] = {}
+        self._types: dict[str, str] = {}
+        self.counts: dict[str, int] = {}
+
+    def add_topic(self, topic: str, msgtype: str, qos=None) -> None:
+        """Declare a topic (stored fully qualified, '/str/state', as rosbag2 records it)."""
+        topic = _norm_topic(topic)
+        if topic in self._conns:
+            return
+        store = typestore()
+        if msgtype not in store.fielddefs:
+            raise BagError(f'{self.path}: unknown message type {msgtype!r} for topic {topic}')
+        if qos is None:
+            kw = GRAPH_TOPICS.get(topic, (None, {}))[1]
+            qos = qos_profile(**kw)
+        self._conns[topic] = self._writer.add_connection(
+            '/' + topic.lstrip('/'), msgtype, typestore=store, offered_qos_profiles=[qos])
+        self._types[topic] = msgtype
+        self.counts[topic] = 0
+
+    def write(self, topic: str, t_ns: int, msg) -> None:
+        topic = _norm_topic(topic)
+        if topic not in self._conns:
+            default = GRAPH_TOPICS.get(topic)
+            if default is None:
+                raise BagError(f'{self.path}: topic {topic} was not added')
+            self.add_topic(topic, default[0])
+        if isinstance(msg, (bytes, bytearray, memoryview)):
+            data = bytes(msg)
+        else:
+            data = typestore().serialize_cdr(msg, self._types[topic])
+        self._writer.write(self._conns[topic], int(t_ns), data)
+        self.counts[topic] += 1
+
+    def flush(self) -> None:
+        storage = self._writer.storage
+        if storage is not None and storage.chunk.bio.tell():
+            storage.close_chunk()
+        if storage is not None:
+            storage.bio.flush()
+            os.fsync(storage.bio.fileno())
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+# ---------------------------------------------------------------------------- messages
+
+def _ts():
+    return typestore().types
+
+
+def make_header(t_ns: int, frame_id: str = ''):
+    T = _ts()
+    stamp = T['builtin_interfaces/msg/Time'](sec=int(t_ns // 1_000_000_000),
+                                              nanosec=int(t_ns % 1_000_000_000))
+    return T['std_msgs/msg/Header'](stamp=stamp, frame_id=frame_id)
+
+
+def make_trunk_state(t_ns: int, step: int, u1: float, u2: float, tip, frame_id='base'):
+    T = _ts()
+    point = T['geometry_msgs/msg/Point'](x=float(tip[0]), y=float(tip[1]), z=float(tip[2]))
+    return T[T_TRUNK_STATE](header=make_header(t_ns, frame_id), step=int(step),
+                            u1=float(u1), u2=float(u2), tip=point)
+
+
+def make_fault_injection(t_ns: int, step: int, fault: int, detail: str = ''):
+    T = _ts()
+    return T[T_FAULT_INJECTION](header=make_header(t_ns), step=int(step),
+                                fault=int(fault), detail=detail)
+
+
+def stamp_ns(header) -> int:
+    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+
+
+# ---------------------------------------------------------------------------- reading
+
+@dataclasses.dataclass
+class BagMessage:
+    topic: str
+    msgtype: str
+    log_time_ns: int
+    data: bytes
+
+    def decode(self):
+        return typestore().deserialize_cdr(self.data, self.msgtype)
+
+
+def _check_bag_path(path: pathlib.Path) -> None:
+    if not path.exists():
+        raise BagError(f'{path}: no such bag')
+    if path.is_dir() and not (path / 'metadata.yaml').exists() and not list(path.glob('*.mcap')):
+        raise BagError(f'{path}: not a rosbag2 bag (no metadata.yaml and no .mcap file)')
+
+
+def bag_topics(path: str | os.PathLike) -> dict[str, tuple[str, int]]:
+    """{topic: (msgtype, count)} of a bag."""
+    out: dict[str, list] = {}
+    for m in read_messages(path):
+        entry = out.setdefault(m.topic, [m.msgtype, 0])
+        entry[1] += 1
+    return {k: (v[0], v[1]) for k, v in out.items()}
+
+
+def read_messages(path: str | os.PathLike,
+                  topics: Iterable[str] | None = None) -> Iterator[BagMessage]:
+    """Yield the messages of a bag in log-time order (optionally only some topics)."""
+    path = pathlib.Path(path)
+    _check_bag_path(path)
+    wanted = set(_norm_topic(t) for t in topics) if topics is not None else None
+    if path.is_dir() and (path / 'metadata.yaml').exists():
+        yield from _read_rosbags(path, wanted)
+    else:
+        mcaps = [path] if path.is_file() else sorted(path.glob('*.mcap'))
+        for f in mcaps:
+            yield from _scan_mcap(f, wanted)
+
+
+def _norm_topic(topic: str) -> str:
+    return topic.lstrip('/')
+
+
+def _read_rosbags(path: pathlib.Path, wanted) -> Iterator[BagMessage]:
+    from rosbags.rosbag2 import Reader
+    try:
+        reader = Reader(path)
+        reader.open()
+    except Exception as exc:  # rosbags raises several error types for corrupt files
+        raise BagError(f'{path}: cannot open bag: {exc}') from exc
+    try:
+        conns = [c for c in reader.connections
+                 if wanted is None or _norm_topic(c.topic) in wanted]
+        try:
+            for conn, t_ns, raw in reader.messages(connections=conns):
+                yield BagMessage(_norm_topic(conn.topic), conn.msgtype, int(t_ns), bytes(raw))
+        except BagError:
+            raise
+        except Exception as exc:
+            raise BagError(f'{path}: corrupt bag data: {exc}') from exc
+    finally:
+        reader.close()
+
+
+def _scan_mcap(file: pathlib.Path, wanted) -> Iterator[BagMessage]:
+    """Tolerant sequential read of an MCAP file that may lack its summary (killed recorder).
+
+    Every complete record is returned; a truncated tail is ignored.
+    """
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Chunk, Message, Schema
+    from mcap.stream_reader import StreamReader
+
+    schemas: dict[int, str] = {}
+    channels: dict[int, tuple[str, str]] = {}
+
+    def handle(rec):
+        if isinstance(rec, Schema):
+            schemas[rec.id] = rec.name
+        elif isinstance(rec, Channel):
+            channels[rec.id] = (_norm_topic(rec.topic), schemas.get(rec.schema_id, ''))
+        elif isinstance(rec, Message):
+            topic, msgtype = channels[rec.channel_id]
+            if wanted is None or topic in wanted:
+                return BagMessage(topic, msgtype, int(rec.log_time), bytes(rec.data))
+        return None
+
+    with open(file, 'rb') as fh:
+        try:
+            reader = StreamReader(fh, skip_magic=False, emit_chunks=False)
+            for rec in reader.records:
+                if isinstance(rec, Chunk):
+                    continue
+                out = handle(rec)
+                if out is not None:
+                    yield out
+        except (McapError, EOFError, ValueError, KeyError, OSError) as exc:
+            if isinstance(exc, KeyError):
+                raise BagError(f'{file}: message on an undeclared channel') from exc
+            # truncated tail: keep what was read
+            return
+
+
+def recover_bag(src: str | os.PathLike, dst: str | os.PathLike) -> dict[str, int]:
+    """Rewrite a bag (possibly truncated by a killed recorder) into a complete bag at dst."""
+    src = pathlib.Path(src)
+    msgs = list(read_messages(src))
+    with BagWriter(dst) as w:
+        for m in msgs:
+            w.add_topic(m.topic, m.msgtype)
+            w.write(m.topic, m.log_time_ns, m.data)
+        return dict(w.counts)
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    """SHA-256 of a bag: of its .mcap files in name order (a folder) or of the file."""
+    path = pathlib.Path(path)
+    h = hashlib.sha256()
+    files = sorted(path.glob('*.mcap')) if path.is_dir() else [path]
+    for f in files:
+        with open(f, 'rb') as fh:
+            for block in iter(lambda: fh.read(1 << 20), b''):
+                h.update(block)
+    return h.hexdigest()
+
+
+# ---------------------------------------------------------------------------- STR runs
+
+@dataclasses.dataclass
+class StateSeries:
+    """The str/state samples of a bag. Shapes: step (n,), stamp (n,) s, X (n, 5) u1 u2 x y z."""
+
+    path: str
+    step: np.ndarray
+    stamp: np.ndarray
+    X: np.ndarray
+    frame_id: str
+
+    @property
+    def n(self) -> int:
+        return len(self.step)
+
+    def sample_period(self) -> float:
+        """Median stamp difference per step, seconds."""
+        if self.n < 2:
+            raise BagError(f'{self.path}: fewer than 2 samples on {TOPIC_STATE}; '
+                           'cannot tell the sample period')
+        dt = np.diff(self.stamp) / np.maximum(np.diff(self.step.astype(np.int64)), 1)
+        return float(np.median(dt))
+
+    def gaps(self) -> list[tuple[int, int]]:
+        """[(last step before the gap, first step after)] where steps are not consecutive."""
+        d = np.diff(self.step.astype(np.int64))
+        return [(int(self.step[i]), int(self.step[i + 1])) for i in np.nonzero(d != 1)[0]]
+
+
+def read_states(path: str | os.PathLike, topic: str = TOPIC_STATE,
+                allow_nan: bool = False) -> StateSeries:
+    """Read the TrunkState samples of a bag; a clear BagError when they are missing or bad."""
+    topic = _norm_topic(topic)
+    rows, steps, stamps, frame = [], [], [], ''
+    for m in read_messages(path, [topic]):
+        if m.msgtype != T_TRUNK_STATE:
+            raise BagError(f'{path}: topic {topic} has type {m.msgtype}, expected {T_TRUNK_STATE}')
+        msg = m.decode()
+        steps.append(int(msg.step))
+        stamps.append(stamp_ns(msg.header) * 1e-9)
+        rows.append((msg.u1, msg.u2, msg.tip.x, msg.tip.y, msg.tip.z))
+        frame = msg.header.frame_id
+    if not rows:
+        have = ', '.join(sorted(bag_topics(path))) or 'none'
+        raise BagError(f'{path}: no messages on topic {topic} (topics in the bag: {have})')
+    X = np.asarray(rows, dtype=np.float64)
+    step = np.asarray(steps, dtype=np.int64)
+    if not allow_nan:
+        bad = np.nonzero(~np.isfinite(X).all(axis=1))[0]
+        if len(bad):
+            raise BagError(f'{path}: {len(bad)} sample(s) on {topic} are NaN or infinite '
+                           f'(first at step {int(step[bad[0]])})')
+    order = np.argsort(step, kind='stable')
+    step, X, stamp = step[order], X[order], np.asarray(stamps)[order]
+    if len(np.unique(step)) != len(step):
+        raise BagError(f'{path}: duplicate step numbers on {topic}')
+    return StateSeries(str(path), step, stamp, X, frame)
+
+
+@dataclasses.dataclass
+class Injection:
+    step: int
+    fault: int
+    detail: str
+    stamp: float
+
+
+def read_fault_injections(path: str | os.PathLike) -> list[Injection]:
+    out = []
+    for m in read_messages(path, [TOPIC_FAULT_INJECTION]):
+        msg = m.decode()
+        out.append(Injection(int(msg.step), int(msg.fault), str(msg.detail),
+                             stamp_ns(msg.header) * 1e-9))
+    return sorted(out, key=lambda i: i.step)
+
+
+def fault_onset(injections: list[Injection]) -> tuple[int | None, int]:
+    """(first step with a fault active, its kind) or (None, 0) for a healthy run."""
+    for inj in injections:
+        if inj.fault != 0:
+            return inj.step, inj.fault
+    return None, 0
+
+
+def write_run(path, step, stamp, u, tip, fault, details: dict[int, str] | None = None,
+              frame_id: str = 'base') -> None:
+    """Write a run (arrays, e.g. a simulator SimRun) as str/state + str/fault_injection.
+
+    step (n,), stamp (n,) seconds, u (n, 2), tip (n, 3) metres, fault (n,) active kind.
+    A FaultInjection is written at the first sample and at every change of `fault`, as
+    the driver node publishes them.
+    """
+    details = details or {}
+    with BagWriter(path) as w:
+        w.add_topic(TOPIC_STATE, T_TRUNK_STATE)
+        w.add_topic(TOPIC_FAULT_INJECTION, T_FAULT_INJECTION)
+        prev = None
+        for k in range(len(step)):
+            t_ns = int(round(float(stamp[k]) * 1e9))
+            if prev is None or int(fault[k]) != prev:
+                prev = int(fault[k])
+                w.write(TOPIC_FAULT_INJECTION, t_ns,
+                        make_fault_injection(t_ns, int(step[k]), prev, details.get(prev, '')))
+            w.write(TOPIC_STATE, t_ns,
+                    make_trunk_state(t_ns, int(step[k]), u[k, 0], u[k, 1], tip[k], frame_id))

@@ -1,0 +1,32 @@
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = 'str_fault_monitor'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config', glob('config/*.yaml')),
+        ('share/' + package_name + '/launch', glob('launch/*.py')),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='STR fault monitor team',
+    maintainer_email='str-team@example.com',
+    description='Fault monitor: norm error, threshold profiles, fault events on str/fault, calibration, offline evaluation, report figures and bring-up of the whole graph.',
+    license='Apache-2.0',
+    entry_points={
+        'console_scripts': [
+            'monitor = str_fault_monitor.monitor_node:main',
+            'calibrate = str_fault_monitor.calibrate_cli:main',
+            'evaluate = str_fault_monitor.evaluate_cli:main',
+            'report = str_fault_monitor.report_cli:main',
+            'bringup = str_fault_monitor.bringup:main',
+        ],
+    },
+)

@@ -1,0 +1,11 @@
+# Output of the deterministic-learning estimator (paper Eq. 6, stable form) for one sample.
+
+std_msgs/Header header
+# step of the TrunkState this estimate belongs to
+uint32 step
+# x-bar[step], state order u1, u2, x, y, z (steps, steps, m, m, m)
+float64[5] estimate
+# x-bar[step] minus x[step], same order and units
+float64[5] error
+# true when the state lies in the region the network was trained on
+bool in_domain
