@@ -1,0 +1,113 @@
+"""Small shared ROS glue for the STR nodes: QoS of the graph, parameter declaration, main().
+
+Every node of the project uses these so that QoS, parameter descriptors and shutdown
+behave the same everywhere.
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import Any, Callable
+
+import rclpy
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                SetParametersResult)
+from rclpy.executors import ExternalShutdownException
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+# str/state, str/estimate, str/norm_error: a recursive estimator consumes them sample by
+# sample, so they are RELIABLE with a deep queue (no silent drops under a short stall).
+QOS_STREAM = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                        reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.VOLATILE)
+# str/fault, str/fault_injection: latched events; a late subscriber still gets the last ones.
+QOS_EVENTS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                        reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
+QOS_DIAGNOSTICS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+QOS_CLOCK = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+
+TOPIC_STATE = 'str/state'
+TOPIC_ESTIMATE = 'str/estimate'
+TOPIC_NORM_ERROR = 'str/norm_error'
+TOPIC_FAULT = 'str/fault'
+TOPIC_FAULT_INJECTION = 'str/fault_injection'
+TOPIC_DIAGNOSTICS = '/diagnostics'
+
+
+def declare(node, name: str, default: Any, description: str, *,
+            min_value: float | int | None = None, max_value: float | int | None = None,
+            step: float | int | None = None, read_only: bool = False,
+            choices: tuple | None = None) -> Any:
+    """Declare a parameter with a descriptor (description, range) and return its value."""
+    desc = ParameterDescriptor(description=description, read_only=read_only)
+    if choices:
+        desc.additional_constraints = 'one of: ' + ', '.join(map(str, choices))
+    if min_value is not None or max_value is not None:
+        if isinstance(default, bool):
+            pass
+        elif isinstance(default, int):
+            desc.integer_range = [IntegerRange(
+                from_value=int(min_value if min_value is not None else -(2 ** 31)),
+                to_value=int(max_value if max_value is not None else 2 ** 31 - 1),
+                step=int(step or 0))]
+        elif isinstance(default, float):
+            desc.floating_point_range = [FloatingPointRange(
+                from_value=float(min_value if min_value is not None else -1e300),
+                to_value=float(max_value if max_value is not None else 1e300),
+                step=float(step or 0.0))]
+    value = node.declare_parameter(name, default, desc).value
+    if choices and value not in choices:
+        raise ParameterError(f'parameter {name!r} = {value!r}: expected one of {list(choices)}')
+    return value
+
+
+class ParameterError(ValueError):
+    """An invalid parameter value; the node refuses to start with this message."""
+
+
+def refuse_changes_of(node, names: set[str]) -> None:
+    """Refuse run-time changes of parameters that are only read at start-up."""
+
+    def _cb(params):
+        for p in params:
+            if p.name in names:
+                return SetParametersResult(successful=False,
+                                           reason=f'{p.name} is read at start-up only; '
+                                                  'restart the node to change it')
+        return SetParametersResult(successful=True)
+
+    node.add_on_set_parameters_callback(_cb)
+
+
+def run_node(factory: Callable[[], Any], args=None) -> int:
+    """The Jazzy main(): init, build the node, spin, clean shutdown on Ctrl-C.
+
+    A node ends its own run by raising SystemExit(code) from a callback.
+
+    A ParameterError or another ValueError raised while building the node is printed as
+    one clear line and gives exit code 2.
+    """
+    rclpy.init(args=args)
+    node = None
+    code = 0
+    try:
+        node = factory()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except SystemExit as exc:  # a node that finished its job (e.g. the driver after N loops)
+        code = int(exc.code or 0)
+    except (ParameterError, ValueError, FileNotFoundError) as exc:
+        name = getattr(node, 'get_name', lambda: 'node')() if node else 'node'
+        print(f'[{name}] error: {exc}', file=sys.stderr, flush=True)
+        code = 2
+    finally:
+        if node is not None:
+            closer = getattr(node, 'close', None)
+            if closer:
+                closer()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    code = max(code, getattr(node, 'exit_code', 0) or 0)
+    return code

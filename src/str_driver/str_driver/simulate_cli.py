@@ -1,0 +1,60 @@
+"""`simulate`: write simulator runs straight to bags (no DDS).
+
+The bags hold str/state (TrunkState) and str/fault_injection (FaultInjection), the same
+topics and types as `record` writes from a live graph with the driver; a run is
+deterministic per seed, so `make dataset` regenerates the committed bags bit for bit.
+
+    simulate -o bags/motor_trial1 --seed 301 --loops 6 --fault motor --onset 360
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from . import bagio, simulator
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog='simulate', description=__doc__.split('\n\n')[0])
+    p.add_argument('-o', '--output', required=True, help='bag folder to create')
+    p.add_argument('--seed', type=int, default=1, help='trial seed (physical params, noise)')
+    p.add_argument('--loops', type=int, default=6, help='reference loops (120 samples each)')
+    p.add_argument('--fault', default='none', help='none, weight, band, tie or motor')
+    p.add_argument('--onset', type=int, default=360, help='step the fault becomes active')
+    p.add_argument('--magnitude', type=float, default=None,
+                   help='fault magnitude (default: documented per fault)')
+    p.add_argument('--location', type=int, default=None,
+                   help='sphere (band, tie) or motor (motor) of the fault')
+    p.add_argument('--noise', type=float, default=2e-4, help='tracker noise std, m')
+    p.add_argument('--ts', type=float, default=0.12, help='sample period, s')
+    p.add_argument('--amplitude', type=int, default=19, help='peak steps per sample')
+    return p
+
+
+def run(args) -> str:
+    kind = simulator.parse_fault(args.fault)
+    fault = None
+    if kind != simulator.FAULT_NONE:
+        fault = simulator.Fault(kind=kind, onset_step=args.onset, magnitude=args.magnitude,
+                                location=args.location)
+    sim = simulator.simulate_run(seed=args.seed, loops=args.loops, fault=fault, ts=args.ts,
+                                 noise_std=args.noise, amplitude=args.amplitude)
+    details = {kind: simulator.describe_fault(fault)} if fault is not None else {}
+    bagio.write_run(args.output, sim.step, sim.stamp, sim.u, sim.tip, sim.fault, details)
+    return f'{args.output}: {len(sim.step)} samples, seed {args.seed}, fault {args.fault}' + (
+        f' from step {args.onset}' if fault is not None else '')
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        print(run(args))
+    except (ValueError, bagio.BagError) as exc:
+        print(f'simulate: error: {exc}', file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

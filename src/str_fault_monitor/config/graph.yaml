@@ -1,0 +1,26 @@
+# One parameters file for the whole graph (bringup --params, or the launch file).
+# Keys use /** so the same file works in any namespace (/str_a/driver, /str_b/driver, ...).
+/**/driver:
+  ros__parameters:
+    backend: sim            # sim | firmata
+    sample_period: 0.12     # Ts, s
+    loops: 6                # 0 = run until stopped
+    amplitude: 19           # peak steps per sample of the reference moves
+    seed: 1
+    noise_std: 0.0002       # m
+    fault: none             # none | weight | band | tie | motor
+    fault_onset_step: 360
+    start_delay: 2.0        # s, lets the estimator and monitor subscribe first
+/**/estimator:
+  ros__parameters:
+    weights: ''             # .npz written by `train` (bringup --weights overrides)
+    B: 0.5                  # Eq. 6 gain, B = diag(B)
+/**/monitor:
+  ros__parameters:
+    thresholds: ''          # YAML written by `calibrate` (bringup --thresholds overrides)
+    clear_samples: 10
+    latch: false
+    warn_fraction: 0.8
+/**/record:
+  ros__parameters:
+    flush_period: 1.0

@@ -1,0 +1,399 @@
+"""Threshold calibration and fault-detection (FD) time (paper section VI-C, Table I).
+
+Pure functions used by the ``calibrate`` CLI.  All norm-error series are
+(n, 3) arrays in metres, row k = norm error at step k (see :mod:`.norm_error`),
+computed with the same window the thresholds are meant for.
+
+Definitions
+-----------
+Default (healthy) threshold, per axis a::
+
+    H[a] = max over healthy runs r, over samples k >= skip, of norm_r[k, a]
+    t_default[a] = (1 + margin) * H[a]
+
+with ``skip = window - 1`` by default (samples from the first full window on).
+Because the norm error is divided by W also during the first window, it only
+rises there: norm[k] <= norm[W-1] for k < W-1, so the initial rise never holds
+the maximum and excluding it changes nothing.  A larger ``skip`` additionally
+excludes e.g. the estimator's start-up transient.
+
+Fault-detection time (the paper: "the time interval between the occurrence of
+a fault and the moment when the norm error surpasses its designated
+threshold")::
+
+    FD time = (k* - onset_step) * Ts,
+    k* = first k >= onset_step where the rule holds for norm[k] vs threshold.
+
+Rule ``'all'`` is the paper's Table I definition ("how long it takes for all
+norm errors corresponding to each positional state to reach their threshold
+values"); ``'any'`` gives the time to the first axis.  None if never reached.
+
+Fault profile (threshold "at the beginning of the constant growth of the norm
+error when a fault occurs"), per trial i with onset s_i and axis a::
+
+    base[i, a]  = norm_i[s_i, a]                           (level at onset)
+    peak[i, a]  = max of norm_i[s_i : s_i + horizon, a]    (horizon = window)
+    cand[i, a]  = base[i, a] + fraction * max(peak[i, a] - base[i, a], 0)
+    t_fault[a]  = max(t_default[a], min over trials i of cand[i, a])
+
+i.e. a documented fraction (default 0.25) of the post-fault rise above the
+onset level, taken from the trial that rises least (so every trial that can be
+detected is), and never below the default threshold.  Because t_fault >=
+t_default per axis, a fault profile with rule ``'all'`` (the default here),
+or with rule ``'any'`` when the default rule is also ``'any'``, cannot fire on
+data where the default profile does not.  The profile's ``detection_time_s``
+is the maximum FD time over trials (the paper's choice), computed with the
+final thresholds and the profile's own rule, or None if some trial is never
+detected (e.g. an axis whose post-fault norm stays below the default threshold
+under rule ``'all'``; the report lists such trials and clamped axes).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .norm_error import DEFAULT_WINDOW, validate_window
+from .thresholds import RULES, Profile
+
+PAPER_TABLE_I: dict[str, tuple[float, float, float, float]] = {
+    # fault: (threshold x, y, z in mm, FD time in s) -- Table I of the paper.
+    "weight": (1.19, 1.52, 1.85, 1.20),
+    "tie": (0.72, 0.88, 0.96, 0.84),
+    "band": (0.59, 0.69, 0.92, 0.96),
+    "motor": (0.73, 0.71, 0.83, 1.08),
+}
+PAPER_FAULT_LABELS = {"weight": "Weight hanging", "tie": "Cable tie",
+                      "band": "Elastic band", "motor": "Motor shutdown"}
+# Accepted alternative profile names -> Table I key (e.g. FaultKind names).
+PAPER_KEY_ALIASES = {"weight": "weight", "tie": "tie", "cable_tie": "tie",
+                     "band": "band", "elastic_band": "band",
+                     "motor": "motor", "motor_shutdown": "motor"}
+
+DEFAULT_MARGIN = 0.3
+DEFAULT_RISE_FRACTION = 0.25
+
+
+# ----------------------------------------------------------------------------- helpers
+def _as_series(s, what: str) -> np.ndarray:
+    a = np.asarray(s, dtype=float)
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise ValueError(f"{what}: norm-error series must have shape (n, 3), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{what}: norm-error series must be finite")
+    if np.any(a < 0):
+        raise ValueError(f"{what}: norm errors must be >= 0")
+    return a
+
+
+def _runs(series) -> list:
+    """A list of runs; a single 2-D array counts as one run."""
+    if isinstance(series, np.ndarray) and series.ndim == 2:
+        return [series]
+    return list(series)
+
+
+def _as_threshold(t, what: str = "threshold") -> np.ndarray:
+    if isinstance(t, Profile):
+        t = t.threshold
+    a = np.asarray(t, dtype=float)
+    if a.shape != (3,) or not np.all(np.isfinite(a)) or np.any(a <= 0):
+        raise ValueError(f"{what} must be 3 positive finite numbers (metres), got {t!r}")
+    return a
+
+
+def _check_ts(ts) -> float:
+    ts = float(ts)
+    if not math.isfinite(ts) or ts <= 0:
+        raise ValueError(f"ts must be a positive finite sample time in seconds, got {ts!r}")
+    return ts
+
+
+def _check_rule(rule) -> str:
+    if rule not in RULES:
+        raise ValueError(f"rule must be one of {list(RULES)}, got {rule!r}")
+    return rule
+
+
+def rule_holds(norm, threshold, rule: str = "any") -> np.ndarray:
+    """Per-sample rule: (n, 3) norm vs (3,) threshold -> (n,) bool (strict >)."""
+    exc = np.asarray(norm, dtype=float) > np.asarray(threshold, dtype=float)
+    return exc.any(axis=-1) if _check_rule(rule) == "any" else exc.all(axis=-1)
+
+
+# ----------------------------------------------------------------------------- default
+@dataclass
+class DefaultCalibrationReport:
+    """What :func:`calibrate_default` saw and produced (metres unless noted)."""
+
+    healthy_max: np.ndarray          # (3,) H
+    threshold: np.ndarray            # (3,) (1 + margin) * H
+    margin: float                    # requested margin
+    margin_achieved: np.ndarray      # (3,) threshold / H - 1
+    argmax_run: np.ndarray           # (3,) run index holding H per axis
+    argmax_sample: np.ndarray        # (3,) sample index (within that run)
+    n_runs: int
+    n_samples_used: int              # samples k >= skip summed over runs
+    window: int
+    skip: int
+
+    def as_dict(self) -> dict:
+        """Plain-Python dict (e.g. for the thresholds file's provenance)."""
+        return {"healthy_max_m": self.healthy_max.tolist(),
+                "threshold_m": self.threshold.tolist(), "margin": self.margin,
+                "margin_achieved": self.margin_achieved.tolist(),
+                "argmax_run": self.argmax_run.tolist(),
+                "argmax_sample": self.argmax_sample.tolist(), "n_runs": self.n_runs,
+                "n_samples_used": self.n_samples_used, "window": self.window,
+                "skip": self.skip}
+
+
+def healthy_max(healthy_norm_series, window: int = DEFAULT_WINDOW, skip: int | None = None):
+    """Per-axis max of healthy norm errors over samples k >= skip (default window-1).
+
+    Returns (H (3,), argmax_run (3,), argmax_sample (3,), n_samples_used).
+    """
+    w = validate_window(window)
+    skip = w - 1 if skip is None else skip
+    if isinstance(skip, bool) or not isinstance(skip, (int, np.integer)) or skip < 0:
+        raise ValueError(f"skip must be an integer >= 0 (samples) or None, got {skip!r}")
+    runs = _runs(healthy_norm_series)
+    if not runs:
+        raise ValueError("need at least one healthy norm-error series")
+    best = np.full(3, -np.inf)
+    arg_run = np.zeros(3, dtype=int)
+    arg_k = np.zeros(3, dtype=int)
+    used = 0
+    for r, s in enumerate(runs):
+        a = _as_series(s, f"healthy run {r}")
+        if a.shape[0] <= skip:
+            raise ValueError(f"healthy run {r} has {a.shape[0]} samples, none after "
+                             f"skip={skip}")
+        tail = a[skip:]
+        used += tail.shape[0]
+        k = tail.argmax(axis=0)
+        m = tail[k, np.arange(3)]
+        better = m > best
+        best[better] = m[better]
+        arg_run[better] = r
+        arg_k[better] = k[better] + skip
+    return best, arg_run, arg_k, used
+
+
+def calibrate_default(healthy_norm_series, window: int = DEFAULT_WINDOW,
+                      margin: float = DEFAULT_MARGIN, skip: int | None = None):
+    """Default threshold from healthy runs: t = (1 + margin) * H (module docstring).
+
+    healthy_norm_series: list of (n_i, 3) norm-error arrays (one per healthy run).
+    Returns (threshold (3,), :class:`DefaultCalibrationReport`).
+    Raises ValueError if an axis has H == 0 (no threshold > 0 could be formed).
+    """
+    margin = float(margin)
+    if not math.isfinite(margin) or margin < 0:
+        raise ValueError(f"margin must be a finite number >= 0, got {margin!r}")
+    w = validate_window(window)
+    runs = _runs(healthy_norm_series)
+    H, arg_run, arg_k, used = healthy_max(runs, w, skip)
+    if np.any(H <= 0):
+        axes = ",".join(a for a, h in zip("xyz", H) if h <= 0)
+        raise ValueError(f"healthy norm error is identically 0 on axis {axes}; "
+                         f"cannot derive a positive threshold")
+    threshold = (1.0 + margin) * H
+    report = DefaultCalibrationReport(
+        healthy_max=H, threshold=threshold.copy(), margin=margin,
+        margin_achieved=threshold / H - 1.0, argmax_run=arg_run, argmax_sample=arg_k,
+        n_runs=len(runs), n_samples_used=used, window=w,
+        skip=w - 1 if skip is None else int(skip))
+    return threshold, report
+
+
+def margin_achieved(threshold, healthy_norm_series, window: int = DEFAULT_WINDOW,
+                    skip: int | None = None) -> np.ndarray:
+    """threshold / H - 1 per axis for any threshold (e.g. after rounding); < 0 = false alarm."""
+    t = _as_threshold(threshold)
+    H, _, _, _ = healthy_max(healthy_norm_series, window, skip)
+    with np.errstate(divide="ignore"):
+        return np.where(H > 0, t / np.where(H > 0, H, 1.0) - 1.0, np.inf)
+
+
+# ----------------------------------------------------------------------------- FD time
+def first_detection_step(norm, threshold, onset_step: int, rule: str = "any") -> int | None:
+    """k* = first k >= onset_step where the rule holds, or None."""
+    a = _as_series(norm, "norm")
+    n = a.shape[0]
+    if isinstance(onset_step, bool) or not isinstance(onset_step, (int, np.integer)) \
+            or not (0 <= onset_step < n):
+        raise ValueError(f"onset_step must be an integer in [0, {n}), got {onset_step!r}")
+    hits = np.flatnonzero(rule_holds(a[onset_step:], _as_threshold(threshold), rule))
+    return int(onset_step + hits[0]) if hits.size else None
+
+
+def detection_time(norm, threshold, onset_step: int, ts: float,
+                   rule: str = "all") -> float | None:
+    """FD time = (k* - onset_step) * ts seconds, or None (module docstring).
+
+    Default rule ``'all'`` is the paper's Table I definition.
+    """
+    ts = _check_ts(ts)
+    k = first_detection_step(norm, threshold, onset_step, rule)
+    return None if k is None else (k - int(onset_step)) * ts
+
+
+# ----------------------------------------------------------------------------- fault profile
+@dataclass
+class FaultCalibrationReport:
+    """Per-trial details behind :func:`calibrate_fault_profile` (metres / seconds)."""
+
+    profile: Profile
+    base: np.ndarray                    # (trials, 3) norm at onset
+    peak: np.ndarray                    # (trials, 3) max over [onset, onset + horizon)
+    candidate: np.ndarray               # (trials, 3) base + fraction * rise
+    healthy_threshold: np.ndarray       # (3,)
+    clamped_axes: list[str]             # axes where the default threshold dominated
+    detection_times: list[float | None]  # per trial, with the final threshold
+    undetected_trials: list[int]
+    fraction: float
+    horizon: int
+    rule: str
+    onsets: list[int] = field(default_factory=list)
+
+    def as_dict(self) -> dict:
+        return {"threshold_m": self.profile.threshold.tolist(), "rule": self.rule,
+                "detection_time_s": self.profile.detection_time_s,
+                "detection_times_s": list(self.detection_times),
+                "undetected_trials": list(self.undetected_trials),
+                "clamped_axes": list(self.clamped_axes), "fraction": self.fraction,
+                "horizon": self.horizon, "onsets": list(self.onsets),
+                "base_m": self.base.tolist(), "peak_m": self.peak.tolist()}
+
+
+def analyze_fault_trials(fault_norm_series, onsets, healthy_threshold, ts: float, *,
+                         name: str = "fault", fraction: float = DEFAULT_RISE_FRACTION,
+                         horizon: int | None = None, window: int = DEFAULT_WINDOW,
+                         rule: str = "all", description: str = "") -> FaultCalibrationReport:
+    """Fault profile plus per-trial details (see module docstring for the formula).
+
+    fault_norm_series: list of (n_i, 3) norm errors, one per trial of this fault.
+    onsets: fault onset step (row index) per trial.
+    healthy_threshold: (3,) default threshold (or the default :class:`Profile`).
+    horizon: samples after onset searched for the peak (default: ``window``,
+    after which the norm window holds only post-fault errors).
+    """
+    trials = _runs(fault_norm_series)
+    onsets = list(onsets)
+    if not trials:
+        raise ValueError("need at least one fault trial")
+    if len(onsets) != len(trials):
+        raise ValueError(f"got {len(trials)} trials but {len(onsets)} onsets")
+    frac = float(fraction)
+    if not (0.0 < frac < 1.0):
+        raise ValueError(f"fraction must be in (0, 1), got {fraction!r}")
+    h = validate_window(window) if horizon is None else validate_window(horizon)
+    _check_rule(rule)
+    ts = _check_ts(ts)
+    t_h = _as_threshold(healthy_threshold, "healthy_threshold")
+
+    base = np.empty((len(trials), 3))
+    peak = np.empty((len(trials), 3))
+    series = []
+    for i, (s, o) in enumerate(zip(trials, onsets)):
+        a = _as_series(s, f"fault trial {i}")
+        if isinstance(o, bool) or not isinstance(o, (int, np.integer)) \
+                or not (0 <= o < a.shape[0]):
+            raise ValueError(f"fault trial {i}: onset must be an integer in "
+                             f"[0, {a.shape[0]}), got {o!r}")
+        base[i] = a[o]
+        peak[i] = a[o:o + h].max(axis=0)
+        series.append(a)
+    cand = base + frac * np.maximum(peak - base, 0.0)
+    lowest = cand.min(axis=0)
+    threshold = np.maximum(t_h, lowest)
+    clamped = [ax for ax, c, d in zip("xyz", lowest, t_h) if d >= c]
+
+    times = [detection_time(a, threshold, int(o), ts, rule) for a, o in zip(series, onsets)]
+    undetected = [i for i, t in enumerate(times) if t is None]
+    fd = None if undetected else max(times)
+    profile = Profile(name=name, threshold=threshold, rule=rule,
+                      description=description or f"calibrated from {len(trials)} trial(s)",
+                      detection_time_s=fd)
+    return FaultCalibrationReport(profile=profile, base=base, peak=peak, candidate=cand,
+                                  healthy_threshold=t_h, clamped_axes=clamped,
+                                  detection_times=times, undetected_trials=undetected,
+                                  fraction=frac, horizon=h, rule=rule,
+                                  onsets=[int(o) for o in onsets])
+
+
+def calibrate_fault_profile(fault_norm_series, onsets, healthy_threshold, ts: float, *,
+                            name: str = "fault", fraction: float = DEFAULT_RISE_FRACTION,
+                            horizon: int | None = None, window: int = DEFAULT_WINDOW,
+                            rule: str = "all", description: str = "") -> Profile:
+    """Named fault profile: per-axis thresholds and max FD time over trials.
+
+    Thin wrapper over :func:`analyze_fault_trials` returning only the Profile.
+    """
+    return analyze_fault_trials(fault_norm_series, onsets, healthy_threshold, ts, name=name,
+                                fraction=fraction, horizon=horizon, window=window,
+                                rule=rule, description=description).profile
+
+
+# ----------------------------------------------------------------------------- Table I
+def paper_key(profile_name: str) -> str | None:
+    """Table I key ('weight', 'tie', 'band', 'motor') for a profile name, or None."""
+    return PAPER_KEY_ALIASES.get(profile_name.lower())
+
+
+def _fmt(v, spec: str) -> str:
+    return "-" if v is None else format(v, spec)
+
+
+def table_i_rows(profiles, include_default: bool = False) -> list[dict]:
+    """Rows for a Table-I-like comparison.
+
+    profiles: mapping name -> Profile (e.g. ``Thresholds.profiles``).  Faults
+    in the paper's order first (all four, '-' where we have no profile), then
+    other profiles.  Each row: fault, label, ours_mm (3 or None), ours_fd_s,
+    paper_mm (3 or None), paper_fd_s.
+    """
+    rows = []
+    by_key = {}
+    others = []
+    for name, p in profiles.items():
+        key = paper_key(name)
+        if key is not None and key not in by_key:
+            by_key[key] = p
+        elif name != "default" or include_default:
+            others.append(p)
+    for key, vals in PAPER_TABLE_I.items():
+        p = by_key.get(key)
+        rows.append({"fault": key, "label": PAPER_FAULT_LABELS[key],
+                     "ours_mm": None if p is None else (p.threshold * 1e3).tolist(),
+                     "ours_fd_s": None if p is None else p.detection_time_s,
+                     "rule": None if p is None else p.rule,
+                     "paper_mm": list(vals[:3]), "paper_fd_s": vals[3]})
+    for p in others:
+        rows.append({"fault": p.name, "label": p.name,
+                     "ours_mm": (p.threshold * 1e3).tolist(),
+                     "ours_fd_s": p.detection_time_s, "rule": p.rule,
+                     "paper_mm": None, "paper_fd_s": None})
+    return rows
+
+
+def format_table_i(profiles, include_default: bool = True) -> str:
+    """Plain-text Table I: our thresholds (mm) and FD time (s) beside the paper's."""
+    rows = table_i_rows(profiles, include_default=include_default)
+    head = (f"{'Fault':<16} {'rule':<4} | {'ours x':>7} {'y':>6} {'z':>6} {'FD s':>6} | "
+            f"{'paper x':>7} {'y':>6} {'z':>6} {'FD s':>6}")
+    lines = ["Threshold values (mm) per direction and fault detection time (s)",
+             head, "-" * len(head)]
+    for r in rows:
+        ours = r["ours_mm"] or [None] * 3
+        paper = r["paper_mm"] or [None] * 3
+        lines.append(
+            f"{r['label']:<16} {r['rule'] or '-':<4} | {_fmt(ours[0], '7.2f'):>7} "
+            f"{_fmt(ours[1], '6.2f'):>6} {_fmt(ours[2], '6.2f'):>6} "
+            f"{_fmt(r['ours_fd_s'], '6.2f'):>6} | {_fmt(paper[0], '7.2f'):>7} "
+            f"{_fmt(paper[1], '6.2f'):>6} {_fmt(paper[2], '6.2f'):>6} "
+            f"{_fmt(r['paper_fd_s'], '6.2f'):>6}")
+    return "\n".join(lines)

@@ -1,0 +1,353 @@
+"""Fault detector: norm error + per-profile threshold state machines.
+
+Per sample k the detector receives the estimation error e[k] (3,) (metres) and
+whether the state x[k] lies inside the estimator's trained domain.  It
+
+1. updates the norm error n[k] (see :mod:`.norm_error`; window from the
+   thresholds file);
+2. for every threshold profile p: exceeded_p[k] = n[k] > t_p (per axis, strict)
+   and rule_p[k] = any(exceeded_p[k]) or all(exceeded_p[k]) (profile's rule);
+3. runs one state machine per profile plus one for ``out_of_domain``.
+
+Profile state machine (``clear_samples`` = C)::
+
+    HEALTHY --rule holds at k--------------------------------> FAULT   (DETECTED at k)
+    FAULT   --rule has not held for C consecutive in-domain
+              samples (ending at k)--------------------------> HEALTHY (CLEARED at k)
+
+Detection is immediate (first sample where the rule holds); the hysteresis is
+on clearing only: a dip shorter than C samples does not clear.  With
+``latch=True`` nothing clears by itself; only :meth:`FaultDetector.reset` does.
+
+``first_exceeded_step`` of a DETECTED event is the first step of the current
+uninterrupted run of samples in which *any* axis of that profile exceeded its
+threshold (for rule ``any`` this is the detection step itself; for ``all`` it
+can be earlier).  A CLEARED event repeats the ``first_exceeded_step`` of the
+fault it clears.
+
+Out of domain: ``out_of_domain_samples`` (N, from the thresholds file)
+consecutive samples with ``in_domain == False`` -> DETECTED for profile
+``out_of_domain``; ``first_exceeded_step`` is the first step of that
+out-of-domain run, and threshold / norm / exceeded are those of the default
+profile.  It clears after C consecutive in-domain samples (unless latched).
+
+Choice for out-of-domain samples (they must not be treated as healthy):
+
+* the norm-error window still takes their error (no gap, no reset), so a large
+  error outside the domain still raises the norm error, and the window content
+  stays a faithful record of the last W samples;
+* threshold profiles are still evaluated on them and can be DETECTED;
+* but they never count towards clearing: an out-of-domain sample resets every
+  profile's clear counter to 0, so a fault clears only after C consecutive
+  samples that are both in domain and below the rule.
+
+Status levels for diagnostics (values match diagnostic_msgs/DiagnosticStatus):
+OK=0; WARN=1 when some default-profile axis is above ``warn_fraction`` times its
+threshold, or the current sample is out of domain (before that becomes a fault);
+ERROR=2 when any profile (including ``out_of_domain``) is in FAULT.
+
+Pure numpy; no ROS imports.
+"""
+
+from __future__ import annotations
+
+import numbers
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .norm_error import NormErrorWindow
+from .thresholds import DEFAULT_PROFILE, OUT_OF_DOMAIN, Thresholds
+
+# Event kinds; the integer codes match the ROS message constants.
+DETECTED = 1
+CLEARED = 2
+KIND_CODES = {"DETECTED": DETECTED, "CLEARED": CLEARED}
+
+# Status levels (diagnostic_msgs/DiagnosticStatus OK/WARN/ERROR).
+OK = 0
+WARN = 1
+ERROR = 2
+STATUS_NAMES = {OK: "OK", WARN: "WARN", ERROR: "ERROR"}
+
+HEALTHY_STATE = "HEALTHY"
+FAULT_STATE = "FAULT"
+
+
+@dataclass
+class DetectionEvent:
+    """A state change of one profile.
+
+    kind: ``'DETECTED'`` or ``'CLEARED'`` (``code`` gives 1 / 2).
+    norm_error, threshold (metres) and exceeded are the values at ``step``;
+    for ``out_of_domain`` they are those of the default profile.
+    """
+
+    kind: str
+    profile: str
+    step: int
+    norm_error: np.ndarray
+    threshold: np.ndarray
+    exceeded: np.ndarray
+    first_exceeded_step: int
+
+    @property
+    def code(self) -> int:
+        return KIND_CODES[self.kind]
+
+
+@dataclass
+class DetectorOutput:
+    """Result of one :meth:`FaultDetector.update`."""
+
+    step: int
+    norm_error: np.ndarray                  # (3,) metres
+    exceeded: dict[str, np.ndarray]         # profile -> (3,) bool, n > threshold
+    events: list[DetectionEvent]
+    in_domain: bool
+    window_full: bool                       # False during the initial rise
+    active_faults: list[str]                # profiles (incl. out_of_domain) in FAULT
+    level: int                              # OK / WARN / ERROR
+    message: str = ""
+
+    @property
+    def level_name(self) -> str:
+        return STATUS_NAMES[self.level]
+
+
+@dataclass
+class _Machine:
+    """State of one profile's state machine."""
+
+    fault: bool = False
+    run_start: int | None = None     # first step of current run of "any axis exceeded"
+    fault_first_step: int = -1       # first_exceeded_step of the active fault
+    clear_count: int = 0             # consecutive samples counting towards clearing
+
+
+@dataclass
+class _Last:
+    step: int = -1
+    norm: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    exceeded: dict = field(default_factory=dict)
+
+
+def _check_int(v, name: str, minimum: int) -> int:
+    if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {v!r}")
+    return int(v)
+
+
+class FaultDetector:
+    """Streaming fault detector (see module docstring for the exact semantics).
+
+    thresholds: :class:`Thresholds` (profiles, window, out_of_domain_samples).
+    clear_samples: C, consecutive non-fault in-domain samples needed to clear.
+    latch: if True, faults stay active until :meth:`reset`.
+    warn_fraction: WARN when a default-profile axis norm > warn_fraction * threshold.
+    """
+
+    def __init__(self, thresholds: Thresholds, clear_samples: int = 10, latch: bool = False,
+                 warn_fraction: float = 0.8):
+        if not isinstance(thresholds, Thresholds):
+            raise TypeError(f"thresholds must be a Thresholds, got {type(thresholds).__name__}")
+        self.thresholds = thresholds
+        self.clear_samples = _check_int(clear_samples, "clear_samples", 1)
+        self.latch = bool(latch)
+        wf = float(warn_fraction)
+        if not (0.0 < wf <= 1.0):
+            raise ValueError(f"warn_fraction must be in (0, 1], got {warn_fraction!r}")
+        self.warn_fraction = wf
+        self._names = thresholds.names()
+        self._window = NormErrorWindow(thresholds.window, axes=3)
+        self._machines = {n: _Machine() for n in self._names + [OUT_OF_DOMAIN]}
+        self._ood_run = 0                 # consecutive out-of-domain samples
+        self._last = _Last()
+
+    # ------------------------------------------------------------------ queries
+    @property
+    def profile_names(self) -> list[str]:
+        """Threshold profiles in evaluation order (default first)."""
+        return list(self._names)
+
+    @property
+    def norm_error(self) -> np.ndarray:
+        return self._window.value
+
+    @property
+    def samples(self) -> int:
+        """Samples taken by the norm-error window since it was last reset."""
+        return self._window.count
+
+    def in_fault(self, profile: str) -> bool:
+        return self._machines[profile].fault
+
+    def active_faults(self) -> list[str]:
+        return [n for n, m in self._machines.items() if m.fault]
+
+    def state(self, profile: str) -> str:
+        return FAULT_STATE if self._machines[profile].fault else HEALTHY_STATE
+
+    # ------------------------------------------------------------------ update
+    def update(self, step: int, error_xyz, in_domain: bool = True) -> DetectorOutput:
+        """Process sample ``step`` with estimation error ``error_xyz`` (3,) metres."""
+        step = _check_int(step, "step", -(2**63))
+        if not isinstance(in_domain, (bool, np.bool_)):
+            raise ValueError(f"in_domain must be a bool, got {in_domain!r}")
+        in_domain = bool(in_domain)
+        norm = self._window.push(error_xyz)      # validates shape / finiteness
+        events: list[DetectionEvent] = []
+        exceeded: dict[str, np.ndarray] = {}
+        default = self.thresholds.default
+
+        for name in self._names:
+            prof = self.thresholds.profiles[name]
+            exc = norm > prof.threshold
+            exceeded[name] = exc
+            holds = bool(exc.any() if prof.rule == "any" else exc.all())
+            self._step_machine(self._machines[name], step, any_exceeded=bool(exc.any()),
+                               holds=holds, counts_for_clear=in_domain and not holds,
+                               name=name, norm=norm, threshold=prof.threshold,
+                               exceeded=exc, events=events)
+
+        # Out-of-domain machine: "exceeded" means out of domain.
+        self._ood_run = 0 if in_domain else self._ood_run + 1
+        self._step_machine(self._machines[OUT_OF_DOMAIN], step, any_exceeded=not in_domain,
+                           holds=self._ood_run >= self.thresholds.out_of_domain_samples,
+                           counts_for_clear=in_domain, name=OUT_OF_DOMAIN, norm=norm,
+                           threshold=default.threshold, exceeded=exceeded[DEFAULT_PROFILE],
+                           events=events)
+
+        self._last = _Last(step=step, norm=norm.copy(), exceeded=exceeded)
+        level, message = self._status(norm, in_domain)
+        return DetectorOutput(step=step, norm_error=norm, exceeded=exceeded, events=events,
+                              in_domain=in_domain, window_full=self._window.full,
+                              active_faults=self.active_faults(), level=level,
+                              message=message)
+
+    def _step_machine(self, m: _Machine, step: int, *, any_exceeded: bool, holds: bool,
+                      counts_for_clear: bool, name: str, norm, threshold, exceeded,
+                      events: list) -> None:
+        # Track the uninterrupted run of samples where any axis exceeded.
+        if any_exceeded:
+            if m.run_start is None:
+                m.run_start = step
+        else:
+            m.run_start = None
+
+        if not m.fault:
+            if holds:
+                m.fault = True
+                m.clear_count = 0
+                m.fault_first_step = m.run_start if m.run_start is not None else step
+                events.append(self._event("DETECTED", name, step, norm, threshold, exceeded,
+                                          m.fault_first_step))
+            return
+        # In FAULT: hysteresis on clearing.
+        m.clear_count = m.clear_count + 1 if counts_for_clear else 0
+        if not self.latch and m.clear_count >= self.clear_samples:
+            m.fault = False
+            m.clear_count = 0
+            events.append(self._event("CLEARED", name, step, norm, threshold, exceeded,
+                                      m.fault_first_step))
+
+    @staticmethod
+    def _event(kind, name, step, norm, threshold, exceeded, first) -> DetectionEvent:
+        return DetectionEvent(kind=kind, profile=name, step=int(step),
+                              norm_error=np.array(norm, dtype=float),
+                              threshold=np.array(threshold, dtype=float),
+                              exceeded=np.array(exceeded, dtype=bool),
+                              first_exceeded_step=int(first))
+
+    def _status(self, norm: np.ndarray, in_domain: bool) -> tuple[int, str]:
+        active = self.active_faults()
+        if active:
+            return ERROR, "fault: " + ", ".join(active)
+        default_t = self.thresholds.default.threshold
+        near = [a for a, (n, t) in zip("xyz", zip(norm, default_t))
+                if n > self.warn_fraction * t]
+        parts = []
+        if near:
+            parts.append(f"norm error above {self.warn_fraction:g} of default threshold "
+                         f"on {','.join(near)}")
+        if not in_domain:
+            parts.append(f"out of domain ({self._ood_run}/"
+                         f"{self.thresholds.out_of_domain_samples} samples)")
+        if parts:
+            return WARN, "; ".join(parts)
+        return OK, "ok" if self._window.full else "ok (norm-error window filling)"
+
+    # ------------------------------------------------------------------ reset
+    def reset(self, step: int | None = None, reset_window: bool = False) -> list[DetectionEvent]:
+        """Acknowledge / clear all active faults; return their CLEARED events.
+
+        Every profile in FAULT (latched or not, including ``out_of_domain``) goes
+        to HEALTHY and gets a CLEARED event at ``step`` (default: the last
+        updated step) with the last norm error.  Clear counters are zeroed.
+
+        Nothing else is reset unless asked: the norm-error window, the
+        out-of-domain run counter and the exceeded-run tracking are
+        observations of the data and are kept, so a fault whose rule still
+        holds is DETECTED again on the next update (with its true
+        first_exceeded_step).  ``reset_window=True`` also empties the norm-error
+        window and the run counters (a fresh start, e.g. after re-homing).
+        """
+        at = self._last.step if step is None else _check_int(step, "step", -(2**63))
+        events = []
+        default = self.thresholds.default
+        for name, m in self._machines.items():
+            if m.fault:
+                if name == OUT_OF_DOMAIN:
+                    thr = default.threshold
+                    exc = self._last.exceeded.get(DEFAULT_PROFILE, np.zeros(3, bool))
+                else:
+                    thr = self.thresholds.profiles[name].threshold
+                    exc = self._last.exceeded.get(name, np.zeros(3, bool))
+                events.append(self._event("CLEARED", name, at, self._last.norm, thr, exc,
+                                          m.fault_first_step))
+            m.fault = False
+            m.clear_count = 0
+            if reset_window:
+                m.run_start = None
+        if reset_window:
+            self._window.reset()
+            self._ood_run = 0
+        return events
+
+
+def run_detector(thresholds: Thresholds, errors, in_domain=None, steps=None, *,
+                 clear_samples: int = 10, latch: bool = False,
+                 warn_fraction: float = 0.8) -> tuple[np.ndarray, list[DetectionEvent]]:
+    """Run :class:`FaultDetector` over a whole run offline.
+
+    errors: (n, 3) estimation errors (metres); in_domain: (n,) bools or None
+    (= all in domain); steps: (n,) ints or None (= 0..n-1).
+    Returns (norm error (n, 3), all events in order).
+    """
+    E = np.asarray(errors, dtype=float)
+    if E.ndim != 2 or E.shape[1] != 3:
+        raise ValueError(f"errors must have shape (n, 3), got {E.shape}")
+    n = E.shape[0]
+    if in_domain is None:
+        dom = np.ones(n, dtype=bool)
+    else:
+        dom = np.asarray(in_domain)
+        if dom.shape != (n,) or dom.dtype != bool:
+            raise ValueError(f"in_domain must be a bool array of shape ({n},), "
+                             f"got {dom.dtype} {dom.shape}")
+    if steps is None:
+        st = np.arange(n)
+    else:
+        st = np.asarray(steps)
+        if st.shape != (n,) or not np.issubdtype(st.dtype, np.integer):
+            raise ValueError(f"steps must be an integer array of shape ({n},), "
+                             f"got {st.dtype} {st.shape}")
+    det = FaultDetector(thresholds, clear_samples=clear_samples, latch=latch,
+                        warn_fraction=warn_fraction)
+    norm = np.empty((n, 3))
+    events: list[DetectionEvent] = []
+    for k in range(n):
+        out = det.update(int(st[k]), E[k], bool(dom[k]))
+        norm[k] = out.norm_error
+        events.extend(out.events)
+    return norm, events
