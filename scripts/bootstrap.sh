@@ -8,6 +8,10 @@ cd "$ROOT"
 PY="${PYTHON:-python3}"
 VENV="$ROOT/.venv"
 log() { echo "[bootstrap] $*" >&2; }
+# One bootstrap at a time per checkout (tests, make targets and people may overlap).
+mkdir -p "$ROOT/log"
+exec 9>"$ROOT/log/.bootstrap.lock"
+flock 9
 
 # 1. venv with the pinned requirements (re-installed only when requirements.txt changes)
 req_hash="$(sha256sum requirements.txt | cut -d' ' -f1)"

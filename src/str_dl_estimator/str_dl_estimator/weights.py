@@ -1,0 +1,276 @@
+"""Averaged-weights file (.npz, written with np.savez_compressed, read with
+allow_pickle=False).
+
+Keys (format_version 1; n = state dim, K = nodes that learned):
+
+    format_version      int64 ()        FORMAT_VERSION
+    state_names         <U (n,)         ('u1', 'u2', 'x', 'y', 'z')
+    lattice_lower       float64 (n,)    first centre per dimension
+    lattice_upper       float64 (n,)    last centre per dimension
+    lattice_m           int64 ()        centres per dimension (N = m**n)
+    lattice_widths      float64 (n,)    eta_d
+    lattice_truncation  float64 ()      local-box cut-off in widths
+    a, alpha, ts        float64 ()      Eqs. 3-4 parameters, sample period [s]
+    P                   float64 (n, n)  Eq. 4 gain
+    B                   float64 (n, n)  default Eq. 6 gain
+    wbar_indices        int64 (K,)      flat node indices (C-order), unique, in [0, N)
+    wbar_values         float64 (K, n)  Wbar at those nodes (all others are 0)
+    wbar_excitation     float64 (K,)    max activation of the node during training
+    domain_iota         float64 ()      trained node <=> excitation >= iota
+    domain_reference    float64 ()      median trained-node activation mass on the training data
+    prov_bag_paths      <U (n_bags,)    training bags
+    prov_bag_sha256     <U (n_bags,)    their SHA-256 (directory: see sha256_path)
+    prov_window         int64 (2,)      Eq. 5 range (ka, kb), 0-based inclusive
+                                        (the paper's 1-based samples ka+1 .. kb+1)
+    prov_created_utc    <U ()           ISO-8601 creation time
+    prov_n_samples      int64 ()        training samples
+    prov_n_trained      int64 ()        K
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import os
+import zipfile
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .lattice import Lattice
+
+FORMAT_VERSION = 1
+SUPPORTED_VERSIONS = (1,)
+STATE_NAMES = ("u1", "u2", "x", "y", "z")
+DEFAULT_B = 0.5
+
+
+class WeightsError(ValueError):
+    """The weights file is unreadable or inconsistent (message names the file)."""
+
+
+def as_gain_matrix(B, n: int, name: str = "B") -> np.ndarray:
+    """Scalar -> b I, (n,) -> diag, (n, n) as is; finite float64 (n, n)."""
+    B = np.asarray(B, dtype=np.float64)
+    if B.ndim == 0:
+        B = float(B) * np.eye(n)
+    elif B.shape == (n,):
+        B = np.diag(B)
+    if B.shape != (n, n):
+        raise ValueError(f"{name} must be scalar, ({n},) or ({n}, {n}), got shape {B.shape}")
+    if not np.all(np.isfinite(B)):
+        raise ValueError(f"{name} must be finite")
+    return B
+
+
+@dataclass
+class Provenance:
+    bag_paths: tuple = ()
+    bag_sha256: tuple = ()
+    window: tuple = (0, 0)          # (ka, kb) 0-based inclusive
+    created_utc: str = ""
+    n_samples: int = 0
+    n_trained: int = 0
+
+
+@dataclass
+class DLWeights:
+    """Everything the estimator needs (see module docstring for meanings)."""
+
+    lattice: Lattice
+    a: float
+    alpha: float
+    P: np.ndarray
+    B: np.ndarray
+    ts: float
+    indices: np.ndarray             # (K,) int64
+    values: np.ndarray              # (K, n) float64
+    excitation: np.ndarray          # (K,) float64
+    domain_iota: float
+    domain_reference: float
+    state_names: tuple = STATE_NAMES
+    provenance: Provenance = field(default_factory=Provenance)
+
+    @property
+    def n(self) -> int:
+        return self.lattice.n
+
+    def dense(self) -> np.ndarray:
+        """(N, n) dense Wbar."""
+        W = np.zeros((self.lattice.N, self.n))
+        W[self.indices] = self.values
+        return W
+
+
+def sha256_path(path) -> str:
+    """SHA-256 hex of a file; for a directory (a ROS 2 bag folder) the SHA-256 of
+    the sorted lines '<relative path> <file sha256>' of all files below it."""
+    p = Path(path)
+    if p.is_dir():
+        lines = []
+        for f in sorted(q for q in p.rglob("*") if q.is_file()):
+            lines.append(f"{f.relative_to(p).as_posix()} {sha256_path(f)}\n")
+        return hashlib.sha256("".join(lines).encode()).hexdigest()
+    h = hashlib.sha256()
+    with open(p, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def weights_from_result(result, bag_paths=(), B=DEFAULT_B, state_names=None,
+                        created_utc: str | None = None) -> DLWeights:
+    """DLWeights from a learning.TrainResult; hashes the bag files/folders.
+    state_names None -> STATE_NAMES for n = 5, else 's0', 's1', ..."""
+    n = result.lattice.n
+    if state_names is None:
+        state_names = STATE_NAMES if n == len(STATE_NAMES) else tuple(f"s{d}" for d in range(n))
+    if len(state_names) != n:
+        raise ValueError(f"need {n} state names, got {len(state_names)}")
+    paths = tuple(str(p) for p in bag_paths)
+    if created_utc is None:
+        created_utc = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    prov = Provenance(paths, tuple(sha256_path(p) for p in paths), tuple(result.window),
+                      created_utc, result.n_samples, int(result.indices.size))
+    return DLWeights(result.lattice, result.a, result.alpha, np.array(result.P),
+                     as_gain_matrix(B, n), result.ts, result.indices, result.values,
+                     result.excitation, result.domain_iota, result.domain_reference,
+                     tuple(state_names), prov)
+
+
+def save_weights(path, w: DLWeights, compressed: bool = True) -> None:
+    """Write w to path (.npz).  np.savez appends '.npz' if missing; pass the full name."""
+    lat, p = w.lattice, w.provenance
+    arrays = dict(
+        format_version=np.int64(FORMAT_VERSION),
+        state_names=np.array(w.state_names, dtype=str),
+        lattice_lower=lat.lower, lattice_upper=lat.upper, lattice_m=np.int64(lat.m),
+        lattice_widths=lat.widths, lattice_truncation=np.float64(lat.truncation),
+        a=np.float64(w.a), alpha=np.float64(w.alpha), ts=np.float64(w.ts),
+        P=np.asarray(w.P, np.float64), B=np.asarray(w.B, np.float64),
+        wbar_indices=np.asarray(w.indices, np.int64),
+        wbar_values=np.asarray(w.values, np.float64),
+        wbar_excitation=np.asarray(w.excitation, np.float64),
+        domain_iota=np.float64(w.domain_iota), domain_reference=np.float64(w.domain_reference),
+        prov_bag_paths=np.array(p.bag_paths, dtype=str).reshape(-1),
+        prov_bag_sha256=np.array(p.bag_sha256, dtype=str).reshape(-1),
+        prov_window=np.asarray(p.window, np.int64),
+        prov_created_utc=np.array(p.created_utc, dtype=str),
+        prov_n_samples=np.int64(p.n_samples), prov_n_trained=np.int64(p.n_trained),
+    )
+    (np.savez_compressed if compressed else np.savez)(path, **arrays)
+
+
+# key -> (dtype kind(s), expected shape as a function of (n, K, n_bags) or None)
+_SCHEMA = {
+    "format_version": ("iu", lambda n, K, b: ()),
+    "state_names": ("U", lambda n, K, b: (n,)),
+    "lattice_lower": ("f", lambda n, K, b: (n,)),
+    "lattice_upper": ("f", lambda n, K, b: (n,)),
+    "lattice_m": ("iu", lambda n, K, b: ()),
+    "lattice_widths": ("f", lambda n, K, b: (n,)),
+    "lattice_truncation": ("f", lambda n, K, b: ()),
+    "a": ("f", lambda n, K, b: ()),
+    "alpha": ("f", lambda n, K, b: ()),
+    "ts": ("f", lambda n, K, b: ()),
+    "P": ("f", lambda n, K, b: (n, n)),
+    "B": ("f", lambda n, K, b: (n, n)),
+    "wbar_indices": ("iu", lambda n, K, b: (K,)),
+    "wbar_values": ("f", lambda n, K, b: (K, n)),
+    "wbar_excitation": ("f", lambda n, K, b: (K,)),
+    "domain_iota": ("f", lambda n, K, b: ()),
+    "domain_reference": ("f", lambda n, K, b: ()),
+    "prov_bag_paths": ("U", lambda n, K, b: (b,)),
+    "prov_bag_sha256": ("U", lambda n, K, b: (b,)),
+    "prov_window": ("iu", lambda n, K, b: (2,)),
+    "prov_created_utc": ("U", lambda n, K, b: ()),
+    "prov_n_samples": ("iu", lambda n, K, b: ()),
+    "prov_n_trained": ("iu", lambda n, K, b: ()),
+}
+
+
+def load_weights(path) -> DLWeights:
+    """Read and validate a weights file; any problem -> WeightsError naming the file."""
+    path = os.fspath(path)
+
+    def fail(msg):
+        raise WeightsError(f"weights file {path!r}: {msg}")
+
+    try:
+        with open(path, "rb") as fh:
+            magic = fh.read(4)
+    except OSError as exc:
+        fail(f"cannot open ({exc.strerror or exc})")
+    if magic[:2] != b"PK":
+        fail("not an .npz archive (no zip signature)")
+    data = {}
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if not isinstance(z, np.lib.npyio.NpzFile):
+                fail("not an .npz archive")
+            for key in z.files:
+                data[key] = z[key]
+    except WeightsError:
+        raise
+    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, KeyError) as exc:
+        fail(f"corrupt or truncated archive ({type(exc).__name__}: {exc})")
+
+    missing = [k for k in _SCHEMA if k not in data]
+    if missing:
+        fail(f"missing key(s) {', '.join(missing)}")
+    version = data["format_version"]
+    if version.shape != () or version.dtype.kind not in "iu":
+        fail("format_version must be an integer scalar")
+    if int(version) not in SUPPORTED_VERSIONS:
+        fail(f"unsupported format_version {int(version)} (supported: {SUPPORTED_VERSIONS})")
+    n = data["lattice_lower"].size
+    K = data["wbar_indices"].size
+    b = data["prov_bag_paths"].size
+    for key, (kinds, shape_fn) in _SCHEMA.items():
+        arr = data[key]
+        if arr.dtype.kind not in kinds:
+            fail(f"key {key!r} has dtype {arr.dtype}, expected kind {kinds!r}")
+        want = shape_fn(n, K, b)
+        if arr.shape != want:
+            fail(f"key {key!r} has shape {arr.shape}, expected {want}")
+        if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+            fail(f"key {key!r} contains NaN or inf")
+
+    m = int(data["lattice_m"])
+    try:
+        lattice = Lattice(data["lattice_lower"], data["lattice_upper"], m,
+                          data["lattice_widths"], float(data["lattice_truncation"]))
+    except ValueError as exc:
+        fail(f"invalid lattice ({exc})")
+    N = m ** n
+    idx = data["wbar_indices"].astype(np.int64)
+    if K and (idx.min() < 0 or idx.max() >= N):
+        fail(f"wbar_indices out of range [0, {N}) for m={m}, n={n}")
+    if np.unique(idx).size != K:
+        fail("wbar_indices are not unique")
+    a, alpha, ts = float(data["a"]), float(data["alpha"]), float(data["ts"])
+    if not 0 < abs(a) < 1:
+        fail(f"a={a} outside 0 < |a| < 1")
+    if not 0 < alpha < 2:
+        fail(f"alpha={alpha} outside (0, 2)")
+    if ts <= 0:
+        fail(f"ts={ts} must be > 0")
+    window = tuple(int(v) for v in data["prov_window"])
+    n_samples = int(data["prov_n_samples"])
+    if not 0 <= window[0] <= window[1] < max(n_samples, 1):
+        fail(f"prov_window {window} inconsistent with prov_n_samples={n_samples}")
+    if int(data["prov_n_trained"]) != K:
+        fail(f"prov_n_trained={int(data['prov_n_trained'])} but {K} weights stored")
+    if float(data["domain_reference"]) < 0 or float(data["domain_iota"]) < 0:
+        fail("domain_reference and domain_iota must be >= 0")
+    prov = Provenance(tuple(str(s) for s in data["prov_bag_paths"]),
+                      tuple(str(s) for s in data["prov_bag_sha256"]), window,
+                      str(data["prov_created_utc"]), n_samples, K)
+    return DLWeights(lattice, a, alpha, data["P"].astype(np.float64),
+                     data["B"].astype(np.float64), ts, idx,
+                     data["wbar_values"].astype(np.float64),
+                     data["wbar_excitation"].astype(np.float64),
+                     float(data["domain_iota"]), float(data["domain_reference"]),
+                     tuple(str(s) for s in data["state_names"]), prov)

@@ -1,0 +1,137 @@
+"""Eqs. 3-5: fast sparse training against a plain transcription, averaging, convergence."""
+
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from str_dl_estimator.lattice import Lattice
+from str_dl_estimator.learning import train, train_dense
+
+
+def limit_cycle(loops=5, per=120, n=5, phase=0.0):
+    """Smooth closed 5-D curve (u1, u2 in motor steps, x, y, z in metres)."""
+    th = 2 * np.pi * np.arange(loops * per) / per + phase
+    X = np.stack([200 * np.cos(th), 150 * np.sin(th), 0.03 * np.cos(th - 0.5),
+                  0.03 * np.sin(th - 0.5) + 0.005 * np.cos(2 * th),
+                  -0.25 + 0.01 * np.cos(2 * th)], axis=1)
+    return X[:, :n]
+
+
+def naive_gaussians(lat, x, keep=None):
+    """S(x) (N,) by a plain loop over all nodes; keep: optional node subset (truncated basis)."""
+    C = lat.centres()
+    S = np.zeros(len(C))
+    for i in range(len(C)):
+        if keep is None or i in keep:
+            S[i] = np.exp(-np.sum(((x - C[i]) / lat.widths) ** 2))
+    return S
+
+
+def naive_dl(X, ts, lat, a, alpha, P, ka, kb, truncated=False):
+    """Eqs. 3-5 written out: explicit What history, dense loops."""
+    K, n = X.shape
+    S = [naive_gaussians(lat, x, set(lat.local_activations(x)[0]) if truncated else None)
+         for x in X]
+    lam = max(np.linalg.eigvalsh(P))
+    What = [np.zeros((lat.N, n))]                 # What[0] = 0
+    xhat = [X[0].copy()]                          # xhat[0] = x[0]
+    e = lambda k: xhat[k] - X[k] if k >= 0 else np.zeros(n)   # e[-1] = 0
+    for k in range(K - 1):
+        if k == 0:
+            What.append(What[0].copy())           # What[1] = What[0]
+        else:
+            num = np.outer(S[k - 1], P @ (e(k) - a * e(k - 1)))
+            What.append(What[k] - alpha * num / (1 + lam * S[k - 1] @ S[k - 1]))
+        xhat.append(X[k] + a * (xhat[k] - X[k]) + ts * What[k + 1].T @ S[k])
+    Wbar = sum(What[k] for k in range(ka, kb + 1)) / (kb - ka + 1)
+    return np.array(xhat), Wbar, What
+
+
+def small_problem(m=4, n=3, K=40, truncation=2.5):
+    X = limit_cycle(loops=2, per=K // 2, n=n)
+    lat = Lattice.from_data(X, m=m, truncation=truncation)
+    return X, lat
+
+
+def rel(a, b):
+    """max |a - b| relative to max |b| (absolute if b == 0)."""
+    return np.abs(a - b).max() / max(np.abs(b).max(), 1.0 if not np.any(b) else 0.0)
+
+
+@pytest.mark.parametrize("P", [None, np.diag([1.0, 4.0, 0.5])])
+def test_fast_and_dense_match_plain_transcription(P):
+    X, lat = small_problem()                      # box 5 > m = 4: S_local == S_full
+    Pm = 10 * np.eye(3) if P is None else P
+    xhat, Wbar, _ = naive_dl(X, 0.12, lat, 0.5, 1.5, Pm, 20, 39)
+    for fn in (train, train_dense):
+        r = fn(X, 0.12, lattice=lat, P=P, window=(20, 39))
+        assert rel(r.xhat, xhat) < 1e-12
+        assert rel(r.dense_wbar(), Wbar) < 1e-12
+        np.testing.assert_array_equal(r.error, r.xhat - X)
+
+
+def test_running_sum_equals_mean_of_history_with_truncation():
+    X, lat = small_problem(m=7, truncation=1.0)   # box 3 < m = 7: sparse updates
+    assert lat.n_local < lat.N
+    for window in [(0, 39), (5, 17), (38, 39), (1, 1), None]:
+        ka, kb = (0, 39) if window is None else window   # default: last 120 -> all 40
+        xhat, Wbar, What = naive_dl(X, 0.12, lat, 0.3, 1.2, 2 * np.eye(3), ka, kb,
+                                    truncated=True)
+        r = train(X, 0.12, lattice=lat, a=0.3, alpha=1.2, P=2.0, window=window)
+        assert r.window == (ka, kb)
+        assert rel(r.xhat, xhat) < 1e-12
+        assert rel(r.dense_wbar(), Wbar) < 1e-12
+        # sparse storage: exactly the nonzero rows of Wbar, and only nodes that changed
+        np.testing.assert_array_equal(r.indices, np.flatnonzero(np.any(Wbar != 0, axis=1)))
+        changed = np.any(np.array(What) != 0, axis=(0, 2))
+        assert changed[r.indices].all()
+
+
+def test_default_window_is_last_120_samples():
+    X = limit_cycle()
+    r = train(X, 0.12, m=6)
+    assert r.window == (480, 599)                 # paper samples 481-600 (1-based)
+
+
+def test_converges_on_periodic_trajectory_and_peak_memory():
+    X = limit_cycle()                             # 5 loops x 120 samples, Ts = 0.12
+    tracemalloc.start()
+    r = train(X, 0.12)                            # 12^5 nodes
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    one_matrix = r.lattice.N * 5 * 8
+    assert peak < 3 * one_matrix
+    err = np.abs(r.error / X.std(axis=0))
+    first, last = err[:120].mean(), err[-120:].mean()
+    assert last < 0.05 * first
+    assert 0 < r.indices.size < r.lattice.N
+    assert r.domain_reference > 0
+
+
+@pytest.mark.parametrize("kw, msg", [
+    (dict(a=0.0), "0 < |a| < 1"), (dict(a=1.0), "0 < |a| < 1"), (dict(a=-1.2), "0 < |a| < 1"),
+    (dict(alpha=0.0), r"\(0, 2\)"), (dict(alpha=2.0), r"\(0, 2\)"),
+    (dict(P=-1.0), "positive definite"), (dict(P=np.array([[1, 2, 0], [0, 1, 0], [0, 0, 1.]])),
+                                          "symmetric"),
+    (dict(P=np.eye(2)), "shape|must be scalar"), (dict(window=(10, 5)), "window"),
+    (dict(window=(0, 40)), "window"),
+])
+def test_parameter_validation(kw, msg):
+    X, lat = small_problem()
+    with pytest.raises(ValueError, match=msg):
+        train(X, 0.12, lattice=lat, **kw)
+
+
+def test_input_validation():
+    X, lat = small_problem()
+    with pytest.raises(ValueError, match="ts"):
+        train(X, 0.0, lattice=lat)
+    Xn = X.copy()
+    Xn[3, 1] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        train(Xn, 0.12, lattice=lat)
+    with pytest.raises(ValueError, match="columns"):
+        train(X[:, :2], 0.12, lattice=lat)
+    a = -0.5                                      # negative a is allowed (0 < |a| < 1)
+    assert np.all(np.isfinite(train(X, 0.12, lattice=lat, a=a).xhat))
