@@ -45,7 +45,8 @@ class Proc:
                                       env=env or os.environ.copy(), start_new_session=True)
 
     def output(self) -> str:
-        self._log.flush()
+        if not self._log.closed:
+            self._log.flush()
         return self.log_path.read_text()
 
     def alive(self) -> bool:
@@ -67,7 +68,8 @@ class Proc:
 
     def wait(self, timeout: float) -> int:
         rc = self.popen.wait(timeout)
-        self._log.flush()
+        if not self._log.closed:
+            self._log.flush()
         return rc
 
 

@@ -96,6 +96,9 @@ class DriverNode(Node):
         self.tracker_scale = declare(self, 'tracker_scale', 1.0, 'firmata: factor to metres '
                                      '(0.001 if the mocap publishes millimetres)',
                                      min_value=1e-9, max_value=1e9)
+        self.reset_wait = declare(self, 'reset_wait', 3.0, 'firmata: seconds to wait for the '
+                                  'Arduino to reset after the port opens', min_value=0.0,
+                                  max_value=30.0)
         self.tracker_timeout = declare(self, 'tracker_timeout', 0.5, 'firmata: a pose older '
                                        'than this (s) is stale: no sample is published',
                                        min_value=0.001, max_value=60.0)
@@ -139,7 +142,8 @@ class DriverNode(Node):
         else:
             from .firmata_backend import FirmataSteppers, HardwareError
             self._hw_error_type = HardwareError
-            self.hw = FirmataSteppers(self.port, baud=self.baud, pins=self._pin_map())
+            self.hw = FirmataSteppers(self.port, baud=self.baud, pins=self._pin_map(),
+                                      reset_wait_s=self.reset_wait)
             self.hw.connect()  # raises HardwareError naming the port
             self.create_subscription(PoseStamped, self.tracker_topic, self.on_pose, 10)
             self._cmd_queue: queue.Queue = queue.Queue(maxsize=2)
@@ -249,7 +253,7 @@ class DriverNode(Node):
             if item is None:
                 return
             try:
-                self.hw.command(item[0], item[1], self.ts * 0.8)
+                self.hw.command(item[0], item[1], self.ts)
             except self._hw_error_type as exc:
                 self.hw_error = str(exc)
                 self.get_logger().error(f'hardware lost: {exc}; steppers stopped')

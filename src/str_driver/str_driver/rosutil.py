@@ -99,9 +99,15 @@ def run_node(factory: Callable[[], Any], args=None) -> int:
     except SystemExit as exc:  # a node that finished its job (e.g. the driver after N loops)
         code = int(exc.code or 0)
     except (ParameterError, ValueError, FileNotFoundError) as exc:
-        name = getattr(node, 'get_name', lambda: 'node')() if node else 'node'
+        name = node.get_name() if node is not None else \
+            getattr(factory, '__name__', 'node').removesuffix('Node').lower()
         print(f'[{name}] error: {exc}', file=sys.stderr, flush=True)
         code = 2
+    except RuntimeError as exc:  # e.g. HardwareError: a lost or missing device
+        name = node.get_name() if node is not None else \
+            getattr(factory, '__name__', 'node').removesuffix('Node').lower()
+        print(f'[{name}] error: {exc}', file=sys.stderr, flush=True)
+        code = 1
     finally:
         if node is not None:
             closer = getattr(node, 'close', None)

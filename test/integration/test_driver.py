@@ -1,0 +1,160 @@
+"""The `driver` node over real DDS: simulator + `record`, the inject service, diagnostics,
+and the firmata backend end to end against an emulated StandardFirmata board."""
+
+import time
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+from conftest import spin_until
+
+pytestmark = pytest.mark.integration
+
+RELIABLE = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+LATCHED = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def _wait_matched(node, pub_or_sub, timeout=15.0):
+    getter = (pub_or_sub.get_subscription_count if hasattr(pub_or_sub, 'get_subscription_count')
+              else pub_or_sub.get_publisher_count)
+    return spin_until(node, lambda: getter() > 0, timeout)
+
+
+def test_driver_two_loops_recorded(launch, ros_node, tmp_path):
+    """driver (sim, 2 loops, sim time x10) recorded by `record`: every sample, in order."""
+    from str_driver import bagio
+    from str_msgs.msg import TrunkState
+
+    bag = tmp_path / 'two_loops'
+    rec = launch('str_driver', 'record', params={'output': str(bag)})
+    got = []
+    ros_node.create_subscription(TrunkState, 'str/state', got.append, RELIABLE)
+    drv = launch('str_driver', 'driver', params={
+        'loops': 2, 'speedup': 10.0, 'publish_clock': True, 'start_delay': 5.0, 'seed': 3})
+    assert drv.wait(60) == 0, drv.output()
+    spin_until(ros_node, lambda: len(got) >= 240, 10)
+    time.sleep(1.0)  # let the recorder take the last messages
+    assert rec.stop() == 0
+    s = bagio.read_states(bag)
+    assert s.n == 240, f'bag holds {s.n} samples, expected 240'
+    assert list(s.step) == list(range(240))
+    np.testing.assert_allclose(np.diff(s.stamp), 0.12, atol=1e-6)  # float s since epoch
+    inj = bagio.read_fault_injections(bag)
+    assert inj and inj[0].step == 0 and inj[0].fault == 0
+    # what the recorder stored is what a live subscriber saw
+    assert [m.step for m in got[:240]] == list(range(240))
+    assert s.X[10, 2] == pytest.approx(got[10].tip.x, abs=0)
+
+
+def test_inject_service_and_diagnostics(launch, ros_node):
+    from str_msgs.msg import FaultInjection
+    from str_msgs.srv import InjectFault
+
+    inj, diags = [], []
+    ros_node.create_subscription(FaultInjection, 'str/fault_injection', inj.append, LATCHED)
+    ros_node.create_subscription(DiagnosticArray, '/diagnostics', diags.append, 10)
+    drv = launch('str_driver', 'driver', params={'speedup': 5.0, 'publish_clock': True})
+    cli = ros_node.create_client(InjectFault, 'str/inject_fault')
+    assert spin_until(ros_node, cli.service_is_ready, 20, [drv])
+
+    def call(**kw):
+        fut = cli.call_async(InjectFault.Request(**kw))
+        assert spin_until(ros_node, fut.done, 10, [drv])
+        return fut.result()
+
+    bad = call(fault=9)
+    assert not bad.accepted and 'unknown fault' in bad.message
+    bad = call(fault=1, detail='magnitude=-1')
+    assert not bad.accepted and 'magnitude' in bad.message
+    bad = call(fault=1, detail='colour=red')
+    assert not bad.accepted and 'colour' in bad.message
+    ok = call(fault=InjectFault.Request.MOTOR_SHUTDOWN, detail='location=3')
+    assert ok.accepted, ok.message
+    assert spin_until(ros_node, lambda: any(m.fault == 4 for m in inj), 10, [drv])
+    assert spin_until(ros_node, lambda: any(
+        d.status and d.status[0].name.endswith('driver') for d in diags), 10, [drv])
+    values = {kv.key: kv.value for kv in diags[-1].status[0].values}
+    assert values['backend'] == 'sim' and int(values['samples']) > 0
+
+
+def test_invalid_parameters_refused(launch):
+    p = launch('str_driver', 'driver', params={'backend': 'robot'})
+    assert p.wait(30) == 2
+    assert 'backend' in p.output() and 'one of' in p.output()
+    p = launch('str_driver', 'driver', params={'speedup': 4.0})
+    assert p.wait(30) == 2
+    assert 'publish_clock' in p.output()
+
+
+def test_firmata_backend_end_to_end(launch, ros_node):
+    """One loop on an emulated StandardFirmata board: pulses == commanded steps per motor;
+    the tip comes from the mocap PoseStamped; a stale tracker stops the samples."""
+    from str_driver.firmata_emulator import FirmataEmulator
+    from str_msgs.msg import TrunkState
+
+    emu = FirmataEmulator().start()
+    try:
+        states = []
+        diags = []
+        ros_node.create_subscription(TrunkState, 'str/state', states.append, RELIABLE)
+        ros_node.create_subscription(DiagnosticArray, '/diagnostics', diags.append, 10)
+        pose_pub = ros_node.create_publisher(PoseStamped, 'mocap/tip_pose', 10)
+        drv = launch('str_driver', 'driver', params={
+            'backend': 'firmata', 'port': emu.port, 'reset_wait': 0.1, 'loops': 1,
+            'sample_period': 0.05, 'start_delay': 3.0, 'tracker_timeout': 0.3})
+        t_end = time.monotonic() + 60
+        k = 0
+        while drv.alive() and time.monotonic() < t_end:
+            msg = PoseStamped()
+            msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = 0.01, -0.02, 0.29
+            pose_pub.publish(msg)
+            k += 1
+            ros_node.executor_for_test.spin_once(timeout_sec=0.01)
+        assert drv.wait(5) == 0, drv.output()
+        spin_until(ros_node, lambda: len(states) >= 120, 5)
+        assert [m.step for m in states] == list(range(120))
+        assert all((m.tip.x, m.tip.y, m.tip.z) == (0.01, -0.02, 0.29) for m in states)
+        time.sleep(0.3)
+        # pulses counted by the emulated board, per motor and direction
+        u = np.array([(m.u1, m.u2) for m in states])
+        log = emu.pulse_log
+        for motor, col, sign in ((1, 0, 1), (3, 0, -1), (2, 1, 1), (4, 1, -1)):
+            cmd = sign * u[:, col]
+            pulls = sum(1 for _, mm, s in log if mm == motor and s > 0)
+            releases = sum(1 for _, mm, s in log if mm == motor and s < 0)
+            assert pulls == int(cmd[cmd > 0].sum()), f'motor {motor} pull pulses'
+            assert releases == int(-cmd[cmd < 0].sum()), f'motor {motor} release pulses'
+        assert sum(abs(v) for v in u.ravel()) > 0
+    finally:
+        emu.stop()
+
+
+def test_firmata_stale_tracker_gives_error_and_no_samples(launch, ros_node):
+    from str_driver.firmata_emulator import FirmataEmulator
+    from str_msgs.msg import TrunkState
+
+    emu = FirmataEmulator().start()
+    try:
+        states, diags = [], []
+        ros_node.create_subscription(TrunkState, 'str/state', states.append, RELIABLE)
+        ros_node.create_subscription(DiagnosticArray, '/diagnostics', diags.append, 10)
+        drv = launch('str_driver', 'driver', params={
+            'backend': 'firmata', 'port': emu.port, 'reset_wait': 0.1})
+        assert spin_until(ros_node, lambda: any(
+            d.status and d.status[0].level == b'\x02' and 'tracker' in d.status[0].message
+            for d in diags), 20, [drv])
+        assert states == [], 'no samples may be fabricated without the tracker'
+    finally:
+        emu.stop()
+
+
+def test_firmata_missing_port_is_a_clear_error(launch):
+    p = launch('str_driver', 'driver', params={'backend': 'firmata',
+                                               'port': '/dev/does-not-exist'})
+    rc = p.wait(30)
+    assert rc != 0
+    assert '/dev/does-not-exist' in p.output()
