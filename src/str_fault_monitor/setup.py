@@ -27,6 +27,7 @@ setup(
             'evaluate = str_fault_monitor.evaluate_cli:main',
             'report = str_fault_monitor.report_cli:main',
             'bringup = str_fault_monitor.bringup:main',
+            'console = str_fault_monitor.console:main',
         ],
     },
 )

@@ -258,6 +258,8 @@ def _read_rosbags(path: pathlib.Path, wanted) -> Iterator[BagMessage]:
     try:
         conns = [c for c in reader.connections
                  if wanted is None or _norm_topic(c.topic) in wanted]
+        if not conns:  # rosbags reads every topic for an empty filter
+            return
         try:
             for conn, t_ns, raw in reader.messages(connections=conns):
                 yield BagMessage(_norm_topic(conn.topic), conn.msgtype, int(t_ns), bytes(raw))

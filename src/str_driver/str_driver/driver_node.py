@@ -70,6 +70,9 @@ class DriverNode(Node):
         self.start_delay = declare(self, 'start_delay', 0.0, 'seconds to wait before the '
                                    'first sample (lets subscribers connect)',
                                    min_value=0.0, max_value=60.0)
+        self.wait_subs = declare(self, 'wait_for_subscribers', 0, 'start sampling only once '
+                                 'this many subscriptions matched str/state (then start_delay)',
+                                 min_value=0, max_value=100)
         # simulator
         self.seed = declare(self, 'seed', 1, 'sim: trial seed (physical parameters, noise)',
                             min_value=0, max_value=2 ** 31 - 1)
@@ -110,6 +113,9 @@ class DriverNode(Node):
         if self.speedup != 1.0 and not self.publish_clock:
             raise ParameterError('speedup != 1 needs publish_clock:=true (the graph then '
                                  'follows sim time with use_sim_time:=true)')
+        if self.publish_clock and self.get_parameter('use_sim_time').value:
+            raise ParameterError('publish_clock:=true makes the driver the clock source: do not '
+                                 'also set use_sim_time:=true on it')
         if self.backend != 'sim' and (self.publish_clock or self.speedup != 1.0):
             raise ParameterError('publish_clock/speedup are for backend sim only')
 
@@ -151,7 +157,7 @@ class DriverNode(Node):
             self._cmd_thread.start()
 
         self.t0_ns = self.get_clock().now().nanoseconds
-        self._start_at = time.monotonic() + self.start_delay
+        self._start_at = None if self.wait_subs else time.monotonic() + self.start_delay
         self.timer = self.create_timer(self.ts / self.speedup, self.tick)
         self.diag_timer = self.create_timer(1.0, self.publish_diagnostics)
         self.get_logger().info(
@@ -181,8 +187,15 @@ class DriverNode(Node):
     # ------------------------------------------------------------------ the sample
     def tick(self):
         now = time.monotonic()
+        if self._start_at is None:  # waiting for the consumers to connect
+            if self.pub_state.get_subscription_count() < self.wait_subs:
+                return
+            self._start_at = now + self.start_delay
+            self.get_logger().info(f'{self.wait_subs} subscriber(s) matched; starting')
         if now < self._start_at:
             return
+        if self.k == 0 and self.publish_clock:
+            self.t0_ns = self.get_clock().now().nanoseconds
         if self._last_tick is not None and now - self._last_tick > 1.5 * self.ts / self.speedup:
             self.missed += 1
         self._last_tick = now

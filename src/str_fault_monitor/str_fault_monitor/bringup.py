@@ -82,7 +82,8 @@ class Graph:
             argv += ['-r', f'__ns:={a.namespace}']
         if a.params:
             argv += ['--params-file', a.params]
-        if a.use_sim_time:
+        if a.use_sim_time and name != 'driver':
+            # the driver is the clock source in speed-up (publish_clock) or runs on wall time
             argv += ['-p', 'use_sim_time:=true']
         if name == 'driver' and a.backend:
             argv += ['-p', f'backend:={a.backend}']

@@ -1,0 +1,196 @@
+"""`estimator` node: the real-time dynamic estimator (paper Eq. 6, stable form).
+
+Wiring only: str/state (TrunkState) in; str/estimate (StateEstimate, one for EVERY
+accepted sample) and /diagnostics (1 Hz) out.  The computation is
+str_dl_estimator.estimator.Estimator with the averaged weights written by `train`.
+
+Parameters (start-up only; config/estimator.yaml):
+  weights          .npz written by `train` (required; a missing, empty, corrupt or
+                   inconsistent file -> one line `[estimator] error: ...`, exit code 2)
+  B                Eq. 6 gain B = b I; -1 (default) = the B stored in the weights file
+  domain_fraction  in_domain <=> trained-node activation mass >= fraction x the training
+                   median (see estimator.py)
+
+Per sample x[k] (state order u1, u2, x, y, z): StateEstimate with header = the state's
+header (stamp = sample time), step = the state's step, estimate = xbar[k],
+error = xbar[k] - x[k], in_domain.  The numbers are exactly those of the offline
+``estimate_series`` on the same run (same code path).
+
+Restarts.  The recursion xbar[k+1] = f(xbar[k], x[k]) needs every sample, so it is
+restarted (xbar = x, i.e. error 0 at that sample) whenever the chain of steps breaks:
+  - a gap: step > previous step + 1 (samples were lost)       -> counted in `gaps`
+  - a step going backwards or repeating (a new run started)   -> counted in `new_runs`
+  - the first accepted sample after a rejected one (below)
+Rejected samples: a NaN/inf in u1, u2 or tip is not fed to the estimator (no
+str/estimate for that step, a warning, counted in `rejected`).  It is a missing sample
+like a gap, so the estimator restarts at the next finite sample: the estimates after it
+equal a fresh offline ``estimate_series`` started at that sample.
+
+/diagnostics (DiagnosticArray, status `<ns>/estimator`):
+  OK     estimating, last sample in domain, nothing rejected/lost in the last period
+  WARN   no sample yet; or in the last period: gaps, rejected samples, new runs, or the
+         last sample out of the trained domain
+  ERROR  the per-sample compute time exceeded the weights' sample period (cannot keep up)
+values: samples, gaps, new_runs, rejected, restarts, out_of_domain, last_step,
+compute_mean_ms, compute_max_ms, weights, weights_sha256 (first 16 hex), B, ts, nodes.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.node import Node
+from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_STREAM, TOPIC_DIAGNOSTICS, TOPIC_ESTIMATE,
+                                TOPIC_STATE, ParameterError, declare, refuse_changes_of,
+                                run_node)
+from str_msgs.msg import StateEstimate, TrunkState
+
+from .estimator import DEFAULT_DOMAIN_FRACTION, Estimator
+from .weights import load_weights, sha256_path
+
+
+class EstimatorNode(Node):
+    def __init__(self):
+        super().__init__('estimator')
+        self.exit_code = 0
+        path = declare(self, 'weights', '', 'averaged-weights .npz written by `train` '
+                       '(required)')
+        B = declare(self, 'B', -1.0, 'Eq. 6 gain, B = b I; -1 = use the B stored in the '
+                    'weights file', min_value=-1.0, max_value=1000.0)
+        frac = declare(self, 'domain_fraction', DEFAULT_DOMAIN_FRACTION, 'in_domain when the '
+                       'trained-node activation mass >= this fraction of its training median',
+                       min_value=0.001, max_value=1.0)
+        refuse_changes_of(self, {'weights', 'B', 'domain_fraction'})
+        if not path:
+            raise ParameterError('parameter weights is empty: give the .npz written by `train` '
+                                 '(e.g. -p weights:=out/healthy.npz)')
+        if B != -1.0 and B < 0:
+            raise ParameterError(f'parameter B = {B}: must be >= 0, or -1 for the B stored in '
+                                 'the weights file')
+        self.w = load_weights(path)          # WeightsError (a ValueError) names the file
+        self.est = Estimator(self.w, B=None if B == -1.0 else float(B), domain_fraction=frac)
+        self.weights_path = path
+        self.weights_sha = sha256_path(path)[:16]
+        self.ts = self.est.ts
+        self.B_text = ' '.join(f'{v:g}' for v in np.diag(self.est.B))
+
+        self.samples = self.gaps = self.new_runs = self.rejected = 0
+        self.restarts = self.out_of_domain = 0
+        self._period = dict(gaps=0, new_runs=0, rejected=0)
+        self._prev_step = None               # last step received (accepted or rejected)
+        self._need_restart = False
+        self._last_in_domain = None
+        self._last_step = None
+        self._t_sum = 0.0
+        self._t_max = 0.0
+        self._t_max_period = 0.0
+
+        self.pub = self.create_publisher(StateEstimate, TOPIC_ESTIMATE, QOS_STREAM)
+        self.pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS,
+                                              QOS_DIAGNOSTICS)
+        self.create_subscription(TrunkState, TOPIC_STATE, self.on_state, QOS_STREAM)
+        self.create_timer(1.0, self.publish_diagnostics)
+        p = self.w.provenance
+        self.get_logger().info(
+            f'weights {path}: {self.w.indices.size} nodes learned, lattice m={self.w.lattice.m}, '
+            f'ts={self.ts:g} s, B={self.B_text}, domain_fraction={frac:g}, trained on '
+            f'{", ".join(p.bag_paths) or "?"} (samples {p.window[0] + 1}..{p.window[1] + 1} '
+            f'averaged); estimating {TOPIC_STATE} -> {TOPIC_ESTIMATE}')
+
+    # ------------------------------------------------------------------ samples
+    def on_state(self, msg: TrunkState):
+        step = int(msg.step)
+        x = np.array([msg.u1, msg.u2, msg.tip.x, msg.tip.y, msg.tip.z], dtype=np.float64)
+        prev, self._prev_step = self._prev_step, step
+        restart = self._need_restart
+        if prev is not None:
+            if step > prev + 1:
+                self.gaps += 1
+                self._period['gaps'] += 1
+                restart = True
+                self.get_logger().warn(f'gap in {TOPIC_STATE}: step {prev} -> {step} '
+                                       f'({step - prev - 1} missing); estimator restarted')
+            elif step <= prev:
+                self.new_runs += 1
+                self._period['new_runs'] += 1
+                restart = True
+                self.get_logger().info(f'{TOPIC_STATE} step went from {prev} to {step}: '
+                                       'new run, estimator restarted')
+        if not np.all(np.isfinite(x)):
+            self.rejected += 1
+            self._period['rejected'] += 1
+            self._need_restart = True        # a missing sample: restart at the next one
+            self.get_logger().warn(f'step {step}: non-finite state {x.tolist()} rejected '
+                                   '(no estimate; the estimator restarts at the next sample)')
+            return
+        self._need_restart = False
+        if restart and self.samples:
+            self.restarts += 1
+        if restart:
+            self.est.reset()
+        t0 = time.perf_counter()
+        out = self.est.update(x)
+        dt = time.perf_counter() - t0
+        self._t_sum += dt
+        self._t_max = max(self._t_max, dt)
+        self._t_max_period = max(self._t_max_period, dt)
+
+        m = StateEstimate()
+        m.header = msg.header
+        m.step = msg.step
+        m.estimate = [float(v) for v in out.estimate]
+        m.error = [float(v) for v in out.error]
+        m.in_domain = bool(out.in_domain)
+        self.pub.publish(m)
+        self.samples += 1
+        self._last_step = step
+        self._last_in_domain = m.in_domain
+        if not m.in_domain:
+            self.out_of_domain += 1
+
+    # ------------------------------------------------------------------ diagnostics
+    def publish_diagnostics(self):
+        st = DiagnosticStatus()
+        st.name = f'{self.get_namespace().rstrip("/")}/estimator'.lstrip('/')
+        st.hardware_id = 'str_dl_estimator'
+        per = self._period
+        if self._t_max_period > self.ts:
+            level, text = DiagnosticStatus.ERROR, (
+                f'cannot keep up: a sample took {self._t_max_period * 1e3:.1f} ms > '
+                f'Ts = {self.ts * 1e3:.0f} ms')
+        elif self.samples == 0 and not self.rejected:
+            level, text = DiagnosticStatus.WARN, f'no samples received on {TOPIC_STATE} yet'
+        elif per['gaps'] or per['rejected'] or per['new_runs']:
+            level = DiagnosticStatus.WARN
+            text = ', '.join(f'{v} {k.replace("_", " ")}' for k, v in per.items() if v) + \
+                ' in the last period (estimator restarted)'
+        elif self._last_in_domain is False:
+            level, text = DiagnosticStatus.WARN, 'state outside the trained domain'
+        else:
+            level, text = DiagnosticStatus.OK, 'estimating'
+        st.level, st.message = level, text
+        mean_ms = self._t_sum / self.samples * 1e3 if self.samples else 0.0
+        st.values = [KeyValue(key=k, value=str(v)) for k, v in (
+            ('samples', self.samples), ('gaps', self.gaps), ('new_runs', self.new_runs),
+            ('rejected', self.rejected), ('restarts', self.restarts),
+            ('out_of_domain', self.out_of_domain),
+            ('last_step', '' if self._last_step is None else self._last_step),
+            ('compute_mean_ms', f'{mean_ms:.4f}'), ('compute_max_ms', f'{self._t_max * 1e3:.4f}'),
+            ('weights', self.weights_path), ('weights_sha256', self.weights_sha),
+            ('B', self.B_text), ('ts', f'{self.ts:g}'), ('nodes', self.w.indices.size))]
+        arr = DiagnosticArray()
+        arr.header.stamp = self.get_clock().now().to_msg()
+        arr.status = [st]
+        self.pub_diag.publish(arr)
+        self._period = dict(gaps=0, new_runs=0, rejected=0)
+        self._t_max_period = 0.0
+
+
+def main(args=None):
+    raise SystemExit(run_node(EstimatorNode, args))
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,540 @@
+"""`train`: deterministic learning (paper Eqs. 3-5) on recorded str/state bags.
+
+    train bags/healthy_train -o out/healthy.npz
+    train bags/run_a bags/run_b -o out/w.npz --window 481:600 --json
+
+Reads the TrunkState samples (u1, u2, x, y, z) of each bag (rosbag2, MCAP storage, via
+str_driver.bagio), builds the RBF lattice over the range of ALL the bags, runs the
+identifier (Eq. 3) with the learning law (Eq. 4), averages the weights over the window
+(Eq. 5) and writes the weights file (str_dl_estimator.weights, with the provenance: bag
+paths + SHA-256 and the Eq. 5 sample range).  Then it checks the result on the training
+data and prints a summary (``--json``: the same as one JSON object on stdout).
+
+Several bags / segments.  The bags are concatenated in the order given: sample index j of
+the training data runs over bag 1, then bag 2, ...  Learning continues across them (the
+weights What carry over), but the identifier state restarts at each bag's first sample
+(xhat = x there, e = 0, and Eq. 4 skips that sample because it needs S(x[k-1]) of the
+same run), so the jump from the last sample of one bag to the first of the next is never
+learned.  The Eq. 5 window ``--window KA:KB`` (1-based, inclusive, as the paper's 481-600)
+refers to that concatenated index; the default is the last 120 samples of the training
+data (481:600 for one 600-sample bag).
+
+Gaps.  A bag whose ``step`` numbers are not consecutive (a sample was lost) is refused,
+listing the gaps.  With ``--allow-gaps`` the bag is split into its gap-free segments and
+each segment is handled like a separate bag (identifier restarted at its first sample;
+the concatenated index simply omits the missing steps).
+
+Sample period.  ``--ts`` or, by default, the median stamp difference per step of the bags
+(rounded to the stamps' 1 ns resolution); bags whose periods differ by more than 0.1 % are
+refused (pass --ts).
+
+Summary.  Identifier error over the last loop (the last 120 samples = one reference loop;
+e = xhat - x, per axis x, y, z: mean |e| and RMS in mm) and the estimator's error (Eq. 6,
+stable form, with the averaged weights and the stored B, ``estimate_series`` from a fresh
+start on every bag / segment, as the estimator node runs after a gap) on the training
+data, on the samples after the first 120 of each bag (the first loop is left out as in
+the paper's evaluation), plus the in-domain fraction and the training time (Eqs. 3-5
+only; ``total_time_s`` includes reading the bags, hashing and the check).
+
+Errors (unreadable/missing/corrupt bag, no str/state in a bag (its topics are listed),
+NaN/inf samples (the step is named), gaps, too few samples for the window, invalid
+parameters) print ONE line ``train: error: ...`` on stderr and exit with code 2; no
+weights file is written then.  A progress bar goes to stderr when it is a terminal or
+with ``--progress`` (plain text, ``\\r``-updated).
+
+Implementation note.  ``learn_segments`` below is learning.train's sparse loop extended
+by segment restarts (same operations in the same order: for a single segment it gives
+bit-identical results, which test_train_cli.py checks), plus a progress callback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import learning
+from .estimator import DEFAULT_DOMAIN_FRACTION, estimate_series
+from .lattice import DEFAULT_M, DEFAULT_MARGIN, DEFAULT_TRUNCATION, DEFAULT_WIDTH_FACTOR, Lattice
+from .learning import (DEFAULT_A, DEFAULT_ALPHA, DEFAULT_IOTA, DEFAULT_P_GAIN,
+                       DEFAULT_WINDOW_LEN, TrainResult, resolve_params)
+from .weights import DEFAULT_B, WeightsError, as_gain_matrix, save_weights, weights_from_result
+
+PROG = 'train'
+LOOP_LEN = 120              # one reference loop (6 moves x 20 samples)
+EVAL_SKIP = 120             # estimator error: samples after the first loop of each bag
+AXES = ('x', 'y', 'z')
+TIP = slice(2, 5)           # columns x, y, z of the state (u1, u2, x, y, z)
+
+
+class TrainError(Exception):
+    """A problem with the input; main() prints it as one `train: error:` line, exit 2."""
+
+
+# ----------------------------------------------------------------------------- progress
+
+class Progress:
+    """Plain-text progress bar on a stream (\\r-updated, at most ~10 updates/s)."""
+
+    def __init__(self, enabled: bool, stream=None, width: int = 30):
+        self.enabled = enabled
+        self.stream = stream if stream is not None else sys.stderr
+        self.width = width
+        self._last = 0.0
+        self._open = False
+
+    def update(self, done: int, total: int, label: str, force: bool = False) -> None:
+        if not self.enabled:
+            return
+        now = time.monotonic()
+        if not force and done < total and now - self._last < 0.1:
+            return
+        self._last = now
+        frac = done / total if total else 1.0
+        fill = int(round(frac * self.width))
+        self.stream.write(f'\r{PROG}: {label:<10} [{"#" * fill}{"-" * (self.width - fill)}] '
+                          f'{100 * frac:5.1f}% {done}/{total}')
+        self.stream.flush()
+        self._open = True
+
+    def done(self) -> None:
+        if self.enabled and self._open:
+            self.stream.write('\n')
+            self.stream.flush()
+            self._open = False
+
+
+# ----------------------------------------------------------------------------- learning
+
+def learn_segments(X, ts: float, segments, *, lattice: Lattice, a: float = DEFAULT_A,
+                   alpha: float = DEFAULT_ALPHA, P=None, window=None,
+                   iota: float = DEFAULT_IOTA, progress=None) -> TrainResult:
+    """Eqs. 3-5 on X (n_samples, n) split into segments [(s0, s1), ...] (s1 exclusive,
+    contiguous, covering 0..n_samples-1 in order).  Weights carry over from segment to
+    segment; the identifier restarts at each segment's first sample (xhat = x, e = 0,
+    no Eq. 4 update at that sample).  window: (ka, kb) 0-based inclusive over the whole
+    X (default: the last 120 samples).  progress(done, total) is called now and then.
+
+    With one segment [(0, n_samples)] this is exactly learning.train (same numbers).
+    """
+    if not (math.isfinite(ts) and ts > 0):
+        raise ValueError(f"sample period ts must be > 0, got {ts!r}")
+    X = np.asarray(X, dtype=np.float64)
+    if X.ndim != 2 or X.shape[1] != lattice.n or X.shape[0] < 1:
+        raise ValueError(f"training data must be (n_samples, {lattice.n}), got {X.shape}")
+    if not np.all(np.isfinite(X)):
+        raise ValueError("training data contains NaN or inf")
+    n_samples, n = X.shape
+    segs = [(int(s0), int(s1)) for s0, s1 in segments]
+    if not segs or segs[0][0] != 0 or segs[-1][1] != n_samples or any(
+            s1 <= s0 for s0, s1 in segs) or any(a_[1] != b_[0] for a_, b_ in zip(segs, segs[1:])):
+        raise ValueError(f"segments {segs} do not tile 0..{n_samples - 1}")
+    lat = lattice
+    P = resolve_params(n, a, alpha, P)
+    lam = float(np.linalg.eigvalsh(P).max())
+    ka, kb = learning.resolve_window(n_samples, window)
+    cnt = kb - ka + 1
+
+    shape = lat.shape
+    W = np.zeros((lat.N, n))                       # What[k]             (N, n)
+    A = np.zeros((lat.N, n))                       # window accumulator  (N, n)
+    exc = np.zeros(lat.N)                          # excitation          (N,)
+    W5, A5, exc5 = (W.reshape(shape + (n,)), A.reshape(shape + (n,)), exc.reshape(shape))
+    rc = learning._core_radius(lat, iota)
+    update_exc = learning._update_excitation
+
+    xhat = np.empty_like(X)
+    boxes = lat.local_factors_batch(X)
+    aP = alpha * P
+    tick = max(1, n_samples // 200)
+    for s0, s1 in segs:
+        xhat[s0] = X[s0]                           # identifier restart: e[s0] = 0
+        e_prev = np.zeros(n)                       # e[s0 - 1] := 0
+        loc_prev = None
+        for k in range(s0, s1 - 1):
+            e_k = xhat[k] - X[k]
+            slices, factors, nearest = boxes[k]
+            s = lat.outer(factors)
+            if k >= s0 + 1:
+                # Eq. 4 on the box of S(x[k-1])
+                sl_prev, s_prev = loc_prev
+                v = aP @ (e_k - a * e_prev) / (1.0 + lam * float(np.vdot(s_prev, s_prev)))
+                delta = np.dot(s_prev.reshape(-1, 1), -v.reshape(1, -1)).reshape(
+                    s_prev.shape + (n,))
+                W5[sl_prev] += delta
+                c = min(max(k + 1 - ka, 0), cnt)   # global index j = k + 1 of What[j]
+                if c == cnt:
+                    A5[sl_prev] += delta
+                elif c:
+                    A5[sl_prev] += (c / cnt) * delta
+            update_exc(exc5, s, slices, nearest, rc)
+            # Eq. 3
+            block = W5[slices].reshape(-1, n)
+            xhat[k + 1] = X[k] + a * e_k + ts * (s.ravel() @ block)
+            e_prev, loc_prev = e_k, (slices, s)
+            if progress is not None and k % tick == 0:
+                progress(k, n_samples)
+        slices, factors, nearest = boxes[s1 - 1]
+        update_exc(exc5, lat.outer(factors), slices, nearest, rc)
+    if progress is not None:
+        progress(n_samples, n_samples)
+
+    np.subtract(W, A, out=W)                       # Eq. 5: Wbar = What[K-1] - A
+    del A, A5
+    masses = np.empty(n_samples)
+    for k, (slices, factors, _) in enumerate(boxes):
+        masses[k] = float(np.sum(lat.outer(factors), where=exc5[slices] >= iota))
+    indices = np.flatnonzero(np.any(W != 0, axis=1)).astype(np.int64)
+    values = W[indices]
+    excitation = exc[indices]
+    del W, W5
+    return TrainResult(lat, float(a), float(alpha), P, float(ts), indices, values, excitation,
+                       xhat, xhat - X, (ka, kb), float(iota), float(np.median(masses)))
+
+
+# ----------------------------------------------------------------------------- input
+
+def _gain(text: str, name: str):
+    """'0.5' -> 0.5; '1,2,3,4,5' -> array (diagonal)."""
+    try:
+        vals = [float(v) for v in text.replace(' ', '').split(',') if v != '']
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'{name} must be a number or a comma-separated '
+                                         f'list of numbers, got {text!r}') from None
+    if not vals:
+        raise argparse.ArgumentTypeError(f'{name} is empty')
+    return vals[0] if len(vals) == 1 else np.array(vals)
+
+
+def _window(text: str):
+    try:
+        a, b = text.split(':')
+        ka, kb = int(a), int(b)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'window must be KA:KB (1-based, inclusive), '
+                                         f'got {text!r}') from None
+    if not 1 <= ka <= kb:
+        raise argparse.ArgumentTypeError(f'window needs 1 <= KA <= KB, got {text!r}')
+    return ka, kb
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog=PROG, formatter_class=argparse.RawDescriptionHelpFormatter,
+        description='Deterministic learning (paper Eqs. 3-5) on str/state bags; writes the '
+                    'averaged-weights file the estimator node loads.',
+        epilog='Several bags: lattice over all of them; learning continues across bags in '
+               'the given order, the identifier restarts at each bag\'s first sample; the '
+               'window refers to the concatenated sample index. Errors: one line '
+               '"train: error: ..." on stderr, exit code 2.')
+    p.add_argument('bags', nargs='+', metavar='BAG', help='rosbag2 bag folder(s) or .mcap file(s)')
+    p.add_argument('-o', '--output', required=True, metavar='WEIGHTS.npz',
+                   help='weights file to write (.npz is appended if missing)')
+    p.add_argument('--topic', default='str/state', help='TrunkState topic (default: str/state)')
+    g = p.add_argument_group('lattice')
+    g.add_argument('--m', type=int, default=DEFAULT_M,
+                   help=f'centres per dimension, N = m^5 nodes (default {DEFAULT_M})')
+    g.add_argument('--margin', type=float, default=DEFAULT_MARGIN,
+                   help=f'bounds = data range widened by margin x range per side '
+                        f'(default {DEFAULT_MARGIN})')
+    g.add_argument('--width-factor', type=float, default=DEFAULT_WIDTH_FACTOR,
+                   help=f'Gaussian width eta = factor x spacing (default {DEFAULT_WIDTH_FACTOR})')
+    g.add_argument('--truncation', type=float, default=DEFAULT_TRUNCATION,
+                   help=f'local box cut-off in widths (default {DEFAULT_TRUNCATION})')
+    g = p.add_argument_group('learning (Eqs. 3-5) and estimator (Eq. 6)')
+    g.add_argument('--a', type=float, default=DEFAULT_A, help=f'Eq. 3 a, 0<|a|<1 (default {DEFAULT_A})')
+    g.add_argument('--alpha', type=float, default=DEFAULT_ALPHA,
+                   help=f'Eq. 4 alpha, 0<alpha<2 (default {DEFAULT_ALPHA})')
+    g.add_argument('--P', dest='P', type=lambda t: _gain(t, '--P'), default=DEFAULT_P_GAIN,
+                   help=f'Eq. 4 gain: P = p I, or p1,...,p5 = diag (default {DEFAULT_P_GAIN})')
+    g.add_argument('--B', dest='B', type=lambda t: _gain(t, '--B'), default=DEFAULT_B,
+                   help=f'Eq. 6 gain stored as the estimator default: b I or b1,...,b5 '
+                        f'(default {DEFAULT_B}, as the paper)')
+    g.add_argument('--ts', type=float, default=None,
+                   help='sample period, s (default: from the bags\' stamps)')
+    g.add_argument('--window', type=_window, default=None, metavar='KA:KB',
+                   help=f'Eq. 5 averaging range, 1-based inclusive over the concatenated '
+                        f'samples (default: the last {DEFAULT_WINDOW_LEN}, 481:600 for 600)')
+    g.add_argument('--iota', type=float, default=DEFAULT_IOTA,
+                   help=f'trained-node threshold on the activation (default {DEFAULT_IOTA})')
+    g = p.add_argument_group('behaviour')
+    g.add_argument('--allow-gaps', action='store_true',
+                   help='train on the gap-free segments of bags with missing steps '
+                        '(identifier restarted after each gap) instead of refusing them')
+    g.add_argument('--json', action='store_true', help='print the summary as JSON on stdout')
+    g.add_argument('--progress', action='store_true',
+                   help='progress bar on stderr even when it is not a terminal')
+    return p
+
+
+def _missing_topic_message(path, topic):
+    """'<bag>: no messages on topic ... (topics in the bag: ...)' if the bag is readable but
+    lacks the topic, else None.  (bagio.read_states of a bag with metadata.yaml and none of
+    the wanted topics reads the OTHER topics: rosbags treats an empty connection filter as
+    'all'; its message then names a wrong type.  This gives the right message either way.)"""
+    from str_driver import bagio
+    try:
+        topics = bagio.bag_topics(path)
+    except Exception:  # noqa: BLE001 - unreadable: keep the original error
+        return None
+    if bagio._norm_topic(topic) in topics:
+        return None
+    have = ', '.join(sorted(topics)) or 'none'
+    return f'{path}: no messages on topic {bagio._norm_topic(topic)} (topics in the bag: {have})'
+
+
+def _read_bags(paths, topic, allow_gaps, bar):
+    from str_driver import bagio
+
+    series, gaps_all = [], []
+    for i, path in enumerate(paths):
+        bar.update(i, len(paths), 'reading', force=True)
+        try:
+            s = bagio.read_states(path, topic=topic)
+        except bagio.BagError as exc:
+            raise TrainError(_missing_topic_message(path, topic) or str(exc)) from None
+        except Exception as exc:  # noqa: BLE001 - any reader failure is a bad bag
+            raise TrainError(f'{path}: cannot read bag ({type(exc).__name__}: {exc})') from None
+        gaps = s.gaps()
+        if gaps and not allow_gaps:
+            listed = ', '.join(f'{a}->{b}' for a, b in gaps[:5]) + (
+                f' (+{len(gaps) - 5} more)' if len(gaps) > 5 else '')
+            raise TrainError(f'{path}: {len(gaps)} gap(s) in step on {topic} '
+                             f'(last step before -> first after: {listed}); the identifier '
+                             f'cannot run across a gap: use --allow-gaps to train on the '
+                             f'gap-free segments')
+        series.append(s)
+        gaps_all.append(gaps)
+    bar.update(len(paths), len(paths), 'reading', force=True)
+    return series, gaps_all
+
+
+def _sample_period(series, ts_arg):
+    if ts_arg is not None:
+        if not (math.isfinite(ts_arg) and ts_arg > 0):
+            raise TrainError(f'--ts must be > 0, got {ts_arg}')
+        return float(ts_arg), '--ts'
+    from str_driver import bagio
+    periods = []
+    for s in series:
+        try:
+            periods.append(s.sample_period())
+        except bagio.BagError as exc:
+            raise TrainError(str(exc)) from None
+    for s, t in zip(series, periods):
+        if not (math.isfinite(t) and t > 0):
+            raise TrainError(f'{s.path}: stamps give a sample period of {t} s; pass --ts')
+    if max(periods) > min(periods) * (1 + 1e-3):
+        listed = ', '.join(f'{s.path}: {t:.6g} s' for s, t in zip(series, periods))
+        raise TrainError(f'the bags have different sample periods ({listed}); pass --ts')
+    return round(periods[0] * 1e9) / 1e9, 'stamps'
+
+
+def _axis_stats(err_m) -> dict:
+    e = np.asarray(err_m, dtype=np.float64) * 1e3          # m -> mm
+    if e.shape[0] == 0:
+        nan = {a: None for a in AXES}
+        return {'mean_abs_mm': nan, 'rms_mm': nan}
+    mean_abs, rms = np.abs(e).mean(axis=0), np.sqrt(np.mean(e * e, axis=0))
+    return {'mean_abs_mm': {a: float(v) for a, v in zip(AXES, mean_abs)},
+            'rms_mm': {a: float(v) for a, v in zip(AXES, rms)}}
+
+
+def _check_B(B, ts, n):
+    try:
+        Bm = as_gain_matrix(B, n)
+    except ValueError as exc:
+        raise TrainError(f'--B: {exc}') from None
+    rho = float(np.abs(np.linalg.eigvals(np.eye(n) - ts * Bm)).max())
+    if rho > 1 + 1e-12:
+        raise TrainError(f'--B gives an unstable estimator with Ts = {ts} s: spectral radius '
+                         f'of I - Ts B is {rho:.4g} > 1')
+    return Bm
+
+
+def run(args, bar: Progress) -> dict:
+    t_start = time.perf_counter()
+    n = 5
+    try:                                   # cheap checks before reading anything
+        resolve_params(n, args.a, args.alpha, args.P)
+    except ValueError as exc:
+        raise TrainError(str(exc)) from None
+    if not (0 < args.iota < 1):
+        raise TrainError(f'--iota must be in (0, 1), got {args.iota}')
+    out = Path(args.output)
+    if out.suffix != '.npz':
+        out = out.with_name(out.name + '.npz')
+    if out.exists() and out.is_dir():
+        raise TrainError(f'{out}: is a directory')
+
+    series, gaps = _read_bags(args.bags, args.topic, args.allow_gaps, bar)
+    ts, ts_source = _sample_period(series, args.ts)
+    _check_B(args.B, ts, n)
+
+    # concatenated samples, segments (bag or gap-free part of a bag), index within the bag
+    X = np.concatenate([s.X for s in series])
+    segments, pos_in_bag, start = [], [], 0
+    for s in series:
+        cuts = [0] + [int(i) + 1 for i in np.nonzero(np.diff(s.step) != 1)[0]] + [s.n]
+        segments += [(start + a, start + b) for a, b in zip(cuts, cuts[1:])]
+        pos_in_bag.append(np.arange(s.n))
+        start += s.n
+    pos_in_bag = np.concatenate(pos_in_bag)
+    K = X.shape[0]
+
+    if args.window is None:
+        if K < DEFAULT_WINDOW_LEN:
+            raise TrainError(f'the training data has {K} samples, fewer than the default '
+                             f'Eq. 5 window of the last {DEFAULT_WINDOW_LEN}; record more or '
+                             f'pass a shorter --window KA:KB')
+        window = (K - DEFAULT_WINDOW_LEN, K - 1)
+    else:
+        ka1, kb1 = args.window
+        if kb1 > K:
+            raise TrainError(f'--window {ka1}:{kb1} needs at least {kb1} samples, the training '
+                             f'data has {K}')
+        window = (ka1 - 1, kb1 - 1)
+    if K < 3:
+        raise TrainError(f'the training data has {K} samples; need at least 3')
+
+    try:
+        lattice = Lattice.from_data(X, m=args.m, margin=args.margin,
+                                    width_factor=args.width_factor, truncation=args.truncation)
+    except ValueError as exc:
+        raise TrainError(str(exc)) from None
+
+    t0 = time.perf_counter()
+    try:
+        result = learn_segments(X, ts, segments, lattice=lattice, a=args.a, alpha=args.alpha,
+                                P=args.P, window=window, iota=args.iota,
+                                progress=lambda d, t: bar.update(d, t, 'learning'))
+    except (ValueError, MemoryError) as exc:
+        raise TrainError(f'learning failed: {exc}') from None
+    train_time = time.perf_counter() - t0
+
+    w = weights_from_result(result, bag_paths=args.bags, B=args.B)
+
+    # check: Eq. 6 with the averaged weights on the training data (fresh start per segment)
+    est_err, est_dom, done = [], [], 0
+    for s0, s1 in segments:
+        r = estimate_series(w, X[s0:s1], domain_fraction=DEFAULT_DOMAIN_FRACTION)
+        keep = pos_in_bag[s0:s1] >= EVAL_SKIP
+        est_err.append(r.error[keep][:, TIP])
+        est_dom.append(r.in_domain)
+        done += s1 - s0
+        bar.update(done, K, 'checking')
+    est_err = np.concatenate(est_err)
+    est_dom = np.concatenate(est_dom)
+    bar.done()
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f'.{out.name}.tmp{os.getpid()}')
+    try:
+        with open(tmp, 'wb') as fh:
+            save_weights(fh, w)
+        os.replace(tmp, out)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise TrainError(f'{out}: cannot write the weights file ({exc.strerror or exc})') from None
+
+    last = slice(max(0, K - LOOP_LEN), K)
+    ident = _axis_stats(result.error[last, TIP])
+    ident['samples'] = [last.start + 1, K]
+    est = _axis_stats(est_err)
+    est.update(samples=int(est_err.shape[0]), skip_per_bag=EVAL_SKIP,
+               in_domain_fraction=float(est_dom.mean()))
+    lat = lattice
+    return {
+        'bags': [{'path': str(p), 'samples': s.n, 'first_step': int(s.step[0]),
+                  'last_step': int(s.step[-1]), 'gaps': [list(g) for g in gp],
+                  'sha256': h}
+                 for p, s, gp, h in zip(args.bags, series, gaps, w.provenance.bag_sha256)],
+        'samples': K,
+        'segments': len(segments),
+        'sample_period_s': ts,
+        'sample_period_source': ts_source,
+        'lattice': {'m': lat.m, 'n': lat.n, 'nodes': lat.N, 'box_nodes': lat.n_local,
+                    'margin': args.margin, 'width_factor': args.width_factor,
+                    'truncation': lat.truncation, 'lower': lat.lower.tolist(),
+                    'upper': lat.upper.tolist(), 'widths': lat.widths.tolist()},
+        'params': {'a': args.a, 'alpha': args.alpha, 'P': np.diag(result.P).tolist(),
+                   'B': np.diag(w.B).tolist(), 'iota': args.iota},
+        'window': {'first': window[0] + 1, 'last': window[1] + 1,
+                   'zero_based': [window[0], window[1]]},
+        'nodes_learned': int(result.indices.size),
+        'nodes_trained': int(np.count_nonzero(result.excitation >= result.domain_iota)),
+        'identifier_last_loop': ident,
+        'estimator': est,
+        'training_time_s': train_time,
+        'total_time_s': time.perf_counter() - t_start,
+        'weights': str(out),
+        'weights_bytes': out.stat().st_size,
+    }
+
+
+def _fmt_axes(d: dict) -> str:
+    return ' '.join(f'{a} {d[a]:.3f}' if d[a] is not None else f'{a} -' for a in AXES)
+
+
+def format_summary(s: dict) -> str:
+    lat, ident, est = s['lattice'], s['identifier_last_loop'], s['estimator']
+    bags = ', '.join(f'{b["path"]} ({b["samples"]}, steps {b["first_step"]}..{b["last_step"]}'
+                     + (f', {len(b["gaps"])} gap(s)' if b['gaps'] else '') + ')'
+                     for b in s['bags'])
+    box = round(lat['box_nodes'] ** (1 / lat['n']))
+    lines = [
+        f'samples:        {s["samples"]} from {len(s["bags"])} bag(s): {bags}'
+        + (f'; {s["segments"]} segments' if s['segments'] > 1 else ''),
+        f'sample period:  {s["sample_period_s"]:.6g} s (from {s["sample_period_source"]})',
+        f'lattice:        m = {lat["m"]} per dimension, N = {lat["m"]}^{lat["n"]} = '
+        f'{lat["nodes"]} nodes, widths = {lat["width_factor"]:g} x spacing, margin '
+        f'{lat["margin"]:g}, local box {lat["box_nodes"]} nodes'
+        + (f' ({box}^{lat["n"]})' if box ** lat['n'] == lat['box_nodes'] else ''),
+        f'Eq. 5 window:   samples {s["window"]["first"]}..{s["window"]["last"]} (1-based)',
+        f'nodes learned:  {s["nodes_learned"]} of {lat["nodes"]} '
+        f'({100 * s["nodes_learned"] / lat["nodes"]:.1f} %), {s["nodes_trained"]} with '
+        f'activation >= iota {s["params"]["iota"]:g}',
+        f'identifier error, last loop (samples {ident["samples"][0]}..{ident["samples"][1]}), mm:',
+        f'    mean |e|  {_fmt_axes(ident["mean_abs_mm"])}',
+        f'    RMS       {_fmt_axes(ident["rms_mm"])}',
+        f'estimator error (Eq. 6, averaged weights, B = {s["params"]["B"][0]:g}) on the training '
+        f'data after the first {est["skip_per_bag"]} samples of each bag ({est["samples"]} '
+        f'samples), mm:',
+        f'    mean |e|  {_fmt_axes(est["mean_abs_mm"])}',
+        f'    RMS       {_fmt_axes(est["rms_mm"])}',
+        f'    in domain {100 * est["in_domain_fraction"]:.1f} % of the training samples',
+        f'training time:  {s["training_time_s"]:.2f} s (Eqs. 3-5; total {s["total_time_s"]:.2f} s)',
+        f'weights:        {s["weights"]} ({s["weights_bytes"] / 1e6:.1f} MB)',
+    ]
+    return '\n'.join(lines)
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    bar = Progress(args.progress or sys.stderr.isatty())
+    try:
+        summary = run(args, bar)
+    except (TrainError, WeightsError) as exc:
+        bar.done()
+        msg = ' '.join(str(exc).split())
+        print(f'{PROG}: error: {msg}', file=sys.stderr, flush=True)
+        return 2
+    except KeyboardInterrupt:
+        bar.done()
+        print(f'{PROG}: interrupted; no weights file written', file=sys.stderr, flush=True)
+        return 130
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(format_summary(summary))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
