@@ -143,3 +143,36 @@ def spin_until(node, predicate, timeout: float, procs=()) -> bool:
             if not p.alive():
                 pytest.fail(f'{p.argv[0]} exited with {p.popen.returncode}:\n{p.output()[-3000:]}')
     return predicate()
+
+
+BAGS = ROOT / 'bags'
+CALIBRATION_BAGS = [BAGS / 'healthy_train'] + [BAGS / f'healthy_val_{i:02d}' for i in range(1, 11)]
+
+
+@pytest.fixture(scope='session')
+def model(tmp_path_factory):
+    """(weights, thresholds) made by the installed `train` and `calibrate`, as in the demo."""
+    out = tmp_path_factory.mktemp('model')
+    weights, thresholds = out / 'weights.npz', out / 'thresholds.yaml'
+    subprocess.run([str(executable('str_dl_estimator', 'train')), str(BAGS / 'healthy_train'),
+                    '-o', str(weights)], check=True, capture_output=True)
+    subprocess.run([str(executable('str_fault_monitor', 'calibrate')), '--weights', str(weights),
+                    *map(str, CALIBRATION_BAGS), '-o', str(thresholds)],
+                   check=True, capture_output=True)
+    return weights, thresholds
+
+
+def offline_detection(weights, thresholds, bag):
+    """First DETECTED event (any profile) of the pure pipeline on a bag, or None."""
+    from str_dl_estimator.estimator import estimate_series
+    from str_dl_estimator.weights import load_weights
+    from str_driver import bagio
+    from str_fault_monitor.detector import run_detector
+    from str_fault_monitor.thresholds import load_thresholds
+
+    s = bagio.read_states(bag)
+    r = estimate_series(load_weights(weights), s.X)
+    _, events = run_detector(load_thresholds(thresholds), r.error[:, 2:], r.in_domain,
+                             steps=s.step)
+    det = [e for e in events if e.kind == 'DETECTED']
+    return det[0] if det else None

@@ -105,10 +105,14 @@ class MonitorNode(Node):
         m.first_exceeded_step = int(max(ev.first_exceeded_step, 0))
         self.pub_fault.publish(m)
         self.events += 1
-        log = self.get_logger().warn if ev.kind == 'DETECTED' else self.get_logger().info
-        log(f'{ev.kind} {ev.profile} at step {ev.step}: norm error '
-            f'{", ".join(f"{v * 1e3:.2f}" for v in ev.norm_error)} mm vs '
-            f'{", ".join(f"{v * 1e3:.2f}" for v in ev.threshold)} mm')
+        text = (f'{ev.kind} {ev.profile} at step {ev.step}: norm error '
+                f'{", ".join(f"{v * 1e3:.2f}" for v in ev.norm_error)} mm vs '
+                f'{", ".join(f"{v * 1e3:.2f}" for v in ev.threshold)} mm')
+        # one call site per severity (rclpy refuses to change it between calls)
+        if ev.kind == 'DETECTED':
+            self.get_logger().warn(text)
+        else:
+            self.get_logger().info(text)
 
     def on_reset(self, req, resp):
         events = self.det.reset()

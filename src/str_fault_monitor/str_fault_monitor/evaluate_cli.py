@@ -1,0 +1,163 @@
+"""``evaluate``: run the estimator and the fault monitor over bags offline (no DDS).
+
+    evaluate --weights W.npz --thresholds T.yaml BAG... [--json] [--B 0.5]
+             [--clear-samples 10] [--latch]
+
+Per bag (definitions in :mod:`.offline`): the fault onset from ``str/fault_injection``
+(ground truth), the monitor's events, detection (first DETECTED event of any profile at
+or after the onset), false alarm (a DETECTED event before the onset, or any in a run
+without a fault) and the FD times of the default profile (``any`` / ``all`` rule).
+
+``--json``: one JSON object per bag per line with the keys bag, samples, onset_step,
+detected, first_detection_step, fd_time_any_s, fd_time_all_s, profile, false_alarm
+(plus extra keys).  Otherwise a table in the form of the paper's Table I (rows in the
+paper's order) beside the paper's values, and a line for the healthy runs.
+
+Exit status 0 when it ran (a missed fault is a result, not an error); 2 on bad input.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+from .calibration import PAPER_TABLE_I
+from .offline import (FAULT_LABELS, TABLE_I_ORDER, BagEvaluation, CliParser, evaluate_run,
+                      expand_bags, fault_name, fault_profile, load_checked_weights, parse_B,
+                      run_cli, run_estimator, warn_if_other_weights)
+from .thresholds import load_thresholds
+
+PROG = "evaluate"
+
+
+def build_parser() -> CliParser:
+    p = CliParser(prog=PROG, description=(
+        "Run the DL estimator and the fault monitor over bags offline and report "
+        "detections, false alarms and fault-detection times (paper Table I)."))
+    p.add_argument("bags", nargs="+", metavar="BAG", help="bags to evaluate (globs are fine)")
+    p.add_argument("--weights", required=True, metavar="W.npz", help="averaged weights file")
+    p.add_argument("--thresholds", required=True, metavar="T.yaml",
+                   help="thresholds file written by calibrate")
+    p.add_argument("--json", action="store_true",
+                   help="one JSON object per bag per line instead of the table")
+    p.add_argument("--B", dest="B", default=None, metavar="B",
+                   help="Eq. 6 gain: a number or 5 comma-separated diagonal values "
+                        "(default: the B stored in the weights)")
+    p.add_argument("--clear-samples", type=int, default=10,
+                   help="samples back under threshold before a fault clears, as the "
+                        "monitor node's clear_samples (default %(default)s)")
+    p.add_argument("--latch", action="store_true",
+                   help="keep a detected fault (as the monitor node's latch)")
+    return p
+
+
+# ----------------------------------------------------------------------------- table
+def _f(v, spec="6.2f", none="-") -> str:
+    return none if v is None else format(v, spec)
+
+
+def _max_time(times):
+    """Max over trials (the paper's FD time); 'miss' when some trial never got there."""
+    if not times:
+        return "-"
+    if any(t is None for t in times):
+        return "miss"
+    return f"{max(times):.2f}"
+
+
+def format_table(evals: list[BagEvaluation], thresholds, source: str = "") -> str:
+    faulty = [e for e in evals if e.faulty]
+    healthy = [e for e in evals if not e.faulty]
+    kinds = list(TABLE_I_ORDER) + sorted({e.fault_kind for e in faulty} - set(TABLE_I_ORDER))
+    head = (f"{'Fault':<15} {'trials':>6} {'profile':<8} {'rule':<4} | {'x':>5} {'y':>5} "
+            f"{'z':>5} | {'FD all':>6} {'FD any':>6} {'alarm':>6} | {'det':>4} {'FA':>2} | "
+            f"{'paper x':>7} {'y':>5} {'z':>5} {'FD':>5}")
+    lines = [f"Table I (evaluation{': ' + source if source else ''}): thresholds per "
+             f"direction (mm), fault detection time FD (s) = max over trials, onset -> "
+             f"first sample over threshold on all / any axes",
+             head, "-" * len(head)]
+    d = thresholds.default
+    for kind in kinds:
+        trials = [e for e in faulty if e.fault_kind == kind]
+        key = fault_name(kind)
+        label = FAULT_LABELS.get(kind, key)
+        paper = PAPER_TABLE_I.get(key)
+        paper_txt = (f" {paper[0]:7.2f} {paper[1]:5.2f} {paper[2]:5.2f} {paper[3]:5.2f}"
+                     if paper else "")
+        n = len(trials)
+        det = f"{sum(e.detected for e in trials)}/{n}" if n else "-"
+        fa = str(sum(e.false_alarm for e in trials)) if n else "-"
+        t = d.threshold * 1e3
+        lines.append(
+            f"{label:<15} {n:>6} {'default':<8} {d.rule:<4} | {t[0]:5.2f} {t[1]:5.2f} "
+            f"{t[2]:5.2f} | {_max_time([e.fd_time_all_s for e in trials]) if n else '-':>6} "
+            f"{_max_time([e.fd_time_any_s for e in trials]) if n else '-':>6} "
+            f"{_max_time([e.detection_delay_s for e in trials]) if n else '-':>6} | {det:>4} "
+            f"{fa:>2} |{paper_txt}")
+        prof = fault_profile(thresholds, kind)
+        if prof is not None:
+            tp = prof.threshold * 1e3
+            fd = _max_time([e.fd_time_profile_s for e in trials]) if n else "-"
+            fd_all, fd_any = (fd, "-") if prof.rule == "all" else ("-", fd)
+            lines.append(
+                f"{'':<15} {'':>6} {prof.name:<8} {prof.rule:<4} | {tp[0]:5.2f} "
+                f"{tp[1]:5.2f} {tp[2]:5.2f} | {fd_all:>6} {fd_any:>6} {'':>6} | {'':>4} "
+                f"{'':>2} |")
+    lines.append("-" * len(head))
+    fa_h = [e for e in healthy if e.false_alarm]
+    msg = (f"Healthy runs: {len(healthy)} runs, false alarms: {len(fa_h)}")
+    if fa_h:
+        msg += " (" + ", ".join(f"{e.name}: {e.false_alarms[0].profile} at step "
+                                f"{e.false_alarms[0].step}" for e in fa_h) + ")"
+    lines.append(msg)
+    if faulty:
+        fa_f = [e for e in faulty if e.false_alarm]
+        missed = [e for e in faulty if not e.detected]
+        msg = (f"Faulty runs: {len(faulty)} runs, detected {len(faulty) - len(missed)}, "
+               f"false alarms before the onset: {len(fa_f)}")
+        if fa_f:
+            msg += " (" + ", ".join(f"{e.name}: {e.false_alarms[0].profile} at step "
+                                    f"{e.false_alarms[0].step}" for e in fa_f) + ")"
+        lines.append(msg)
+        first = {}
+        for e in faulty:
+            if e.detected:
+                first[e.profile] = first.get(e.profile, 0) + 1
+        if first:
+            lines.append("First profile to fire after the onset: " + ", ".join(
+                f"{k} {v}x" for k, v in sorted(first.items(), key=lambda kv: -kv[1])))
+    lines.append("FD all / any: default profile (per-fault profile rows: that profile, its "
+                 "rule); alarm = onset -> first fault event of any profile (incl. "
+                 "out_of_domain); det = trials detected at/after the onset; FA = trials with "
+                 "a false alarm before the onset; miss = some trial never reached it "
+                 "(see --json)")
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- main
+def _body(argv) -> int:
+    args = build_parser().parse_args(argv)
+    if args.clear_samples < 1:
+        raise ValueError(f"--clear-samples must be >= 1, got {args.clear_samples}")
+    bags = expand_bags(args.bags)
+    th = load_thresholds(args.thresholds)
+    w = load_checked_weights(args.weights)
+    warn_if_other_weights(PROG, th, args.weights, args.thresholds)
+    B = parse_B(args.B)
+    evals = [evaluate_run(run_estimator(b, w, B), th, clear_samples=args.clear_samples,
+                          latch=args.latch) for b in bags]
+    if args.json:
+        for e in evals:
+            print(json.dumps(e.as_json(), allow_nan=False))
+    else:
+        print(format_table(evals, th, os.fspath(args.thresholds)))
+    return 0
+
+
+def main(argv=None) -> int:
+    return run_cli(PROG, _body, sys.argv[1:] if argv is None else argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,442 @@
+"""Offline evaluation helpers shared by the ``calibrate``, ``evaluate`` and ``report`` CLIs.
+
+One bag -> :class:`BagEvaluation`: the estimator (Eq. 6, stable form) and the fault
+monitor run over the bag's ``str/state`` samples exactly as the nodes would, without DDS.
+
+Definitions (row k of a run = TrunkState step ``steps[k]``):
+
+* onset: the first ``str/fault_injection`` message with a fault != NONE
+  (:func:`str_driver.bagio.fault_onset`); ``onset_step`` is its step number,
+  ``onset_index`` the first row whose step is >= it (None when the run ends before).
+* events: every :class:`~.detector.DetectionEvent` of :func:`~.detector.run_detector`
+  (all profiles of the thresholds file plus ``out_of_domain``).
+* false alarm: a DETECTED event (any profile, including ``out_of_domain``) at a step
+  before the onset, or any DETECTED event in a run without a fault.
+* detection: the first DETECTED event (any profile) at a step >= onset.  In a run
+  without a fault, ``detected`` is True when the monitor fired at all (that firing is
+  then also the false alarm), so ``detected`` always answers "did the monitor fire in
+  the part of the run where a fault may be present".
+* FD time (paper Table I): ``fd_time_all_s`` / ``fd_time_any_s`` = seconds from the
+  onset to the first sample >= onset where the DEFAULT profile's threshold is exceeded
+  on all / any axes by the norm error (:func:`.calibration.first_detection_step` /
+  :func:`.calibration.detection_time`), None when never reached or no fault.
+  ``fd_time_profile_s``: the same for the profile named after the fault kind
+  (weight / band / tie / motor) with that profile's own rule, when the file has one.
+  Times are (step[k*] - onset_step) * ts, ts = the bag's sample period; for
+  consecutive steps this is exactly ``detection_time`` on row indices.
+
+Pure numpy (no rclpy): bags are read with rosbags through :mod:`str_driver.bagio`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import glob
+import math
+import os
+import sys
+from typing import Sequence
+
+import numpy as np
+
+from str_dl_estimator.estimator import estimate_series
+from str_dl_estimator.weights import DLWeights, WeightsError, as_gain_matrix, load_weights
+from str_driver import bagio
+
+from .calibration import first_detection_step, paper_key
+from .detector import DETECTED, DetectionEvent, run_detector
+from .norm_error import DEFAULT_WINDOW, norm_error_series, validate_window
+from .thresholds import DEFAULT_PROFILE, OUT_OF_DOMAIN, Thresholds, ThresholdsError
+
+# FaultInjection kinds (str_msgs/msg/FaultInjection) -> profile / Table I names.
+FAULT_NAMES = {1: "weight", 2: "band", 3: "tie", 4: "motor"}
+FAULT_LABELS = {1: "Weight hanging", 2: "Elastic band", 3: "Cable tie", 4: "Motor shutdown"}
+# Row order of the paper's Table I: 1 weight hanging, 2 cable tie, 3 elastic band, 4 motor.
+TABLE_I_ORDER = (1, 3, 2, 4)
+TIP_NAMES = ("x", "y", "z")
+# The bag's sample period may differ this much (relative) from the weights' ts.
+TS_TOLERANCE = 0.05
+# calibrate refuses a healthy bag with more than this fraction of samples out of domain.
+MAX_OUT_OF_DOMAIN_FRACTION = 0.5
+
+INPUT_ERRORS = (bagio.BagError, WeightsError, ThresholdsError, ValueError, OSError)
+"""Exceptions that mean bad input (the CLIs turn them into one line and exit 2)."""
+
+
+class OfflineError(ValueError):
+    """Bad input for an offline tool; the message names the file and the problem."""
+
+
+def fault_name(kind: int) -> str:
+    """Profile name of a FaultInjection kind ('weight', ...), 'fault<k>' if unknown."""
+    return FAULT_NAMES.get(int(kind), f"fault{int(kind)}")
+
+
+# ----------------------------------------------------------------------------- inputs
+def expand_bags(args: Sequence[str]) -> list[str]:
+    """Bag arguments as given (the shell expands globs); an unexpanded glob pattern
+    (quoted, or a shell without globbing) is expanded here.  Duplicates are dropped
+    (first occurrence kept); a pattern that matches nothing is an error."""
+    out: list[str] = []
+    for a in args:
+        if not os.path.exists(a) and glob.has_magic(a):
+            hits = sorted(glob.glob(a))
+            if not hits:
+                raise OfflineError(f"{a}: no bag matches this pattern")
+        else:
+            hits = [a]
+        for h in hits:
+            if h not in out:
+                out.append(h)
+    return out
+
+
+def parse_B(text: str | None):
+    """--B value: None, one number (b I) or n comma/space separated numbers (diag)."""
+    if text is None:
+        return None
+    parts = [p for p in text.replace(",", " ").split() if p]
+    try:
+        vals = [float(p) for p in parts]
+    except ValueError:
+        raise OfflineError(f"--B: expected a number or comma-separated numbers, "
+                           f"got {text!r}") from None
+    if not vals or not all(math.isfinite(v) for v in vals):
+        raise OfflineError(f"--B: expected finite number(s), got {text!r}")
+    return vals[0] if len(vals) == 1 else np.asarray(vals)
+
+
+def load_checked_weights(path) -> DLWeights:
+    """load_weights plus the checks the offline tools need: 5 states u1 u2 x y z."""
+    w = load_weights(path)
+    names = tuple(w.state_names)
+    if w.n != 5 or any(a not in names for a in TIP_NAMES):
+        raise OfflineError(f"weights file {os.fspath(path)!r}: trained on a lattice of "
+                           f"{w.n} state(s) {list(names)}; the STR state is 5-D "
+                           f"(u1, u2, x, y, z) -- weights of another lattice?")
+    return w
+
+
+def tip_columns(w: DLWeights) -> list[int]:
+    names = list(w.state_names)
+    return [names.index(a) for a in TIP_NAMES]
+
+
+def gain_matrix(w: DLWeights, B=None) -> np.ndarray:
+    """The (n, n) Eq. 6 gain used: the weights' B unless overridden."""
+    try:
+        return as_gain_matrix(w.B if B is None else B, w.n, "--B")
+    except ValueError as exc:
+        raise OfflineError(str(exc)) from None
+
+
+# ----------------------------------------------------------------------------- result
+@dataclasses.dataclass
+class BagEvaluation:
+    """Estimator + monitor over one bag (lengths in metres, times in seconds).
+
+    Arrays: steps (n,), stamps (n,), X (n, 5), estimate / error (n, 5), in_domain (n,),
+    mass (n,), norm (n, 3) norm error of the tip x y z.
+    """
+
+    bag: str
+    samples: int
+    ts: float
+    steps: np.ndarray
+    stamps: np.ndarray
+    X: np.ndarray
+    estimate: np.ndarray
+    error: np.ndarray
+    in_domain: np.ndarray
+    mass: np.ndarray
+    norm: np.ndarray
+    tip_cols: list
+    window: int
+    events: list                        # all DetectionEvents (DETECTED and CLEARED)
+    onset_step: int | None              # FaultInjection step of the first fault
+    onset_index: int | None             # first row with step >= onset_step
+    fault_kind: int                     # 0 = no fault
+    fault_detail: str = ""
+    thresholds: Thresholds | None = None
+    detection: DetectionEvent | None = None     # first DETECTED at/after onset
+    false_alarms: list = dataclasses.field(default_factory=list)   # DETECTED events
+    fd_step_any: int | None = None      # step where the default 'any' rule first holds
+    fd_step_all: int | None = None
+    fd_time_any_s: float | None = None
+    fd_time_all_s: float | None = None
+    fd_profile: str | None = None       # per-fault profile used for fd_time_profile_s
+    fd_step_profile: int | None = None
+    fd_time_profile_s: float | None = None
+
+    # ------------------------------------------------------------------ derived
+    @property
+    def name(self) -> str:
+        return os.path.basename(os.path.normpath(self.bag))
+
+    @property
+    def faulty(self) -> bool:
+        return self.onset_step is not None
+
+    @property
+    def fault(self) -> str | None:
+        return fault_name(self.fault_kind) if self.faulty else None
+
+    @property
+    def time(self) -> np.ndarray:
+        """Seconds since the first sample."""
+        return self.stamps - self.stamps[0]
+
+    @property
+    def detected(self) -> bool:
+        return self.detection is not None
+
+    @property
+    def first_detection_step(self) -> int | None:
+        return None if self.detection is None else self.detection.step
+
+    @property
+    def profile(self) -> str | None:
+        return None if self.detection is None else self.detection.profile
+
+    @property
+    def detection_delay_s(self) -> float | None:
+        """Seconds from the onset to the first DETECTED event at/after it (what the
+        monitor reports on str/fault, any profile), None without fault or detection."""
+        if self.detection is None or self.onset_step is None:
+            return None
+        return (self.detection.step - self.onset_step) * self.ts
+
+    @property
+    def false_alarm(self) -> bool:
+        return bool(self.false_alarms)
+
+    def index_of(self, step: int | None) -> int | None:
+        if step is None:
+            return None
+        i = int(np.searchsorted(self.steps, step))
+        return i if i < self.samples else None
+
+    @property
+    def out_of_domain_fraction(self) -> float:
+        return float(1.0 - self.in_domain.mean()) if self.samples else 0.0
+
+    def detected_events(self) -> list:
+        return [e for e in self.events if e.code == DETECTED]
+
+    def as_json(self) -> dict:
+        """The evaluate --json record (required keys first, then extras)."""
+        def r(v):
+            return None if v is None else round(float(v), 6)
+        fa = self.false_alarms[0] if self.false_alarms else None
+        return {
+            "bag": self.bag,
+            "samples": int(self.samples),
+            "onset_step": self.onset_step,
+            "detected": bool(self.detected),
+            "first_detection_step": self.first_detection_step,
+            "fd_time_any_s": r(self.fd_time_any_s),
+            "fd_time_all_s": r(self.fd_time_all_s),
+            "profile": self.profile,
+            "false_alarm": bool(self.false_alarm),
+            # extras
+            "detection_delay_s": r(self.detection_delay_s),
+            "fault": self.fault,
+            "fault_kind": int(self.fault_kind),
+            "fd_step_any": self.fd_step_any,
+            "fd_step_all": self.fd_step_all,
+            "fd_profile": self.fd_profile,
+            "fd_time_profile_s": r(self.fd_time_profile_s),
+            "false_alarm_step": None if fa is None else fa.step,
+            "false_alarm_profile": None if fa is None else fa.profile,
+            "detections": len(self.detected_events()),
+            "out_of_domain_fraction": round(self.out_of_domain_fraction, 4),
+            "max_norm_mm": [round(float(v) * 1e3, 4) for v in
+                            (self.norm[self.window - 1:].max(axis=0)
+                             if self.samples >= self.window else self.norm.max(axis=0))],
+        }
+
+
+# ----------------------------------------------------------------------------- running
+@dataclasses.dataclass
+class BagRun:
+    """Estimator output of one bag, before any thresholds."""
+
+    bag: str
+    ts: float
+    steps: np.ndarray
+    stamps: np.ndarray
+    X: np.ndarray
+    estimate: np.ndarray
+    error: np.ndarray
+    in_domain: np.ndarray
+    mass: np.ndarray
+    tip_cols: list
+    onset_step: int | None
+    fault_kind: int
+    fault_detail: str
+
+    @property
+    def tip_error(self) -> np.ndarray:
+        return self.error[:, self.tip_cols]
+
+    @property
+    def onset_index(self) -> int | None:
+        if self.onset_step is None:
+            return None
+        i = int(np.searchsorted(self.steps, self.onset_step))
+        return i if i < len(self.steps) else None
+
+
+def run_estimator(bag, w: DLWeights, B=None) -> BagRun:
+    """Read a bag (states + fault injections) and run Eq. 6 over it."""
+    bag = os.fspath(bag)
+    if os.path.isfile(bag) and not bag.endswith(".mcap"):
+        raise OfflineError(f"{bag}: not a rosbag2 bag (expected a bag folder or an .mcap "
+                           f"file)")
+    s = bagio.read_states(bag)
+    inj = bagio.read_fault_injections(bag)
+    onset, kind = bagio.fault_onset(inj)
+    detail = next((i.detail for i in inj if i.fault != 0), "")
+    ts = s.sample_period() if s.n >= 2 else float(w.ts)
+    if abs(ts - w.ts) > TS_TOLERANCE * w.ts:
+        raise OfflineError(f"{bag}: sample period {ts:.4g} s differs from the weights' "
+                           f"ts {w.ts:.4g} s")
+    res = estimate_series(w, s.X, B=gain_matrix(w, B))
+    return BagRun(bag, ts, s.step, s.stamp, s.X, res.estimate, res.error, res.in_domain,
+                  res.mass, tip_columns(w), onset, int(kind), detail)
+
+
+def _fd(norm, steps, threshold, onset_index, onset_step, ts, rule):
+    """(step, seconds from onset) of the first sample >= onset where the rule holds."""
+    if onset_index is None:
+        return None, None
+    k = first_detection_step(norm, threshold, onset_index, rule)
+    if k is None:
+        return None, None
+    return int(steps[k]), (int(steps[k]) - int(onset_step)) * ts
+
+
+def evaluate_run(run: BagRun, thresholds: Thresholds | None, clear_samples: int = 10,
+                 latch: bool = False, window: int = DEFAULT_WINDOW) -> BagEvaluation:
+    """Monitor (run_detector) + detection / false-alarm bookkeeping for one BagRun.
+
+    thresholds None: only the norm error (``window``), no events, nothing detected.
+    With thresholds, their window is used.
+    """
+    if thresholds is None:
+        norm, events = norm_of_run(run, window), []
+        window = validate_window(window)
+    else:
+        norm, events = run_detector(thresholds, run.tip_error, run.in_domain,
+                                    run.steps.astype(np.int64), clear_samples=clear_samples,
+                                    latch=latch)
+        window = thresholds.window
+    ev = BagEvaluation(
+        bag=run.bag, samples=len(run.steps), ts=run.ts, steps=run.steps, stamps=run.stamps,
+        X=run.X, estimate=run.estimate, error=run.error, in_domain=run.in_domain,
+        mass=run.mass, norm=norm, tip_cols=run.tip_cols, window=window,
+        events=events, onset_step=None if run.onset_step is None else int(run.onset_step),
+        onset_index=run.onset_index, fault_kind=run.fault_kind,
+        fault_detail=run.fault_detail, thresholds=thresholds)
+    if thresholds is None:
+        return ev
+    detected = [e for e in events if e.code == DETECTED]
+    if ev.onset_step is None:
+        ev.false_alarms = detected
+        ev.detection = detected[0] if detected else None
+    else:
+        ev.false_alarms = [e for e in detected if e.step < ev.onset_step]
+        after = [e for e in detected if e.step >= ev.onset_step]
+        ev.detection = after[0] if after else None
+        def fd(threshold, rule):
+            return _fd(norm, run.steps, threshold, ev.onset_index, ev.onset_step, run.ts,
+                       rule)
+        d = thresholds.default.threshold
+        ev.fd_step_any, ev.fd_time_any_s = fd(d, "any")
+        ev.fd_step_all, ev.fd_time_all_s = fd(d, "all")
+        prof = fault_profile(thresholds, run.fault_kind)
+        if prof is not None:
+            ev.fd_profile = prof.name
+            ev.fd_step_profile, ev.fd_time_profile_s = fd(prof.threshold, prof.rule)
+    return ev
+
+
+def fault_profile(thresholds: Thresholds, kind: int):
+    """The profile for a fault kind: named 'weight'/'band'/'tie'/'motor' or an alias
+    ('cable_tie', 'elastic_band', 'motor_shutdown'); None if the file has none."""
+    name = FAULT_NAMES.get(int(kind))
+    if name is None:
+        return None
+    for pname, p in thresholds.profiles.items():
+        if pname != DEFAULT_PROFILE and paper_key(pname) == name:
+            return p
+    return None
+
+
+def evaluate_bag(bag, w: DLWeights, thresholds: Thresholds, B=None,
+                 clear_samples: int = 10, latch: bool = False) -> BagEvaluation:
+    """Estimator + norm error + detector over one bag -> BagEvaluation."""
+    return evaluate_run(run_estimator(bag, w, B), thresholds, clear_samples, latch)
+
+
+def norm_of_run(run: BagRun, window: int = DEFAULT_WINDOW) -> np.ndarray:
+    """Norm error (n, 3) of the tip error of a BagRun (no thresholds needed)."""
+    return norm_error_series(run.tip_error, validate_window(window))
+
+
+# ----------------------------------------------------------------------------- CLI glue
+class CliParser(argparse.ArgumentParser):
+    """argparse with usage errors as ONE line ``prog: error: ... (see --help)``, exit 2."""
+
+    def error(self, message):
+        sys.stderr.write(f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+        sys.exit(2)
+
+
+def one_line(exc: BaseException) -> str:
+    text = str(exc) or type(exc).__name__
+    if isinstance(exc, OSError) and exc.filename and exc.strerror:
+        text = f"{exc.filename}: {exc.strerror}"
+    return " ".join(text.split())
+
+
+def run_cli(prog: str, body, argv) -> int:
+    """Run body(argv) -> int; bad input (INPUT_ERRORS) -> one line on stderr, 2."""
+    try:
+        return int(body(argv) or 0)
+    except SystemExit as exc:            # argparse: --help (0) or a usage error (2)
+        return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 2)
+    except INPUT_ERRORS as exc:
+        sys.stderr.write(f"{prog}: error: {one_line(exc)}\n")
+        return 2
+    except KeyboardInterrupt:
+        sys.stderr.write(f"{prog}: interrupted\n")
+        return 130
+
+
+def warn_if_other_weights(prog: str, thresholds: Thresholds | None, weights_path,
+                          thresholds_path) -> None:
+    """stderr warning when the thresholds' provenance names other weights (by SHA-256)."""
+    if thresholds is None:
+        return
+    want = thresholds.provenance.get("weights_sha256")
+    if not want:
+        return
+    if bag_sha256(weights_path) != want:
+        sys.stderr.write(f"{prog}: warning: {thresholds_path} was calibrated with weights "
+                         f"{thresholds.provenance.get('weights_file', '?')} (sha256 "
+                         f"{str(want)[:12]}...), not with {os.fspath(weights_path)}\n")
+
+
+def bag_sha256(path) -> str:
+    """SHA-256 of a bag folder/file (same definition as the weights' provenance)."""
+    from str_dl_estimator.weights import sha256_path
+    return sha256_path(path)
+
+
+__all__ = ["BagEvaluation", "BagRun", "CliParser", "run_cli", "bag_sha256",
+           "warn_if_other_weights", "FAULT_LABELS", "FAULT_NAMES", "INPUT_ERRORS",
+           "OUT_OF_DOMAIN", "OfflineError", "TABLE_I_ORDER", "evaluate_bag", "evaluate_run",
+           "expand_bags", "fault_name", "fault_profile", "gain_matrix",
+           "load_checked_weights", "norm_of_run", "parse_B", "run_estimator"]

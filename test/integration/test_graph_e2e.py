@@ -1,0 +1,126 @@
+"""The whole graph over real DDS, started by `bringup`: the simulator with each fault raises
+DETECTED on str/fault exactly where the offline evaluation of the same trial does; the
+healthy graph raises nothing over 6 loops; two robots in two namespaces keep their events
+apart; an external subscriber (examples/fault_listener.py) sees them."""
+
+import subprocess
+import sys
+import time
+
+import pytest
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+from conftest import BAGS, ROOT, Proc, executable, offline_detection, spin_until
+
+pytestmark = pytest.mark.integration
+
+LATCHED = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+RELIABLE = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+SPEEDUP = 20.0
+TRIAL1_SEED = {'weight': 201, 'band': 301, 'tie': 401, 'motor': 501}
+
+
+def bringup(tmp_path, model, *, namespace='', fault='none', seed=1, loops=6, name='bringup',
+            subscribers=1, extra=()):
+    """bringup in sim time x20; the driver starts once `subscribers` match str/state."""
+    weights, thresholds = model
+    argv = [executable('str_fault_monitor', 'bringup'), '--weights', weights,
+            '--thresholds', thresholds, '--use-sim-time',
+            '-p', f'driver:fault:={fault}', '-p', f'driver:seed:={seed}',
+            '-p', f'driver:loops:={loops}', '-p', 'driver:publish_clock:=true',
+            '-p', f'driver:speedup:={SPEEDUP}', '-p', 'driver:start_delay:=0.5',
+            '-p', f'driver:wait_for_subscribers:={subscribers}', *extra]
+    if namespace:
+        argv += ['--namespace', namespace]
+    return Proc(argv, tmp_path / f'{name}.log')
+
+
+@pytest.mark.parametrize('fault', ['weight', 'band', 'tie', 'motor'])
+def test_live_fault_detected_as_offline(fault, model, ros_node, tmp_path):
+    from str_msgs.msg import FaultEvent, TrunkState
+
+    expected = offline_detection(*model, BAGS / f'{fault}_trial1')
+    assert expected is not None, f'offline evaluation does not detect {fault}_trial1'
+    events, states = [], []
+    ros_node.create_subscription(FaultEvent, 'str/fault', events.append, LATCHED)
+    ros_node.create_subscription(TrunkState, 'str/state', states.append, RELIABLE)
+    g = bringup(tmp_path, model, fault=fault, seed=TRIAL1_SEED[fault], subscribers=2)
+    try:
+        ok = spin_until(ros_node, lambda: any(e.kind == FaultEvent.DETECTED for e in events),
+                        90, [g])
+        assert ok, f'no DETECTED event; graph log:\n{g.output()[-3000:]}'
+    finally:
+        g.stop()
+    det = [e for e in events if e.kind == FaultEvent.DETECTED][0]
+    # the live graph (same seed as the committed trial) fires where the offline pipeline does
+    assert det.step >= 360, 'detected before the onset: a false alarm'
+    assert (det.step, det.profile) == (expected.step, expected.profile), (
+        f'live {det.profile}@{det.step} vs offline {expected.profile}@{expected.step}')
+    # every sample reached the test subscriber too, in order (reliable stream, speed-up x20)
+    steps = [m.step for m in states]
+    assert steps == list(range(len(steps))) and len(steps) > det.step
+
+
+def test_healthy_graph_raises_nothing(model, ros_node, tmp_path):
+    """Six loops of a held-out healthy trial (seed of healthy_val_11): no event at all."""
+    from str_msgs.msg import FaultEvent, NormError
+
+    assert offline_detection(*model, BAGS / 'healthy_val_11') is None
+    events, norms = [], []
+    ros_node.create_subscription(FaultEvent, 'str/fault', events.append, LATCHED)
+    ros_node.create_subscription(NormError, 'str/norm_error', norms.append, RELIABLE)
+    g = bringup(tmp_path, model, seed=111)
+    try:
+        assert g.wait(120) == 0, g.output()[-3000:]
+    finally:
+        g.stop()
+    spin_until(ros_node, lambda: norms and norms[-1].step == 719, 5)
+    # the monitor ran through all 720 samples (this subscriber may have matched late, but
+    # str/fault is latched, so no event can have been missed)
+    steps = [m.step for m in norms]
+    assert steps and steps[-1] == 719 and steps == list(range(steps[0], 720))
+    assert events == []
+
+
+def test_two_robots_two_namespaces(model, ros_node, tmp_path):
+    """/str_a gets a cable tie, /str_b stays healthy: the event is only in /str_a, and the
+    example listener of another system prints it for /str_a only."""
+    from str_msgs.msg import FaultEvent
+
+    ev_a, ev_b = [], []
+    ros_node.create_subscription(FaultEvent, '/str_a/str/fault', ev_a.append, LATCHED)
+    ros_node.create_subscription(FaultEvent, '/str_b/str/fault', ev_b.append, LATCHED)
+    listener = Proc([sys.executable, ROOT / 'examples' / 'fault_listener.py', '/str_a',
+                     '/str_b'], tmp_path / 'listener.log')
+    a = bringup(tmp_path, model, namespace='/str_a', fault='tie', seed=401, loops=4, name='a')
+    b = bringup(tmp_path, model, namespace='/str_b', seed=402, loops=4, name='b')
+    try:
+        assert a.wait(120) == 0, a.output()[-3000:]
+        assert b.wait(120) == 0, b.output()[-3000:]
+        spin_until(ros_node, lambda: ev_a, 10)
+        end = time.monotonic() + 10
+        while time.monotonic() < end and '/str_a DETECTED' not in listener.output():
+            time.sleep(0.2)
+    finally:
+        a.stop()
+        b.stop()
+        listener.stop()
+    assert any(e.kind == FaultEvent.DETECTED for e in ev_a)
+    assert ev_b == []
+    out = listener.output()
+    assert '/str_a DETECTED' in out, out
+    assert '/str_b DETECTED' not in out, out
+
+
+def test_bringup_reports_a_dying_node(model, tmp_path):
+    """A node that dies (here: the monitor with a missing thresholds file) is reported and
+    the graph stops with a non-zero exit code instead of running on silently."""
+    weights, _ = model
+    g = Proc([executable('str_fault_monitor', 'bringup'), '--weights', weights,
+              '--thresholds', tmp_path / 'missing.yaml'], tmp_path / 'dying.log')
+    rc = g.wait(60)
+    out = g.output()
+    assert rc != 0
+    assert 'monitor' in out and 'died' in out, out
+    assert 'missing.yaml' in out, out
