@@ -99,7 +99,7 @@ def main(argv=None) -> int:
         for line in graph.stdout:
             log_fh.write(line)
             log_fh.flush()
-            if 'ERROR' in line or 'error' in line:
+            if 'ERROR' in line or 'error:' in line:
                 print('[graph] ' + line.rstrip(), flush=True)
 
     threading.Thread(target=pump, daemon=True).start()

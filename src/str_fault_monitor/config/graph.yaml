@@ -14,7 +14,7 @@
 /**/estimator:
   ros__parameters:
     weights: ''             # .npz written by `train` (bringup --weights overrides)
-    B: 0.5                  # Eq. 6 gain, B = diag(B)
+    B: -1.0                 # Eq. 6 gain B = diag(B); -1 = the B stored in the weights (train --B, default 0.5)
 /**/monitor:
   ros__parameters:
     thresholds: ''          # YAML written by `calibrate` (bringup --thresholds overrides)

@@ -1,0 +1,12 @@
+# Parameters of the `monitor` node (str_fault_monitor): norm error and threshold profiles
+# on str/estimate; str/norm_error every sample, str/fault events, /diagnostics at 1 Hz.
+# Use: install/str_fault_monitor/lib/str_fault_monitor/monitor --ros-args
+#   --params-file install/str_fault_monitor/share/str_fault_monitor/config/monitor.yaml
+#   -p thresholds:=out/thresholds.yaml [-r __ns:=/str_a]
+/**/monitor:
+  ros__parameters:
+    thresholds: ''            # (start) YAML written by `calibrate` (required)
+    clear_samples: 10         # (start) samples back under threshold before CLEARED
+    latch: false              # (start) keep a DETECTED fault until the str/reset service
+    warn_fraction: 0.8        # diagnostics WARN above this fraction of a threshold
+    norm_error_profile: default   # (start) profile whose thresholds str/norm_error carries

@@ -1,0 +1,33 @@
+"""`make dataset` reproduces the committed bags bit for bit, and they are what bags/README.md
+says they are."""
+
+import pathlib
+import subprocess
+import sys
+
+from str_driver import bagio
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+
+
+def test_make_dataset_reproduces_committed_bags():
+    r = subprocess.run([sys.executable, str(ROOT / 'scripts' / 'make_dataset.py'), '--check',
+                        str(ROOT / 'bags')], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr + r.stdout[-2000:]
+    assert '33 bags reproduced bit for bit' in r.stdout
+
+
+def test_dataset_contents():
+    bags = ROOT / 'bags'
+    train = bagio.read_states(bags / 'healthy_train')
+    assert train.n == 600 and train.gaps() == []
+    assert abs(train.sample_period() - 0.12) < 1e-9
+    assert bagio.fault_onset(bagio.read_fault_injections(bags / 'healthy_train')) == (None, 0)
+    for i in range(1, 21):
+        s = bagio.read_states(bags / f'healthy_val_{i:02d}')
+        assert s.n == 720
+    for kind, name in ((1, 'weight'), (2, 'band'), (3, 'tie'), (4, 'motor')):
+        for t in (1, 2, 3):
+            b = bags / f'{name}_trial{t}'
+            assert bagio.read_states(b).n == 720
+            assert bagio.fault_onset(bagio.read_fault_injections(b)) == (360, kind)
