@@ -97,23 +97,26 @@ def test_text_summary_and_options(tmp_path, capsys):
     assert np.allclose(w.B, 0.3 * np.eye(5))
 
 
-def test_single_segment_is_bit_identical_to_learning_train(healthy):
+def test_one_segment_equals_the_default(healthy):
     X = healthy.X[:300]
     lat = Lattice.from_data(X, m=7)
     ref = train(X, 0.12, lattice=lat, window=(150, 299))
-    got = train_cli.learn_segments(X, 0.12, [(0, 300)], lattice=lat, window=(150, 299))
-    assert np.array_equal(ref.indices, got.indices)
-    assert np.array_equal(ref.values, got.values)
-    assert np.array_equal(ref.xhat, got.xhat)
-    assert np.array_equal(ref.excitation, got.excitation)
-    assert ref.domain_reference == got.domain_reference
+    got = train(X, 0.12, lattice=lat, window=(150, 299), segments=[(0, 300)])
+    assert np.array_equal(ref.values, got.values) and np.array_equal(ref.xhat, got.xhat)
+
+
+def test_bad_segments_are_refused(healthy):
+    X = healthy.X[:300]
+    lat = Lattice.from_data(X, m=7)
+    with pytest.raises(ValueError, match='tile'):
+        train(X, 0.12, lattice=lat, segments=[(0, 100), (150, 300)])
 
 
 def test_segments_restart_identifier_and_carry_weights(healthy):
     X = healthy.X[:360]
     lat = Lattice.from_data(X, m=7)
     seg = [(0, 240), (240, 360)]
-    r = train_cli.learn_segments(X, 0.12, seg, lattice=lat, window=(240, 359))
+    r = train(X, 0.12, segments=seg, lattice=lat, window=(240, 359))
     assert np.array_equal(r.xhat[240], X[240])        # restart: e = 0 at the segment start
     assert np.array_equal(r.error[0], np.zeros(5))
     # first segment alone = learning.train on it (the second does not change the past)
@@ -137,7 +140,7 @@ def test_two_bags_concatenate_with_restart(tmp_path, capsys, healthy):
     assert w.provenance.bag_paths == (str(a), str(b))
     lat = Lattice.from_data(healthy.X, m=7)            # bounds from both bags
     assert w.lattice.same_as(lat)
-    ref = train_cli.learn_segments(healthy.X, 0.12, [(0, 360), (360, 600)], lattice=lat)
+    ref = train(healthy.X, 0.12, segments=[(0, 360), (360, 600)], lattice=lat)
     assert np.array_equal(w.indices, ref.indices) and np.array_equal(w.values, ref.values)
 
 

@@ -168,18 +168,49 @@ def train(X, ts: float, *, lattice: Lattice | None = None, m: int = DEFAULT_M,
           margin: float = DEFAULT_MARGIN, width_factor: float = DEFAULT_WIDTH_FACTOR,
           truncation: float = DEFAULT_TRUNCATION, a: float = DEFAULT_A,
           alpha: float = DEFAULT_ALPHA, P=None, window=None,
-          iota: float = DEFAULT_IOTA) -> TrainResult:
+          iota: float = DEFAULT_IOTA, segments=None, progress=None) -> TrainResult:
     """Fast sparse DL training (Eqs. 3-5) on X (n_samples, n) sampled every ts s.
 
     lattice: given, or built from X (m, margin, width_factor, truncation).
     window:  (ka, kb) 0-based inclusive for Eq. 5; default the last 120 samples.
+    segments: [(s0, s1), ...] (s1 exclusive) tiling 0..n_samples-1, e.g. one per bag or
+             per gap-free piece: the weights carry over from segment to segment, the
+             identifier restarts at each segment's first sample (xhat = x, e = 0, no Eq. 4
+             update there). Default: one segment, the whole run.
+    progress: optional callable progress(done, total), called now and then.
     """
-    if not (math.isfinite(ts) and ts > 0):
-        raise ValueError(f"sample period ts must be > 0, got {ts!r}")
     X = _check_X(X)
     lat = _make_lattice(X, lattice, m, margin, width_factor, truncation)
     X = _check_X(X, lat.n)
+    if segments is None:
+        segments = [(0, X.shape[0])]
+    return _learn(X, ts, segments, lattice=lat, a=a, alpha=alpha, P=P, window=window,
+                  iota=iota, progress=progress)
+
+
+def _learn(X, ts: float, segments, *, lattice: Lattice, a: float = DEFAULT_A,
+                   alpha: float = DEFAULT_ALPHA, P=None, window=None,
+                   iota: float = DEFAULT_IOTA, progress=None) -> TrainResult:
+    """Eqs. 3-5 on X (n_samples, n) split into segments [(s0, s1), ...] (s1 exclusive,
+    contiguous, covering 0..n_samples-1 in order).  Weights carry over from segment to
+    segment; the identifier restarts at each segment's first sample (xhat = x, e = 0,
+    no Eq. 4 update at that sample).  window: (ka, kb) 0-based inclusive over the whole
+    X (default: the last 120 samples).  progress(done, total) is called now and then.
+
+    """
+    if not (math.isfinite(ts) and ts > 0):
+        raise ValueError(f"sample period ts must be > 0, got {ts!r}")
+    X = np.asarray(X, dtype=np.float64)
+    if X.ndim != 2 or X.shape[1] != lattice.n or X.shape[0] < 1:
+        raise ValueError(f"training data must be (n_samples, {lattice.n}), got {X.shape}")
+    if not np.all(np.isfinite(X)):
+        raise ValueError("training data contains NaN or inf")
     n_samples, n = X.shape
+    segs = [(int(s0), int(s1)) for s0, s1 in segments]
+    if not segs or segs[0][0] != 0 or segs[-1][1] != n_samples or any(
+            s1 <= s0 for s0, s1 in segs) or any(a_[1] != b_[0] for a_, b_ in zip(segs, segs[1:])):
+        raise ValueError(f"segments {segs} do not tile 0..{n_samples - 1}")
+    lat = lattice
     P = resolve_params(n, a, alpha, P)
     lam = float(np.linalg.eigvalsh(P).max())
     ka, kb = resolve_window(n_samples, window)
@@ -190,48 +221,50 @@ def train(X, ts: float, *, lattice: Lattice | None = None, m: int = DEFAULT_M,
     A = np.zeros((lat.N, n))                       # window accumulator  (N, n)
     exc = np.zeros(lat.N)                          # excitation          (N,)
     W5, A5, exc5 = (W.reshape(shape + (n,)), A.reshape(shape + (n,)), exc.reshape(shape))
-    # s_i >= iota needs |x_d - mu_id| / eta_d <= sqrt(ln(1/iota)) in every d, so the
-    # excitation max only has to look at the nodes within rc_d of the nearest node
     rc = _core_radius(lat, iota)
+    update_exc = _update_excitation
 
-    xhat = np.empty_like(X)                        # (n_samples, n)
-    xhat[0] = X[0]
-    e_prev = np.zeros(n)                           # e[-1] = 0
-    boxes = lat.local_factors_batch(X)             # per sample (slices, (n, L) factors, nearest)
-    loc_prev = None
+    xhat = np.empty_like(X)
+    boxes = lat.local_factors_batch(X)
     aP = alpha * P
-    for k in range(n_samples - 1):
-        e_k = xhat[k] - X[k]                       # e[k]
-        slices, factors, nearest = boxes[k]
-        s = lat.outer(factors)                     # S(x[k]) on its box  (L...,)
-        if k >= 1:
-            # Eq. 4 on the box of S(x[k-1]):  D = -alpha P (e[k] - a e[k-1]) S / (1 + lam S^T S)
-            sl_prev, s_prev = loc_prev
-            v = aP @ (e_k - a * e_prev) / (1.0 + lam * float(np.vdot(s_prev, s_prev)))  # (n,)
-            # D_{k+1} on the box, (L..., n): column-times-row np.dot is the fast outer product
-            delta = np.dot(s_prev.reshape(-1, 1), -v.reshape(1, -1)).reshape(s_prev.shape + (n,))
-            W5[sl_prev] += delta
-            c = min(max(k + 1 - ka, 0), cnt)     # c_j, j = k + 1
-            if c == cnt:                           # after the window: exact copy of D
-                A5[sl_prev] += delta
-            elif c:
-                A5[sl_prev] += (c / cnt) * delta
-        _update_excitation(exc5, s, slices, nearest, rc)
-        # Eq. 3: xhat[k+1] = x[k] + a e[k] + Ts What[k+1]^T S(x[k])
-        block = W5[slices].reshape(-1, n)          # (n_local, n)
-        xhat[k + 1] = X[k] + a * e_k + ts * (s.ravel() @ block)
-        e_prev, loc_prev = e_k, (slices, s)
-    slices, factors, nearest = boxes[-1]
-    _update_excitation(exc5, lat.outer(factors), slices, nearest, rc)
+    tick = max(1, n_samples // 200)
+    for s0, s1 in segs:
+        xhat[s0] = X[s0]                           # identifier restart: e[s0] = 0
+        e_prev = np.zeros(n)                       # e[s0 - 1] := 0
+        loc_prev = None
+        for k in range(s0, s1 - 1):
+            e_k = xhat[k] - X[k]
+            slices, factors, nearest = boxes[k]
+            s = lat.outer(factors)
+            if k >= s0 + 1:
+                # Eq. 4 on the box of S(x[k-1])
+                sl_prev, s_prev = loc_prev
+                v = aP @ (e_k - a * e_prev) / (1.0 + lam * float(np.vdot(s_prev, s_prev)))
+                delta = np.dot(s_prev.reshape(-1, 1), -v.reshape(1, -1)).reshape(
+                    s_prev.shape + (n,))
+                W5[sl_prev] += delta
+                c = min(max(k + 1 - ka, 0), cnt)   # global index j = k + 1 of What[j]
+                if c == cnt:
+                    A5[sl_prev] += delta
+                elif c:
+                    A5[sl_prev] += (c / cnt) * delta
+            update_exc(exc5, s, slices, nearest, rc)
+            # Eq. 3
+            block = W5[slices].reshape(-1, n)
+            xhat[k + 1] = X[k] + a * e_k + ts * (s.ravel() @ block)
+            e_prev, loc_prev = e_k, (slices, s)
+            if progress is not None and k % tick == 0:
+                progress(k, n_samples)
+        slices, factors, nearest = boxes[s1 - 1]
+        update_exc(exc5, lat.outer(factors), slices, nearest, rc)
+    if progress is not None:
+        progress(n_samples, n_samples)
 
-    # Eq. 5, in place (no temporary of size N x n): Wbar = What[K-1] - A
-    np.subtract(W, A, out=W)
+    np.subtract(W, A, out=W)                       # Eq. 5: Wbar = What[K-1] - A
     del A, A5
-    # in-domain reference: activation mass of the trained nodes (excitation >= iota)
     masses = np.empty(n_samples)
     for k, (slices, factors, _) in enumerate(boxes):
         masses[k] = float(np.sum(lat.outer(factors), where=exc5[slices] >= iota))
-    # nodes that learned = nonzero rows of Wbar (all other nodes are exactly zero)
     indices = np.flatnonzero(np.any(W != 0, axis=1)).astype(np.int64)
     values = W[indices]
     excitation = exc[indices]

@@ -42,9 +42,8 @@ parameters) print ONE line ``train: error: ...`` on stderr and exit with code 2;
 weights file is written then.  A progress bar goes to stderr when it is a terminal or
 with ``--progress`` (plain text, ``\\r``-updated).
 
-Implementation note.  ``learn_segments`` below is learning.train's sparse loop extended
-by segment restarts (same operations in the same order: for a single segment it gives
-bit-identical results, which test_train_cli.py checks), plus a progress callback.
+Several bags and --allow-gaps use learning.train's `segments`: the weights carry over,
+the identifier restarts at each segment's first sample.
 """
 
 from __future__ import annotations
@@ -111,92 +110,6 @@ class Progress:
 
 
 # ----------------------------------------------------------------------------- learning
-
-def learn_segments(X, ts: float, segments, *, lattice: Lattice, a: float = DEFAULT_A,
-                   alpha: float = DEFAULT_ALPHA, P=None, window=None,
-                   iota: float = DEFAULT_IOTA, progress=None) -> TrainResult:
-    """Eqs. 3-5 on X (n_samples, n) split into segments [(s0, s1), ...] (s1 exclusive,
-    contiguous, covering 0..n_samples-1 in order).  Weights carry over from segment to
-    segment; the identifier restarts at each segment's first sample (xhat = x, e = 0,
-    no Eq. 4 update at that sample).  window: (ka, kb) 0-based inclusive over the whole
-    X (default: the last 120 samples).  progress(done, total) is called now and then.
-
-    With one segment [(0, n_samples)] this is exactly learning.train (same numbers).
-    """
-    if not (math.isfinite(ts) and ts > 0):
-        raise ValueError(f"sample period ts must be > 0, got {ts!r}")
-    X = np.asarray(X, dtype=np.float64)
-    if X.ndim != 2 or X.shape[1] != lattice.n or X.shape[0] < 1:
-        raise ValueError(f"training data must be (n_samples, {lattice.n}), got {X.shape}")
-    if not np.all(np.isfinite(X)):
-        raise ValueError("training data contains NaN or inf")
-    n_samples, n = X.shape
-    segs = [(int(s0), int(s1)) for s0, s1 in segments]
-    if not segs or segs[0][0] != 0 or segs[-1][1] != n_samples or any(
-            s1 <= s0 for s0, s1 in segs) or any(a_[1] != b_[0] for a_, b_ in zip(segs, segs[1:])):
-        raise ValueError(f"segments {segs} do not tile 0..{n_samples - 1}")
-    lat = lattice
-    P = resolve_params(n, a, alpha, P)
-    lam = float(np.linalg.eigvalsh(P).max())
-    ka, kb = learning.resolve_window(n_samples, window)
-    cnt = kb - ka + 1
-
-    shape = lat.shape
-    W = np.zeros((lat.N, n))                       # What[k]             (N, n)
-    A = np.zeros((lat.N, n))                       # window accumulator  (N, n)
-    exc = np.zeros(lat.N)                          # excitation          (N,)
-    W5, A5, exc5 = (W.reshape(shape + (n,)), A.reshape(shape + (n,)), exc.reshape(shape))
-    rc = learning._core_radius(lat, iota)
-    update_exc = learning._update_excitation
-
-    xhat = np.empty_like(X)
-    boxes = lat.local_factors_batch(X)
-    aP = alpha * P
-    tick = max(1, n_samples // 200)
-    for s0, s1 in segs:
-        xhat[s0] = X[s0]                           # identifier restart: e[s0] = 0
-        e_prev = np.zeros(n)                       # e[s0 - 1] := 0
-        loc_prev = None
-        for k in range(s0, s1 - 1):
-            e_k = xhat[k] - X[k]
-            slices, factors, nearest = boxes[k]
-            s = lat.outer(factors)
-            if k >= s0 + 1:
-                # Eq. 4 on the box of S(x[k-1])
-                sl_prev, s_prev = loc_prev
-                v = aP @ (e_k - a * e_prev) / (1.0 + lam * float(np.vdot(s_prev, s_prev)))
-                delta = np.dot(s_prev.reshape(-1, 1), -v.reshape(1, -1)).reshape(
-                    s_prev.shape + (n,))
-                W5[sl_prev] += delta
-                c = min(max(k + 1 - ka, 0), cnt)   # global index j = k + 1 of What[j]
-                if c == cnt:
-                    A5[sl_prev] += delta
-                elif c:
-                    A5[sl_prev] += (c / cnt) * delta
-            update_exc(exc5, s, slices, nearest, rc)
-            # Eq. 3
-            block = W5[slices].reshape(-1, n)
-            xhat[k + 1] = X[k] + a * e_k + ts * (s.ravel() @ block)
-            e_prev, loc_prev = e_k, (slices, s)
-            if progress is not None and k % tick == 0:
-                progress(k, n_samples)
-        slices, factors, nearest = boxes[s1 - 1]
-        update_exc(exc5, lat.outer(factors), slices, nearest, rc)
-    if progress is not None:
-        progress(n_samples, n_samples)
-
-    np.subtract(W, A, out=W)                       # Eq. 5: Wbar = What[K-1] - A
-    del A, A5
-    masses = np.empty(n_samples)
-    for k, (slices, factors, _) in enumerate(boxes):
-        masses[k] = float(np.sum(lat.outer(factors), where=exc5[slices] >= iota))
-    indices = np.flatnonzero(np.any(W != 0, axis=1)).astype(np.int64)
-    values = W[indices]
-    excitation = exc[indices]
-    del W, W5
-    return TrainResult(lat, float(a), float(alpha), P, float(ts), indices, values, excitation,
-                       xhat, xhat - X, (ka, kb), float(iota), float(np.median(masses)))
-
 
 # ----------------------------------------------------------------------------- input
 
@@ -411,8 +324,8 @@ def run(args, bar: Progress) -> dict:
 
     t0 = time.perf_counter()
     try:
-        result = learn_segments(X, ts, segments, lattice=lattice, a=args.a, alpha=args.alpha,
-                                P=args.P, window=window, iota=args.iota,
+        result = learning.train(X, ts, segments=segments, lattice=lattice, a=args.a,
+                                alpha=args.alpha, P=args.P, window=window, iota=args.iota,
                                 progress=lambda d, t: bar.update(d, t, 'learning'))
     except (ValueError, MemoryError) as exc:
         raise TrainError(f'learning failed: {exc}') from None
