@@ -24,7 +24,8 @@ os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 if 'STR_TEST_DOMAIN_ID' in os.environ:
     os.environ['ROS_DOMAIN_ID'] = os.environ['STR_TEST_DOMAIN_ID']
 else:
-    os.environ['ROS_DOMAIN_ID'] = str(100 + os.getpid() % 100)
+    # 80..99: inside 0..101, where Fast DDS ports stay below Linux's ephemeral range
+    os.environ['ROS_DOMAIN_ID'] = str(80 + os.getpid() % 20)
 
 
 def executable(pkg: str, exe: str) -> pathlib.Path:

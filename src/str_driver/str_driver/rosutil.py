@@ -10,6 +10,7 @@ import sys
 from typing import Any, Callable
 
 import rclpy
+from rclpy.exceptions import ParameterException
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 SetParametersResult)
 from rclpy.executors import ExternalShutdownException
@@ -98,7 +99,7 @@ def run_node(factory: Callable[[], Any], args=None) -> int:
         pass
     except SystemExit as exc:  # a node that finished its job (e.g. the driver after N loops)
         code = int(exc.code or 0)
-    except (ParameterError, ValueError, FileNotFoundError) as exc:
+    except (ParameterError, ParameterException, ValueError, FileNotFoundError) as exc:
         name = node.get_name() if node is not None else \
             getattr(factory, '__name__', 'node').removesuffix('Node').lower()
         print(f'[{name}] error: {exc}', file=sys.stderr, flush=True)
