@@ -27,7 +27,7 @@ rosbag2_bagfile_information:
         deadline:
           nsec: 0
           sec: 0
-        depth: 100
+        depth: 1000
         durability: volatile
         history: keep_last
         lifespan:

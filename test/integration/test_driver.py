@@ -148,6 +148,13 @@ def test_firmata_stale_tracker_gives_error_and_no_samples(launch, ros_node):
             d.status and d.status[0].level == b'\x02' and 'tracker' in d.status[0].message
             for d in diags), 20, [drv])
         assert states == [], 'no samples may be fabricated without the tracker'
+        # fault injection is for the simulator only
+        from str_msgs.srv import InjectFault
+        cli = ros_node.create_client(InjectFault, 'str/inject_fault')
+        assert spin_until(ros_node, cli.service_is_ready, 10, [drv])
+        fut = cli.call_async(InjectFault.Request(fault=1))
+        assert spin_until(ros_node, fut.done, 10, [drv])
+        assert not fut.result().accepted and 'simulator' in fut.result().message
     finally:
         emu.stop()
 

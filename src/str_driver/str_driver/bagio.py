@@ -88,11 +88,11 @@ def qos_profile(reliable: bool = True, transient_local: bool = False, depth: int
                zero, zero, QosLiveliness.AUTOMATIC, zero, False)
 
 
-# Topic -> (type, Qos kwargs), as the nodes offer them.
+# Topic -> (type, Qos kwargs), as the nodes offer them (rosutil.QOS_STREAM / QOS_EVENTS).
 GRAPH_TOPICS = {
-    TOPIC_STATE: (T_TRUNK_STATE, dict(reliable=True, depth=100)),
-    TOPIC_ESTIMATE: (T_STATE_ESTIMATE, dict(reliable=True, depth=100)),
-    TOPIC_NORM_ERROR: (T_NORM_ERROR, dict(reliable=True, depth=100)),
+    TOPIC_STATE: (T_TRUNK_STATE, dict(reliable=True, depth=1000)),
+    TOPIC_ESTIMATE: (T_STATE_ESTIMATE, dict(reliable=True, depth=1000)),
+    TOPIC_NORM_ERROR: (T_NORM_ERROR, dict(reliable=True, depth=1000)),
     TOPIC_FAULT: (T_FAULT_EVENT, dict(reliable=True, transient_local=True, depth=100)),
     TOPIC_FAULT_INJECTION: (T_FAULT_INJECTION, dict(reliable=True, transient_local=True,
                                                     depth=10)),
