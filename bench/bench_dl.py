@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import time
+import pathlib
 import tracemalloc
 
 import numpy as np
@@ -30,6 +31,20 @@ def limit_cycle(loops, per=120, phase=0.0):
     return np.stack([200 * np.cos(th), 150 * np.sin(th), 0.03 * np.cos(th - 0.5),
                      0.03 * np.sin(th - 0.5) + 0.005 * np.cos(2 * th),
                      -0.25 + 0.01 * np.cos(2 * th)], axis=1)
+
+
+def bench_data():
+    """The committed training run and a held-out healthy run (the product's own data);
+    the synthetic limit cycle when the bags are not there."""
+    root = pathlib.Path(__file__).resolve().parents[1] / "bags"
+    try:
+        from str_driver import bagio
+        X = bagio.read_states(root / "healthy_train").X
+        Xe = bagio.read_states(root / "healthy_val_01").X
+        return X, Xe, "bags/healthy_train (600 samples) and bags/healthy_val_01 (720)"
+    except Exception as exc:  # noqa: BLE001 - fall back, and say why
+        return (limit_cycle(5), limit_cycle(6, phase=0.013),
+                f"synthetic 5-D limit cycle (bags not readable: {exc})")
 
 
 def time_samples(fn, X):
@@ -135,7 +150,8 @@ def main():
     ap.add_argument("--quick", action="store_true",
                     help="dense references on short prefixes only")
     args = ap.parse_args()
-    X, Xe = limit_cycle(5), limit_cycle(6, phase=0.013)
+    X, Xe, source = bench_data()
+    print(f"data: {source}")
     rows = []
     if args.quick:
         run(12, X, Xe, dense_prefix=60, est_dense_n=50, rows=rows)
