@@ -9,7 +9,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
-from conftest import spin_until
+from conftest import BAGS, spin_until
 
 pytestmark = pytest.mark.integration
 
@@ -45,6 +45,10 @@ def test_driver_two_loops_recorded(launch, ros_node, tmp_path):
     np.testing.assert_allclose(np.diff(s.stamp), 0.12, atol=1e-6)  # float s since epoch
     inj = bagio.read_fault_injections(bag)
     assert inj and inj[0].step == 0 and inj[0].fault == 0
+    # `simulate` writes the same topics with the same types as `record` from a live graph
+    sim = bagio.bag_topics(BAGS / 'healthy_train')
+    live = bagio.bag_topics(bag)
+    assert {t: v[0] for t, v in sim.items()} == {t: live[t][0] for t in sim}
     # what the recorder stored is what a live subscriber saw
     assert [m.step for m in got[:240]] == list(range(240))
     assert s.X[10, 2] == pytest.approx(got[10].tip.x, abs=0)
