@@ -3,7 +3,7 @@
 Printed Eq. 6:  xbar[k+1] = xbar[k] + Ts B (xbar[k] - x[k]) + Ts Wbar^T S(x[k]).
 With B > 0 the correction term *feeds the error back with the wrong sign*: the
 estimation error ebar = xbar - x obeys ebar[k+1] = (I + Ts B) ebar[k] + Ts (f_nn - f),
-which grows without bound.  We implement the stable form (as in DESIGN_NOTES.md)
+which grows without bound.  We implement the stable form (as in docs/conventions.md)
 
     xbar[k+1] = xbar[k] - Ts B (xbar[k] - x[k]) + Ts Wbar^T S(x[k]),   xbar[0] = x[0]
 
