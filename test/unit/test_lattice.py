@@ -100,3 +100,20 @@ def test_batch_factors_equal_per_sample():
         sl1, f1, near1 = lat.local_factors(x)
         assert sl == sl1 and near == near1
         np.testing.assert_array_equal(f, f1)
+
+
+def test_factor_arrays_equal_per_sample():
+    rng = np.random.default_rng(5)
+    uniform = Lattice.from_data(rng.random((30, 5)), m=12)
+    mixed = Lattice([0, 0, 0], [1, 1, 1], 9, [0.125, 0.3, 0.05])     # boxes 5, 13 -> 9, 3
+    assert len(set(mixed.box.tolist())) > 1
+    for lat in (uniform, mixed):
+        X = lat.lower + rng.uniform(-0.2, 1.2, (40, lat.n)) * (lat.upper - lat.lower)
+        X[0] = lat.lower + 2.5 * lat.spacing      # exact half-way ties
+        starts, factors, nearest = lat.local_factors_arrays(X)
+        assert starts.shape == nearest.shape == (40, lat.n) and len(factors) == lat.n
+        for k, x in enumerate(X):
+            sl, f, near = lat.local_factors(x)
+            assert [s.start for s in sl] == starts[k].tolist() and near == nearest[k].tolist()
+            for d in range(lat.n):
+                np.testing.assert_array_equal(factors[d][k], f[d])

@@ -1,12 +1,17 @@
 """Eqs. 3-5: fast sparse training against a plain transcription, averaging, convergence."""
 
+import pathlib
 import tracemalloc
 
 import numpy as np
 import pytest
 
+from str_dl_estimator import learning
 from str_dl_estimator.lattice import Lattice
 from str_dl_estimator.learning import train, train_dense
+from str_driver import bagio
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 
 def limit_cycle(loops=5, per=120, n=5, phase=0.0):
@@ -88,6 +93,62 @@ def test_running_sum_equals_mean_of_history_with_truncation():
         assert changed[r.indices].all()
 
 
+@pytest.fixture
+def small_chunks(monkeypatch):
+    """Kernel chunks of 12 samples (panels of 4), so the 40-sample problems cross several
+    chunks: What is materialised and read between them."""
+    monkeypatch.setattr(learning, "_CHUNK", 12)
+    monkeypatch.setattr(learning, "_PANEL", 4)
+
+
+def test_chunked_kernel_path_matches_plain_transcription(small_chunks):
+    X, lat = small_problem(m=7, truncation=1.0)   # box 3 < m = 7: sparse updates
+    # windows inside the last chunk, straddling chunk boundaries, before the last chunk
+    for window in [(0, 39), (30, 39), (11, 12), (5, 17), (20, 23), (38, 39), (3, 3)]:
+        ka, kb = window
+        xhat, Wbar, What = naive_dl(X, 0.12, lat, 0.3, 1.2, 2 * np.eye(3), ka, kb,
+                                    truncated=True)
+        r = train(X, 0.12, lattice=lat, a=0.3, alpha=1.2, P=2.0, window=window)
+        assert rel(r.xhat, xhat) < 1e-12
+        assert rel(r.dense_wbar(), Wbar) < 1e-12
+        np.testing.assert_array_equal(r.indices, np.flatnonzero(np.any(Wbar != 0, axis=1)))
+
+
+def test_chunked_and_single_chunk_agree_with_segments(monkeypatch):
+    X, lat = small_problem(m=7, truncation=1.0)
+    seg = [(0, 11), (11, 12), (12, 25), (25, 40)]  # restarts at and next to chunk edges
+    ref = train(X, 0.12, lattice=lat, segments=seg, window=(8, 30))   # one chunk
+    monkeypatch.setattr(learning, "_CHUNK", 12)
+    monkeypatch.setattr(learning, "_PANEL", 4)
+    got = train(X, 0.12, lattice=lat, segments=seg, window=(8, 30))
+    # different summation order (kernel sums vs What reads): not bit for bit
+    assert rel(got.xhat, ref.xhat) < 1e-12
+    assert rel(got.values, ref.values) < 1e-12
+    np.testing.assert_array_equal(got.indices, ref.indices)
+    for s0, _ in seg:
+        np.testing.assert_array_equal(got.xhat[s0], X[s0])
+
+
+@pytest.mark.parametrize("chunk", [None, (128, 32)])
+def test_prefix_of_a_run_gives_bit_identical_xhat(monkeypatch, chunk):
+    # same code, same first samples: the kernel panels have fixed shapes (zero-padded past
+    # the data), so xhat of any prefix is bit for bit that of the whole run, within the
+    # first chunk and (small chunks) across chunk edges.  The bag, not the synthetic cycle:
+    # OpenBLAS's shape-dependent rounding shows on the real data.
+    X = bagio.read_states(ROOT / "bags" / "healthy_train").X    # 600 samples
+    lat = Lattice.from_data(X, m=7)
+    if chunk is not None:
+        monkeypatch.setattr(learning, "_CHUNK", chunk[0])
+        monkeypatch.setattr(learning, "_PANEL", chunk[1])
+    ref = train(X, 0.12, lattice=lat)
+    for k1 in range(3, 600, 7):
+        np.testing.assert_array_equal(train(X[:k1], 0.12, lattice=lat).xhat, ref.xhat[:k1])
+    seg = [(0, 129), (129, 600)]
+    r = train(X, 0.12, lattice=lat, segments=seg)
+    np.testing.assert_array_equal(r.xhat[:129], ref.xhat[:129])
+    np.testing.assert_array_equal(r.xhat[129], X[129])
+
+
 def test_default_window_is_last_120_samples():
     X = limit_cycle()
     r = train(X, 0.12, m=6)
@@ -107,6 +168,19 @@ def test_converges_on_periodic_trajectory_and_peak_memory():
     assert last < 0.05 * first
     assert 0 < r.indices.size < r.lattice.N
     assert r.domain_reference > 0
+
+
+def test_peak_memory_of_a_long_run_with_a_long_window():
+    # 1200 samples > one kernel chunk and the window starts in the first chunk: What is
+    # materialised, read back and corrected for Eq. 5 in place (still one weight matrix)
+    X = limit_cycle(loops=10)
+    lat = Lattice.from_data(X, m=12)
+    tracemalloc.start()
+    r = train(X, 0.12, lattice=lat, window=(100, 1199))
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 3 * lat.N * 5 * 8
+    assert 0 < r.indices.size < lat.N
 
 
 @pytest.mark.parametrize("kw, msg", [

@@ -223,6 +223,35 @@ class Lattice:
                                          * self._inv_widths[d])) for d in range(self.n)]
         return slices, factors, nearest
 
+    def local_factors_arrays(self, X):
+        """local_factors for every row of X (n_samples, n) as arrays, vectorised over
+        the samples (same numbers, bit for bit).
+
+        Returns (starts, factors, nearest): starts (K, n) int64 first box index per
+        dimension, nearest (K, n) int64, and factors a list of n arrays (K, L_d) with
+        factors[d][k] = local_factors(X[k])[1][d].
+        """
+        X = np.asarray(X, dtype=np.float64)
+        if X.ndim != 2 or X.shape[1] != self.n:
+            raise ValueError(f"lattice: X must be (n_samples, {self.n}), got {X.shape}")
+        if not self._uniform_box or not np.all(np.isfinite(X)):
+            per = [self.local_factors(x) for x in X]
+            starts = np.array([[sl.start for sl in p[0]] for p in per],
+                              dtype=np.int64).reshape(-1, self.n)
+            nearest = np.array([p[2] for p in per], dtype=np.int64).reshape(-1, self.n)
+            factors = [np.array([p[1][d] for p in per]).reshape(len(per), int(self.box[d]))
+                       for d in range(self.n)]
+            return starts, factors, nearest
+        t = (X - self.lower) * self._inv_spacing                            # (K, n)
+        # Python's round() is half-to-even like np.rint, so boxes match local_factors
+        nearest = np.clip(np.rint((X - self.lower) / self.spacing), 0, self.m - 1)
+        starts = np.clip(nearest - self.radius, 0, self.m - self.box)        # (K, n)
+        d = (t[:, :, None] - self._box_offsets[None] - starts[:, :, None]) \
+            * self._h_over_eta[None, :, None]                                # (K, n, L)
+        factors = np.exp(-d * d)
+        return (starts.astype(np.int64), [factors[:, j] for j in range(self.n)],
+                nearest.astype(np.int64))
+
     def local_factors_batch(self, X) -> list:
         """local_factors for every row of X (n_samples, n), vectorised over the
         samples (same numbers); returns a list of (slices, factors, nearest)."""
@@ -231,17 +260,11 @@ class Lattice:
             raise ValueError(f"lattice: X must be (n_samples, {self.n}), got {X.shape}")
         if not self._uniform_box or not np.all(np.isfinite(X)):
             return [self.local_factors(x) for x in X]
-        t = (X - self.lower) * self._inv_spacing                            # (K, n)
-        # Python's round() is half-to-even like np.rint, so boxes match local_factors
-        nearest = np.clip(np.rint((X - self.lower) / self.spacing), 0, self.m - 1)
-        starts = np.clip(nearest - self.radius, 0, self.m - self.box)        # (K, n)
-        d = (t[:, :, None] - self._box_offsets[None] - starts[:, :, None]) \
-            * self._h_over_eta[None, :, None]                                # (K, n, L)
-        factors = np.exp(-d * d)
+        starts, factors, nearest = self.local_factors_arrays(X)
+        factors = np.stack(factors, axis=1)                                  # (K, n, L)
         b = int(self.box[0])
         return [(tuple(slice(a, a + b) for a in st), factors[k], near)
-                for k, (st, near) in enumerate(zip(starts.astype(int).tolist(),
-                                                   nearest.astype(int).tolist()))]
+                for k, (st, near) in enumerate(zip(starts.tolist(), nearest.tolist()))]
 
     @staticmethod
     def outer(factors) -> np.ndarray:

@@ -18,22 +18,60 @@ term P(...)S is the outer product S (N,) x (P(e[k]-a e[k-1]))^T (n,).  The paper
 
 Eq. 5:  Wbar = 1/(kb - ka + 1) sum_{k=ka}^{kb} What[k]   (ka, kb 0-based, inclusive)
 
-Sparse, exact running sum (no weight history).  Write What[k] = What[0] +
-sum_{j<=k} D_j with D_j = What[j] - What[j-1] (nonzero only on the local box of
-S(x[j-2])).  Then, with c = kb - ka + 1,
+Eq. 5 without a weight history.  Write What[k] = What[0] + sum_{j<=k} D_j with
+D_j = What[j] - What[j-1] (nonzero only on the local box of S(x[j-2])).  Then, with
+c = kb - ka + 1,
 
     sum_{k=ka}^{kb} What[k] = c What[K-1] - sum_j clip(j - ka, 0, c) D_j,
 
-so one accumulator A = sum_j (clip(j - ka, 0, c) / c) D_j, updated on the same
-box as What in the same step, gives Eq. 5 exactly at the end: Wbar = What[K-1] - A.
-This is the "value x duration since last change" bookkeeping folded into the
-update: each D_j is weighted by the share of window samples that do *not* see
-it, so no per-node time stamps are needed.  Nodes never changed up to kb get
-the identical additions in What and A (coefficient 1) and end exactly zero.
+so Wbar = sum_j w_j D_j with w_j = 1 - clip(j - ka, 0, c) / c: each D_j weighted by
+the share of window samples that see it (1 before the window, 0 after it).  Nodes
+that only get terms with w_j = 0 are exactly zero.
 
-Fast path: S(x) is the local box of the lattice (lattice.py), so each step
-touches n_local nodes; memory = What + A + one (N,) excitation array (2.2 weight
-matrices).  ``train_dense`` is the plain reference that evaluates every node
+Kernel form (the fast path, ``train``).  Each Eq. 4 update is rank one on one box.
+Index it by its step q = j - 1 (update steps: s0 + 1 <= q <= s1 - 2 in each segment
+(s0, s1)):
+
+    D_{q+1} = S_loc(x[q-1]) (x) U_q,  U_q = -alpha P (e[q] - a e[q-1]) / (1 + lambda_max(P) |S_loc(x[q-1])|^2).
+
+Eq. 3 needs What only through What[k+1]^T S_loc(x[k]).  For any c <= k,
+
+    What[k+1]^T S_loc(x[k]) = What[c]^T S_loc(x[k]) + sum_{c <= q <= k} G(k, q-1) U_q,
+    G(k, p) = S_loc(x[k]) . S_loc(x[p]) = prod_d sum_i g_{k,d}(i) g_{p,d}(i).
+
+The Gaussian is separable and both activations are outer products of 1-D factors on
+their boxes, so their inner product is a product of n 1-D dot products over the
+overlap of the 1-D index ranges (zero if one dimension does not overlap).
+|S_loc(x[p])|^2 = G(p, p) likewise.
+
+Code.  The samples are taken in chunks of _CHUNK (1024) starting at c = 0, 1024, ...
+Within a chunk the steps go in order:
+  - G(k, q-1) for k, q in the chunk comes from n small matrix products of the 1-D
+    factors, each placed on the whole index range 0..m-1 (zero outside its box),
+    _PANEL rows at a time;
+  - each step costs a dot of one kernel row with the chunk's U (Eq. 3) plus the
+    n x n Eq. 4 update;
+  - What[c]^T S_loc(x[k]) is read once per sample from What at the chunk start
+    (zero in the first chunk);
+  - at the end of the chunk its terms are added to What with one matrix product and
+    one box-sized addition per distinct box.  With S_loc = left (x) right over the
+    dimensions [0, h) and [h, n), the terms on one box sum to left^T (right (x) U).
+The 600-sample training run has ~100 distinct boxes and is a single chunk, so What
+is never materialised.  Only Wbar is, as the weighted sum above.  Eq. 5 in the code:
+  - the terms of the last chunk go in with their weights w (w = 0 skipped);
+  - terms of earlier chunks were added with weight 1, because later chunks read What.
+    Those with w != 1 (only when the window starts before the last chunk) get
+    -(1 - w) D at the end, and nodes without a term of nonzero weight are then set
+    to exactly zero.
+The excitation (max of s_i over the core of each box) is one vectorised
+maximum.at.  The in-domain masses use one matrix product per distinct box.
+Memory: one weight matrix, plus O(K n) arrays and O(_CHUNK x box) temporaries
+(1.6 x N*n*8 at 12^5 on 600 samples).  The kernel panels have fixed shapes, zero-padded
+past the data, because BLAS results depend on the matrix shape.  Together with the
+per-sample reads, this keeps xhat of a run bit-identical to the xhat of any prefix
+of it.  Against the plain per-step loop (every step: S on the box, What[box] +=
+S (x) U, read What[box]), the results agree up to floating-point summation order,
+~1e-15 relative.  ``train_dense`` is the plain reference that evaluates every node
 every step and sums What[k] explicitly.
 
 Default gains (chosen on the synthetic 5-D limit cycle of the tests, 120
@@ -216,61 +254,238 @@ def _learn(X, ts: float, segments, *, lattice: Lattice, a: float = DEFAULT_A,
     ka, kb = resolve_window(n_samples, window)
     cnt = kb - ka + 1
 
-    shape = lat.shape
-    W = np.zeros((lat.N, n))                       # What[k]             (N, n)
-    A = np.zeros((lat.N, n))                       # window accumulator  (N, n)
-    exc = np.zeros(lat.N)                          # excitation          (N,)
-    W5, A5, exc5 = (W.reshape(shape + (n,)), A.reshape(shape + (n,)), exc.reshape(shape))
-    rc = _core_radius(lat, iota)
-    update_exc = _update_excitation
+    shape, m = lat.shape, lat.m
+    L = tuple(int(b) for b in lat.box)
+    starts, F, nearest = lat.local_factors_arrays(X)     # (K, n), n x (K, L_d), (K, n)
+    # S_loc(x[p]) . S_loc(x[p]) = prod_d sum_i g_{p,d}(i)^2
+    ss = np.prod(np.stack([np.einsum("kl,kl->k", f, f) for f in F]), axis=0)
+    eq3 = np.zeros(n_samples, bool)                      # Eq. 3 runs at step k
+    upd = np.zeros(n_samples, bool)                      # Eq. 4 runs at step k
+    first = np.zeros(n_samples, bool)                    # identifier restart at k
+    for s0, s1 in segs:
+        first[s0] = True
+        eq3[s0:s1 - 1] = True
+        upd[s0 + 1:s1 - 1] = True
+    # Eq. 5 weight of the update made at step q (What[q+1] - What[q]): 1 - c/cnt
+    cq = np.clip(np.arange(n_samples) + 1 - ka, 0, cnt)
+    wq = np.where(cq == cnt, 0.0, np.where(cq == 0, 1.0, 1.0 - cq / cnt))
+    wq[~upd] = 0.0
 
+    # One weight matrix: What (read by the chunks that follow) until the last chunk, whose
+    # terms go in with their Eq. 5 weights; terms of earlier chunks with weight != 1 are
+    # corrected at the end (see the module docstring).
+    W = np.zeros((lat.N, n))
+    W5 = W.reshape(shape + (n,))
+    touched = np.zeros(shape, bool)                      # nodes with a Wbar term (w != 0)
+    corr = []                                            # update steps to correct at the end
+    U = np.zeros((n_samples, n))                         # U[q] = -v_q (0: no update)
     xhat = np.empty_like(X)
-    boxes = lat.local_factors_batch(X)
     aP = alpha * P
     tick = max(1, n_samples // 200)
-    for s0, s1 in segs:
-        xhat[s0] = X[s0]                           # identifier restart: e[s0] = 0
-        e_prev = np.zeros(n)                       # e[s0 - 1] := 0
-        loc_prev = None
-        for k in range(s0, s1 - 1):
-            e_k = xhat[k] - X[k]
-            slices, factors, nearest = boxes[k]
-            s = lat.outer(factors)
-            if k >= s0 + 1:
-                # Eq. 4 on the box of S(x[k-1])
-                sl_prev, s_prev = loc_prev
-                v = aP @ (e_k - a * e_prev) / (1.0 + lam * float(np.vdot(s_prev, s_prev)))
-                delta = np.dot(s_prev.reshape(-1, 1), -v.reshape(1, -1)).reshape(
-                    s_prev.shape + (n,))
-                W5[sl_prev] += delta
-                c = min(max(k + 1 - ka, 0), cnt)   # global index j = k + 1 of What[j]
-                if c == cnt:
-                    A5[sl_prev] += delta
-                elif c:
-                    A5[sl_prev] += (c / cnt) * delta
-            update_exc(exc5, s, slices, nearest, rc)
-            # Eq. 3
-            block = W5[slices].reshape(-1, n)
-            xhat[k + 1] = X[k] + a * e_k + ts * (s.ravel() @ block)
-            e_prev, loc_prev = e_k, (slices, s)
-            if progress is not None and k % tick == 0:
-                progress(k, n_samples)
-        slices, factors, nearest = boxes[s1 - 1]
-        update_exc(exc5, lat.outer(factors), slices, nearest, rc)
+    first_l, eq3_l, upd_l = first.tolist(), eq3.tolist(), upd.tolist()
+    ssl = ss.tolist()
+    e_prev = np.zeros(n)
+    for c0 in range(0, n_samples, _CHUNK):
+        c1 = min(c0 + _CHUNK, n_samples)
+        rows = np.arange(c0 - 1, c1)                     # sample c0-1: box of the 1st update
+        left, right = _half_products(F, np.maximum(rows, 0))
+        # What[c0]^T S_loc(x[k]) per box (What[0] = 0)
+        base = _box_read_each(W5, starts[c0:c1], left[1:], right[1:], L) if c0 else None
+        # per-dimension 1-D factors on the whole index range (zero outside the box and
+        # for the rows past the data: every kernel panel has the same shape whatever K,
+        # so a run and its prefix give bit-identical xhat; BLAS results depend on shape)
+        E = _extended(np.arange(c0 - 1, c0 + _CHUNK), starts, F, m)   # n x (C + 1, m)
+        for r0 in range(c0, c1, _PANEL):
+            r1, re = min(r0 + _PANEL, c1), r0 - c0 + _PANEL
+            # G[k - r0, q - c0] = S_loc(x[k]) . S_loc(x[q-1]),  k in [r0, r1), q in [c0, r1)
+            G = E[0][r0 - c0 + 1:re + 1] @ E[0][:re].T
+            for d in range(1, n):
+                G *= E[d][r0 - c0 + 1:re + 1] @ E[d][:re].T
+            for k in range(r0, r1):
+                if first_l[k]:
+                    xhat[k] = X[k]                       # identifier restart: e[s0] = 0
+                    e_prev = np.zeros(n)                 # e[s0 - 1] := 0
+                if not eq3_l[k]:
+                    continue
+                e_k = xhat[k] - X[k]
+                if upd_l[k]:                             # Eq. 4 on the box of S(x[k-1])
+                    U[k] = (aP @ (e_k - a * e_prev)) * (-1.0 / (1.0 + lam * ssl[k - 1]))
+                # Eq. 3: What[k+1]^T S(x[k]) = What[c0]^T S(x[k]) + sum_q G[k, q] U[q]
+                y = G[k - r0, :k + 1 - c0] @ U[c0:k + 1]
+                if base is not None:
+                    y += base[k - c0]
+                xhat[k + 1] = X[k] + a * e_k + ts * y
+                e_prev = e_k
+                if progress is not None and k % tick == 0:
+                    progress(k, n_samples)
+        del G, E, base
+        q = np.flatnonzero(upd[c0:c1]) + c0
+        # the update of step q is on the box of sample q - 1 = row q - c0 of left/right
+        if c1 < n_samples:                               # What: weight 1, fix Wbar later
+            coef = np.ones(q.size)
+            corr.append(q[wq[q] != 1.0])
+        else:
+            coef = wq[q]
+        _box_scatter(W5, starts[q - 1], left[q - c0], right[q - c0], U[q], coef, L,
+                     touched, wq[q] != 0)
+        del left, right
+    corr = np.concatenate(corr) if corr else np.zeros(0, np.int64)
+    for i in range(0, corr.size, _CHUNK):                # Wbar = What - (1 - w) D_q
+        qc = corr[i:i + _CHUNK]
+        left, right = _half_products(F, qc - 1)
+        _box_scatter(W5, starts[qc - 1], left, right, U[qc], wq[qc] - 1.0, L)
+        del left, right
+    if corr.size:
+        np.copyto(W, 0.0, where=~touched.reshape(-1, 1))  # no Wbar term: exactly zero
     if progress is not None:
         progress(n_samples, n_samples)
 
-    np.subtract(W, A, out=W)                       # Eq. 5: Wbar = What[K-1] - A
-    del A, A5
+    exc = np.zeros(lat.N)                                # excitation (N,)
+    rc = _core_radius(lat, iota)
+    for c0 in range(0, n_samples, _EXC_CHUNK):
+        c1 = min(c0 + _EXC_CHUNK, n_samples)
+        _excitation(exc, lat, starts[c0:c1], nearest[c0:c1], [f[c0:c1] for f in F], L, rc)
+    trained5 = (exc >= iota).reshape(shape)
     masses = np.empty(n_samples)
-    for k, (slices, factors, _) in enumerate(boxes):
-        masses[k] = float(np.sum(lat.outer(factors), where=exc5[slices] >= iota))
-    indices = np.flatnonzero(np.any(W != 0, axis=1)).astype(np.int64)
-    values = W[indices]
+    for c0 in range(0, n_samples, _CHUNK):
+        c1 = min(c0 + _CHUNK, n_samples)
+        left, right = _half_products(F, np.arange(c0, c1))
+        masses[c0:c1] = _box_read(trained5, starts[c0:c1], left, right, L)
+        del left, right
+    del trained5
+    cand = np.flatnonzero(touched)                       # all other rows are exactly zero
+    del touched
+    values = W[cand]
+    nz = np.any(values != 0, axis=1)
+    if not nz.all():
+        cand, values = cand[nz], values[nz]
+    indices = cand.astype(np.int64)
+    del W, W5, cand, nz
     excitation = exc[indices]
-    del W, W5
     return TrainResult(lat, float(a), float(alpha), P, float(ts), indices, values, excitation,
                        xhat, xhat - X, (ka, kb), float(iota), float(np.median(masses)))
+
+
+_CHUNK = 1024       # samples per kernel chunk (What materialised between chunks)
+_PANEL = 128        # kernel rows computed at a time (divides _CHUNK)
+_EXC_CHUNK = 256    # samples per excitation update
+
+
+def _extended(rows, starts, F, m):
+    """n arrays (len(rows), m): 1-D factors g_{k,d} of the samples in rows placed at
+    their box indices, zero elsewhere (row -1: all zero)."""
+    ok = (rows >= 0) & (rows < starts.shape[0])
+    r = np.flatnonzero(ok)[:, None]
+    out = []
+    for d, f in enumerate(F):
+        e = np.zeros((rows.size, m))
+        e[r, starts[rows[ok], d][:, None] + np.arange(f.shape[1])] = f[rows[ok]]
+        out.append(e)
+    return out
+
+
+def _groups(keys):
+    """Rows with equal keys (2-D int array), grouped: list of index arrays."""
+    if keys.shape[0] == 0:
+        return []
+    _, inv = np.unique(keys, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    order = np.argsort(inv, kind="stable")
+    cuts = np.flatnonzero(np.diff(inv[order])) + 1
+    return np.split(order, cuts)
+
+
+def _khatri_rao(mats):
+    """Row-wise Kronecker product of (g, L_i) arrays, left to right: (g, prod L_i)
+    (entry = ((f_0 f_1) f_2) ..., the same products as Lattice.outer)."""
+    out = mats[0]
+    for f in mats[1:]:
+        out = (out[:, :, None] * f[:, None, :]).reshape(out.shape[0], -1)
+    return out
+
+
+def _half_products(F, rows):
+    """(left (g, La), right (g, Lb)): the box activations of the samples in rows
+    factored as S_loc = left (x) right over the dimensions [0, h) and [h, n)."""
+    h = (len(F) + 1) // 2
+    left = _khatri_rao([f[rows] for f in F[:h]])
+    right = (_khatri_rao([f[rows] for f in F[h:]]) if h < len(F)
+             else np.ones((rows.size, 1)))
+    return left, right
+
+
+def _box(start, L):
+    return tuple(slice(a, a + b) for a, b in zip(start, L))
+
+
+def _box_scatter(W5, starts, left, right, U, coef, L, touched=None, mark=None):
+    """W += sum_j coef_j S_loc_j (x) U_j over the terms with coef_j != 0, one matrix
+    product per box (S_loc_j = left_j (x) right_j on the box at starts[j]); sets touched
+    on the boxes of the terms with mark_j."""
+    shp = L + (U.shape[1],)
+    for grp in _groups(starts):
+        box = _box(starts[grp[0]].tolist(), L)
+        if touched is not None and mark[grp].any():
+            touched[box] = True
+        cg = coef[grp]
+        keep = cg != 0
+        if not keep.all():
+            if not keep.any():
+                continue
+            grp, cg = grp[keep], cg[keep]
+        cu = U[grp] if np.all(cg == 1.0) else cg[:, None] * U[grp]
+        ru = (right[grp][:, :, None] * cu[:, None, :]).reshape(grp.size, -1)
+        W5[box] += np.dot(left[grp].T, ru).reshape(shp)
+
+
+def _box_read(W5, starts, left, right, L):
+    """W^T S_loc(x_j) for every sample j (box at starts[j], S_loc_j = left_j (x) right_j),
+    one matrix product per box.  W5: (m,)*n + (k,) -> (J, k); or (m,)*n -> (J,)."""
+    tail = W5.shape[len(L):]
+    out = np.empty((starts.shape[0],) + tail)
+    la = left.shape[1]
+    for grp in _groups(starts):
+        blk = W5[_box(starts[grp[0]].tolist(), L)].reshape((la, -1))
+        t = np.dot(left[grp], blk.astype(np.float64, copy=False))    # (g, Lb * k)
+        t = t.reshape((grp.size, right.shape[1]) + tail)
+        out[grp] = np.einsum("gb...,gb->g...", t, right[grp])
+    return out
+
+
+def _box_read_each(W5, starts, left, right, L):
+    """(J, k): W^T S_loc(x_j) like _box_read, but one fixed-shape product per sample, so
+    a sample's result does not depend on which other samples share its box."""
+    k_out = W5.shape[-1]
+    out = np.empty((starts.shape[0], k_out))
+    la, lb = left.shape[1], right.shape[1]
+    for grp in _groups(starts):
+        blk = W5[_box(starts[grp[0]].tolist(), L)].reshape(la, lb * k_out)
+        for j in grp.tolist():
+            out[j] = right[j] @ (left[j] @ blk).reshape(lb, k_out)
+    return out
+
+
+def _excitation(exc, lat, starts, nearest, F, L, rc) -> None:
+    """exc_i = max(exc_i, s_i(x[k])) over the core of each box: the nodes within rc of
+    the nearest node (clipped to the box).  The activations are the products of
+    Lattice.outer, bit for bit; positions outside the core contribute 0 (exc >= 0)."""
+    g = starts.shape[0]
+    vals, flat = None, None
+    for d, f in enumerate(F):
+        off = np.arange(-int(rc[d]), int(rc[d]) + 1)
+        j = nearest[:, d:d + 1] + off                                 # (g, 2 rc + 1)
+        lo = np.maximum(nearest[:, d:d + 1] - rc[d], starts[:, d:d + 1])
+        hi = np.minimum(nearest[:, d:d + 1] + rc[d] + 1, starts[:, d:d + 1] + L[d])
+        inside = (j >= lo) & (j < hi)
+        col = np.clip(j - starts[:, d:d + 1], 0, L[d] - 1)
+        v = np.where(inside, np.take_along_axis(f, col, axis=1), 0.0)
+        jj = np.clip(j, 0, lat.m - 1)
+        if vals is None:
+            vals, flat = v, jj
+        else:
+            vals = (vals[:, :, None] * v[:, None, :]).reshape(g, -1)
+            flat = (flat[:, :, None] * lat.m + jj[:, None, :]).reshape(g, -1)
+    np.maximum.at(exc, flat.ravel(), vals.ravel())
 
 
 def _core_radius(lat: Lattice, iota: float) -> np.ndarray:
@@ -280,17 +495,6 @@ def _core_radius(lat: Lattice, iota: float) -> np.ndarray:
         raise ValueError(f"iota must be in (0, 1), got {iota!r}")
     reach = math.sqrt(math.log(1.0 / iota)) * lat.widths / lat.spacing
     return np.minimum(np.maximum(np.ceil(reach - 0.5 - 1e-9), 0), lat.radius).astype(int)
-
-
-def _update_excitation(exc5, s, slices, nearest, rc) -> None:
-    """exc_i = max(exc_i, s_i(x)) over the core of the box (nodes near the nearest node)."""
-    core, sub = [], []
-    for sl, j0, r in zip(slices, nearest, rc):
-        lo, hi = max(j0 - r, sl.start), min(j0 + r + 1, sl.stop)
-        core.append(slice(lo, hi))
-        sub.append(slice(lo - sl.start, hi - sl.start))
-    view = exc5[tuple(core)]
-    np.maximum(view, s[tuple(sub)], out=view)
 
 
 def train_dense(X, ts: float, *, lattice: Lattice | None = None, m: int = DEFAULT_M,
