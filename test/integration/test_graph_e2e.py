@@ -3,7 +3,6 @@ DETECTED on str/fault exactly where the offline evaluation of the same trial doe
 healthy graph raises nothing over 6 loops; two robots in two namespaces keep their events
 apart; an external subscriber (examples/fault_listener.py) sees them."""
 
-import subprocess
 import sys
 import time
 

@@ -1,10 +1,7 @@
 """str_msgs is the public contract: each type crosses a process boundary over DDS, and
 bags written with rosbags decode with the independent mcap + mcap-ros2-support reader."""
 
-import math
-import os
 import pathlib
-import subprocess
 import sys
 
 import pytest

@@ -62,7 +62,7 @@ from . import learning
 from .estimator import DEFAULT_DOMAIN_FRACTION, estimate_series
 from .lattice import DEFAULT_M, DEFAULT_MARGIN, DEFAULT_TRUNCATION, DEFAULT_WIDTH_FACTOR, Lattice
 from .learning import (DEFAULT_A, DEFAULT_ALPHA, DEFAULT_IOTA, DEFAULT_P_GAIN,
-                       DEFAULT_WINDOW_LEN, TrainResult, resolve_params)
+                       DEFAULT_WINDOW_LEN, resolve_params)
 from .weights import DEFAULT_B, WeightsError, as_gain_matrix, save_weights, weights_from_result
 
 PROG = 'train'

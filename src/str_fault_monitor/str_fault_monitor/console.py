@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 
 import rclpy
 from rclpy.executors import ExternalShutdownException
