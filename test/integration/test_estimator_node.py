@@ -64,6 +64,9 @@ class Harness:
         ok = spin_until(self.node, lambda: self.pub.get_subscription_count() >= 1
                         and self.sub.get_publisher_count() >= 1, timeout, [proc])
         assert ok, f'estimator never matched str/state / str/estimate:\n{proc.output()}'
+        # Seeing the estimator's writer does not mean it has seen our reader yet (discovery
+        # is per direction); a volatile message sent before that is not delivered.
+        spin_until(self.node, lambda: False, 1.0, [proc])
 
     def publish(self, series, rows, x_override=None, period=0.005):
         from str_msgs.msg import TrunkState

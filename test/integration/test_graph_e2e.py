@@ -28,7 +28,7 @@ def bringup(tmp_path, model, *, namespace='', fault='none', seed=1, loops=6, nam
             '--thresholds', thresholds, '--use-sim-time',
             '-p', f'driver:fault:={fault}', '-p', f'driver:seed:={seed}',
             '-p', f'driver:loops:={loops}', '-p', 'driver:publish_clock:=true',
-            '-p', f'driver:speedup:={SPEEDUP}', '-p', 'driver:start_delay:=0.5',
+            '-p', f'driver:speedup:={SPEEDUP}', '-p', 'driver:start_delay:=1.5',
             '-p', f'driver:wait_for_subscribers:={subscribers}', *extra]
     if namespace:
         argv += ['--namespace', namespace]
@@ -49,9 +49,11 @@ def test_live_fault_detected_as_offline(fault, model, ros_node, tmp_path):
         ok = spin_until(ros_node, lambda: any(e.kind == FaultEvent.DETECTED for e in events),
                         90, [g])
         assert ok, f'no DETECTED event; graph log:\n{g.output()[-3000:]}'
+        det = [e for e in events if e.kind == FaultEvent.DETECTED][0]
+        # the event can overtake the backlog of states still queued for this subscriber
+        spin_until(ros_node, lambda: len(states) > det.step, 20, [g])
     finally:
         g.stop()
-    det = [e for e in events if e.kind == FaultEvent.DETECTED][0]
     # the live graph (same seed as the committed trial) fires where the offline pipeline does
     assert det.step >= 360, 'detected before the onset: a false alarm'
     assert (det.step, det.profile) == (expected.step, expected.profile), (
