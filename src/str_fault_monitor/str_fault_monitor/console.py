@@ -71,10 +71,14 @@ class Console(Node):
             self.active.add(ev.profile)
             when = (f'{delay:.2f} s after the onset at step {self.onset}' if delay is not None
                     else 'no fault injected (false alarm or real fault)')
-            self.say(f'*** FaultEvent DETECTED profile={ev.profile} at step {ev.step} '
-                     f'(first exceeded {ev.first_exceeded_step}): {when}; norm error '
-                     f'{mm(ev.norm_error)} mm > threshold {mm(ev.threshold)} mm '
-                     f'exceeded={list(ev.exceeded)}')
+            if ev.profile == 'out_of_domain':
+                why = (f'state outside the trained domain since step {ev.first_exceeded_step}'
+                       f'; norm error {mm(ev.norm_error)} mm')
+            else:
+                why = (f'norm error {mm(ev.norm_error)} mm vs threshold {mm(ev.threshold)} mm, '
+                       f'exceeded={list(ev.exceeded)} (first at step {ev.first_exceeded_step})')
+            self.say(f'*** FaultEvent DETECTED profile={ev.profile} at step {ev.step}: '
+                     f'{when}; {why}')
         else:
             self.active.discard(ev.profile)
             self.say(f'*** FaultEvent CLEARED profile={ev.profile} at step {ev.step}')
