@@ -3,6 +3,7 @@ DETECTED on str/fault exactly where the offline evaluation of the same trial doe
 healthy graph raises nothing over 6 loops; two robots in two namespaces keep their events
 apart; an external subscriber (examples/fault_listener.py) sees them."""
 
+import subprocess
 import sys
 import time
 
@@ -125,3 +126,49 @@ def test_bringup_reports_a_dying_node(model, tmp_path):
     assert rc != 0
     assert 'monitor' in out and 'died' in out, out
     assert 'missing.yaml' in out, out
+
+
+def test_ctrl_c_stops_every_node_cleanly(model, ros_node, tmp_path):
+    """SIGINT to bringup (Ctrl-C) stops driver, estimator, monitor and record cleanly: exit 0,
+    no traceback, and the recorded bag is complete (metadata.yaml written)."""
+    import signal
+
+    from str_driver import bagio
+    from str_msgs.msg import NormError
+
+    norms = []
+    ros_node.create_subscription(NormError, 'str/norm_error', norms.append, RELIABLE)
+    bag = tmp_path / 'session'
+    g = bringup(tmp_path, model, loops=0, extra=('--record', str(bag)))
+    assert spin_until(ros_node, lambda: len(norms) >= 50, 60, [g]), g.output()[-3000:]
+    rc = g.stop(signal.SIGINT, timeout=30)
+    out = g.output()
+    assert rc == 0, out[-3000:]
+    assert 'Traceback' not in out, out[-3000:]
+    assert 'died' not in out, out[-3000:]
+    assert (bag / 'metadata.yaml').exists()
+    assert bagio.read_states(bag).n >= 50
+
+
+def test_no_node_outlives_a_killed_bringup(model, ros_node, tmp_path):
+    """Even a SIGKILLed bringup leaves no node running on its own (PR_SET_PDEATHSIG)."""
+    import os
+    import signal
+
+    from str_msgs.msg import TrunkState
+
+    states = []
+    ros_node.create_subscription(TrunkState, 'str/state', states.append, RELIABLE)
+    g = bringup(tmp_path, model, loops=0)
+    assert spin_until(ros_node, lambda: len(states) >= 20, 60, [g]), g.output()[-3000:]
+    children = subprocess.run(['pgrep', '-P', str(g.popen.pid)], capture_output=True,
+                              text=True).stdout.split()
+    assert len(children) == 3, children
+    os.kill(g.popen.pid, signal.SIGKILL)
+    g.popen.wait(5)
+    end = time.monotonic() + 10
+    while time.monotonic() < end and any(os.path.exists(f'/proc/{c}') for c in children):
+        time.sleep(0.1)
+    alive = [c for c in children if os.path.exists(f'/proc/{c}')
+             and 'Z' not in open(f'/proc/{c}/stat').read().split()[2]]
+    assert alive == [], f'nodes still running after bringup was killed: {alive}'

@@ -6,6 +6,7 @@ behave the same everywhere.
 
 from __future__ import annotations
 
+import signal
 import sys
 from typing import Any, Callable
 
@@ -110,6 +111,9 @@ def run_node(factory: Callable[[], Any], args=None) -> int:
         print(f'[{name}] error: {exc}', file=sys.stderr, flush=True)
         code = 1
     finally:
+        # a second Ctrl-C (a terminal signals the whole process group, a supervisor may
+        # forward one more) must not interrupt the cleanup
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         if node is not None:
             closer = getattr(node, 'close', None)
             if closer:

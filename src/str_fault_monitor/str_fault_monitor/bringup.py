@@ -68,6 +68,16 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _die_with_parent():
+    """Linux: the node gets SIGTERM if bringup itself dies (even by SIGKILL), so no node is
+    left running on its own."""
+    try:
+        import ctypes
+        ctypes.CDLL('libc.so.6', use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 class Graph:
     """The supervised processes of one robot's graph."""
 
@@ -107,7 +117,11 @@ class Graph:
             nodes.insert(0, RECORD)
         # consumers first, so they are subscribed when the driver starts sampling
         for name, pkg, exe in sorted(nodes, key=lambda n: n[0] == 'driver'):
-            self.procs[name] = subprocess.Popen(self.argv(name, pkg, exe))
+            # own process group: a terminal's Ctrl-C reaches bringup only, which then stops
+            # each node once, in order (driver first, recorder last)
+            self.procs[name] = subprocess.Popen(self.argv(name, pkg, exe),
+                                                start_new_session=True,
+                                                preexec_fn=_die_with_parent)
             print(f'[bringup] started {name} (pid {self.procs[name].pid})', flush=True)
 
     def supervise(self) -> int:
