@@ -169,6 +169,13 @@ def test_no_node_outlives_a_killed_bringup(model, ros_node, tmp_path):
     end = time.monotonic() + 10
     while time.monotonic() < end and any(os.path.exists(f'/proc/{c}') for c in children):
         time.sleep(0.1)
-    alive = [c for c in children if os.path.exists(f'/proc/{c}')
-             and 'Z' not in open(f'/proc/{c}/stat').read().split()[2]]
+
+    def running(pid):
+        try:
+            with open(f'/proc/{pid}/stat') as fh:
+                return fh.read().split()[2] != 'Z'   # a zombie has exited
+        except FileNotFoundError:
+            return False
+
+    alive = [c for c in children if running(c)]
     assert alive == [], f'nodes still running after bringup was killed: {alive}'
