@@ -178,4 +178,16 @@ def test_no_node_outlives_a_killed_bringup(model, ros_node, tmp_path):
             return False
 
     alive = [c for c in children if running(c)]
-    assert alive == [], f'nodes still running after bringup was killed: {alive}'
+
+    def describe(pid):
+        try:
+            with open(f'/proc/{pid}/cmdline', 'rb') as fh:
+                cmd = fh.read().replace(b'\0', b' ').decode()[:160]
+            with open(f'/proc/{pid}/stack') as fh:
+                stack = fh.read()[-400:]
+        except OSError as exc:
+            return f'{pid}: {exc}'
+        return f'{pid}: {cmd}\n{stack}'
+
+    assert alive == [], 'nodes still running after bringup was killed:\n' + '\n'.join(
+        describe(c) for c in alive)

@@ -69,11 +69,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _die_with_parent():
-    """Linux: the node gets SIGTERM if bringup itself dies (even by SIGKILL), so no node is
-    left running on its own."""
+    """Linux: the node is killed if bringup itself dies abnormally (e.g. by SIGKILL; a normal
+    stop goes through Graph.stop and SIGINT), so no node is left running on its own. SIGKILL,
+    not SIGTERM: this is the emergency path, and it must not depend on the node's handlers
+    (a recorder then loses at most its last flush period, as after any kill)."""
     try:
         import ctypes
-        ctypes.CDLL('libc.so.6', use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+        ctypes.CDLL('libc.so.6', use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
         pass
 
