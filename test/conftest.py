@@ -177,3 +177,21 @@ def offline_detection(weights, thresholds, bag):
                              steps=s.step)
     det = [e for e in events if e.kind == 'DETECTED']
     return det[0] if det else None
+
+
+def call_service(node, client, request, procs=(), timeout=15.0, attempts=3):
+    """Call a service and return its response.
+
+    service_is_ready() only says our request writer matched the server; with Fast DDS the
+    server's reply writer may match our reader a little later, and a reply sent before
+    that is dropped ("failed to send response"). So wait a moment, and ask again when no
+    reply came (the requests used in the tests are safe to repeat).
+    """
+    assert spin_until(node, client.service_is_ready, timeout, procs), 'service never ready'
+    spin_until(node, lambda: False, 0.5, procs)
+    for _ in range(attempts):
+        fut = client.call_async(request)
+        if spin_until(node, fut.done, timeout / attempts, procs):
+            return fut.result()
+        client.remove_pending_request(fut)
+    pytest.fail(f'no reply from {client.srv_name} after {attempts} attempts')

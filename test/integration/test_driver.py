@@ -9,7 +9,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
-from conftest import BAGS, spin_until
+from conftest import BAGS, call_service, spin_until
 
 pytestmark = pytest.mark.integration
 
@@ -63,12 +63,9 @@ def test_inject_service_and_diagnostics(launch, ros_node):
     ros_node.create_subscription(DiagnosticArray, '/diagnostics', diags.append, 10)
     drv = launch('str_driver', 'driver', params={'speedup': 5.0, 'publish_clock': True})
     cli = ros_node.create_client(InjectFault, 'str/inject_fault')
-    assert spin_until(ros_node, cli.service_is_ready, 20, [drv])
 
     def call(**kw):
-        fut = cli.call_async(InjectFault.Request(**kw))
-        assert spin_until(ros_node, fut.done, 10, [drv])
-        return fut.result()
+        return call_service(ros_node, cli, InjectFault.Request(**kw), [drv])
 
     bad = call(fault=9)
     assert not bad.accepted and 'unknown fault' in bad.message
@@ -155,10 +152,8 @@ def test_firmata_stale_tracker_gives_error_and_no_samples(launch, ros_node):
         # fault injection is for the simulator only
         from str_msgs.srv import InjectFault
         cli = ros_node.create_client(InjectFault, 'str/inject_fault')
-        assert spin_until(ros_node, cli.service_is_ready, 10, [drv])
-        fut = cli.call_async(InjectFault.Request(fault=1))
-        assert spin_until(ros_node, fut.done, 10, [drv])
-        assert not fut.result().accepted and 'simulator' in fut.result().message
+        res = call_service(ros_node, cli, InjectFault.Request(fault=1), [drv])
+        assert not res.accepted and 'simulator' in res.message
     finally:
         emu.stop()
 
