@@ -40,11 +40,11 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.node import Node
 from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_STREAM, TOPIC_DIAGNOSTICS, TOPIC_ESTIMATE,
-                                TOPIC_STATE, ParameterError, declare, refuse_changes_of,
-                                run_node)
+                                TOPIC_STATE, ParameterError, declare, publish_status,
+                                refuse_changes_of, run_node)
 from str_msgs.msg import StateEstimate, TrunkState
 
 from .estimator import DEFAULT_DOMAIN_FRACTION, Estimator
@@ -152,9 +152,6 @@ class EstimatorNode(Node):
 
     # ------------------------------------------------------------------ diagnostics
     def publish_diagnostics(self):
-        st = DiagnosticStatus()
-        st.name = f'{self.get_namespace().rstrip("/")}/estimator'.lstrip('/')
-        st.hardware_id = 'str_dl_estimator'
         per = self._period
         if self._t_max_period > self.ts:
             level, text = DiagnosticStatus.ERROR, (
@@ -170,20 +167,15 @@ class EstimatorNode(Node):
             level, text = DiagnosticStatus.WARN, 'state outside the trained domain'
         else:
             level, text = DiagnosticStatus.OK, 'estimating'
-        st.level, st.message = level, text
         mean_ms = self._t_sum / self.samples * 1e3 if self.samples else 0.0
-        st.values = [KeyValue(key=k, value=str(v)) for k, v in (
+        publish_status(self, self.pub_diag, 'estimator', 'str_dl_estimator', level, text, (
             ('samples', self.samples), ('gaps', self.gaps), ('new_runs', self.new_runs),
             ('rejected', self.rejected), ('restarts', self.restarts),
             ('out_of_domain', self.out_of_domain),
             ('last_step', '' if self._last_step is None else self._last_step),
             ('compute_mean_ms', f'{mean_ms:.4f}'), ('compute_max_ms', f'{self._t_max * 1e3:.4f}'),
             ('weights', self.weights_path), ('weights_sha256', self.weights_sha),
-            ('B', self.B_text), ('ts', f'{self.ts:g}'), ('nodes', self.w.indices.size))]
-        arr = DiagnosticArray()
-        arr.header.stamp = self.get_clock().now().to_msg()
-        arr.status = [st]
-        self.pub_diag.publish(arr)
+            ('B', self.B_text), ('ts', f'{self.ts:g}'), ('nodes', self.w.indices.size)))
         self._period = dict(gaps=0, new_runs=0, rejected=0)
         self._t_max_period = 0.0
 

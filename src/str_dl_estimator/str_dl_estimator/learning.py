@@ -97,6 +97,7 @@ import numpy as np
 
 from .lattice import (DEFAULT_M, DEFAULT_MARGIN, DEFAULT_TRUNCATION, DEFAULT_WIDTH_FACTOR,
                       Lattice)
+from .weights import as_gain_matrix
 
 DEFAULT_A = 0.5
 DEFAULT_ALPHA = 1.5
@@ -115,17 +116,7 @@ def resolve_params(n: int, a: float, alpha: float, P) -> np.ndarray:
     if not (isinstance(alpha, (int, float, np.floating, np.integer)) and math.isfinite(alpha)
             and 0 < alpha < 2):
         raise ValueError(f"DL parameter alpha must be in (0, 2), got {alpha!r}")
-    if P is None:
-        P = DEFAULT_P_GAIN
-    P = np.asarray(P, dtype=np.float64)
-    if P.ndim == 0:
-        P = float(P) * np.eye(n)
-    elif P.shape == (n,):
-        P = np.diag(P)
-    if P.shape != (n, n):
-        raise ValueError(f"DL parameter P must be scalar, ({n},) or ({n}, {n}), got {P.shape}")
-    if not np.all(np.isfinite(P)):
-        raise ValueError("DL parameter P must be finite")
+    P = as_gain_matrix(DEFAULT_P_GAIN if P is None else P, n, "DL parameter P")
     if not np.allclose(P, P.T, rtol=0, atol=1e-12 * max(1.0, np.abs(P).max())):
         raise ValueError("DL parameter P must be symmetric")
     if np.linalg.eigvalsh(P).min() <= 0:

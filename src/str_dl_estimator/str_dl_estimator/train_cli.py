@@ -63,7 +63,8 @@ from .estimator import DEFAULT_DOMAIN_FRACTION, estimate_series
 from .lattice import DEFAULT_M, DEFAULT_MARGIN, DEFAULT_TRUNCATION, DEFAULT_WIDTH_FACTOR, Lattice
 from .learning import (DEFAULT_A, DEFAULT_ALPHA, DEFAULT_IOTA, DEFAULT_P_GAIN,
                        DEFAULT_WINDOW_LEN, resolve_params)
-from .weights import DEFAULT_B, WeightsError, as_gain_matrix, save_weights, weights_from_result
+from .weights import (DEFAULT_B, WeightsError, as_gain_matrix, parse_gain, save_weights,
+                      weights_from_result)
 
 PROG = 'train'
 LOOP_LEN = 120              # one reference loop (6 moves x 20 samples)
@@ -116,13 +117,9 @@ class Progress:
 def _gain(text: str, name: str):
     """'0.5' -> 0.5; '1,2,3,4,5' -> array (diagonal)."""
     try:
-        vals = [float(v) for v in text.replace(' ', '').split(',') if v != '']
-    except ValueError:
-        raise argparse.ArgumentTypeError(f'{name} must be a number or a comma-separated '
-                                         f'list of numbers, got {text!r}') from None
-    if not vals:
-        raise argparse.ArgumentTypeError(f'{name} is empty')
-    return vals[0] if len(vals) == 1 else np.array(vals)
+        return parse_gain(text, name)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _window(text: str):
@@ -186,22 +183,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _missing_topic_message(path, topic):
-    """'<bag>: no messages on topic ... (topics in the bag: ...)' if the bag is readable but
-    lacks the topic, else None.  (bagio.read_states of a bag with metadata.yaml and none of
-    the wanted topics reads the OTHER topics: rosbags treats an empty connection filter as
-    'all'; its message then names a wrong type.  This gives the right message either way.)"""
-    from str_driver import bagio
-    try:
-        topics = bagio.bag_topics(path)
-    except Exception:  # noqa: BLE001 - unreadable: keep the original error
-        return None
-    if bagio._norm_topic(topic) in topics:
-        return None
-    have = ', '.join(sorted(topics)) or 'none'
-    return f'{path}: no messages on topic {bagio._norm_topic(topic)} (topics in the bag: {have})'
-
-
 def _read_bags(paths, topic, allow_gaps, bar):
     from str_driver import bagio
 
@@ -211,7 +192,7 @@ def _read_bags(paths, topic, allow_gaps, bar):
         try:
             s = bagio.read_states(path, topic=topic)
         except bagio.BagError as exc:
-            raise TrainError(_missing_topic_message(path, topic) or str(exc)) from None
+            raise TrainError(str(exc)) from None
         except Exception as exc:  # noqa: BLE001 - any reader failure is a bad bag
             raise TrainError(f'{path}: cannot read bag ({type(exc).__name__}: {exc})') from None
         gaps = s.gaps()

@@ -65,6 +65,20 @@ def as_gain_matrix(B, n: int, name: str = "B") -> np.ndarray:
     return B
 
 
+def parse_gain(text: str, name: str = "gain"):
+    """Command-line gain text: '0.5' -> 0.5 (b I); '1,2,3,4,5' (or spaces) -> (n,) diag.
+    ValueError naming `name` when it is not finite number(s); see as_gain_matrix."""
+    parts = [t for t in str(text).replace(",", " ").split() if t]
+    try:
+        vals = [float(t) for t in parts]
+    except ValueError:
+        raise ValueError(f"{name}: expected a number or comma-separated numbers, "
+                         f"got {text!r}") from None
+    if not vals or not all(np.isfinite(v) for v in vals):
+        raise ValueError(f"{name}: expected finite number(s), got {text!r}")
+    return vals[0] if len(vals) == 1 else np.asarray(vals)
+
+
 @dataclass
 class Provenance:
     bag_paths: tuple = ()

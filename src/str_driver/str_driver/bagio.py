@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
 import os
 import pathlib
 from typing import Iterable, Iterator
@@ -319,18 +318,6 @@ def recover_bag(src: str | os.PathLike, dst: str | os.PathLike) -> dict[str, int
             w.add_topic(m.topic, m.msgtype)
             w.write(m.topic, m.log_time_ns, m.data)
         return dict(w.counts)
-
-
-def sha256_file(path: str | os.PathLike) -> str:
-    """SHA-256 of a bag: of its .mcap files in name order (a folder) or of the file."""
-    path = pathlib.Path(path)
-    h = hashlib.sha256()
-    files = sorted(path.glob('*.mcap')) if path.is_dir() else [path]
-    for f in files:
-        with open(f, 'rb') as fh:
-            for block in iter(lambda: fh.read(1 << 20), b''):
-                h.update(block)
-    return h.hexdigest()
 
 
 # ---------------------------------------------------------------------------- STR runs

@@ -15,7 +15,7 @@ import queue
 import threading
 import time
 
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 from rclpy.time import Time
@@ -26,7 +26,7 @@ from str_msgs.srv import InjectFault
 from . import reference, simulator
 from .rosutil import (QOS_CLOCK, QOS_DIAGNOSTICS, QOS_EVENTS, QOS_STREAM, TOPIC_DIAGNOSTICS,
                       TOPIC_FAULT_INJECTION, TOPIC_STATE, ParameterError, declare,
-                      refuse_changes_of, run_node)
+                      publish_status, refuse_changes_of, run_node)
 
 DEFAULT_PINS = [10, 11, 8, 9, 6, 7, 4, 5]  # step/dir of motors 1..4, as on the robot
 
@@ -305,9 +305,6 @@ class DriverNode(Node):
 
     # ------------------------------------------------------------------ diagnostics
     def publish_diagnostics(self):
-        st = DiagnosticStatus()
-        st.name = f'{self.get_namespace().rstrip("/")}/driver'.lstrip('/') or 'driver'
-        st.hardware_id = self.backend if self.backend == 'sim' else self.port
         level, text = DiagnosticStatus.OK, 'running'
         staleness = -1.0
         if self.backend == 'firmata':
@@ -319,15 +316,13 @@ class DriverNode(Node):
                 level, text = DiagnosticStatus.ERROR, 'tracker stale or missing: no samples'
         if level == DiagnosticStatus.OK and self.missed:
             level, text = DiagnosticStatus.WARN, f'{self.missed} missed deadlines'
-        st.level, st.message = level, text
-        st.values = [KeyValue(key=k, value=str(v)) for k, v in (
-            ('backend', self.backend), ('samples', self.samples), ('step', self.k),
-            ('missed_deadlines', self.missed), ('stale_samples', self.stale),
-            ('tracker_staleness_s', f'{staleness:.3f}'), ('fault', self.fault_kind))]
-        arr = DiagnosticArray()
-        arr.header.stamp = self.get_clock().now().to_msg()
-        arr.status = [st]
-        self.pub_diag.publish(arr)
+        publish_status(self, self.pub_diag, 'driver',
+                       self.backend if self.backend == 'sim' else self.port, level, text, (
+                           ('backend', self.backend), ('samples', self.samples),
+                           ('step', self.k), ('missed_deadlines', self.missed),
+                           ('stale_samples', self.stale),
+                           ('tracker_staleness_s', f'{staleness:.3f}'),
+                           ('fault', self.fault_kind)))
 
     def close(self):
         if self.backend == 'firmata':

@@ -42,7 +42,6 @@ Behaviour:
 from __future__ import annotations
 
 import datetime
-import importlib
 import pathlib
 import signal
 import sys
@@ -56,7 +55,8 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from . import bagio
 from .rosutil import (QOS_DIAGNOSTICS, QOS_EVENTS, QOS_STREAM, TOPIC_DIAGNOSTICS,
                       TOPIC_ESTIMATE, TOPIC_FAULT, TOPIC_FAULT_INJECTION, TOPIC_NORM_ERROR,
-                      TOPIC_STATE, ParameterError, declare, refuse_changes_of, run_node)
+                      TOPIC_STATE, ParameterError, declare, declare_number,
+                      import_msg_type, refuse_changes_of, run_node)
 
 DEFAULT_TOPICS = [TOPIC_STATE, TOPIC_ESTIMATE, TOPIC_NORM_ERROR, TOPIC_FAULT,
                   TOPIC_FAULT_INJECTION, TOPIC_DIAGNOSTICS]
@@ -64,32 +64,6 @@ T_DIAGNOSTICS = 'diagnostic_msgs/msg/DiagnosticArray'
 # Never recorded by '*': the recorder's own traffic and the clock.
 EXCLUDED_FROM_ALL = {'/rosout', '/parameter_events', '/clock'}
 DISCOVERY_PERIOD = 0.2  # s, graph polling for topics not subscribed yet
-
-
-def import_msg_type(msgtype: str):
-    """'pkg/msg/Name' -> the Python message class (importlib pkg.msg, attribute Name)."""
-    parts = msgtype.split('/')
-    if len(parts) != 3 or not all(parts):
-        raise ValueError(f'{msgtype!r} is not a message type name of the form pkg/msg/Name')
-    module = importlib.import_module(f'{parts[0]}.{parts[1]}')
-    return getattr(module, parts[2])
-
-
-def declare_number(node, name: str, default, description: str, **kw):
-    """rosutil.declare for a float parameter that also accepts an integer (rate:=10)."""
-    from rcl_interfaces.msg import ParameterDescriptor
-    from rclpy.exceptions import InvalidParameterTypeException
-    try:
-        return float(declare(node, name, float(default), description, **kw))
-    except InvalidParameterTypeException:
-        value = node.declare_parameter(
-            name, float(default),
-            ParameterDescriptor(description=description, dynamic_typing=True)).value
-    except ParameterException as exc:
-        raise ParameterError(f'parameter {name!r}: {exc}') from exc
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ParameterError(f'parameter {name!r} = {value!r}: expected a number')
-    return float(value)
 
 
 def known_topic(stored: str):

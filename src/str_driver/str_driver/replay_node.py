@@ -55,9 +55,8 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from . import bagio
-from .record_node import declare_number, import_msg_type
-from .rosutil import (QOS_CLOCK, TOPIC_STATE, ParameterError, declare, refuse_changes_of,
-                      run_node)
+from .rosutil import (QOS_CLOCK, TOPIC_STATE, ParameterError, declare, declare_number,
+                      import_msg_type, refuse_changes_of, run_node)
 
 MCAP_MAGIC = b'\x89MCAP0\r\n'
 CLOCK_PERIOD = 0.01   # s of wall time between /clock messages while waiting

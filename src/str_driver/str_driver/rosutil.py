@@ -6,16 +6,22 @@ behave the same everywhere.
 
 from __future__ import annotations
 
+import importlib
 import signal
 import sys
 from typing import Any, Callable
 
 import rclpy
-from rclpy.exceptions import ParameterException
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 SetParametersResult)
+from rclpy.exceptions import InvalidParameterTypeException, ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+# Topic names have one definition (the ROS-free bag I/O); relative, so a namespace moves them.
+from .bagio import (TOPIC_ESTIMATE, TOPIC_FAULT, TOPIC_FAULT_INJECTION,  # noqa: F401
+                    TOPIC_NORM_ERROR, TOPIC_STATE)
 
 # str/state, str/estimate, str/norm_error: a recursive estimator consumes them sample by
 # sample, so they are RELIABLE with a deep queue (no silent drops under a short stall).
@@ -29,11 +35,6 @@ QOS_EVENTS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
 QOS_DIAGNOSTICS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 QOS_CLOCK = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
 
-TOPIC_STATE = 'str/state'
-TOPIC_ESTIMATE = 'str/estimate'
-TOPIC_NORM_ERROR = 'str/norm_error'
-TOPIC_FAULT = 'str/fault'
-TOPIC_FAULT_INJECTION = 'str/fault_injection'
 TOPIC_DIAGNOSTICS = '/diagnostics'
 
 
@@ -82,6 +83,52 @@ def refuse_changes_of(node, names: set[str]) -> None:
     node.add_on_set_parameters_callback(_cb)
 
 
+def declare_number(node, name: str, default, description: str, **kw):
+    """declare() for a float parameter that also accepts an integer (rate:=10)."""
+    try:
+        return float(declare(node, name, float(default), description, **kw))
+    except InvalidParameterTypeException:
+        value = node.declare_parameter(
+            name, float(default),
+            ParameterDescriptor(description=description, dynamic_typing=True)).value
+    except ParameterException as exc:
+        raise ParameterError(f'parameter {name!r}: {exc}') from exc
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ParameterError(f'parameter {name!r} = {value!r}: expected a number')
+    return float(value)
+
+
+def import_msg_type(msgtype: str):
+    """'pkg/msg/Name' -> the Python message class (rosidl_runtime_py is not available)."""
+    parts = msgtype.split('/')
+    if len(parts) != 3 or not all(parts):
+        raise ValueError(f'{msgtype!r} is not a message type name of the form pkg/msg/Name')
+    module = importlib.import_module(f'{parts[0]}.{parts[1]}')
+    return getattr(module, parts[2])
+
+
+def publish_status(node, publisher, role: str, hardware_id: str, level: int, message: str,
+                   values) -> None:
+    """One DiagnosticStatus '<namespace>/<role>' on /diagnostics; values: (key, value) pairs."""
+    st = DiagnosticStatus()
+    st.name = f'{node.get_namespace().rstrip("/")}/{role}'.lstrip('/')
+    st.hardware_id = hardware_id
+    st.level = level if isinstance(level, bytes) else bytes([int(level)])
+    st.message = message
+    st.values = [KeyValue(key=k, value=str(v)) for k, v in values]
+    arr = DiagnosticArray()
+    arr.header.stamp = node.get_clock().now().to_msg()
+    arr.status = [st]
+    publisher.publish(arr)
+
+
+def _name(node, factory) -> str:
+    """The node's name for an error line, also when it failed before it existed."""
+    if node is not None:
+        return node.get_name()
+    return getattr(factory, '__name__', 'node').removesuffix('Node').lower()
+
+
 def run_node(factory: Callable[[], Any], args=None) -> int:
     """The Jazzy main(): init, build the node, spin, clean shutdown on Ctrl-C.
 
@@ -101,14 +148,10 @@ def run_node(factory: Callable[[], Any], args=None) -> int:
     except SystemExit as exc:  # a node that finished its job (e.g. the driver after N loops)
         code = int(exc.code or 0)
     except (ParameterError, ParameterException, ValueError, FileNotFoundError) as exc:
-        name = node.get_name() if node is not None else \
-            getattr(factory, '__name__', 'node').removesuffix('Node').lower()
-        print(f'[{name}] error: {exc}', file=sys.stderr, flush=True)
+        print(f'[{_name(node, factory)}] error: {exc}', file=sys.stderr, flush=True)
         code = 2
     except RuntimeError as exc:  # e.g. HardwareError: a lost or missing device
-        name = node.get_name() if node is not None else \
-            getattr(factory, '__name__', 'node').removesuffix('Node').lower()
-        print(f'[{name}] error: {exc}', file=sys.stderr, flush=True)
+        print(f'[{_name(node, factory)}] error: {exc}', file=sys.stderr, flush=True)
         code = 1
     finally:
         # a second Ctrl-C (a terminal signals the whole process group, a supervisor may

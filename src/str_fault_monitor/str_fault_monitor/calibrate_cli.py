@@ -29,13 +29,14 @@ import os
 import sys
 
 import numpy as np
+from str_dl_estimator.weights import sha256_path
 
 from .calibration import (DEFAULT_MARGIN, DEFAULT_RISE_FRACTION, analyze_fault_trials,
                           calibrate_default)
 from .detector import DETECTED, run_detector
 from .norm_error import DEFAULT_WINDOW, validate_window
 from .offline import (FAULT_LABELS, MAX_OUT_OF_DOMAIN_FRACTION, CliParser, OfflineError,
-                      bag_sha256, expand_bags, fault_name, gain_matrix,
+                      add_model_arguments, expand_bags, fault_name, gain_matrix,
                       load_checked_weights, norm_of_run, parse_B, run_cli, run_estimator)
 from .thresholds import (DEFAULT_OUT_OF_DOMAIN_SAMPLES, DEFAULT_PROFILE, RULES, Profile,
                          Thresholds, save_thresholds)
@@ -53,7 +54,7 @@ def build_parser() -> CliParser:
                "-o th.yaml --fault-trials bags/*_trial*")
     p.add_argument("healthy", nargs="+", metavar="HEALTHY_BAG",
                    help="healthy bags (no fault onset); shell globs are fine")
-    p.add_argument("--weights", required=True, metavar="W.npz", help="averaged weights file")
+    add_model_arguments(p)                     # --weights, --B
     p.add_argument("-o", "--output", required=True, metavar="THRESHOLDS.yaml",
                    help="thresholds file to write")
     p.add_argument("--margin", type=float, default=DEFAULT_MARGIN,
@@ -62,9 +63,6 @@ def build_parser() -> CliParser:
                    help="norm-error window W in samples (default %(default)s)")
     p.add_argument("--skip", type=int, default=None,
                    help="ignore healthy samples k < skip (default window - 1)")
-    p.add_argument("--B", dest="B", default=None, metavar="B",
-                   help="Eq. 6 gain: a number or 5 comma-separated diagonal values "
-                        "(default: the B stored in the weights)")
     p.add_argument("--default-rule", choices=RULES, default="any",
                    help="rule of the default profile (default %(default)s)")
     p.add_argument("--fault-trials", nargs="+", action="extend", default=[], metavar="BAG",
@@ -170,9 +168,9 @@ def _body(argv) -> int:
         "tool": PROG,
         "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "weights_file": os.fspath(args.weights),
-        "weights_sha256": bag_sha256(args.weights),
-        "healthy_bags": [{"path": r.bag, "sha256": bag_sha256(r.bag)} for r in runs],
-        "fault_bags": [{"path": r.bag, "sha256": bag_sha256(r.bag),
+        "weights_sha256": sha256_path(args.weights),
+        "healthy_bags": [{"path": r.bag, "sha256": sha256_path(r.bag)} for r in runs],
+        "fault_bags": [{"path": r.bag, "sha256": sha256_path(r.bag),
                         "fault": fault_name(r.fault_kind), "onset_step": int(r.onset_step)}
                        for g in groups.values() for r in g],
         "margin": float(args.margin),

@@ -23,9 +23,9 @@ import os
 import sys
 
 from .calibration import PAPER_TABLE_I
-from .offline import (FAULT_LABELS, TABLE_I_ORDER, BagEvaluation, CliParser, evaluate_run,
-                      expand_bags, fault_name, fault_profile, load_checked_weights, parse_B,
-                      run_cli, run_estimator, warn_if_other_weights)
+from .offline import (BagEvaluation, CliParser, FAULT_LABELS, TABLE_I_ORDER, add_model_arguments,
+                      evaluate_run, expand_bags, fault_name, fault_profile, load_checked_weights,
+                      parse_B, run_cli, run_estimator, warn_if_other_weights)
 from .thresholds import load_thresholds
 
 PROG = "evaluate"
@@ -36,14 +36,11 @@ def build_parser() -> CliParser:
         "Run the DL estimator and the fault monitor over bags offline and report "
         "detections, false alarms and fault-detection times (paper Table I)."))
     p.add_argument("bags", nargs="+", metavar="BAG", help="bags to evaluate (globs are fine)")
-    p.add_argument("--weights", required=True, metavar="W.npz", help="averaged weights file")
+    add_model_arguments(p)                     # --weights, --B
     p.add_argument("--thresholds", required=True, metavar="T.yaml",
                    help="thresholds file written by calibrate")
     p.add_argument("--json", action="store_true",
                    help="one JSON object per bag per line instead of the table")
-    p.add_argument("--B", dest="B", default=None, metavar="B",
-                   help="Eq. 6 gain: a number or 5 comma-separated diagonal values "
-                        "(default: the B stored in the weights)")
     p.add_argument("--clear-samples", type=int, default=10,
                    help="samples back under threshold before a fault clears, as the "
                         "monitor node's clear_samples (default %(default)s)")

@@ -12,12 +12,12 @@ from __future__ import annotations
 import os
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.node import Node
 from std_srvs.srv import Trigger
 from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_EVENTS, QOS_STREAM, TOPIC_DIAGNOSTICS,
                                 TOPIC_ESTIMATE, TOPIC_FAULT, TOPIC_NORM_ERROR, ParameterError,
-                                declare, refuse_changes_of, run_node)
+                                declare, publish_status, refuse_changes_of, run_node)
 from str_msgs.msg import FaultEvent, NormError, StateEstimate
 
 from .detector import FaultDetector
@@ -129,27 +129,20 @@ class MonitorNode(Node):
         return resp
 
     def publish_diagnostics(self):
-        st = DiagnosticStatus()
-        st.name = f'{self.get_namespace().rstrip("/")}/monitor'.lstrip('/')
-        st.hardware_id = 'str_fault_monitor'
         if self.last is None:
-            st.level, st.message = DiagnosticStatus.WARN, 'no estimates received yet'
+            level, text = DiagnosticStatus.WARN, 'no estimates received yet'
             faults, norm = [], np.zeros(3)
         else:
-            st.level = bytes([int(self.last.level)])
+            level = int(self.last.level)
             faults, norm = self.last.active_faults, self.last.norm_error
-            st.message = (f'FAULT: {", ".join(faults)}' if faults else
-                          (self.last.message or self.last.level_name))
+            text = (f'FAULT: {", ".join(faults)}' if faults else
+                    (self.last.message or self.last.level_name))
         thr = self.th.default.threshold
-        st.values = [KeyValue(key=k, value=str(v)) for k, v in (
+        publish_status(self, self.pub_diag, 'monitor', 'str_fault_monitor', level, text, (
             ('samples', self.samples), ('active_faults', ','.join(faults) or 'none'),
             ('norm_error_mm', ' '.join(f'{v * 1e3:.3f}' for v in norm)),
             ('threshold_mm', ' '.join(f'{v * 1e3:.3f}' for v in thr)),
-            ('gaps', self.gaps), ('rejected', self.rejected), ('events', self.events))]
-        arr = DiagnosticArray()
-        arr.header.stamp = self.get_clock().now().to_msg()
-        arr.status = [st]
-        self.pub_diag.publish(arr)
+            ('gaps', self.gaps), ('rejected', self.rejected), ('events', self.events)))
 
 
 def main(args=None):

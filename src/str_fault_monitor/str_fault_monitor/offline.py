@@ -33,7 +33,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import glob
-import math
 import os
 import sys
 from typing import Sequence
@@ -41,17 +40,19 @@ from typing import Sequence
 import numpy as np
 
 from str_dl_estimator.estimator import estimate_series
-from str_dl_estimator.weights import DLWeights, WeightsError, as_gain_matrix, load_weights
+from str_dl_estimator.weights import (DLWeights, WeightsError, as_gain_matrix, load_weights,
+                                      parse_gain, sha256_path)
 from str_driver import bagio
+from str_driver.simulator import FAULT_NAMES as SIM_FAULT_NAMES
 
-from .calibration import first_detection_step, paper_key
+from .calibration import PAPER_FAULT_LABELS, first_detection_step, paper_key
 from .detector import DETECTED, DetectionEvent, run_detector
 from .norm_error import DEFAULT_WINDOW, norm_error_series, validate_window
 from .thresholds import DEFAULT_PROFILE, OUT_OF_DOMAIN, Thresholds, ThresholdsError
 
 # FaultInjection kinds (str_msgs/msg/FaultInjection) -> profile / Table I names.
-FAULT_NAMES = {1: "weight", 2: "band", 3: "tie", 4: "motor"}
-FAULT_LABELS = {1: "Weight hanging", 2: "Elastic band", 3: "Cable tie", 4: "Motor shutdown"}
+FAULT_NAMES = dict(SIM_FAULT_NAMES)          # {1: "weight", 2: "band", 3: "tie", 4: "motor"}
+FAULT_LABELS = {k: PAPER_FAULT_LABELS[v] for k, v in FAULT_NAMES.items()}
 # Row order of the paper's Table I: 1 weight hanging, 2 cable tie, 3 elastic band, 4 motor.
 TABLE_I_ORDER = (1, 3, 2, 4)
 TIP_NAMES = ("x", "y", "z")
@@ -96,15 +97,18 @@ def parse_B(text: str | None):
     """--B value: None, one number (b I) or n comma/space separated numbers (diag)."""
     if text is None:
         return None
-    parts = [p for p in text.replace(",", " ").split() if p]
     try:
-        vals = [float(p) for p in parts]
-    except ValueError:
-        raise OfflineError(f"--B: expected a number or comma-separated numbers, "
-                           f"got {text!r}") from None
-    if not vals or not all(math.isfinite(v) for v in vals):
-        raise OfflineError(f"--B: expected finite number(s), got {text!r}")
-    return vals[0] if len(vals) == 1 else np.asarray(vals)
+        return parse_gain(text, "--B")
+    except ValueError as exc:
+        raise OfflineError(str(exc)) from None
+
+
+def add_model_arguments(p: argparse.ArgumentParser) -> None:
+    """--weights and --B, as every offline tool takes them."""
+    p.add_argument("--weights", required=True, metavar="W.npz", help="averaged weights file")
+    p.add_argument("--B", dest="B", default=None, metavar="B",
+                   help="Eq. 6 gain: a number or 5 comma-separated diagonal values "
+                        "(default: the B stored in the weights)")
 
 
 def load_checked_weights(path) -> DLWeights:
@@ -131,17 +135,16 @@ def gain_matrix(w: DLWeights, B=None) -> np.ndarray:
         raise OfflineError(str(exc)) from None
 
 
-# ----------------------------------------------------------------------------- result
+# ----------------------------------------------------------------------------- running
 @dataclasses.dataclass
-class BagEvaluation:
-    """Estimator + monitor over one bag (lengths in metres, times in seconds).
+class BagRun:
+    """Estimator output of one bag, before any thresholds.
 
     Arrays: steps (n,), stamps (n,), X (n, 5), estimate / error (n, 5), in_domain (n,),
-    mass (n,), norm (n, 3) norm error of the tip x y z.
+    mass (n,); onset_step: FaultInjection step of the first fault (None: healthy).
     """
 
     bag: str
-    samples: int
     ts: float
     steps: np.ndarray
     stamps: np.ndarray
@@ -150,14 +153,40 @@ class BagEvaluation:
     error: np.ndarray
     in_domain: np.ndarray
     mass: np.ndarray
-    norm: np.ndarray
     tip_cols: list
+    onset_step: int | None
+    fault_kind: int
+    fault_detail: str
+
+    @property
+    def samples(self) -> int:
+        return len(self.steps)
+
+    @property
+    def tip_error(self) -> np.ndarray:
+        return self.error[:, self.tip_cols]
+
+    def index_of(self, step: int | None) -> int | None:
+        """First row whose step is >= step (None when the run ends before)."""
+        if step is None:
+            return None
+        i = int(np.searchsorted(self.steps, step))
+        return i if i < self.samples else None
+
+    @property
+    def onset_index(self) -> int | None:
+        return self.index_of(self.onset_step)
+
+
+# ----------------------------------------------------------------------------- result
+@dataclasses.dataclass
+class BagEvaluation(BagRun):
+    """Estimator + monitor over one bag (lengths in metres, times in seconds): the BagRun
+    plus the norm error (n, 3), the events and the detection bookkeeping."""
+
+    norm: np.ndarray                    # (n, 3) norm error of the tip x y z
     window: int
     events: list                        # all DetectionEvents (DETECTED and CLEARED)
-    onset_step: int | None              # FaultInjection step of the first fault
-    onset_index: int | None             # first row with step >= onset_step
-    fault_kind: int                     # 0 = no fault
-    fault_detail: str = ""
     thresholds: Thresholds | None = None
     detection: DetectionEvent | None = None     # first DETECTED at/after onset
     false_alarms: list = dataclasses.field(default_factory=list)   # DETECTED events
@@ -211,12 +240,6 @@ class BagEvaluation:
     def false_alarm(self) -> bool:
         return bool(self.false_alarms)
 
-    def index_of(self, step: int | None) -> int | None:
-        if step is None:
-            return None
-        i = int(np.searchsorted(self.steps, step))
-        return i if i < self.samples else None
-
     @property
     def out_of_domain_fraction(self) -> float:
         return float(1.0 - self.in_domain.mean()) if self.samples else 0.0
@@ -255,37 +278,6 @@ class BagEvaluation:
                             (self.norm[self.window - 1:].max(axis=0)
                              if self.samples >= self.window else self.norm.max(axis=0))],
         }
-
-
-# ----------------------------------------------------------------------------- running
-@dataclasses.dataclass
-class BagRun:
-    """Estimator output of one bag, before any thresholds."""
-
-    bag: str
-    ts: float
-    steps: np.ndarray
-    stamps: np.ndarray
-    X: np.ndarray
-    estimate: np.ndarray
-    error: np.ndarray
-    in_domain: np.ndarray
-    mass: np.ndarray
-    tip_cols: list
-    onset_step: int | None
-    fault_kind: int
-    fault_detail: str
-
-    @property
-    def tip_error(self) -> np.ndarray:
-        return self.error[:, self.tip_cols]
-
-    @property
-    def onset_index(self) -> int | None:
-        if self.onset_step is None:
-            return None
-        i = int(np.searchsorted(self.steps, self.onset_step))
-        return i if i < len(self.steps) else None
 
 
 def run_estimator(bag, w: DLWeights, B=None) -> BagRun:
@@ -332,13 +324,8 @@ def evaluate_run(run: BagRun, thresholds: Thresholds | None, clear_samples: int 
                                     run.steps.astype(np.int64), clear_samples=clear_samples,
                                     latch=latch)
         window = thresholds.window
-    ev = BagEvaluation(
-        bag=run.bag, samples=len(run.steps), ts=run.ts, steps=run.steps, stamps=run.stamps,
-        X=run.X, estimate=run.estimate, error=run.error, in_domain=run.in_domain,
-        mass=run.mass, norm=norm, tip_cols=run.tip_cols, window=window,
-        events=events, onset_step=None if run.onset_step is None else int(run.onset_step),
-        onset_index=run.onset_index, fault_kind=run.fault_kind,
-        fault_detail=run.fault_detail, thresholds=thresholds)
+    ev = BagEvaluation(**{f.name: getattr(run, f.name) for f in dataclasses.fields(run)},
+                       norm=norm, window=window, events=events, thresholds=thresholds)
     if thresholds is None:
         return ev
     detected = [e for e in events if e.code == DETECTED]
@@ -423,19 +410,13 @@ def warn_if_other_weights(prog: str, thresholds: Thresholds | None, weights_path
     want = thresholds.provenance.get("weights_sha256")
     if not want:
         return
-    if bag_sha256(weights_path) != want:
+    if sha256_path(weights_path) != want:
         sys.stderr.write(f"{prog}: warning: {thresholds_path} was calibrated with weights "
                          f"{thresholds.provenance.get('weights_file', '?')} (sha256 "
                          f"{str(want)[:12]}...), not with {os.fspath(weights_path)}\n")
 
 
-def bag_sha256(path) -> str:
-    """SHA-256 of a bag folder/file (same definition as the weights' provenance)."""
-    from str_dl_estimator.weights import sha256_path
-    return sha256_path(path)
-
-
-__all__ = ["BagEvaluation", "BagRun", "CliParser", "run_cli", "bag_sha256",
+__all__ = ["BagEvaluation", "BagRun", "CliParser", "run_cli", "add_model_arguments",
            "warn_if_other_weights", "FAULT_LABELS", "FAULT_NAMES", "INPUT_ERRORS",
            "OUT_OF_DOMAIN", "OfflineError", "TABLE_I_ORDER", "evaluate_bag", "evaluate_run",
            "expand_bags", "fault_name", "fault_profile", "gain_matrix",

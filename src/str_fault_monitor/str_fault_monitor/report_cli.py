@@ -26,9 +26,9 @@ import sys
 import numpy as np
 
 from .norm_error import DEFAULT_WINDOW, validate_window
-from .offline import (FAULT_LABELS, BagEvaluation, CliParser, OfflineError, evaluate_run,
-                      expand_bags, fault_profile, load_checked_weights, parse_B, run_cli,
-                      run_estimator, warn_if_other_weights)
+from .offline import (BagEvaluation, CliParser, FAULT_LABELS, OfflineError, add_model_arguments,
+                      evaluate_run, expand_bags, fault_profile, load_checked_weights, parse_B,
+                      run_cli, run_estimator, warn_if_other_weights)
 from .thresholds import OUT_OF_DOMAIN, load_thresholds
 
 PROG = "report"
@@ -42,14 +42,11 @@ def build_parser() -> CliParser:
         "PNG figures: per bag actual vs estimated tip position and error (paper Figs. 3, "
         "6-7); norm errors of all bags with thresholds and detections (Figs. 8-9)."))
     p.add_argument("bags", nargs="+", metavar="BAG", help="bags (globs are fine)")
-    p.add_argument("--weights", required=True, metavar="W.npz", help="averaged weights file")
+    add_model_arguments(p)                     # --weights, --B
     p.add_argument("--thresholds", default=None, metavar="T.yaml",
                    help="thresholds file (adds thresholds and detection instants)")
     p.add_argument("-o", "--outdir", required=True, metavar="OUTDIR",
                    help="folder for the PNG files (created if missing)")
-    p.add_argument("--B", dest="B", default=None, metavar="B",
-                   help="Eq. 6 gain: a number or 5 comma-separated diagonal values "
-                        "(default: the B stored in the weights)")
     p.add_argument("--window", type=int, default=None,
                    help=f"norm-error window without --thresholds (default {DEFAULT_WINDOW}; "
                         f"with --thresholds the file's window)")
