@@ -2,6 +2,7 @@
 readers, the fast detector pass equals run_detector (the monitor's per-sample code) on
 every committed bag and on synthetic runs with gaps and faults."""
 
+import collections
 import json
 import pathlib
 import shutil
@@ -14,7 +15,8 @@ from str_driver import bagio
 from str_fault_monitor.detector import run_detector
 from str_fault_monitor.fastdetect import run_detector_fast
 from str_fault_monitor.offline import run_estimator
-from str_fault_monitor.thresholds import load_thresholds
+from str_fault_monitor.thresholds import (load_thresholds, thresholds_from_dict,
+                                          thresholds_to_dict)
 from str_dl_estimator.weights import load_weights
 
 from test_launch_file import launch_file  # noqa: F401 - the fixture
@@ -214,3 +216,46 @@ def test_blas_threads_one_per_process_unless_set(launch_file, monkeypatch):  # n
     out = subprocess.run(['bash', '-c', script.format('export OMP_NUM_THREADS=2;')],
                          capture_output=True, text=True, check=True).stdout.split()
     assert out == ['1', '2', '1']
+
+
+def _stress_thresholds(th, scale):
+    """th with every threshold x scale (many detections / clears / re-detections), a
+    direct one-step GLR profile beside the loop one, out_of_domain as fault events."""
+    d = thresholds_to_dict(th)
+    for p in d['profiles'].values():
+        t = p['threshold']
+        p['threshold'] = [v * scale for v in t] if isinstance(t, list) else t * scale
+    fast = d['profiles']['fast']
+    fast['clear_samples'] = 6
+    d['profiles']['direct'] = dict(fast, residual={'kind': 'one_step'}, clear_samples=3)
+    d['out_of_domain'] = dict(d['out_of_domain'], events='fault', clear_samples=7)
+    return thresholds_from_dict(d)
+
+
+@pytest.mark.parametrize('scale,opts', [(0.5, {}), (0.25, {'clear_samples': 2}),
+                                        (0.4, {'latch': True}), (0.15, {'clear_samples': 1})],
+                         ids=['half', 'quarter-clear2', 'latch', 'low-clear1'])
+def test_fast_detector_many_episodes(runs, scale, opts, monkeypatch):
+    """Frozen loop references over several FAULT episodes, clears and re-detections in
+    every profile: the vectorised machines equal the per-sample detector event by event
+    (and the fast pass itself ran: no fallback)."""
+    import str_fault_monitor.fastdetect as fd
+    th0, rs = runs
+    th = _stress_thresholds(th0, scale)
+    ref = run_detector
+
+    def no_fallback(*a, **k):
+        raise AssertionError('fast pass fell back to run_detector')
+    monkeypatch.setattr(fd, 'run_detector', no_fallback)
+    kinds = collections.Counter()
+    for r in rs[::3]:
+        inp = r.detector_inputs()
+        s1, s2 = {}, {}
+        a = ref(th, r.tip_error, statistics=s1, **opts, **inp)
+        b = run_detector_fast(th, r.tip_error, statistics=s2, **opts, **inp)
+        _same((a, s1), (b, s2))
+        kinds.update((e.profile, e.kind) for e in b[1])
+    if not opts.get('latch'):
+        for prof in ('fast', 'direct') + (('default',) if scale >= 0.5 else ()):
+            assert kinds[(prof, 'CLEARED')] >= 2, kinds
+            assert kinds[(prof, 'DETECTED')] > kinds[(prof, 'CLEARED')] / 2, kinds

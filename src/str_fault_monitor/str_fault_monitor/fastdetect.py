@@ -1,22 +1,26 @@
 """Offline detector pass for long runs: :func:`run_detector_fast`, the same result as
 :func:`.detector.run_detector` (same norm error, same events, same statistics), faster.
 
-Up to the first sample where any profile's rule holds nothing can happen in the state
-machines (no fault yet, so nothing clears, nothing is frozen); what the detector computes
-there depends only on the data.  So:
+The detector's profiles do not interact: each state machine reads the data (norm error,
+in-domain flags, run segments) and, for a loop residual, only its OWN fault state (the
+residual is frozen while its profile is in FAULT).  So:
 
 1. the observations are computed for the whole run with numpy, with the SAME floating
    point operations as the streaming objects (not their ``batch()`` approximations):
    the norm-error window's running sum (add / subtract, clamped at 0, recomputed from
    its buffer every W samples), the loop residual d[k] = b[k] - b[k - L] with its
    reference-delay / warm-up / input-tolerance rules, the windowed GLR summed newest
-   first; the out-of-domain counter; each machine's ``holds``;
-2. k* = the first sample where some machine holds.  Before k* there are no events and
-   the statistics are those arrays;
-3. a real :class:`.detector.FaultDetector` is put into the state it has after sample
-   k* - 1 (window buffer and sum, loop references, GLR window, counters, exceeded runs)
-   and the per-sample machine (``FaultDetector.update``, the monitor node's code) runs
-   from k* to the end.
+   first; the out-of-domain counter; each machine's ``holds`` and what counts towards
+   clearing;
+2. each profile's machine is run from transition to transition (the next row where the
+   rule holds, or where the clearing condition has held for C rows), with vectorised
+   searches instead of a statement per sample;
+3. for a loop-residual profile, after each transition the residual's references are
+   recomputed from that row on with the residual frozen (FAULT) or not (HEALTHY), as
+   ``LoopResidual.update`` would store them, and its statistic with them;
+4. the events of all machines are merged in the order ``FaultDetector.update`` emits
+   them (by sample, then profile order, out_of_domain last), built with the detector's
+   own event / detail code.
 
 Anything this pass does not emulate (a CUSUM or a sequential norm-error statistic, a
 non-finite input) goes to :func:`.detector.run_detector` unchanged.  A test compares
@@ -29,7 +33,7 @@ from collections import deque
 
 import numpy as np
 
-from .detector import FaultDetector, _Last, run_detector, stream
+from .detector import FaultDetector, run_detector
 from .sequential import DirectResidual, GLRStatistic, LoopResidual
 from .thresholds import OUT_OF_DOMAIN, Thresholds
 
@@ -71,9 +75,11 @@ class _Unsupported(Exception):
     pass
 
 
-def _loop_refs(res: LoopResidual, idx: range, valid: np.ndarray, steps: list):
+def _loop_refs(res: LoopResidual, idx: range, valid: list, steps: list, frozen=None):
     """Reference row of every row of one segment (the one LoopResidual.update reads),
-    -1 if none; and the residual's (stored_idx per phase, pending) after the last row."""
+    -1 if none (-2: no base value); and the residual's (stored_idx per phase, pending)
+    after the last row.  frozen[k]: the profile is in FAULT when row k arrives (the
+    residual drops what is pending and stores only phases without a reference)."""
     L, delay, warm = res.L, res.delay, res.warmup
     stored = [-1] * L
     pending: deque = deque()
@@ -88,6 +94,12 @@ def _loop_refs(res: LoopResidual, idx: range, valid: np.ndarray, steps: list):
         refs.append(stored[steps[k] % L])
         if steps[k] - first >= warm:
             pending.append(k)
+        if frozen is not None and frozen[k]:
+            for j in pending:
+                if stored[steps[j] % L] < 0:
+                    stored[steps[j] % L] = j
+            pending.clear()
+            continue
         while len(pending) > delay:
             j = pending.popleft()
             stored[steps[j] % L] = j
@@ -200,49 +212,147 @@ def _fast(th, errors, in_domain, steps, *, clear_samples, latch, warn_fraction, 
                 Bv, valid = np.zeros((n, 3)), np.zeros(n, dtype=bool)
             else:
                 Bv, valid = np.asarray(tip, dtype=float), np.ones(n, dtype=bool)
-        R = np.full((n, 3), np.nan)
-        act = valid.copy()
-        refs_all = np.full(n, -1, dtype=np.int64)
+        U = np.zeros((n, 2)) if u is None else np.asarray(u, dtype=float)
         if isinstance(res, DirectResidual):
-            R[valid] = Bv[valid]
+            act, vals = valid.copy(), np.zeros(n)
+            R = np.where(valid[:, None], Bv, np.nan)
+            # active runs, cut at segment starts (the pipeline resets there)
+            edges = np.flatnonzero(np.diff(np.r_[0, act.astype(np.int8), 0]))
+            for c, d in zip(edges[::2].tolist(), edges[1::2].tolist()):
+                cuts = [c] + [k for k in range(c + 1, d) if seg0[k] == k] + [d]
+                for c1, d1 in zip(cuts[:-1], cuts[1:]):
+                    vals[c1:d1], _ = _glr_values(pipe.statistic, R[c1:d1])
         else:
-            U = np.zeros((n, 2)) if u is None else np.asarray(u, dtype=float)
-            vl = valid.tolist()
-            for a, b in segs:
-                refs, _, _ = _loop_refs(res, range(a, b), vl, st_list)
-                refs_all[a:b] = refs
-            ok = refs_all >= 0
-            j = np.where(ok, refs_all, 0)
-            du = np.max(np.abs(U - U[j]), axis=1) if n else np.zeros(0)
-            act = ok & ~(du > res.tol)
-            R[act] = Bv[act] - Bv[j[act]]
-        vals = np.zeros(n)
-        Zs = np.zeros((n, 3))
-        # active runs, cut at segment starts (the pipeline resets there)
-        edges = np.flatnonzero(np.diff(np.r_[0, act.astype(np.int8), 0]))
-        for c, d in zip(edges[::2].tolist(), edges[1::2].tolist()):
-            cuts = [c] + [k for k in range(c + 1, d) if seg0[k] == k] + [d]
-            for c1, d1 in zip(cuts[:-1], cuts[1:]):
-                vals[c1:d1], Zs[c1:d1] = _glr_values(pipe.statistic, R[c1:d1])
-        seq_val[name], seq_act[name], seq_R[name] = vals, act, (Bv, valid, Zs)
+            act, vals = _loop_values(res, pipe.statistic, Bv, valid, U, None, segs, st_list,
+                                     seg0, 0, np.zeros(n, dtype=bool), np.zeros(n))
+        seq_val[name], seq_act[name], seq_R[name] = vals, act, (Bv, valid, U)
         holds_any |= act & (vals > prof.threshold)
-    hits = np.flatnonzero(holds_any)
-    kstar = int(hits[0]) if hits.size else n
     if statistics is not None:
         for name in seq:
             statistics[name] = np.where(seq_act[name], seq_val[name], 0.0)
-            statistics[name][kstar:] = 0.0
-    out_norm = np.empty((n, 3))
-    out_norm[:kstar] = norm[:kstar]
-    events: list = []
-    if kstar == n:
-        return out_norm, events
-    if kstar > 0:
-        _set_state(det, th, kstar - 1, st, st_list, seg0, segs, A, sums, norm, paper_exc,
-                   dom, ood, seq, seq_act, seq_val, seq_R, u)
-    stream(det, range(kstar, n), st, E, dom, one_step, one_step_valid, u, tip, domain_mass,
-           out_norm, events, statistics, seq)
-    return out_norm, events
+    hits = np.flatnonzero(holds_any)
+    if not hits.size:                  # no rule ever holds: no events, nothing frozen
+        return norm, []
+    # 3. the state machines, one profile at a time (they do not interact: each
+    # machine reads only the data and, for a loop residual, its own FAULT state)
+    C_all = {name: det._machines[name].clear_samples for name in det._machines}
+    filling = np.zeros(n, dtype=bool)
+    for si, (a, b) in enumerate(segs):
+        if si > 0:                        # _refill_until = first step + W - 1
+            filling[a:b] = st[a:b] < st[a] + W - 1
+    dflt_thr = th.default.threshold
+    dflt_exc = norm > dflt_thr
+    tagged: list = []                    # (row, profile order, event)
+    order = {name: i for i, name in enumerate(th.names())}
+
+    def emit(name, prof, trans, anyx, thr, exc, value_at):
+        first = -1
+        for kind, k in trans:
+            step = st_list[k]
+            if kind == "DETECTED":
+                r = _trailing_run_start(anyx, k, int(seg0[k]))
+                first = step if r is None else st_list[r]
+                detail = det._detail(name, prof, value_at(k), step, first)
+            else:
+                v, t, _ = det._detail(name, prof, value_at(k), step, first)
+                detail = (v, t, f"back to normal for {C_all[name]} samples")
+            ev = det._event(kind, name, step, norm[k], thr, exc[k], first, detail)
+            tagged.append((k, order.get(name, len(order)), ev))
+
+    for name in th.names():
+        prof = th.profiles[name]
+        C = C_all[name]
+        if prof.paper:
+            exc = paper_exc[name]
+            anyx = exc.any(axis=1)
+            holds = anyx if prof.rule == "any" else exc.all(axis=1)
+            trans = _machine(holds, dom & ~holds & ~filling, C, latch)
+            emit(name, prof, trans, anyx, prof.threshold, exc, lambda k: norm[k])
+            continue
+        pipe = det._pipes[name]
+        vals, act = seq_val[name], seq_act[name]
+        Bv, valid, U = seq_R[name]
+        trans, pos, fault = [], 0, False
+        frozen = np.zeros(n, dtype=bool)
+        while pos < n:
+            holds = act & (vals > prof.threshold)
+            k = _next_transition(holds, dom & act & ~holds, C, latch, pos, fault)
+            if k is None:
+                break
+            trans.append(("CLEARED" if fault else "DETECTED", k))
+            fault = not fault
+            pos = k + 1
+            if isinstance(pipe.residual, LoopResidual) and pos < n:
+                frozen[pos:] = fault          # the residual stops storing while in FAULT
+                act, vals = _loop_values(pipe.residual, pipe.statistic, Bv, valid, U,
+                                         frozen, segs, st_list, seg0, pos, act, vals)
+        if statistics is not None:
+            statistics[name] = np.where(act, vals, 0.0)
+        holds = act & (vals > prof.threshold)
+        emit(name, prof, trans, holds, dflt_thr, dflt_exc, lambda k, v=vals: float(v[k]))
+    if th.out_of_domain_events == "fault":
+        prof = None
+        holds = ood >= th.out_of_domain_samples
+        trans = _machine(holds, dom, C_all[OUT_OF_DOMAIN], latch)
+        dm = None if domain_mass is None else np.asarray(domain_mass)
+        emit(OUT_OF_DOMAIN, None, trans, ~dom, dflt_thr, dflt_exc,
+             lambda k: None if dm is None else dm[k])
+    tagged.sort(key=lambda t: (t[0], t[1]))
+    return norm, [t[2] for t in tagged]
+
+
+def _next_transition(holds, counts, C, latch, pos, fault):
+    """Row of the machine's next event from row ``pos`` on (None: none): the first row
+    where the rule holds (HEALTHY), or where ``counts`` has held for C consecutive rows
+    counted from ``pos`` (FAULT: the clear counter starts at 0 after a detection)."""
+    if not fault:
+        h = np.flatnonzero(holds[pos:])
+        return pos + int(h[0]) if h.size else None
+    if latch:
+        return None
+    c = counts[pos:]
+    idx = np.arange(c.size)
+    last_miss = np.maximum.accumulate(np.where(c, -1, idx))
+    done = np.flatnonzero(idx - last_miss >= C)
+    return pos + int(done[0]) if done.size else None
+
+
+def _machine(holds, counts, C, latch):
+    """[(kind, row)] of a machine whose inputs do not depend on its state."""
+    out, pos, fault = [], 0, False
+    while pos < holds.size:
+        k = _next_transition(holds, counts, C, latch, pos, fault)
+        if k is None:
+            break
+        out.append(("CLEARED" if fault else "DETECTED", k))
+        fault = not fault
+        pos = k + 1
+    return out
+
+
+def _loop_values(res, stat, Bv, valid, U, frozen, segs, st_list, seg0, pos, act, vals):
+    """(act, vals) of a loop-residual profile with the residual frozen where ``frozen``
+    (rows before ``pos`` are unchanged; the segments from the one holding ``pos`` are
+    recomputed)."""
+    act, vals = act.copy(), vals.copy()
+    vl, fl = valid.tolist(), (None if frozen is None else frozen.tolist())
+    for a, b in segs:
+        if b <= pos:
+            continue
+        refs, _, _ = _loop_refs(res, range(a, b), vl, st_list, fl)
+        ra = np.asarray(refs, dtype=np.int64)
+        ok = ra >= 0
+        j = np.where(ok, ra, a)
+        du = np.max(np.abs(U[a:b] - U[j]), axis=1)
+        sa = ok & ~(du > res.tol)
+        R = np.full((b - a, 3), np.nan)
+        R[sa] = Bv[a:b][sa] - Bv[j[sa]]
+        v = np.zeros(b - a)
+        edges = np.flatnonzero(np.diff(np.r_[0, sa.astype(np.int8), 0]))
+        for c, d in zip(edges[::2].tolist(), edges[1::2].tolist()):
+            v[c:d], _ = _glr_values(stat, R[c:d])
+        act[a:b], vals[a:b] = sa, v
+    return act, vals
 
 
 def _trailing_run_start(flag: np.ndarray, kp: int, a: int):
@@ -252,61 +362,3 @@ def _trailing_run_start(flag: np.ndarray, kp: int, a: int):
     f = flag[a:kp + 1][::-1]
     off = int(np.argmin(f)) if not f.all() else f.size
     return kp - off + 1
-
-
-def _set_state(det, th, kp, st, st_list, seg0, segs, A, sums, norm, paper_exc, dom, ood,
-               seq, seq_act, seq_val, seq_R, u):
-    """Put ``det`` into the state FaultDetector.update leaves after row kp (no machine
-    has held before, so none is in FAULT)."""
-    a = int(seg0[kp])
-    si = next(i for i, (s0, _) in enumerate(segs) if s0 == a)
-    W = th.window
-    det.segments = si + 1
-    det._refill_until = (int(st[a]) + W - 1) if si > 0 else None
-    det._ood_run = int(ood[kp])
-    count = kp - a + 1
-    win = det._window
-    buf = np.zeros((W, 3))
-    lo = max(a, kp - W + 1)
-    for j in range(lo, kp + 1):
-        buf[(j - a) % W] = A[j]
-    win._buf, win._sum, win._count = buf, sums[kp].copy(), count
-    exceeded = {}
-    default_exc = norm[kp] > th.default.threshold
-    for name in th.names():
-        m = det._machines[name]
-        prof = th.profiles[name]
-        if prof.paper:
-            exceeded[name] = paper_exc[name][kp]
-            r = _trailing_run_start(paper_exc[name].any(axis=1), kp, a)
-            m.run_start = None if r is None else int(st[r])
-        else:
-            exceeded[name] = np.full(3, False) if prof.scalar else default_exc
-            m.run_start = None
-    r = _trailing_run_start(~dom, kp, a)
-    det._machines[OUT_OF_DOMAIN].run_start = None if r is None else int(st[r])
-    det._last = _Last(step=int(st[kp]), norm=norm[kp].copy(), exceeded=exceeded)
-    for name in seq:
-        pipe = det._pipes[name]
-        act = seq_act[name]
-        Bv, valid, Zs = seq_R[name]
-        res = pipe.residual
-        if isinstance(res, LoopResidual):
-            res.reset()
-            _, stored, pending = _loop_refs(res, range(a, kp + 1), valid.tolist(), st_list)
-            U = np.zeros((len(st_list), 2)) if u is None else np.asarray(u, dtype=float)
-            for p, j in enumerate(stored):
-                if j >= 0:
-                    res._r[p], res._u[p], res._step[p] = Bv[j], U[j], st_list[j]
-            res._pending = [(st_list[j] % res.L, np.asarray(Bv[j], dtype=float),
-                             np.asarray(U[j], dtype=float), st_list[j]) for j in pending]
-            res._first, res._last = st_list[a], st_list[kp]
-        stat = pipe.statistic
-        stat.reset()
-        if act[kp]:
-            c = kp
-            while c > a and act[c - 1]:
-                c -= 1
-            stat._z = [tuple(z) for z in Zs[max(c, kp - stat.M + 1):kp + 1].tolist()]
-        pipe.inactive_reason = "" if act[kp] else "inactive"
-        pipe.value = float(seq_val[name][kp]) if act[kp] else 0.0
