@@ -259,3 +259,46 @@ def test_fast_detector_many_episodes(runs, scale, opts, monkeypatch):
         for prof in ('fast', 'direct') + (('default',) if scale >= 0.5 else ()):
             assert kinds[(prof, 'CLEARED')] >= 2, kinds
             assert kinds[(prof, 'DETECTED')] > kinds[(prof, 'CLEARED')] / 2, kinds
+
+
+@pytest.mark.parametrize('seed', range(6))
+def test_loop_references_vectorised_equal_the_row_by_row_rule(seed):
+    """_loop_refs_vec (no frozen rows) == the rule of LoopResidual.update row by row,
+    for random loop lengths, warm-ups, delays, invalid rows and short segments."""
+    from str_fault_monitor.fastdetect import _loop_refs_loop, _loop_refs_vec
+    from str_fault_monitor.sequential import LoopResidual
+    rng = np.random.default_rng(seed)
+    for _ in range(40):
+        L = int(rng.integers(2, 30))
+        res = LoopResidual(loop_length=L, warmup=int(rng.integers(0, 3 * L)),
+                           reference_delay=int(rng.integers(0, L)))
+        n = int(rng.integers(1, 8 * L))
+        a = int(rng.integers(0, 5))
+        steps = [-7] * a + (int(rng.integers(0, 500)) + np.arange(n)).tolist()
+        valid = [True] * len(steps)
+        for k in rng.choice(len(steps), size=int(rng.integers(0, 4)), replace=True):
+            valid[int(k)] = False
+        idx = range(a, len(steps))
+        assert _loop_refs_vec(res, idx, valid, steps) == \
+            _loop_refs_loop(res, idx, valid, steps, None)
+
+
+def test_plain_metadata_reader_equals_yaml(tmp_path):
+    """The metadata.yaml shortcut of the fast reader gives the YAML's file list on every
+    committed bag, and declines (None: the YAML is parsed) anything else."""
+    import yaml
+    from str_driver.bagio import _plain_metadata_files
+    for b in ALL_BAGS:
+        text = (b / 'metadata.yaml').read_text()
+        info = yaml.safe_load(text)['rosbag2_bagfile_information']
+        assert _plain_metadata_files(text) == info['relative_file_paths']
+    text = (ALL_BAGS[0] / 'metadata.yaml').read_text()
+    name = yaml.safe_load(text)['rosbag2_bagfile_information']['relative_file_paths'][0]
+    for bad in (text.replace("compression_format: ''", 'compression_format: zstd'),
+                text.replace('storage_identifier: mcap', 'storage_identifier: sqlite3'),
+                text.replace(f'  - {name}\n', f"  - '{name}'\n"),
+                text.replace(f'  - {name}\n', f'  - {name}\n  - other dir/x.mcap\n'),
+                text.replace('  relative_file_paths:', '  relative_file_paths: []\n  x:'),
+                '# comment\n' + text, text + "  storage_identifier: mcap\n"):
+        assert bad != text
+        assert _plain_metadata_files(bad) is None

@@ -151,48 +151,77 @@ class EstimatorBank:
         (K, M, n) / (K, M).  The state is reset before and left as after X[-1].
 
         Batch path: Wbar^T S(x[k]) and the trained-node mass depend only on x[k], so
-        they are computed for all samples at once (:meth:`_wbar_s`, vectorised, one
-        lookup block per distinct box); the one-step prediction is elementwise; only
-        the linear recurrence of Eq. 6 runs per sample (plain floats when every B is
-        diagonal, the same operations as the einsum of ``update``).  Equal to K calls
-        of :meth:`update` up to rounding: the box sum is added in another order
-        (relative differences ~1e-15; tested to 1e-12 of each quantity's scale).
+        they are computed for all samples at once (:meth:`wbar_s`, vectorised, one
+        lookup block per distinct box); the one-step prediction is elementwise; the
+        linear recurrence of Eq. 6 is a prefix scan when every B is diagonal (a loop of
+        the same operations as ``update`` otherwise).  Equal to K calls of
+        :meth:`update` up to rounding: the box sum and the recurrence are added in
+        another order (relative differences ~1e-15; tested to 1e-12 of each quantity's
+        scale).
         """
+        X = self._check_series(X)
+        if X.shape[0] == 0 or not self.lattice._uniform_box:
+            self.reset()
+            return _run(self, X, False)
+        return self._series_from(X, self.wbar_s(X))
+
+    def series_many(self, runs) -> list:
+        """:meth:`series` of every run in ``runs`` (each from a fresh start): one
+        vectorised W̄ᵀS pass over all their samples (boxes shared between runs are
+        gathered once), then each run's recurrence.  The same numbers as one
+        :meth:`series` per run (the box sums are row by row the same products)."""
+        Xs = [self._check_series(X) for X in runs]
+        if not Xs:
+            return []
+        if not self.lattice._uniform_box or any(X.shape[0] == 0 for X in Xs):
+            return [self.series(X) for X in Xs]
+        y = self.wbar_s(np.concatenate(Xs))
+        out, a = [], 0
+        for X in Xs:
+            out.append(self._series_from(X, y[a:a + X.shape[0]]))
+            a += X.shape[0]
+        return out
+
+    def _check_series(self, X) -> np.ndarray:
         X = np.asarray(X, dtype=np.float64)
-        lat, n, M = self.lattice, self.n, self.M
+        n = self.n
         if X.ndim != 2 or X.shape[1] != n:
             raise ValueError(f"estimator: X must be (n_samples, {n}), got shape {X.shape}")
         bad = np.flatnonzero(~np.isfinite(X).all(axis=1))
         if bad.size:       # the error update() raises at that sample
             raise ValueError(f"estimator: state contains NaN or inf: {X[bad[0]].tolist()}")
+        return X
+
+    def _series_from(self, X, y) -> SeriesResult:
+        """The recurrence of Eq. 6 over X given [Wbar^T S | mass] of its rows."""
         self.reset()
+        n, M = self.n, self.M
         K = X.shape[0]
-        if K == 0 or not lat._uniform_box:
-            return _run(self, X, False)
-        y = np.empty((K, M * (n + 1)))
-        for a in range(0, K, BATCH_CHUNK):
-            y[a:a + BATCH_CHUNK] = self._wbar_s(X[a:a + BATCH_CHUNK])
         y = y.reshape(K, M, n + 1)
         ws, mass = y[:, :, :n], y[:, :, n]                           # (K, M, n), (K, M)
         ts = self.ts
         pred = X[:, None, :] + ts * ws                               # one-step predictions
         r1 = np.zeros((K, M, n))
         r1[1:] = pred[:-1] - X[1:, None, :]
-        xbar = np.empty((K, M, n))
-        xbar[0] = X[0]
         diag = all(np.array_equal(b, np.diag(np.diag(b))) for b in self.B)
         if diag:
-            bd = np.stack([np.diag(b) for b in self.B]).tolist()     # (M, n)
-            xl, wl = X.tolist(), ws.tolist()
-            rows = [[list(xl[0]) for _ in range(M)]]
-            cur = rows[0]
-            for k in range(K - 1):
-                xk, wk = xl[k], wl[k]
-                cur = [[xb - ts * (b * (xb - xv)) + ts * w
-                        for xb, xv, b, w in zip(cur[j], xk, bd[j], wk[j])] for j in range(M)]
-                rows.append(cur)
-            xbar[:] = rows
+            # xbar[k+1] = c xbar[k] + v[k], c = 1 - Ts b, v[k] = Ts (b x[k] + Wbar^T S):
+            # xbar[k] = sum_j c^(k-j) u[j] with u[0] = x[0], u[j] = v[j-1], summed by
+            # doubling (log2 K vector steps; every factor c^m has |c^m| <= 1 for a
+            # stable B, so nothing grows)
+            bd = np.stack([np.diag(b) for b in self.B])              # (M, n)
+            c = 1.0 - ts * bd
+            A = np.empty((K, M, n))
+            A[0] = X[0]
+            A[1:] = ts * (bd * X[:-1, None, :] + ws[:-1])
+            p, h = c, 1
+            while h < K:
+                A[h:] = A[h:] + p * A[:-h]                           # right side first
+                p, h = p * p, 2 * h
+            xbar = A
         else:
+            xbar = np.empty((K, M, n))
+            xbar[0] = X[0]
             Bs = self.B
             for k in range(K - 1):
                 err_k = xbar[k] - X[k]
@@ -200,8 +229,18 @@ class EstimatorBank:
         err = xbar - X[:, None, :]
         # leave the state as update() would after X[-1]
         last = xbar[-1] - ts * np.einsum("mij,mj->mi", self.B, err[-1]) + ts * ws[-1]
-        self._xbar, self._pred, self.last_mass = last, pred[-1], mass[-1]
+        self._xbar, self._pred, self.last_mass = last, pred[-1], mass[-1].copy()
         return SeriesResult(xbar, err, mass >= self.domain_threshold, mass.copy(), r1)
+
+    def wbar_s(self, X) -> np.ndarray:
+        """[Wbar_j^T S(x[k]) | trained mass_j] for every row of X: (K, M (n + 1)),
+        BATCH_CHUNK rows at a time (bounds the memory)."""
+        X = np.asarray(X, dtype=np.float64)
+        K = X.shape[0]
+        y = np.empty((K, self._lookup.shape[-1]))
+        for a in range(0, K, BATCH_CHUNK):
+            y[a:a + BATCH_CHUNK] = self._wbar_s(X[a:a + BATCH_CHUNK])
+        return y
 
     def _wbar_s(self, X) -> np.ndarray:
         """[Wbar_j^T S(x[k]) | trained mass_j] for every row of X: (K, M (n + 1)).
@@ -210,12 +249,19 @@ class EstimatorBank:
         of the box) is split as  sum_q T[q] sum_p S_a[p] L[p, q]  with S_a the outer
         product of the first n - 2 factors and T of the last two: samples whose boxes
         coincide share one gathered block and one matrix product (S_a of the group times
-        the block), and no (K, L^n) activation array is ever built.  Same terms as
-        ``update``, summed in another order: equal to rounding (~1e-15 relative).
+        the block), and no (K, L^n) activation array is ever built.  A group of one
+        sample is padded to two rows: BLAS takes another kernel (gemv) for a single row,
+        and with at least two rows each row's products do not depend on the other rows
+        (OpenBLAS), so a run gives the same numbers alone or inside a larger batch.
+        Same terms as ``update``, summed in another order: equal to rounding (~1e-15
+        relative).
         """
         lat = self.lattice
         K, n = X.shape
         starts, f, _ = lat.local_factors_arrays(X)
+        base = np.ravel_multi_index(tuple(starts.T), lat.shape)           # (K,)
+        order = np.argsort(base, kind="stable")      # work in box order, unsort at the end
+        starts, f = starts[order], [g[order] for g in f]
         nb = min(2, n - 1)                               # dimensions folded into T
         Sa = f[0]
         for g in f[1:n - nb]:
@@ -223,24 +269,25 @@ class EstimatorBank:
         T = np.ones((K, 1))
         for g in f[n - nb:]:
             T = (T[:, :, None] * g[:, None, :]).reshape(K, -1)           # (K, L^nb)
-        T = T[:, :, None]
         cols = self._lookup.shape[-1]                                     # M (n + 1)
-        out = np.empty((K, cols))
-        base = np.ravel_multi_index(tuple(starts.T), lat.shape)           # (K,)
-        order = np.argsort(base, kind="stable")
-        edges = np.flatnonzero(np.diff(base[order])) + 1
+        Z = np.empty((K, T.shape[1] * cols))
+        edges = (np.flatnonzero(np.diff(base[order])) + 1).tolist()
         box = [int(b) for b in lat.box]
         st = starts.tolist()
-        for grp in np.split(order, edges):
-            a = st[grp[0]]
-            block = self._lookup[tuple(slice(a[d], a[d] + box[d]) for d in range(n))]
-            block = block.reshape(Sa.shape[1], -1)                        # (L^(n-nb), L^nb cols)
-            Z = (Sa[grp] @ block).reshape(len(grp), T.shape[1], cols)
-            out[grp] = (Z * T[grp]).sum(axis=1)
+        lookup, p = self._lookup, Sa.shape[1]
+        for g0, g1 in zip([0] + edges, edges + [K]):
+            a = st[g0]
+            block = lookup[tuple(slice(a[d], a[d] + box[d]) for d in range(n))].reshape(p, -1)
+            if g1 - g0 == 1:
+                Z[g0] = (Sa[[g0, g0]] @ block)[0]
+            else:
+                np.matmul(Sa[g0:g1], block, out=Z[g0:g1])
+        out = np.empty((K, cols))
+        out[order] = np.einsum("kqc,kq->kc", Z.reshape(K, T.shape[1], cols), T)
         return out
 
 
-BATCH_CHUNK = 4096       # samples per vectorised lattice pass (bounds the memory)
+BATCH_CHUNK = 16384      # samples per vectorised lattice pass (~40 MB of temporaries)
 
 
 def _dense_lookup(weights) -> np.ndarray:

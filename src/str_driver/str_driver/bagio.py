@@ -17,6 +17,7 @@ import dataclasses
 import functools
 import os
 import pathlib
+import re
 import struct
 import sys
 import zlib
@@ -477,6 +478,8 @@ class RunData:
 
 
 _MCAP_MAGIC = b'\x89MCAP0\r\n'
+_REC_HEAD = struct.Struct('<BQ')          # opcode, record length
+_MSG_HEAD = struct.Struct('<HIQ')         # channel id, sequence, log time
 _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x02, 0x03, 0x04, 0x05, 0x06
 
 
@@ -541,16 +544,50 @@ def _mcap_files(path: pathlib.Path) -> list[pathlib.Path] | None:
     if not meta.exists():
         return sorted(path.glob('*.mcap'))
     try:
-        import yaml
-        loader = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
-        info = yaml.load(meta.read_text(), Loader=loader)['rosbag2_bagfile_information']
-        if info.get('storage_identifier') != 'mcap' or info.get('compression_format') \
-                or info.get('compression_mode'):
-            return None
-        files = [path / str(f) for f in info['relative_file_paths']]
+        text = meta.read_text()
+        names = _plain_metadata_files(text)
+        if names is None:                   # not the writers' plain layout: parse it
+            import yaml
+            loader = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
+            info = yaml.load(text, Loader=loader)['rosbag2_bagfile_information']
+            if info.get('storage_identifier') != 'mcap' or info.get('compression_format') \
+                    or info.get('compression_mode'):
+                return None
+            names = [str(f) for f in info['relative_file_paths']]
+        files = [path / f for f in names]
     except Exception:  # noqa: BLE001 - any problem: let the generic reader report it
         return None
     return files if files and all(f.is_file() for f in files) else None
+
+
+_META_KEY = re.compile(r"^  (storage_identifier|compression_format|compression_mode|"
+                       r"relative_file_paths):(.*)$", re.M)
+_META_FILE = re.compile(r"  - ([A-Za-z0-9_.\-]+\.mcap)\n")
+
+
+def _plain_metadata_files(text: str) -> list[str] | None:
+    """relative_file_paths of a metadata.yaml in the layout rosbag2 and rosbags write
+    (two-space keys, uncompressed mcap, plain file names), without a YAML parse; None
+    for anything else (then the YAML is parsed)."""
+    if not text.startswith("rosbag2_bagfile_information:\n"):
+        return None
+    keys = {}
+    for m in _META_KEY.finditer(text):
+        if m.group(1) in keys:
+            return None
+        keys[m.group(1)] = m
+    if len(keys) != 4 or keys["storage_identifier"].group(2).strip() != "mcap" \
+            or keys["compression_format"].group(2).strip() not in ("''", '""') \
+            or keys["compression_mode"].group(2).strip() not in ("''", '""') \
+            or keys["relative_file_paths"].group(2).strip():
+        return None
+    pos, names = keys["relative_file_paths"].end() + 1, []
+    while (m := _META_FILE.match(text, pos)) is not None:
+        names.append(m.group(1))
+        pos = m.end()
+    if not names or (pos < len(text) and text[pos:pos + 3] == "  -"):
+        return None
+    return names
 
 
 def _walk_mcap(file: pathlib.Path) -> list[BagMessage] | None:
@@ -563,25 +600,26 @@ def _walk_mcap(file: pathlib.Path) -> list[BagMessage] | None:
     if len(buf) < 16 or buf[:8] != _MCAP_MAGIC or buf[-8:] != _MCAP_MAGIC:
         return None
     unpack = struct.unpack_from
+    head, mhead = _REC_HEAD.unpack_from, _MSG_HEAD.unpack_from
     schemas: dict[int, str] = {}
     channels: dict[int, tuple[str, str]] = {}
     out: list[BagMessage] = []
+    add = out.append
 
     def records(lo: int, hi: int) -> bool:
         pos = lo
         while pos < hi:
             if pos + 9 > hi:
                 return False
-            op = buf[pos]
-            ln, = unpack('<Q', buf, pos + 1)
+            op, ln = head(buf, pos)
             c = pos + 9
             pos = c + ln
             if pos > hi:
                 return False
             if op == _OP_MESSAGE:
-                cid, t = unpack('<H', buf, c)[0], unpack('<Q', buf, c + 6)[0]
+                cid, _, t = mhead(buf, c)
                 topic, msgtype = channels[cid]
-                out.append(BagMessage(topic, msgtype, t, buf[c + 22:pos]))
+                add(BagMessage(topic, msgtype, t, buf[c + 22:pos]))
             elif op == _OP_CHUNK:
                 n_c, = unpack('<I', buf, c + 28)
                 if buf[c + 32:c + 32 + n_c] != b'':     # compressed: not handled here

@@ -77,9 +77,16 @@ class _Unsupported(Exception):
 
 def _loop_refs(res: LoopResidual, idx: range, valid: list, steps: list, frozen=None):
     """Reference row of every row of one segment (the one LoopResidual.update reads),
-    -1 if none (-2: no base value); and the residual's (stored_idx per phase, pending)
-    after the last row.  frozen[k]: the profile is in FAULT when row k arrives (the
-    residual drops what is pending and stores only phases without a reference)."""
+    -1 if none (-2: no base value).  frozen[k]: the profile is in FAULT when row k
+    arrives (the residual drops what is pending and stores only phases without a
+    reference).  Without frozen rows: :func:`_loop_refs_vec`."""
+    if frozen is None or not any(frozen[k] for k in idx):
+        return _loop_refs_vec(res, idx, valid, steps)
+    return _loop_refs_loop(res, idx, valid, steps, frozen)
+
+
+def _loop_refs_loop(res: LoopResidual, idx: range, valid: list, steps: list, frozen):
+    """_loop_refs as LoopResidual.update does it, row by row (frozen: list or None)."""
     L, delay, warm = res.L, res.delay, res.warmup
     stored = [-1] * L
     pending: deque = deque()
@@ -103,7 +110,38 @@ def _loop_refs(res: LoopResidual, idx: range, valid: list, steps: list, frozen=N
         while len(pending) > delay:
             j = pending.popleft()
             stored[steps[j] % L] = j
-    return refs, stored, list(pending)
+    return refs
+
+
+def _loop_refs_vec(res: LoopResidual, idx: range, valid: list, steps: list) -> list:
+    """_loop_refs of a segment without frozen rows, vectorised.  The eligible rows E
+    (valid, past the warm-up) enter the pending queue in order and E[i] is stored while
+    row E[i + delay] is processed, after that row read its reference; so row k reads
+    the latest E[i] of its phase with i < cnt(k) = #{i: E[i + delay] < k}."""
+    a, b = idx.start, idx.stop
+    if b <= a:
+        return []
+    L, delay, warm = res.L, res.delay, res.warmup
+    stp = np.asarray(steps[a:b], dtype=np.int64)
+    v = np.asarray(valid[a:b], dtype=bool)
+    E = np.flatnonzero(v & (stp - stp[0] >= warm))
+    m = E.size
+    ref = np.full(b - a, -1, dtype=np.int64)
+    if m:
+        avail = np.full(m, b - a + 1, dtype=np.int64)          # never stored
+        if m > delay:
+            avail[:m - delay] = E[delay:]
+        cnt = np.searchsorted(avail, np.arange(b - a), side="left")
+        phase = stp % L
+        key = phase[E] * (m + 1) + np.arange(m)                 # sorted by phase, then i
+        o = np.argsort(key, kind="stable")
+        sk = key[o]
+        pos = np.searchsorted(sk, phase * (m + 1) + cnt, side="left") - 1
+        pc = np.maximum(pos, 0)
+        ok = (pos >= 0) & (sk[pc] // (m + 1) == phase)
+        ref = np.where(ok, E[o[pc]] + a, -1)
+    ref[~v] = -2
+    return ref.tolist()
 
 
 def _glr_values(stat: GLRStatistic, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -339,7 +377,7 @@ def _loop_values(res, stat, Bv, valid, U, frozen, segs, st_list, seg0, pos, act,
     for a, b in segs:
         if b <= pos:
             continue
-        refs, _, _ = _loop_refs(res, range(a, b), vl, st_list, fl)
+        refs = _loop_refs(res, range(a, b), vl, st_list, fl)
         ra = np.asarray(refs, dtype=np.int64)
         ok = ra >= 0
         j = np.where(ok, ra, a)

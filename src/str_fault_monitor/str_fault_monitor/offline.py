@@ -40,7 +40,7 @@ from typing import Sequence
 
 import numpy as np
 
-from str_dl_estimator.estimator import estimate_series
+from str_dl_estimator.estimator import EstimatorBank
 from str_dl_estimator.weights import (DLWeights, WeightsError, as_gain_matrix, load_weights,
                                       model_sha256, parse_gain, sha256_path)
 from str_driver import bagio
@@ -324,30 +324,53 @@ class BagEvaluation(BagRun):
 
 def run_estimator(bag, w: DLWeights, B=None) -> BagRun:
     """Read a bag (states + fault injections, one read) and run Eq. 6 over it (batch)."""
+    return run_estimators([bag], w, B)[0]
+
+
+def _read_bag(bag, w: DLWeights):
     bag = os.fspath(bag)
     if os.path.isfile(bag) and not bag.endswith(".mcap"):
         raise OfflineError(f"{bag}: not a rosbag2 bag (expected a bag folder or an .mcap "
                            f"file)")
     run = bagio.read_run(bag)               # one read of the bag for both topics
-    s, inj = run.states, run.injections
-    onset, kind = bagio.fault_onset(inj)
-    detail = next((i.detail for i in inj if i.fault != 0), "")
+    s = run.states
     ts = s.sample_period() if s.n >= 2 else float(w.ts)
     if abs(ts - w.ts) > TS_TOLERANCE * w.ts:
         raise OfflineError(f"{bag}: sample period {ts:.4g} s differs from the weights' "
                            f"ts {w.ts:.4g} s")
-    # the estimator restarts at every break of the steps, as the estimator node does;
-    # estimate_series runs the batch path (equal to the per-sample path to rounding)
-    parts = [estimate_series(w, s.X[a:b], B=gain_matrix(w, B))
-             for a, b in bagio.segments(s.step)] or [estimate_series(w, s.X, B=gain_matrix(w, B))]
-    est, err, dom, mass, r1 = (np.concatenate([getattr(p, f) for p in parts]) for f in
-                               ("estimate", "error", "in_domain", "mass", "one_step_error"))
-    valid = np.ones(s.n, dtype=bool)
-    for a, _ in bagio.segments(s.step):
-        valid[a] = False
-    return BagRun(bag, ts, s.step, s.stamp, s.X, est, err, dom, mass, tip_columns(w), onset,
-                  int(kind), detail, one_step=r1, one_step_valid=valid,
-                  domain_mass=mass / float(w.domain_reference))
+    return bag, run, ts
+
+
+def run_estimators(bags, w: DLWeights, B=None) -> list[BagRun]:
+    """:func:`run_estimator` of several bags: each read once, then ONE vectorised Eq. 6
+    pass over all their run segments (:meth:`EstimatorBank.series_many`: lattice boxes
+    shared between bags are gathered once), then each segment's recurrence.  The same
+    BagRuns as one run_estimator per bag."""
+    reads = [_read_bag(b, w) for b in bags]
+    # the estimator restarts at every break of the steps, as the estimator node does
+    pieces = []
+    for _, run, _ in reads:
+        s = run.states
+        pieces.append(bagio.segments(s.step) or [(0, s.n)])
+    bank = EstimatorBank([w], B=gain_matrix(w, B))
+    parts = iter(bank.series_many([run.states.X[a:c] for (_, run, _), segs in
+                                   zip(reads, pieces) for a, c in segs]))
+    out = []
+    for (bag, run, ts), segs in zip(reads, pieces):
+        s, inj = run.states, run.injections
+        onset, kind = bagio.fault_onset(inj)
+        detail = next((i.detail for i in inj if i.fault != 0), "")
+        ps = [next(parts) for _ in segs]
+        est, err, dom, mass, r1 = (np.concatenate([getattr(p, f)[:, 0] for p in ps])
+                                   for f in ("estimate", "error", "in_domain", "mass",
+                                             "one_step_error"))
+        valid = np.ones(s.n, dtype=bool)
+        for a, _ in bagio.segments(s.step):
+            valid[a] = False
+        out.append(BagRun(bag, ts, s.step, s.stamp, s.X, est, err, dom, mass, tip_columns(w),
+                          onset, int(kind), detail, one_step=r1, one_step_valid=valid,
+                          domain_mass=mass / float(w.domain_reference)))
+    return out
 
 
 def run_segments(run: BagRun) -> list[tuple[int, int]]:

@@ -19,9 +19,12 @@ import os
 import sys
 import time
 
-from .offline import evaluate_run, run_estimator
+from .offline import evaluate_run, run_estimators
 
 _CTX: dict = {}          # the job of the forked workers (set before the pool is made)
+# bags per task: their estimator runs share one vectorised pass (run_estimators); the
+# tasks are the same for any --jobs
+BAGS_PER_TASK = 8
 
 
 def default_jobs() -> int:
@@ -43,14 +46,17 @@ def _init(ctx: dict) -> None:
     _CTX.update(ctx)
 
 
-def _one(bag):
+def _task(bags):
     c = _CTX
-    run = run_estimator(bag, c["w"], c["B"])
-    ev = evaluate_run(run, c["th"], clear_samples=c["clear"], latch=c["latch"])
-    paper = None
-    if c["paper_th"] is not None and run.onset_step is not None:
-        paper = evaluate_run(run, c["paper_th"], clear_samples=c["clear"], latch=c["latch"])
-    return ev, paper
+    out = []
+    for run in run_estimators(bags, c["w"], c["B"]):
+        ev = evaluate_run(run, c["th"], clear_samples=c["clear"], latch=c["latch"])
+        paper = None
+        if c["paper_th"] is not None and run.onset_step is not None:
+            paper = evaluate_run(run, c["paper_th"], clear_samples=c["clear"],
+                                 latch=c["latch"])
+        out.append((ev, paper))
+    return out
 
 
 class Progress:
@@ -88,9 +94,10 @@ def evaluate_bags(bags, w, B, th, paper_th=None, *, clear_samples=10, latch=Fals
     _CTX.update(w=w, B=B, th=th, paper_th=paper_th, clear=clear_samples, latch=latch)
     out = []
     try:
-        jobs = max(1, min(int(jobs), len(bags)))
+        tasks = [bags[i:i + BAGS_PER_TASK] for i in range(0, len(bags), BAGS_PER_TASK)]
+        jobs = max(1, min(int(jobs), len(tasks)))
         if jobs == 1:
-            it = map(_one, bags)
+            it = map(_task, tasks)
             pool = None
         else:
             if _single_threaded():
@@ -100,12 +107,12 @@ def evaluate_bags(bags, w, B, th, paper_th=None, *, clear_samples=10, latch=Fals
                 w_plain.__dict__.pop("_dense_lookup_cache", None)
                 pool = multiprocessing.get_context("spawn").Pool(
                     jobs, initializer=_init, initargs=(dict(_CTX, w=w_plain),))
-            it = pool.imap(_one, bags, chunksize=max(1, len(bags) // (jobs * 8)))
+            it = pool.imap(_task, tasks)
         try:
-            for ev, paper in it:
-                out.append((ev, paper))
+            for res in it:
+                out.extend(res)
                 if progress is not None:
-                    progress.update(len(out), ev.samples)
+                    progress.update(len(out), sum(ev.samples for ev, _ in res))
         finally:
             if pool is not None:
                 pool.terminate()
