@@ -302,3 +302,33 @@ def test_plain_metadata_reader_equals_yaml(tmp_path):
                 '# comment\n' + text, text + "  storage_identifier: mcap\n"):
         assert bad != text
         assert _plain_metadata_files(bad) is None
+
+
+def test_fault_injection_decoder_equals_the_typestore():
+    """The FaultInjection CDR decoder of the fast reader == rosbags' on every committed
+    injection (and on details of every length mod 4, non-ASCII, empty); anything it
+    does not recognise (big endian, cut, bad lengths) is left to the typestore."""
+    from str_driver.bagio import (T_FAULT_INJECTION, TOPIC_FAULT_INJECTION, Injection,
+                                  _decode_fault_injection, read_messages, stamp_ns, typestore)
+    ts = typestore()
+
+    def ref(data):
+        m = ts.deserialize_cdr(data, T_FAULT_INJECTION)
+        return Injection(int(m.step), int(m.fault), str(m.detail), stamp_ns(m.header) * 1e-9)
+    payloads = [m.data for b in ALL_BAGS for m in read_messages(b, [TOPIC_FAULT_INJECTION])]
+    assert len(payloads) >= 24
+    cls = ts.types[T_FAULT_INJECTION]
+    hdr = ts.types['std_msgs/msg/Header']
+    tm = ts.types['builtin_interfaces/msg/Time']
+    for det in ('', 'x', 'ab', 'abc', 'abcd', 'mass 0.05 kg; öπ', 'a' * 301):
+        for frame in ('', 'w', 'world'):
+            msg = cls(header=hdr(stamp=tm(sec=12, nanosec=345), frame_id=frame), step=77,
+                      fault=3, detail=det)
+            payloads.append(bytes(ts.serialize_cdr(msg, T_FAULT_INJECTION)))
+    for data in payloads:
+        assert _decode_fault_injection(data) == ref(data)
+    good = payloads[0]
+    be = bytes(ts.serialize_cdr(ts.deserialize_cdr(good, T_FAULT_INJECTION), T_FAULT_INJECTION,
+                                little_endian=False))
+    for bad in (be, good[:-6], good[:10], b'', good[:-1] + b'x', good + b'\0' * 8):
+        assert _decode_fault_injection(bad) is None

@@ -461,10 +461,36 @@ def _injections(path, msgs) -> list[Injection]:
         if m.msgtype != T_FAULT_INJECTION:
             raise BagError(f'{path}: topic {TOPIC_FAULT_INJECTION} has type {m.msgtype}, '
                            f'expected {T_FAULT_INJECTION}')
-        msg = m.decode(str(path), i)
-        out.append(Injection(int(msg.step), int(msg.fault), str(msg.detail),
-                             stamp_ns(msg.header) * 1e-9))
+        got = _decode_fault_injection(m.data)
+        if got is None:            # not the plain layout: the typestore decodes (or words
+            msg = m.decode(str(path), i)           # the error)
+            got = Injection(int(msg.step), int(msg.fault), str(msg.detail),
+                            stamp_ns(msg.header) * 1e-9)
+        out.append(got)
     return sorted(out, key=lambda i: i.step)
+
+
+def _decode_fault_injection(data: bytes) -> Injection | None:
+    """A FaultInjection CDR payload (little endian) without the rosbags typestore (whose
+    import costs each offline process ~0.15 s); None for anything unexpected."""
+    try:
+        if len(data) < 4 or data[0] != 0 or data[1] != 1:
+            return None
+        b = memoryview(data)[4:]
+        sec, nsec, n_frame = struct.unpack_from('<iII', b, 0)
+        if n_frame < 1 or b[12 + n_frame - 1] != 0:
+            return None
+        o = (12 + n_frame + 3) // 4 * 4
+        step, fault = struct.unpack_from('<IB', b, o)
+        o = (o + 5 + 3) // 4 * 4
+        n_det, = struct.unpack_from('<I', b, o)
+        end = o + 4 + n_det
+        if n_det < 1 or end > len(b) or b[end - 1] != 0 or len(b) - end > 3:
+            return None
+        detail = bytes(b[o + 4:end - 1]).decode('utf-8')
+    except (struct.error, IndexError, UnicodeDecodeError):
+        return None
+    return Injection(int(step), int(fault), detail, (sec * 1_000_000_000 + nsec) * 1e-9)
 
 
 # ---------------------------------------------------------------------------- one pass
