@@ -248,13 +248,23 @@ def test_fast_detector_many_episodes(runs, scale, opts, monkeypatch):
         raise AssertionError('fast pass fell back to run_detector')
     monkeypatch.setattr(fd, 'run_detector', no_fallback)
     kinds = collections.Counter()
-    for r in rs[::3]:
-        inp = r.detector_inputs()
-        s1, s2 = {}, {}
-        a = ref(th, r.tip_error, statistics=s1, **opts, **inp)
-        b = run_detector_fast(th, r.tip_error, statistics=s2, **opts, **inp)
-        _same((a, s1), (b, s2))
-        kinds.update((e.profile, e.kind) for e in b[1])
+    keep = np.r_[0:200, 230:430, 433:500, 505:720]      # gaps inside fault episodes
+    for i, r in enumerate(rs[::3]):
+        inp = dict(r.detector_inputs(), tip_error=r.tip_error)
+        variants = [inp]
+        if i % 2 == 0 and r.samples == 720:
+            cut = {k: (None if v is None else np.asarray(v)[keep]) for k, v in inp.items()}
+            st = cut['steps'].copy()
+            st[450:] = np.arange(len(st) - 450)             # and a restart from step 0
+            variants += [cut, dict(cut, steps=st)]
+        for v in variants:
+            v = dict(v)
+            err = v.pop('tip_error')
+            s1, s2 = {}, {}
+            a = ref(th, err, statistics=s1, **opts, **v)
+            b = run_detector_fast(th, err, statistics=s2, **opts, **v)
+            _same((a, s1), (b, s2))
+            kinds.update((e.profile, e.kind) for e in b[1])
     if not opts.get('latch'):
         for prof in ('fast', 'direct') + (('default',) if scale >= 0.5 else ()):
             assert kinds[(prof, 'CLEARED')] >= 2, kinds
