@@ -271,11 +271,28 @@ def test_fast_detector_many_episodes(runs, scale, opts, monkeypatch):
             assert kinds[(prof, 'DETECTED')] > kinds[(prof, 'CLEARED')] / 2, kinds
 
 
+def _references_of(res, steps, valid, frozen):
+    """The stored step LoopResidual.update reads at every row (-1 none, -2 no base value),
+    driving the real LoopResidual with ``frozen`` per row."""
+    from str_fault_monitor.sequential import Sample
+    res.reset()
+    out = []
+    for k, st in enumerate(steps):
+        res.frozen = bool(frozen[k])
+        p = st % res.L
+        before = int(res._step[p])
+        s = Sample(st, np.zeros(3), np.full(3, float(k)), bool(valid[k]), np.zeros(2), None)
+        r, _ = res.update(s)
+        out.append(-2 if not valid[k] else before)
+    return out
+
+
 @pytest.mark.parametrize('seed', range(6))
-def test_loop_references_vectorised_equal_the_row_by_row_rule(seed):
-    """_loop_refs_vec (no frozen rows) == the rule of LoopResidual.update row by row,
-    for random loop lengths, warm-ups, delays, invalid rows and short segments."""
-    from str_fault_monitor.fastdetect import _loop_refs_loop, _loop_refs_vec
+def test_loop_references_equal_loop_residual(seed):
+    """The offline reference rules (vectorised without frozen rows; row by row with the
+    profile in FAULT or not, resumed block by block) == what LoopResidual.update reads,
+    for random loop lengths, warm-ups, delays, invalid rows and FAULT episodes."""
+    from str_fault_monitor.fastdetect import _LoopState, _loop_refs_vec, _refs_step
     from str_fault_monitor.sequential import LoopResidual
     rng = np.random.default_rng(seed)
     for _ in range(40):
@@ -283,14 +300,27 @@ def test_loop_references_vectorised_equal_the_row_by_row_rule(seed):
         res = LoopResidual(loop_length=L, warmup=int(rng.integers(0, 3 * L)),
                            reference_delay=int(rng.integers(0, L)))
         n = int(rng.integers(1, 8 * L))
-        a = int(rng.integers(0, 5))
-        steps = [-7] * a + (int(rng.integers(0, 500)) + np.arange(n)).tolist()
-        valid = [True] * len(steps)
-        for k in rng.choice(len(steps), size=int(rng.integers(0, 4)), replace=True):
+        steps = (int(rng.integers(0, 500)) + np.arange(n)).tolist()
+        valid = [True] * n
+        for k in rng.choice(n, size=int(rng.integers(0, 4)), replace=True):
             valid[int(k)] = False
-        idx = range(a, len(steps))
-        assert _loop_refs_vec(res, idx, valid, steps) == \
-            _loop_refs_loop(res, idx, valid, steps, None)
+
+        def as_steps(refs):
+            return [r if r < 0 else steps[r] for r in refs]
+        want = _references_of(res, steps, valid, [False] * n)
+        assert as_steps(_loop_refs_vec(res, range(0, n), valid, steps)) == want
+        # FAULT episodes: blocks of constant frozen
+        cuts = sorted(set(rng.integers(1, n, size=int(rng.integers(0, 6))).tolist())) \
+            if n > 1 else []
+        frozen, f = [], bool(rng.integers(0, 2))
+        for a, b in zip([0] + cuts, cuts + [n]):
+            frozen += [f] * (b - a)
+            f = not f
+        want = _references_of(res, steps, valid, frozen)
+        state, got = _LoopState(L), []
+        for a, b in zip([0] + cuts, cuts + [n]):
+            got += _refs_step(res, range(a, b), valid, steps, frozen[a], state)
+        assert as_steps(got) == want
 
 
 def test_plain_metadata_reader_equals_yaml(tmp_path):

@@ -75,44 +75,6 @@ class _Unsupported(Exception):
     pass
 
 
-def _loop_refs(res: LoopResidual, idx: range, valid: list, steps: list, frozen=None):
-    """Reference row of every row of one segment (the one LoopResidual.update reads),
-    -1 if none (-2: no base value).  frozen[k]: the profile is in FAULT when row k
-    arrives (the residual drops what is pending and stores only phases without a
-    reference).  Without frozen rows: :func:`_loop_refs_vec`."""
-    if frozen is None or not any(frozen[k] for k in idx):
-        return _loop_refs_vec(res, idx, valid, steps)
-    return _loop_refs_loop(res, idx, valid, steps, frozen)
-
-
-def _loop_refs_loop(res: LoopResidual, idx: range, valid: list, steps: list, frozen):
-    """_loop_refs as LoopResidual.update does it, row by row (frozen: list or None)."""
-    L, delay, warm = res.L, res.delay, res.warmup
-    stored = [-1] * L
-    pending: deque = deque()
-    first = None
-    refs = []
-    for k in idx:
-        if first is None:
-            first = steps[k]
-        if not valid[k]:
-            refs.append(-2)
-            continue
-        refs.append(stored[steps[k] % L])
-        if steps[k] - first >= warm:
-            pending.append(k)
-        if frozen is not None and frozen[k]:
-            for j in pending:
-                if stored[steps[j] % L] < 0:
-                    stored[steps[j] % L] = j
-            pending.clear()
-            continue
-        while len(pending) > delay:
-            j = pending.popleft()
-            stored[steps[j] % L] = j
-    return refs
-
-
 def _loop_refs_vec(res: LoopResidual, idx: range, valid: list, steps: list) -> list:
     """_loop_refs of a segment without frozen rows, vectorised.  The eligible rows E
     (valid, past the warm-up) enter the pending queue in order and E[i] is stored while
@@ -232,7 +194,7 @@ def _fast(th, errors, in_domain, steps, *, clear_samples, latch, warn_fraction, 
         ood[k] = run
     holds_any |= ood >= th.out_of_domain_samples
     # sequential profiles
-    seq_val, seq_act, seq_R = {}, {}, {}
+    seq_val, seq_act, seq_R, seq_res = {}, {}, {}, {}
     for name in seq:
         prof, pipe = th.profiles[name], det._pipes[name]
         res = pipe.residual
@@ -254,6 +216,7 @@ def _fast(th, errors, in_domain, steps, *, clear_samples, latch, warn_fraction, 
         if isinstance(res, DirectResidual):
             act, vals = valid.copy(), np.zeros(n)
             R = np.where(valid[:, None], Bv, np.nan)
+            seq_res[name] = R
             # active runs, cut at segment starts (the pipeline resets there)
             edges = np.flatnonzero(np.diff(np.r_[0, act.astype(np.int8), 0]))
             for c, d in zip(edges[::2].tolist(), edges[1::2].tolist()):
@@ -261,8 +224,8 @@ def _fast(th, errors, in_domain, steps, *, clear_samples, latch, warn_fraction, 
                 for c1, d1 in zip(cuts[:-1], cuts[1:]):
                     vals[c1:d1], _ = _glr_values(pipe.statistic, R[c1:d1])
         else:
-            act, vals = _loop_values(res, pipe.statistic, Bv, valid, U, None, segs, st_list,
-                                     seg0, 0, np.zeros(n, dtype=bool), np.zeros(n))
+            act, vals, seq_res[name] = _loop_values(res, pipe.statistic, Bv, valid, U, segs,
+                                                    st_list)
         seq_val[name], seq_act[name], seq_R[name] = vals, act, (Bv, valid, U)
         holds_any |= act & (vals > prof.threshold)
     if statistics is not None:
@@ -309,21 +272,18 @@ def _fast(th, errors, in_domain, steps, *, clear_samples, latch, warn_fraction, 
             continue
         pipe = det._pipes[name]
         vals, act = seq_val[name], seq_act[name]
-        Bv, valid, U = seq_R[name]
-        trans, pos, fault = [], 0, False
-        frozen = np.zeros(n, dtype=bool)
-        while pos < n:
-            holds = act & (vals > prof.threshold)
-            k = _next_transition(holds, dom & act & ~holds, C, latch, pos, fault)
-            if k is None:
-                break
-            trans.append(("CLEARED" if fault else "DETECTED", k))
-            fault = not fault
-            pos = k + 1
-            if isinstance(pipe.residual, LoopResidual) and pos < n:
-                frozen[pos:] = fault          # the residual stops storing while in FAULT
-                act, vals = _loop_values(pipe.residual, pipe.statistic, Bv, valid, U,
-                                         frozen, segs, st_list, seg0, pos, act, vals)
+        holds = act & (vals > prof.threshold)
+        if not isinstance(pipe.residual, LoopResidual):
+            trans = _machine(holds, dom & act & ~holds, C, latch)
+        else:
+            trans = []
+            k1 = _next_transition(holds, dom & act & ~holds, C, latch, 0, False)
+            if k1 is not None:              # from here on the residual's state matters
+                Bv, valid, U = seq_R[name]
+                act, vals = act.copy(), vals.copy()
+                trans = [("DETECTED", k1)] + _loop_after(
+                    pipe.residual, pipe.statistic, prof.threshold, C, latch, Bv, valid, U,
+                    dom, segs, st_list, act, vals, seq_res[name], k1)
         if statistics is not None:
             statistics[name] = np.where(act, vals, 0.0)
         holds = act & (vals > prof.threshold)
@@ -342,17 +302,19 @@ def _fast(th, errors, in_domain, steps, *, clear_samples, latch, warn_fraction, 
 def _next_transition(holds, counts, C, latch, pos, fault):
     """Row of the machine's next event from row ``pos`` on (None: none): the first row
     where the rule holds (HEALTHY), or where ``counts`` has held for C consecutive rows
-    counted from ``pos`` (FAULT: the clear counter starts at 0 after a detection)."""
-    if not fault:
-        h = np.flatnonzero(holds[pos:])
-        return pos + int(h[0]) if h.size else None
-    if latch:
-        return None
-    c = counts[pos:]
-    idx = np.arange(c.size)
-    last_miss = np.maximum.accumulate(np.where(c, -1, idx))
-    done = np.flatnonzero(idx - last_miss >= C)
-    return pos + int(done[0]) if done.size else None
+    counted from ``pos`` (FAULT: the clear counter starts at 0 after a transition).
+    Looked for in blocks that double from _HORIZON rows, so a run with many episodes
+    costs about one pass."""
+    n, H, clear = holds.size, _HORIZON, 0
+    while pos < n:
+        e = min(n, pos + H)
+        k, clear = _scan(holds[pos:e], counts[pos:e], C, latch, fault, clear)
+        if k is not None:
+            return pos + k
+        if fault and latch:
+            return None
+        pos, H = e, 2 * H
+    return None
 
 
 def _machine(holds, counts, C, latch):
@@ -368,29 +330,152 @@ def _machine(holds, counts, C, latch):
     return out
 
 
-def _loop_values(res, stat, Bv, valid, U, frozen, segs, st_list, seg0, pos, act, vals):
-    """(act, vals) of a loop-residual profile with the residual frozen where ``frozen``
-    (rows before ``pos`` are unchanged; the segments from the one holding ``pos`` are
-    recomputed)."""
-    act, vals = act.copy(), vals.copy()
-    vl, fl = valid.tolist(), (None if frozen is None else frozen.tolist())
+def _loop_values(res, stat, Bv, valid, U, segs, st_list):
+    """(act, vals, residuals) of a loop-residual profile that is never frozen (what it
+    computes up to its first detection), every segment vectorised."""
+    n = len(st_list)
+    act, vals, R_all = np.zeros(n, dtype=bool), np.zeros(n), np.full((n, 3), np.nan)
+    vl = valid.tolist()
     for a, b in segs:
-        if b <= pos:
-            continue
-        refs = _loop_refs(res, range(a, b), vl, st_list, fl)
-        ra = np.asarray(refs, dtype=np.int64)
-        ok = ra >= 0
-        j = np.where(ok, ra, a)
-        du = np.max(np.abs(U[a:b] - U[j]), axis=1)
-        sa = ok & ~(du > res.tol)
-        R = np.full((b - a, 3), np.nan)
-        R[sa] = Bv[a:b][sa] - Bv[j[sa]]
+        ra = np.asarray(_loop_refs_vec(res, range(a, b), vl, st_list), dtype=np.int64)
+        sa, R = _residuals(res, ra, a, b, Bv, U)
         v = np.zeros(b - a)
-        edges = np.flatnonzero(np.diff(np.r_[0, sa.astype(np.int8), 0]))
-        for c, d in zip(edges[::2].tolist(), edges[1::2].tolist()):
+        for c, d in _runs(sa):
             v[c:d], _ = _glr_values(stat, R[c:d])
-        act[a:b], vals[a:b] = sa, v
-    return act, vals
+        act[a:b], vals[a:b], R_all[a:b] = sa, v, R
+    return act, vals, R_all
+
+
+def _residuals(res, ra, a, b, Bv, U):
+    """Active flags and residuals (NaN where inactive) of rows [a, b) given their
+    reference rows ``ra`` (LoopResidual.update: no reference, or the input differs)."""
+    ok = ra >= 0
+    j = np.where(ok, ra, a)
+    du = np.max(np.abs(U[a:b] - U[j]), axis=1)
+    sa = ok & ~(du > res.tol)
+    R = np.full((b - a, 3), np.nan)
+    R[sa] = Bv[a:b][sa] - Bv[j[sa]]
+    return sa, R
+
+
+def _runs(flag) -> list:
+    """[c, d) ranges of consecutive True."""
+    edges = np.flatnonzero(np.diff(np.r_[0, flag.astype(np.int8), 0]))
+    return list(zip(edges[::2].tolist(), edges[1::2].tolist()))
+
+
+class _LoopState:
+    """What a LoopResidual holds between samples: stored row per phase, pending rows,
+    the first step of the run."""
+
+    __slots__ = ("stored", "pending", "first")
+
+    def __init__(self, L: int):
+        self.stored, self.pending, self.first = [-1] * L, deque(), None
+
+    def copy(self) -> "_LoopState":
+        c = _LoopState.__new__(_LoopState)
+        c.stored, c.pending, c.first = list(self.stored), deque(self.pending), self.first
+        return c
+
+
+def _refs_step(res, rows: range, valid: list, steps: list, frozen: bool, state) -> list:
+    """Reference rows of ``rows`` from ``state`` (updated in place), the profile in FAULT
+    (frozen) or not for all of them: LoopResidual.update's storing rules."""
+    L, delay, warm = res.L, res.delay, res.warmup
+    stored, pending, first = state.stored, state.pending, state.first
+    refs = []
+    for k in rows:
+        if first is None:
+            first = steps[k]
+        if not valid[k]:
+            refs.append(-2)
+            continue
+        refs.append(stored[steps[k] % L])
+        if steps[k] - first >= warm:
+            pending.append(k)
+        if frozen:
+            for j in pending:
+                if stored[steps[j] % L] < 0:
+                    stored[steps[j] % L] = j
+            pending.clear()
+        else:
+            while len(pending) > delay:
+                j = pending.popleft()
+                stored[steps[j] % L] = j
+    state.first = first
+    return refs
+
+
+_HORIZON = 256        # rows looked at first after a transition (doubled until one is found)
+
+
+def _loop_after(res, stat, thr, C, latch, Bv, valid, U, dom, segs, st_list, act, vals, R0,
+                k1):
+    """Transitions of a loop-residual profile after its first DETECTED at row k1, with
+    the residual frozen while in FAULT; act / vals (exact up to k1) are completed in
+    place.  The residual's state, the statistic's window (the last M - 1 residuals of the
+    active run) and the clear counter are carried from block to block; a block ends at a
+    transition or after a horizon that doubles while nothing happens, so every row is
+    computed about once however many episodes the run has."""
+    n, M, L = len(st_list), stat.M, res.L
+    vl = valid.tolist()
+    si = next(i for i, (a, b) in enumerate(segs) if a <= k1 < b)
+    a, b = segs[si]
+    state = _LoopState(L)
+    _refs_step(res, range(a, k1 + 1), vl, st_list, False, state)
+    c = k1
+    while c > a and act[c - 1]:
+        c -= 1
+    tail = R0[max(c, k1 - M + 2):k1 + 1] if M > 1 else np.zeros((0, 3))
+    trans, fault, clear, pos, H = [], True, 0, k1 + 1, _HORIZON
+    while pos < n:
+        if pos >= b:                                  # a new segment: the pipeline resets
+            si += 1
+            a, b = segs[si]
+            state, tail = _LoopState(L), np.zeros((0, 3))
+        e = min(b, pos + H)
+        st2 = state.copy()
+        ra = np.asarray(_refs_step(res, range(pos, e), vl, st_list, fault, st2), dtype=np.int64)
+        sa, R = _residuals(res, ra, pos, e, Bv, U)
+        v = np.zeros(e - pos)
+        for c0, d0 in _runs(sa):
+            pre = tail if c0 == 0 else np.zeros((0, 3))
+            v[c0:d0] = _glr_values(stat, np.vstack([pre, R[c0:d0]]))[0][len(pre):]
+        hb = sa & (v > thr)
+        k, clear_end = _scan(hb, dom[pos:e] & sa & ~hb, C, latch, fault, clear)
+        stop = e if k is None else pos + k + 1
+        act[pos:stop], vals[pos:stop] = sa[:stop - pos], v[:stop - pos]
+        # the statistic's window after row stop - 1: the active run ending there
+        if not sa[stop - pos - 1]:
+            tail = np.zeros((0, 3))
+        else:
+            runs = _runs(sa[:stop - pos])
+            c0 = runs[-1][0]
+            rows = R[c0:stop - pos]
+            tail = (np.vstack([tail, rows]) if c0 == 0 else rows)[-(M - 1):] if M > 1 \
+                else np.zeros((0, 3))
+        if k is None:
+            state, clear, pos, H = st2, clear_end, e, 2 * H
+            continue
+        _refs_step(res, range(pos, stop), vl, st_list, fault, state)   # state after row k
+        trans.append(("CLEARED" if fault else "DETECTED", stop - 1))
+        fault, clear, pos, H = not fault, 0, stop, _HORIZON
+    return trans
+
+
+def _scan(holds, counts, C, latch, fault, clear):
+    """(row of the next transition in this block or None, clear counter at its end)."""
+    if not fault:
+        h = np.flatnonzero(holds)
+        return (int(h[0]) if h.size else None), 0
+    if latch:
+        return None, 0
+    idx = np.arange(counts.size)
+    last_miss = np.maximum.accumulate(np.where(counts, -1, idx))
+    rl = np.where(last_miss < 0, idx + 1 + clear, idx - last_miss)
+    done = np.flatnonzero(rl >= C)
+    return (int(done[0]) if done.size else None), (int(rl[-1]) if rl.size else clear)
 
 
 def _trailing_run_start(flag: np.ndarray, kp: int, a: int):
