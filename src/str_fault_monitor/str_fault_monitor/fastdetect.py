@@ -479,9 +479,16 @@ def _scan(holds, counts, C, latch, fault, clear):
 
 
 def _trailing_run_start(flag: np.ndarray, kp: int, a: int):
-    """First row of the run of True ending at kp inside [a, kp], None if flag[kp] False."""
+    """First row of the run of True ending at kp inside [a, kp], None if flag[kp] False
+    (looked for backwards in doubling windows: cost ~ the run's length)."""
     if not flag[kp]:
         return None
-    f = flag[a:kp + 1][::-1]
-    off = int(np.argmin(f)) if not f.all() else f.size
-    return kp - off + 1
+    H = 64
+    while True:
+        lo = max(a, kp - H + 1)
+        miss = np.flatnonzero(~flag[lo:kp + 1])
+        if miss.size:
+            return lo + int(miss[-1]) + 1
+        if lo == a:
+            return a
+        H *= 2
