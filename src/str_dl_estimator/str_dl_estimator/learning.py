@@ -199,7 +199,8 @@ def train(X, ts: float, *, lattice: Lattice | None = None, m: int = DEFAULT_M,
           margin: float = DEFAULT_MARGIN, width_factor: float = DEFAULT_WIDTH_FACTOR,
           truncation: float = DEFAULT_TRUNCATION, a: float = DEFAULT_A,
           alpha: float = DEFAULT_ALPHA, P=None, window=None,
-          iota: float = DEFAULT_IOTA, segments=None, progress=None) -> TrainResult:
+          iota: float = DEFAULT_IOTA, segments=None, progress=None,
+          method: str = "blocked") -> TrainResult:
     """Fast sparse DL training (Eqs. 3-5) on X (n_samples, n) sampled every ts s.
 
     lattice: given, or built from X (m, margin, width_factor, truncation).
@@ -216,12 +217,13 @@ def train(X, ts: float, *, lattice: Lattice | None = None, m: int = DEFAULT_M,
     if segments is None:
         segments = [(0, X.shape[0])]
     return _learn(X, ts, segments, lattice=lat, a=a, alpha=alpha, P=P, window=window,
-                  iota=iota, progress=progress)
+                  iota=iota, progress=progress, method=method)
 
 
 def _learn(X, ts: float, segments, *, lattice: Lattice, a: float = DEFAULT_A,
                    alpha: float = DEFAULT_ALPHA, P=None, window=None,
-                   iota: float = DEFAULT_IOTA, progress=None) -> TrainResult:
+                   iota: float = DEFAULT_IOTA, progress=None,
+                   method: str = "blocked") -> TrainResult:
     """Eqs. 3-5 on X (n_samples, n) split into segments [(s0, s1), ...] (s1 exclusive,
     contiguous, covering 0..n_samples-1 in order).  Weights carry over from segment to
     segment; the identifier restarts at each segment's first sample (xhat = x, e = 0,
@@ -231,6 +233,8 @@ def _learn(X, ts: float, segments, *, lattice: Lattice, a: float = DEFAULT_A,
     """
     if not (math.isfinite(ts) and ts > 0):
         raise ValueError(f"sample period ts must be > 0, got {ts!r}")
+    if method not in ("blocked", "steps"):
+        raise ValueError(f"method must be 'blocked' or 'steps', got {method!r}")
     X = np.asarray(X, dtype=np.float64)
     if X.ndim != 2 or X.shape[1] != lattice.n or X.shape[0] < 1:
         raise ValueError(f"training data must be (n_samples, {lattice.n}), got {X.shape}")
@@ -278,40 +282,66 @@ def _learn(X, ts: float, segments, *, lattice: Lattice, a: float = DEFAULT_A,
     first_l, eq3_l, upd_l = first.tolist(), eq3.tolist(), upd.tolist()
     ssl = ss.tolist()
     e_prev = np.zeros(n)
+    blocked = method == "blocked"
+    if blocked:
+        # the recurrence in the eigenbasis of P (Q = I for a diagonal P: no rotation)
+        if np.count_nonzero(P - np.diag(np.diag(P))) == 0:
+            Q, lam_c = None, alpha * np.diag(P)
+        else:
+            ev, Q = np.linalg.eigh(P)
+            lam_c = alpha * ev
+        lam_u, lam_i = np.unique(lam_c, return_inverse=True)
+        lam_groups = [(float(v), np.flatnonzero(lam_i == j)) for j, v in enumerate(lam_u)]
+        beta = np.zeros(n_samples)                       # U_q = beta_q alpha P (e_q - a e_q-1)
+        beta[1:] = -1.0 / (1.0 + lam * ss[:-1])
+        beta[~upd] = 0.0
+        dX = np.zeros((n_samples, n))                    # x[k] - x[k+1] where Eq. 3 runs
+        dX[:-1] = X[:-1] - X[1:]
+        dX[~eq3] = 0.0
+        er = np.zeros((n_samples, n))                    # e (rotated by Q if P is not diagonal)
+        box_id = _box_ids(starts, m)
+        xhat[0] = X[0]
+        ws = _Work(a)
     for c0 in range(0, n_samples, _CHUNK):
         c1 = min(c0 + _CHUNK, n_samples)
         rows = np.arange(c0 - 1, c1)                     # sample c0-1: box of the 1st update
         left, right = _half_products(F, np.maximum(rows, 0))
-        # What[c0]^T S_loc(x[k]) per box (What[0] = 0)
-        base = _box_read_each(W5, starts[c0:c1], left[1:], right[1:], L) if c0 else None
         # per-dimension 1-D factors on the whole index range (zero outside the box and
         # for the rows past the data: every kernel panel has the same shape whatever K,
         # so a run and its prefix give bit-identical xhat; BLAS results depend on shape)
         E = _extended(np.arange(c0 - 1, c0 + _CHUNK), starts, F, m)   # n x (C + 1, m)
-        for r0 in range(c0, c1, _PANEL):
-            r1, re = min(r0 + _PANEL, c1), r0 - c0 + _PANEL
-            # G[k - r0, q - c0] = S_loc(x[k]) . S_loc(x[q-1]),  k in [r0, r1), q in [c0, r1)
-            G = E[0][r0 - c0 + 1:re + 1] @ E[0][:re].T
-            for d in range(1, n):
-                G *= E[d][r0 - c0 + 1:re + 1] @ E[d][:re].T
-            for k in range(r0, r1):
-                if first_l[k]:
-                    xhat[k] = X[k]                       # identifier restart: e[s0] = 0
-                    e_prev = np.zeros(n)                 # e[s0 - 1] := 0
-                if not eq3_l[k]:
-                    continue
-                e_k = xhat[k] - X[k]
-                if upd_l[k]:                             # Eq. 4 on the box of S(x[k-1])
-                    U[k] = (aP @ (e_k - a * e_prev)) * (-1.0 / (1.0 + lam * ssl[k - 1]))
-                # Eq. 3: What[k+1]^T S(x[k]) = What[c0]^T S(x[k]) + sum_q G[k, q] U[q]
-                y = G[k - r0, :k + 1 - c0] @ U[c0:k + 1]
-                if base is not None:
-                    y += base[k - c0]
-                xhat[k + 1] = X[k] + a * e_k + ts * y
-                e_prev = e_k
-                if progress is not None and k % tick == 0:
-                    progress(k, n_samples)
-        del G, E, base
+        if blocked:
+            base = (_box_read_fixed(W5, starts[c0:c1], left[1:], right[1:], L,
+                                    box_id[c0:c1]) if c0 else None)
+            _chunk_blocked(c0, c1, E, base, er, U, xhat, X, dX, beta, eq3, upd, ts, a, aP,
+                           Q, lam_groups, n_samples, progress, ws)
+            del E, base
+        else:
+            base = _box_read_each(W5, starts[c0:c1], left[1:], right[1:], L) if c0 else None
+            for r0 in range(c0, c1, _PANEL):
+                r1, re = min(r0 + _PANEL, c1), r0 - c0 + _PANEL
+                # G[k - r0, q - c0] = S_loc(x[k]) . S_loc(x[q-1]),  k in [r0, r1), q in [c0, r1)
+                G = E[0][r0 - c0 + 1:re + 1] @ E[0][:re].T
+                for d in range(1, n):
+                    G *= E[d][r0 - c0 + 1:re + 1] @ E[d][:re].T
+                for k in range(r0, r1):
+                    if first_l[k]:
+                        xhat[k] = X[k]                       # identifier restart: e[s0] = 0
+                        e_prev = np.zeros(n)                 # e[s0 - 1] := 0
+                    if not eq3_l[k]:
+                        continue
+                    e_k = xhat[k] - X[k]
+                    if upd_l[k]:                             # Eq. 4 on the box of S(x[k-1])
+                        U[k] = (aP @ (e_k - a * e_prev)) * (-1.0 / (1.0 + lam * ssl[k - 1]))
+                    # Eq. 3: What[k+1]^T S(x[k]) = What[c0]^T S(x[k]) + sum_q G[k, q] U[q]
+                    y = G[k - r0, :k + 1 - c0] @ U[c0:k + 1]
+                    if base is not None:
+                        y += base[k - c0]
+                    xhat[k + 1] = X[k] + a * e_k + ts * y
+                    e_prev = e_k
+                    if progress is not None and k % tick == 0:
+                        progress(k, n_samples)
+            del G, E, base
         q = np.flatnonzero(upd[c0:c1]) + c0
         # the update of step q is on the box of sample q - 1 = row q - c0 of left/right
         if c1 < n_samples:                               # What: weight 1, fix Wbar later
@@ -335,16 +365,9 @@ def _learn(X, ts: float, segments, *, lattice: Lattice, a: float = DEFAULT_A,
 
     exc = np.zeros(lat.N)                                # excitation (N,)
     rc = _core_radius(lat, iota)
-    for c0 in range(0, n_samples, _EXC_CHUNK):
-        c1 = min(c0 + _EXC_CHUNK, n_samples)
-        _excitation(exc, lat, starts[c0:c1], nearest[c0:c1], [f[c0:c1] for f in F], L, rc)
+    _excitation(exc, lat, starts, nearest, F, L, rc)
     trained5 = (exc >= iota).reshape(shape)
-    masses = np.empty(n_samples)
-    for c0 in range(0, n_samples, _CHUNK):
-        c1 = min(c0 + _CHUNK, n_samples)
-        left, right = _half_products(F, np.arange(c0, c1))
-        masses[c0:c1] = _box_read(trained5, starts[c0:c1], left, right, L)
-        del left, right
+    masses = _masses(trained5, starts, F, L, _box_ids(starts, m))
     del trained5
     cand = np.flatnonzero(touched)                       # all other rows are exactly zero
     del touched
@@ -360,8 +383,9 @@ def _learn(X, ts: float, segments, *, lattice: Lattice, a: float = DEFAULT_A,
 
 
 _CHUNK = 1024       # samples per kernel chunk (What materialised between chunks)
-_PANEL = 128        # kernel rows computed at a time (divides _CHUNK)
-_EXC_CHUNK = 256    # samples per excitation update
+_PANEL = 64         # kernel rows computed (and solved, blocked path) at a time (divides _CHUNK)
+_READ_BATCH = 16    # samples per What read (blocked path)
+_EXC_CHUNK = 4096   # samples per excitation / in-domain mass pass (bounds the memory)
 
 
 def _extended(rows, starts, F, m):
@@ -378,14 +402,132 @@ def _extended(rows, starts, F, m):
 
 
 def _groups(keys):
-    """Rows with equal keys (2-D int array), grouped: list of index arrays."""
+    """Rows with equal keys (2-D nonnegative int array), grouped: list of index arrays,
+    the groups in the lexicographic order of their keys, each in ascending row order."""
     if keys.shape[0] == 0:
         return []
-    _, inv = np.unique(keys, axis=0, return_inverse=True)
-    inv = inv.reshape(-1)
-    order = np.argsort(inv, kind="stable")
-    cuts = np.flatnonzero(np.diff(inv[order])) + 1
+    keys = np.asarray(keys, dtype=np.int64)
+    flat = np.ravel_multi_index(tuple(keys.T), tuple(int(v) + 1 for v in keys.max(axis=0)))
+    return _split_ids(flat)
+
+
+def _split_ids(ids):
+    """Rows with equal (1-D int) ids, grouped in the order of the ids, each group in
+    ascending row order."""
+    order = np.argsort(ids, kind="stable")
+    cuts = np.flatnonzero(np.diff(ids[order])) + 1
     return np.split(order, cuts)
+
+
+def _box_ids(starts, m):
+    """(K,) int64: the flat index of each sample's box start (equal boxes, equal ids;
+    ordered like the box starts, lexicographically)."""
+    return np.ravel_multi_index(tuple(np.asarray(starts, np.int64).T), (m,) * starts.shape[1])
+
+
+def _chunk_blocked(c0, c1, E, base, er, U, xhat, X, dX, beta, eq3, upd, ts, a, aP, Q,
+                   lam_groups, n_samples, progress, ws):
+    """Eqs. 3-4 on the chunk [c0, c1) as one lower-triangular linear system, solved by
+    blocked forward substitution (module docstring, "Blocked solve").  Writes
+    er[c0+1 .. c1] (e, in the eigenbasis of P when Q is not None), xhat[c0+1 .. c1] and
+    U[c0 .. c1-1].  E: the chunk's extended 1-D factors (rows c0-1 .. c0+_CHUNK-1);
+    base: What[c0]^T S_loc(x[k]) for k in the chunk (None: What[c0] = 0); ws: work
+    buffers (_Work)."""
+    n = X.shape[1]
+    C, B, cn = _CHUNK, _PANEL, c1 - c0
+    rot = (lambda v: v) if Q is None else (lambda v: v @ Q)
+    unrot = (lambda v: v) if Q is None else (lambda v: v @ Q.T)
+    bq = np.zeros(C)                                     # rows past the data: no Eq. 3/4
+    bq[:cn] = beta[c0:c1]
+    q3 = np.zeros((C, 1))
+    q3[:cn, 0] = eq3[c0:c1]
+    reset = np.zeros(C, bool)                            # e[c0+1+i] = 0 (next segment)
+    reset[:cn] = ~eq3[c0:c1]
+    if c1 == n_samples:
+        reset[cn - 1] = False                            # e[n_samples]: not a sample
+    rc = np.zeros((C, n))                                # ts What[c0]^T S + x[k] - x[k+1]
+    rc[:cn] = dX[c0:c1] if base is None else ts * base + dX[c0:c1]
+    if Q is not None:
+        rc[:cn] = rot(rc[:cn])
+    if upd[c0]:                                          # Eq. 4 at the chunk's first step
+        U[c0] = (aP @ unrot(er[c0] - a * er[c0 - 1])) * beta[c0]
+    u0 = ts * rot(U[c0])
+    D = np.zeros((C, n))                                 # D[i] = e[c0+1+i] - a e[c0+i]
+    Ez = np.zeros((C, n))                                # Ez[i] = e[c0+1+i]
+    e_before = er[c0]
+    eye = ws.eye
+    for b0 in range(0, C, B):
+        if b0 >= cn:
+            break
+        b1 = b0 + B
+        # G[i, j] = S_loc(x[c0+b0+i]) . S_loc(x[c0+j-1]), j < b1 (fixed shape)
+        G = ws.g[:B * b1].reshape(B, b1)
+        T1 = ws.t[:B * b1].reshape(B, b1)
+        np.matmul(E[0][b0 + 1:b1 + 1], E[0][:b1].T, out=G)
+        for d in range(1, n):
+            np.matmul(E[d][b0 + 1:b1 + 1], E[d][:b1].T, out=T1)
+            G *= T1
+        r = rc[b0:b1] + G[:, :1] * u0                    # + ts G(k, c0-1) U[c0]
+        G *= bq[:b1]                                     # H[i, j] = G[i, j] beta[c0+j]
+        q3b = q3[b0:b1]
+        Hd = ws.hd
+        Hd[:, :B - 1] = np.tril(G[:, b0 + 1:b1], -1)     # D[p] enters row i for p < i
+        known = G[:, 1:b0 + 1] @ D[:b0] if b0 else None
+        for lam_v, cols in lam_groups:
+            tl = ts * lam_v
+            rhs = r[:, cols] if known is None else r[:, cols] + tl * known[:, cols]
+            T = eye - (tl * q3b) * Hd
+            D[b0:b1, cols] = np.linalg.solve(T, rhs * q3b)
+        # e[k+1] = a e[k] + D: a^(i-j) powers over the block, restarts one by one
+        if reset[b0:b1].any():
+            e_prev = e_before
+            for i in range(b0, b1):
+                e_prev = np.zeros(n) if reset[i] else a * e_prev + D[i]
+                Ez[i] = e_prev
+        else:
+            Ez[b0:b1] = ws.apow @ D[b0:b1] + ws.apow1 * e_before
+        e_before = Ez[b1 - 1]
+        if progress is not None:
+            progress(min(c0 + b1, n_samples), n_samples)
+    hi = min(c1 + 1, n_samples)                          # e[c0+1 .. c1] (c1 < n_samples)
+    er[c0 + 1:hi] = Ez[:hi - c0 - 1]
+    xhat[c0 + 1:hi] = X[c0 + 1:hi] + unrot(Ez[:hi - c0 - 1])
+    if cn > 1:                                           # Eq. 4 at steps c0+1 .. c1-1
+        U[c0 + 1:c1] = (unrot(D[:cn - 1]) @ aP.T) * beta[c0 + 1:c1, None]
+
+
+class _Work:
+    """Work buffers of the blocked path (fixed shapes)."""
+
+    def __init__(self, a):
+        B, C = _PANEL, _CHUNK
+        self.g = np.empty(B * C)
+        self.t = np.empty(B * C)
+        self.hd = np.zeros((B, B))
+        self.eye = np.eye(B)
+        i = np.arange(B)
+        p = np.subtract.outer(i, i)
+        self.apow = np.where(p >= 0, float(a) ** np.maximum(p, 0), 0.0)   # a^(i-j), j <= i
+        self.apow1 = (float(a) ** (i + 1.0))[:, None]                      # a^(i+1)
+
+
+def _box_read_fixed(W5, starts, left, right, L, ids):
+    """(J, k): W^T S_loc(x_j) like _box_read, one product per box for up to _READ_BATCH
+    samples at a time, always of that shape (zero-padded): a sample's result does not
+    depend on how many later samples share its box (a run and its prefix agree)."""
+    k_out = W5.shape[-1]
+    J, la, lb = starts.shape[0], left.shape[1], right.shape[1]
+    t = np.empty((J, lb * k_out))
+    RB = _READ_BATCH
+    pad = np.zeros((RB, la))
+    for grp in _split_ids(ids):
+        blk = W5[_box(starts[grp[0]].tolist(), L)].reshape(la, lb * k_out)
+        for i in range(0, grp.size, RB):
+            g = grp[i:i + RB]
+            pad[:g.size] = left[g]
+            pad[g.size:] = 0.0
+            t[g] = (pad @ blk)[:g.size]
+    return (t.reshape(J, lb, k_out) * right[:, :, None]).sum(axis=1)
 
 
 def _khatri_rao(mats):
@@ -414,21 +556,39 @@ def _box(start, L):
 def _box_scatter(W5, starts, left, right, U, coef, L, touched=None, mark=None):
     """W += sum_j coef_j S_loc_j (x) U_j over the terms with coef_j != 0, one matrix
     product per box (S_loc_j = left_j (x) right_j on the box at starts[j]); sets touched
-    on the boxes of the terms with mark_j."""
+    on the boxes of the terms with mark_j.  The terms are sorted by box first, so each
+    box's terms are one contiguous slice (the same products as gathering them)."""
+    J = starts.shape[0]
+    if J == 0:
+        return
     shp = L + (U.shape[1],)
-    for grp in _groups(starts):
-        box = _box(starts[grp[0]].tolist(), L)
-        if touched is not None and mark[grp].any():
+    keys = np.asarray(starts, dtype=np.int64)
+    flat = np.ravel_multi_index(tuple(keys.T), tuple(int(v) + 1 for v in keys.max(axis=0)))
+    order = np.argsort(flat, kind="stable")
+    cuts = np.flatnonzero(np.diff(flat[order])) + 1
+    lo = np.concatenate(([0], cuts)).tolist()
+    hi = np.concatenate((cuts, [J])).tolist()
+    coef = np.asarray(coef, dtype=np.float64)[order]
+    keep = coef != 0
+    kcount = np.add.reduceat(keep.astype(np.int64), lo).tolist()
+    ls = left[order]
+    # coef * U == U bit for bit where coef == 1
+    ru = (right[order][:, :, None] * (coef[:, None] * U[order])[:, None, :]).reshape(J, -1)
+    marks = (np.logical_or.reduceat(np.asarray(mark)[order], lo).tolist()
+             if touched is not None else None)
+    st = keys[order][lo].tolist()
+    for i, (a, b, kc) in enumerate(zip(lo, hi, kcount)):
+        box = _box(st[i], L)
+        if marks is not None and marks[i]:
             touched[box] = True
-        cg = coef[grp]
-        keep = cg != 0
-        if not keep.all():
-            if not keep.any():
-                continue
-            grp, cg = grp[keep], cg[keep]
-        cu = U[grp] if np.all(cg == 1.0) else cg[:, None] * U[grp]
-        ru = (right[grp][:, :, None] * cu[:, None, :]).reshape(grp.size, -1)
-        W5[box] += np.dot(left[grp].T, ru).reshape(shp)
+        if kc == 0:
+            continue
+        if kc == b - a:
+            la, r = ls[a:b], ru[a:b]
+        else:
+            sel = np.flatnonzero(keep[a:b]) + a
+            la, r = ls[sel], ru[sel]
+        W5[box] += np.dot(la.T, r).reshape(shp)
 
 
 def _box_read(W5, starts, left, right, L):
@@ -461,24 +621,53 @@ def _box_read_each(W5, starts, left, right, L):
 def _excitation(exc, lat, starts, nearest, F, L, rc) -> None:
     """exc_i = max(exc_i, s_i(x[k])) over the core of each box: the nodes within rc of
     the nearest node (clipped to the box).  The activations are the products of
-    Lattice.outer, bit for bit; positions outside the core contribute 0 (exc >= 0)."""
-    g = starts.shape[0]
-    vals, flat = None, None
-    for d, f in enumerate(F):
+    Lattice.outer, bit for bit; positions outside the core contribute 0 (exc >= 0).
+    The samples are grouped by their nearest node (which fixes the box and the core's
+    node indices): one maximum over each group's activations, then one scatter."""
+    K = starts.shape[0]
+    if K == 0:
+        return
+    vs = []
+    for d, f in enumerate(F):                                         # (K, 2 rc + 1) each
         off = np.arange(-int(rc[d]), int(rc[d]) + 1)
-        j = nearest[:, d:d + 1] + off                                 # (g, 2 rc + 1)
+        j = nearest[:, d:d + 1] + off
         lo = np.maximum(nearest[:, d:d + 1] - rc[d], starts[:, d:d + 1])
         hi = np.minimum(nearest[:, d:d + 1] + rc[d] + 1, starts[:, d:d + 1] + L[d])
         inside = (j >= lo) & (j < hi)
         col = np.clip(j - starts[:, d:d + 1], 0, L[d] - 1)
-        v = np.where(inside, np.take_along_axis(f, col, axis=1), 0.0)
-        jj = np.clip(j, 0, lat.m - 1)
-        if vals is None:
-            vals, flat = v, jj
-        else:
-            vals = (vals[:, :, None] * v[:, None, :]).reshape(g, -1)
-            flat = (flat[:, :, None] * lat.m + jj[:, None, :]).reshape(g, -1)
-    np.maximum.at(exc, flat.ravel(), vals.ravel())
+        vs.append(np.where(inside, np.take_along_axis(f, col, axis=1), 0.0))
+    ids = np.ravel_multi_index(tuple(np.asarray(nearest, np.int64).T), (lat.m,) * lat.n)
+    order = np.argsort(ids, kind="stable")
+    sid = ids[order]
+    for c0 in range(0, K, _EXC_CHUNK):
+        o = order[c0:c0 + _EXC_CHUNK]
+        g = o.size
+        vals = vs[0][o]
+        for v in vs[1:]:
+            vals = (vals[:, :, None] * v[o][:, None, :]).reshape(g, -1)
+        cuts = np.concatenate(([0], np.flatnonzero(np.diff(sid[c0:c0 + g])) + 1))
+        gmax = np.maximum.reduceat(vals, cuts, axis=0)                # (groups, core)
+        flat = None
+        for d in range(lat.n):
+            near = nearest[o[cuts], d:d + 1]
+            jj = np.clip(near + np.arange(-int(rc[d]), int(rc[d]) + 1), 0, lat.m - 1)
+            flat = jj if flat is None else (flat[:, :, None] * lat.m
+                                            + jj[:, None, :]).reshape(cuts.size, -1)
+        np.maximum.at(exc, flat.ravel(), gmax.ravel())
+
+
+def _masses(trained5, starts, F, L, ids):
+    """(K,): S_loc(x_k) . 1[trained] for every sample, one product per box (the
+    samples grouped by box over the whole run, _EXC_CHUNK at a time)."""
+    out = np.empty(starts.shape[0])
+    for grp in _split_ids(ids):
+        blk = trained5[_box(starts[grp[0]].tolist(), L)]
+        blk = blk.reshape((-1, int(np.prod(L[(len(L) + 1) // 2:])))).astype(np.float64)
+        for i in range(0, grp.size, _EXC_CHUNK):
+            g = grp[i:i + _EXC_CHUNK]
+            left, right = _half_products(F, g)
+            out[g] = np.einsum("gb,gb->g", np.dot(left, blk), right)
+    return out
 
 
 def _core_radius(lat: Lattice, iota: float) -> np.ndarray:
