@@ -93,6 +93,7 @@ P = 10 I.
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -200,7 +201,7 @@ def train(X, ts: float, *, lattice: Lattice | None = None, m: int = DEFAULT_M,
           truncation: float = DEFAULT_TRUNCATION, a: float = DEFAULT_A,
           alpha: float = DEFAULT_ALPHA, P=None, window=None,
           iota: float = DEFAULT_IOTA, segments=None, progress=None,
-          method: str = "blocked") -> TrainResult:
+          method: str = "blocked", threads: bool = True) -> TrainResult:
     """Fast sparse DL training (Eqs. 3-5) on X (n_samples, n) sampled every ts s.
 
     lattice: given, or built from X (m, margin, width_factor, truncation).
@@ -217,13 +218,13 @@ def train(X, ts: float, *, lattice: Lattice | None = None, m: int = DEFAULT_M,
     if segments is None:
         segments = [(0, X.shape[0])]
     return _learn(X, ts, segments, lattice=lat, a=a, alpha=alpha, P=P, window=window,
-                  iota=iota, progress=progress, method=method)
+                  iota=iota, progress=progress, method=method, threads=threads)
 
 
 def _learn(X, ts: float, segments, *, lattice: Lattice, a: float = DEFAULT_A,
                    alpha: float = DEFAULT_ALPHA, P=None, window=None,
                    iota: float = DEFAULT_IOTA, progress=None,
-                   method: str = "blocked") -> TrainResult:
+                   method: str = "blocked", threads: bool = True) -> TrainResult:
     """Eqs. 3-5 on X (n_samples, n) split into segments [(s0, s1), ...] (s1 exclusive,
     contiguous, covering 0..n_samples-1 in order).  Weights carry over from segment to
     segment; the identifier restarts at each segment's first sample (xhat = x, e = 0,
@@ -283,6 +284,10 @@ def _learn(X, ts: float, segments, *, lattice: Lattice, a: float = DEFAULT_A,
     ssl = ss.tolist()
     e_prev = np.zeros(n)
     blocked = method == "blocked"
+    rc = _core_radius(lat, iota)
+    exc = np.zeros(lat.N)                                # excitation (N,)
+    pool = (ThreadPoolExecutor(2, thread_name_prefix="str-learning")
+            if blocked and threads else None)
     if blocked:
         # the recurrence in the eigenbasis of P (Q = I for a diagonal P: no rotation)
         if np.count_nonzero(P - np.diag(np.diag(P))) == 0:
@@ -302,56 +307,47 @@ def _learn(X, ts: float, segments, *, lattice: Lattice, a: float = DEFAULT_A,
         box_id = _box_ids(starts, m)
         xhat[0] = X[0]
         ws = _Work(a)
-    for c0 in range(0, n_samples, _CHUNK):
-        c1 = min(c0 + _CHUNK, n_samples)
-        rows = np.arange(c0 - 1, c1)                     # sample c0-1: box of the 1st update
-        left, right = _half_products(F, np.maximum(rows, 0))
-        # per-dimension 1-D factors on the whole index range (zero outside the box and
-        # for the rows past the data: every kernel panel has the same shape whatever K,
-        # so a run and its prefix give bit-identical xhat; BLAS results depend on shape)
-        E = _extended(np.arange(c0 - 1, c0 + _CHUNK), starts, F, m)   # n x (C + 1, m)
+        # the excitation and the kernel panels of the next chunk depend on X only: worker
+        # threads compute them while this thread solves and reads / writes What (numpy
+        # releases the GIL in BLAS calls and elementwise loops); the same numbers either way
+        exc_job = _submit(pool, _excitation, exc, lat, starts, nearest, F, L, rc)
+        kern = _Kernels(starts, F, m, n_samples, pool)
+        panels_job = kern.submit(0)
+    try:
+        for c0 in range(0, n_samples, _CHUNK):
+            c1 = min(c0 + _CHUNK, n_samples)
+            rows = np.arange(c0 - 1, c1)                 # sample c0-1: box of the 1st update
+            left, right = _half_products(F, np.maximum(rows, 0))
+            if blocked:
+                panels = panels_job.result()
+                if c1 < n_samples:
+                    panels_job = kern.submit(c1)
+                base = (_box_read_fixed(W5, starts[c0:c1], left[1:], right[1:], L,
+                                        box_id[c0:c1]) if c0 else None)
+                _chunk_blocked(c0, c1, panels, base, er, U, xhat, X, dX, beta, eq3, upd, ts,
+                               a, aP, Q, lam_groups, n_samples, progress, ws)
+                del panels, base
+            else:
+                e_prev = _chunk_steps(c0, c1, W5, starts, F, m, left, right, L, U, xhat, X,
+                                      first_l, eq3_l, upd_l, ssl, lam, aP, a, ts, e_prev,
+                                      progress, tick, n_samples)
+            q = np.flatnonzero(upd[c0:c1]) + c0
+            # the update of step q is on the box of sample q - 1 = row q - c0 of left/right
+            if c1 < n_samples:                           # What: weight 1, fix Wbar later
+                coef = np.ones(q.size)
+                corr.append(q[wq[q] != 1.0])
+            else:
+                coef = wq[q]
+            _box_scatter(W5, starts[q - 1], left[q - c0], right[q - c0], U[q], coef, L,
+                         touched, wq[q] != 0)
+            del left, right
         if blocked:
-            base = (_box_read_fixed(W5, starts[c0:c1], left[1:], right[1:], L,
-                                    box_id[c0:c1]) if c0 else None)
-            _chunk_blocked(c0, c1, E, base, er, U, xhat, X, dX, beta, eq3, upd, ts, a, aP,
-                           Q, lam_groups, n_samples, progress, ws)
-            del E, base
+            exc_job.result()
         else:
-            base = _box_read_each(W5, starts[c0:c1], left[1:], right[1:], L) if c0 else None
-            for r0 in range(c0, c1, _PANEL):
-                r1, re = min(r0 + _PANEL, c1), r0 - c0 + _PANEL
-                # G[k - r0, q - c0] = S_loc(x[k]) . S_loc(x[q-1]),  k in [r0, r1), q in [c0, r1)
-                G = E[0][r0 - c0 + 1:re + 1] @ E[0][:re].T
-                for d in range(1, n):
-                    G *= E[d][r0 - c0 + 1:re + 1] @ E[d][:re].T
-                for k in range(r0, r1):
-                    if first_l[k]:
-                        xhat[k] = X[k]                       # identifier restart: e[s0] = 0
-                        e_prev = np.zeros(n)                 # e[s0 - 1] := 0
-                    if not eq3_l[k]:
-                        continue
-                    e_k = xhat[k] - X[k]
-                    if upd_l[k]:                             # Eq. 4 on the box of S(x[k-1])
-                        U[k] = (aP @ (e_k - a * e_prev)) * (-1.0 / (1.0 + lam * ssl[k - 1]))
-                    # Eq. 3: What[k+1]^T S(x[k]) = What[c0]^T S(x[k]) + sum_q G[k, q] U[q]
-                    y = G[k - r0, :k + 1 - c0] @ U[c0:k + 1]
-                    if base is not None:
-                        y += base[k - c0]
-                    xhat[k + 1] = X[k] + a * e_k + ts * y
-                    e_prev = e_k
-                    if progress is not None and k % tick == 0:
-                        progress(k, n_samples)
-            del G, E, base
-        q = np.flatnonzero(upd[c0:c1]) + c0
-        # the update of step q is on the box of sample q - 1 = row q - c0 of left/right
-        if c1 < n_samples:                               # What: weight 1, fix Wbar later
-            coef = np.ones(q.size)
-            corr.append(q[wq[q] != 1.0])
-        else:
-            coef = wq[q]
-        _box_scatter(W5, starts[q - 1], left[q - c0], right[q - c0], U[q], coef, L,
-                     touched, wq[q] != 0)
-        del left, right
+            _excitation(exc, lat, starts, nearest, F, L, rc)
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
     corr = np.concatenate(corr) if corr else np.zeros(0, np.int64)
     for i in range(0, corr.size, _CHUNK):                # Wbar = What - (1 - w) D_q
         qc = corr[i:i + _CHUNK]
@@ -363,9 +359,6 @@ def _learn(X, ts: float, segments, *, lattice: Lattice, a: float = DEFAULT_A,
     if progress is not None:
         progress(n_samples, n_samples)
 
-    exc = np.zeros(lat.N)                                # excitation (N,)
-    rc = _core_radius(lat, iota)
-    _excitation(exc, lat, starts, nearest, F, L, rc)
     trained5 = (exc >= iota).reshape(shape)
     masses = _masses(trained5, starts, F, L, _box_ids(starts, m))
     del trained5
@@ -425,12 +418,12 @@ def _box_ids(starts, m):
     return np.ravel_multi_index(tuple(np.asarray(starts, np.int64).T), (m,) * starts.shape[1])
 
 
-def _chunk_blocked(c0, c1, E, base, er, U, xhat, X, dX, beta, eq3, upd, ts, a, aP, Q,
+def _chunk_blocked(c0, c1, panels, base, er, U, xhat, X, dX, beta, eq3, upd, ts, a, aP, Q,
                    lam_groups, n_samples, progress, ws):
     """Eqs. 3-4 on the chunk [c0, c1) as one lower-triangular linear system, solved by
     blocked forward substitution (module docstring, "Blocked solve").  Writes
     er[c0+1 .. c1] (e, in the eigenbasis of P when Q is not None), xhat[c0+1 .. c1] and
-    U[c0 .. c1-1].  E: the chunk's extended 1-D factors (rows c0-1 .. c0+_CHUNK-1);
+    U[c0 .. c1-1].  panels: the chunk's kernel panels (_Kernels, modified here);
     base: What[c0]^T S_loc(x[k]) for k in the chunk (None: What[c0] = 0); ws: work
     buffers (_Work)."""
     n = X.shape[1]
@@ -460,13 +453,7 @@ def _chunk_blocked(c0, c1, E, base, er, U, xhat, X, dX, beta, eq3, upd, ts, a, a
         if b0 >= cn:
             break
         b1 = b0 + B
-        # G[i, j] = S_loc(x[c0+b0+i]) . S_loc(x[c0+j-1]), j < b1 (fixed shape)
-        G = ws.g[:B * b1].reshape(B, b1)
-        T1 = ws.t[:B * b1].reshape(B, b1)
-        np.matmul(E[0][b0 + 1:b1 + 1], E[0][:b1].T, out=G)
-        for d in range(1, n):
-            np.matmul(E[d][b0 + 1:b1 + 1], E[d][:b1].T, out=T1)
-            G *= T1
+        G = panels[b0 // B]            # G[i, j] = S_loc(x[c0+b0+i]) . S_loc(x[c0+j-1])
         r = rc[b0:b1] + G[:, :1] * u0                    # + ts G(k, c0-1) U[c0]
         G *= bq[:b1]                                     # H[i, j] = G[i, j] beta[c0+j]
         q3b = q3[b0:b1]
@@ -478,14 +465,16 @@ def _chunk_blocked(c0, c1, E, base, er, U, xhat, X, dX, beta, eq3, upd, ts, a, a
             rhs = r[:, cols] if known is None else r[:, cols] + tl * known[:, cols]
             T = eye - (tl * q3b) * Hd
             D[b0:b1, cols] = np.linalg.solve(T, rhs * q3b)
-        # e[k+1] = a e[k] + D: a^(i-j) powers over the block, restarts one by one
-        if reset[b0:b1].any():
-            e_prev = e_before
-            for i in range(b0, b1):
+        # e[k+1] = a e[k] + D: a^(i-j) powers over the block; from a restart on (rare)
+        # one row at a time (the rows before it as without the restart: a segment
+        # gives the same numbers as a run that ends there)
+        Ez[b0:b1] = ws.apow @ D[b0:b1] + ws.apow1 * e_before
+        rs = np.flatnonzero(reset[b0:b1])
+        if rs.size:
+            e_prev = None
+            for i in range(b0 + int(rs[0]), b1):
                 e_prev = np.zeros(n) if reset[i] else a * e_prev + D[i]
                 Ez[i] = e_prev
-        else:
-            Ez[b0:b1] = ws.apow @ D[b0:b1] + ws.apow1 * e_before
         e_before = Ez[b1 - 1]
         if progress is not None:
             progress(min(c0 + b1, n_samples), n_samples)
@@ -496,13 +485,103 @@ def _chunk_blocked(c0, c1, E, base, er, U, xhat, X, dX, beta, eq3, upd, ts, a, a
         U[c0 + 1:c1] = (unrot(D[:cn - 1]) @ aP.T) * beta[c0 + 1:c1, None]
 
 
+def _chunk_steps(c0, c1, W5, starts, F, m, left, right, L, U, xhat, X, first_l, eq3_l,
+                 upd_l, ssl, lam, aP, a, ts, e_prev, progress, tick, n_samples):
+    """The per-step reference path (``method="steps"``) on the chunk [c0, c1): a
+    Python statement per sample, one kernel-row dot (Eq. 3) and the n x n Eq. 4 update.
+    Returns e[c1 - 1]."""
+    n = X.shape[1]
+    # per-dimension 1-D factors on the whole index range (zero outside the box and
+    # for the rows past the data: every kernel panel has the same shape whatever K,
+    # so a run and its prefix give bit-identical xhat; BLAS results depend on shape)
+    E = _extended(np.arange(c0 - 1, c0 + _CHUNK), starts, F, m)   # n x (C + 1, m)
+    base = _box_read_each(W5, starts[c0:c1], left[1:], right[1:], L) if c0 else None
+    for r0 in range(c0, c1, _PANEL):
+        r1, re = min(r0 + _PANEL, c1), r0 - c0 + _PANEL
+        # G[k - r0, q - c0] = S_loc(x[k]) . S_loc(x[q-1]),  k in [r0, r1), q in [c0, r1)
+        G = E[0][r0 - c0 + 1:re + 1] @ E[0][:re].T
+        for d in range(1, n):
+            G *= E[d][r0 - c0 + 1:re + 1] @ E[d][:re].T
+        for k in range(r0, r1):
+            if first_l[k]:
+                xhat[k] = X[k]                           # identifier restart: e[s0] = 0
+                e_prev = np.zeros(n)                     # e[s0 - 1] := 0
+            if not eq3_l[k]:
+                continue
+            e_k = xhat[k] - X[k]
+            if upd_l[k]:                                 # Eq. 4 on the box of S(x[k-1])
+                U[k] = (aP @ (e_k - a * e_prev)) * (-1.0 / (1.0 + lam * ssl[k - 1]))
+            # Eq. 3: What[k+1]^T S(x[k]) = What[c0]^T S(x[k]) + sum_q G[k, q] U[q]
+            y = G[k - r0, :k + 1 - c0] @ U[c0:k + 1]
+            if base is not None:
+                y += base[k - c0]
+            xhat[k + 1] = X[k] + a * e_k + ts * y
+            e_prev = e_k
+            if progress is not None and k % tick == 0:
+                progress(k, n_samples)
+    return e_prev
+
+
+class _Done:
+    """A finished job (no worker threads)."""
+
+    def __init__(self, value):
+        self._value = value
+
+    def result(self):
+        return self._value
+
+
+def _submit(pool, fn, *args):
+    return _Done(fn(*args)) if pool is None else pool.submit(fn, *args)
+
+
+class _Kernels:
+    """Kernel panels of a chunk (blocked path): panel b holds
+    G[i, j] = S_loc(x[c0+b0+i]) . S_loc(x[c0+j-1]) for the rows b0 .. b0+_PANEL-1 of the
+    chunk and j < b0+_PANEL, always of that shape (zero-padded past the data).  Two
+    buffers: a worker fills the next chunk's while the current one is in use."""
+
+    def __init__(self, starts, F, m, n_samples, pool):
+        B, C = _PANEL, _CHUNK
+        nb = C // B
+        self._size = B * B * nb * (nb + 1) // 2
+        self._bufs = [np.empty(self._size), np.empty(0)]
+        self._tmp = np.empty(B * C)
+        self._i = 0
+        self._args = starts, F, m, n_samples
+        self._pool = pool
+
+    def submit(self, c0):
+        i = self._i
+        self._i ^= 1
+        if self._bufs[i].size == 0:
+            self._bufs[i] = np.empty(self._size)
+        return _submit(self._pool, self._fill, c0, self._bufs[i])
+
+    def _fill(self, c0, buf):
+        starts, F, m, n_samples = self._args
+        B, C = _PANEL, _CHUNK
+        E = _extended(np.arange(c0 - 1, c0 + C), starts, F, m)       # n x (C + 1, m)
+        panels, off = [], 0
+        for b0 in range(0, min(C, n_samples - c0), B):
+            b1 = b0 + B
+            G = buf[off:off + B * b1].reshape(B, b1)
+            T1 = self._tmp[:B * b1].reshape(B, b1)
+            off += B * b1
+            np.matmul(E[0][b0 + 1:b1 + 1], E[0][:b1].T, out=G)
+            for d in range(1, len(E)):
+                np.matmul(E[d][b0 + 1:b1 + 1], E[d][:b1].T, out=T1)
+                G *= T1
+            panels.append(G)
+        return panels
+
+
 class _Work:
     """Work buffers of the blocked path (fixed shapes)."""
 
     def __init__(self, a):
-        B, C = _PANEL, _CHUNK
-        self.g = np.empty(B * C)
-        self.t = np.empty(B * C)
+        B = _PANEL
         self.hd = np.zeros((B, B))
         self.eye = np.eye(B)
         i = np.arange(B)
@@ -512,22 +591,32 @@ class _Work:
 
 
 def _box_read_fixed(W5, starts, left, right, L, ids):
-    """(J, k): W^T S_loc(x_j) like _box_read, one product per box for up to _READ_BATCH
-    samples at a time, always of that shape (zero-padded): a sample's result does not
-    depend on how many later samples share its box (a run and its prefix agree)."""
+    """(J, k): W^T S_loc(x_j) like _box_read, one matrix product per box over its
+    samples (sorted by box, so each box's rows are one contiguous slice); a box with a
+    single sample is padded to two rows (one-row products take BLAS's matrix-vector
+    path, which rounds differently), so a sample's numbers do not depend on how many
+    later samples share its box: a run and its prefix agree (tested)."""
     k_out = W5.shape[-1]
     J, la, lb = starts.shape[0], left.shape[1], right.shape[1]
-    t = np.empty((J, lb * k_out))
-    RB = _READ_BATCH
-    pad = np.zeros((RB, la))
-    for grp in _split_ids(ids):
-        blk = W5[_box(starts[grp[0]].tolist(), L)].reshape(la, lb * k_out)
-        for i in range(0, grp.size, RB):
-            g = grp[i:i + RB]
-            pad[:g.size] = left[g]
-            pad[g.size:] = 0.0
-            t[g] = (pad @ blk)[:g.size]
-    return (t.reshape(J, lb, k_out) * right[:, :, None]).sum(axis=1)
+    order = np.argsort(ids, kind="stable")
+    cuts = np.flatnonzero(np.diff(ids[order])) + 1
+    lo = np.concatenate(([0], cuts)).tolist()
+    hi = np.concatenate((cuts, [J])).tolist()
+    ls = np.zeros((J + 1, la))                           # one spare zero row for padding
+    ls[:J] = left[order]
+    t = np.empty((J + 1, lb * k_out))
+    st = starts[order[lo]].tolist()
+    for i, (a, b) in enumerate(zip(lo, hi)):
+        blk = W5[_box(st[i], L)].reshape(la, lb * k_out)
+        if b - a > 1:
+            np.matmul(ls[a:b], blk, out=t[a:b])
+        else:
+            pad = np.zeros((2, la))
+            pad[0] = ls[a]
+            t[a] = (pad @ blk)[0]
+    out = np.empty((J, k_out))
+    out[order] = (t[:J].reshape(J, lb, k_out) * right[order][:, :, None]).sum(axis=1)
+    return out
 
 
 def _khatri_rao(mats):

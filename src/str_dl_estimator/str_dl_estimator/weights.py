@@ -1,5 +1,5 @@
-"""Averaged-weights file (.npz, written with np.savez_compressed, read with
-allow_pickle=False).
+"""Averaged-weights file (.npz, the layout of np.savez_compressed at zlib level 1, read
+with allow_pickle=False).
 
 Keys (format_version 1; n = state dim, K = nodes that learned):
 
@@ -231,9 +231,22 @@ def model_sha256(w: DLWeights) -> str:
 
 
 def save_weights(path, w: DLWeights, compressed: bool = True) -> None:
-    """Write w to path (.npz).  np.savez appends '.npz' if missing; pass the full name."""
+    """Write w to path (.npz).  np.savez appends '.npz' if missing; pass the full name.
+
+    compressed: the layout of np.savez_compressed (a zip of .npy members, deflated),
+    at zlib level 1 (its default level 6 took ~0.1 s on a 60,000-sample model for a
+    file a few per cent smaller); read by np.load / load_weights like any npz."""
     arrays = _file_arrays(w)
-    (np.savez_compressed if compressed else np.savez)(path, **arrays)
+    if not compressed:
+        np.savez(path, **arrays)
+        return
+    if isinstance(path, (str, os.PathLike)) and not os.fspath(path).endswith(".npz"):
+        path = os.fspath(path) + ".npz"
+    with zipfile.ZipFile(path, mode="w", compression=zipfile.ZIP_DEFLATED,
+                         compresslevel=1, allowZip64=True) as zf:
+        for key, val in arrays.items():
+            with zf.open(key + ".npy", "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(val), allow_pickle=False)
 
 
 # key -> (dtype kind(s), expected shape as a function of (n, K, n_bags) or None)
