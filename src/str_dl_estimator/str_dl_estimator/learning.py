@@ -93,7 +93,6 @@ P = 10 I.
 from __future__ import annotations
 
 import math
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -201,7 +200,7 @@ def train(X, ts: float, *, lattice: Lattice | None = None, m: int = DEFAULT_M,
           truncation: float = DEFAULT_TRUNCATION, a: float = DEFAULT_A,
           alpha: float = DEFAULT_ALPHA, P=None, window=None,
           iota: float = DEFAULT_IOTA, segments=None, progress=None,
-          method: str = "blocked", threads: bool = True) -> TrainResult:
+          method: str = "blocked") -> TrainResult:
     """Fast sparse DL training (Eqs. 3-5) on X (n_samples, n) sampled every ts s.
 
     lattice: given, or built from X (m, margin, width_factor, truncation).
@@ -218,13 +217,13 @@ def train(X, ts: float, *, lattice: Lattice | None = None, m: int = DEFAULT_M,
     if segments is None:
         segments = [(0, X.shape[0])]
     return _learn(X, ts, segments, lattice=lat, a=a, alpha=alpha, P=P, window=window,
-                  iota=iota, progress=progress, method=method, threads=threads)
+                  iota=iota, progress=progress, method=method)
 
 
 def _learn(X, ts: float, segments, *, lattice: Lattice, a: float = DEFAULT_A,
                    alpha: float = DEFAULT_ALPHA, P=None, window=None,
                    iota: float = DEFAULT_IOTA, progress=None,
-                   method: str = "blocked", threads: bool = True) -> TrainResult:
+                   method: str = "blocked") -> TrainResult:
     """Eqs. 3-5 on X (n_samples, n) split into segments [(s0, s1), ...] (s1 exclusive,
     contiguous, covering 0..n_samples-1 in order).  Weights carry over from segment to
     segment; the identifier restarts at each segment's first sample (xhat = x, e = 0,
@@ -286,8 +285,6 @@ def _learn(X, ts: float, segments, *, lattice: Lattice, a: float = DEFAULT_A,
     blocked = method == "blocked"
     rc = _core_radius(lat, iota)
     exc = np.zeros(lat.N)                                # excitation (N,)
-    pool = (ThreadPoolExecutor(2, thread_name_prefix="str-learning")
-            if blocked and threads else None)
     if blocked:
         # the recurrence in the eigenbasis of P (Q = I for a diagonal P: no rotation)
         if np.count_nonzero(P - np.diag(np.diag(P))) == 0:
@@ -307,47 +304,33 @@ def _learn(X, ts: float, segments, *, lattice: Lattice, a: float = DEFAULT_A,
         box_id = _box_ids(starts, m)
         xhat[0] = X[0]
         ws = _Work(a)
-        # the excitation and the kernel panels of the next chunk depend on X only: worker
-        # threads compute them while this thread solves and reads / writes What (numpy
-        # releases the GIL in BLAS calls and elementwise loops); the same numbers either way
-        exc_job = _submit(pool, _excitation, exc, lat, starts, nearest, F, L, rc)
-        kern = _Kernels(starts, F, m, n_samples, pool)
-        panels_job = kern.submit(0)
-    try:
-        for c0 in range(0, n_samples, _CHUNK):
-            c1 = min(c0 + _CHUNK, n_samples)
-            rows = np.arange(c0 - 1, c1)                 # sample c0-1: box of the 1st update
-            left, right = _half_products(F, np.maximum(rows, 0))
-            if blocked:
-                panels = panels_job.result()
-                if c1 < n_samples:
-                    panels_job = kern.submit(c1)
-                base = (_box_read_fixed(W5, starts[c0:c1], left[1:], right[1:], L,
-                                        box_id[c0:c1]) if c0 else None)
-                _chunk_blocked(c0, c1, panels, base, er, U, xhat, X, dX, beta, eq3, upd, ts,
-                               a, aP, Q, lam_groups, n_samples, progress, ws)
-                del panels, base
-            else:
-                e_prev = _chunk_steps(c0, c1, W5, starts, F, m, left, right, L, U, xhat, X,
-                                      first_l, eq3_l, upd_l, ssl, lam, aP, a, ts, e_prev,
-                                      progress, tick, n_samples)
-            q = np.flatnonzero(upd[c0:c1]) + c0
-            # the update of step q is on the box of sample q - 1 = row q - c0 of left/right
-            if c1 < n_samples:                           # What: weight 1, fix Wbar later
-                coef = np.ones(q.size)
-                corr.append(q[wq[q] != 1.0])
-            else:
-                coef = wq[q]
-            _box_scatter(W5, starts[q - 1], left[q - c0], right[q - c0], U[q], coef, L,
-                         touched, wq[q] != 0)
-            del left, right
+        kern = _Kernels(starts, F, m, n_samples)
+    for c0 in range(0, n_samples, _CHUNK):
+        c1 = min(c0 + _CHUNK, n_samples)
+        rows = np.arange(c0 - 1, c1)                     # sample c0-1: box of the 1st update
+        left, right = _half_products(F, np.maximum(rows, 0))
         if blocked:
-            exc_job.result()
+            panels = kern.panels(c0)
+            base = (_box_read_fixed(W5, starts[c0:c1], left[1:], right[1:], L,
+                                    box_id[c0:c1]) if c0 else None)
+            _chunk_blocked(c0, c1, panels, base, er, U, xhat, X, dX, beta, eq3, upd, ts,
+                           a, aP, Q, lam_groups, n_samples, progress, ws)
+            del panels, base
         else:
-            _excitation(exc, lat, starts, nearest, F, L, rc)
-    finally:
-        if pool is not None:
-            pool.shutdown(wait=True, cancel_futures=True)
+            e_prev = _chunk_steps(c0, c1, W5, starts, F, m, left, right, L, U, xhat, X,
+                                  first_l, eq3_l, upd_l, ssl, lam, aP, a, ts, e_prev,
+                                  progress, tick, n_samples)
+        q = np.flatnonzero(upd[c0:c1]) + c0
+        # the update of step q is on the box of sample q - 1 = row q - c0 of left/right
+        if c1 < n_samples:                               # What: weight 1, fix Wbar later
+            coef = np.ones(q.size)
+            corr.append(q[wq[q] != 1.0])
+        else:
+            coef = wq[q]
+        _box_scatter(W5, starts[q - 1], left[q - c0], right[q - c0], U[q], coef, L,
+                     touched, wq[q] != 0)
+        del left, right
+    _excitation(exc, lat, starts, nearest, F, L, rc)
     corr = np.concatenate(corr) if corr else np.zeros(0, np.int64)
     for i in range(0, corr.size, _CHUNK):                # Wbar = What - (1 - w) D_q
         qc = corr[i:i + _CHUNK]
@@ -522,45 +505,22 @@ def _chunk_steps(c0, c1, W5, starts, F, m, left, right, L, U, xhat, X, first_l, 
     return e_prev
 
 
-class _Done:
-    """A finished job (no worker threads)."""
-
-    def __init__(self, value):
-        self._value = value
-
-    def result(self):
-        return self._value
-
-
-def _submit(pool, fn, *args):
-    return _Done(fn(*args)) if pool is None else pool.submit(fn, *args)
-
-
 class _Kernels:
     """Kernel panels of a chunk (blocked path): panel b holds
     G[i, j] = S_loc(x[c0+b0+i]) . S_loc(x[c0+j-1]) for the rows b0 .. b0+_PANEL-1 of the
-    chunk and j < b0+_PANEL, always of that shape (zero-padded past the data).  Two
-    buffers: a worker fills the next chunk's while the current one is in use."""
+    chunk and j < b0+_PANEL, always of that shape (zero-padded past the data), computed
+    into preallocated buffers (fresh temporaries of this size cost ~3x as much)."""
 
-    def __init__(self, starts, F, m, n_samples, pool):
+    def __init__(self, starts, F, m, n_samples):
         B, C = _PANEL, _CHUNK
         nb = C // B
-        self._size = B * B * nb * (nb + 1) // 2
-        self._bufs = [np.empty(self._size), np.empty(0)]
+        self._buf = np.empty(B * B * nb * (nb + 1) // 2)
         self._tmp = np.empty(B * C)
-        self._i = 0
         self._args = starts, F, m, n_samples
-        self._pool = pool
 
-    def submit(self, c0):
-        i = self._i
-        self._i ^= 1
-        if self._bufs[i].size == 0:
-            self._bufs[i] = np.empty(self._size)
-        return _submit(self._pool, self._fill, c0, self._bufs[i])
-
-    def _fill(self, c0, buf):
+    def panels(self, c0):
         starts, F, m, n_samples = self._args
+        buf = self._buf
         B, C = _PANEL, _CHUNK
         E = _extended(np.arange(c0 - 1, c0 + C), starts, F, m)       # n x (C + 1, m)
         panels, off = [], 0

@@ -233,9 +233,10 @@ def model_sha256(w: DLWeights) -> str:
 def save_weights(path, w: DLWeights, compressed: bool = True) -> None:
     """Write w to path (.npz).  np.savez appends '.npz' if missing; pass the full name.
 
-    compressed: the layout of np.savez_compressed (a zip of .npy members, deflated),
-    at zlib level 1 (its default level 6 took ~0.1 s on a 60,000-sample model for a
-    file a few per cent smaller); read by np.load / load_weights like any npz."""
+    compressed: the layout of np.savez_compressed (a zip of .npy members, deflated)
+    at zlib level 1, except ``wbar_values`` (float64 weights, ~5 % smaller deflated),
+    which is stored: np.savez_compressed took ~0.1 s on a 60,000-sample model for
+    that.  Read by np.load / load_weights like any npz (CRC-checked either way)."""
     arrays = _file_arrays(w)
     if not compressed:
         np.savez(path, **arrays)
@@ -245,7 +246,11 @@ def save_weights(path, w: DLWeights, compressed: bool = True) -> None:
     with zipfile.ZipFile(path, mode="w", compression=zipfile.ZIP_DEFLATED,
                          compresslevel=1, allowZip64=True) as zf:
         for key, val in arrays.items():
-            with zf.open(key + ".npy", "w", force_zip64=True) as f:
+            member = key + ".npy"                        # deflated, level 1
+            if key == "wbar_values":
+                member = zipfile.ZipInfo(member, date_time=_dt.datetime.now().timetuple()[:6])
+                member.compress_type = zipfile.ZIP_STORED
+            with zf.open(member, "w", force_zip64=True) as f:
                 np.lib.format.write_array(f, np.asanyarray(val), allow_pickle=False)
 
 
