@@ -67,12 +67,20 @@ def rel(a, b):
     return np.abs(a - b).max() / max(np.abs(b).max(), 1.0 if not np.any(b) else 0.0)
 
 
-@pytest.mark.parametrize("P", [None, np.diag([1.0, 4.0, 0.5])])
+SPD = np.array([[2.0, 0.5, 0.1], [0.5, 1.0, -0.3], [0.1, -0.3, 3.0]])   # not diagonal
+
+
+def steps(X, ts, **kw):
+    """The per-step reference path of train (a Python statement per sample)."""
+    return train(X, ts, method="steps", **kw)
+
+
+@pytest.mark.parametrize("P", [None, np.diag([1.0, 4.0, 0.5]), SPD])
 def test_fast_and_dense_match_plain_transcription(P):
     X, lat = small_problem()                      # box 5 > m = 4: S_local == S_full
     Pm = 10 * np.eye(3) if P is None else P
     xhat, Wbar, _ = naive_dl(X, 0.12, lat, 0.5, 1.5, Pm, 20, 39)
-    for fn in (train, train_dense):
+    for fn in (train, steps, train_dense):
         r = fn(X, 0.12, lattice=lat, P=P, window=(20, 39))
         assert rel(r.xhat, xhat) < 1e-12
         assert rel(r.dense_wbar(), Wbar) < 1e-12
@@ -87,6 +95,8 @@ def test_running_sum_equals_mean_of_history_with_truncation():
         xhat, Wbar, What = naive_dl(X, 0.12, lat, 0.3, 1.2, 2 * np.eye(3), ka, kb,
                                     truncated=True)
         r = train(X, 0.12, lattice=lat, a=0.3, alpha=1.2, P=2.0, window=window)
+        s = steps(X, 0.12, lattice=lat, a=0.3, alpha=1.2, P=2.0, window=window)
+        assert rel(s.xhat, xhat) < 1e-12 and rel(s.dense_wbar(), Wbar) < 1e-12
         assert r.window == (ka, kb)
         assert rel(r.xhat, xhat) < 1e-12
         assert rel(r.dense_wbar(), Wbar) < 1e-12
@@ -104,17 +114,52 @@ def small_chunks(monkeypatch):
     monkeypatch.setattr(learning, "_PANEL", 4)
 
 
-def test_chunked_kernel_path_matches_plain_transcription(small_chunks):
+@pytest.mark.parametrize("method", ["blocked", "steps"])
+@pytest.mark.parametrize("P", [2.0, SPD])
+def test_chunked_kernel_path_matches_plain_transcription(small_chunks, method, P):
     X, lat = small_problem(m=7, truncation=1.0)   # box 3 < m = 7: sparse updates
+    Pm = P * np.eye(3) if np.isscalar(P) else P
     # windows inside the last chunk, straddling chunk boundaries, before the last chunk
     for window in [(0, 39), (30, 39), (11, 12), (5, 17), (20, 23), (38, 39), (3, 3)]:
         ka, kb = window
-        xhat, Wbar, What = naive_dl(X, 0.12, lat, 0.3, 1.2, 2 * np.eye(3), ka, kb,
-                                    truncated=True)
-        r = train(X, 0.12, lattice=lat, a=0.3, alpha=1.2, P=2.0, window=window)
+        xhat, Wbar, What = naive_dl(X, 0.12, lat, 0.3, 1.2, Pm, ka, kb, truncated=True)
+        r = train(X, 0.12, lattice=lat, a=0.3, alpha=1.2, P=P, window=window, method=method)
         assert rel(r.xhat, xhat) < 1e-12
         assert rel(r.dense_wbar(), Wbar) < 1e-12
         np.testing.assert_array_equal(r.indices, np.flatnonzero(np.any(Wbar != 0, axis=1)))
+
+
+@pytest.mark.parametrize("chunk", [None, (128, 32), (12, 4)])
+@pytest.mark.parametrize("P", [None, np.array([1.0, 4.0, 0.5, 10.0, 2.0]),
+                               np.diag([2.0, 1, 1, 1, 1]) + 0.3 * np.eye(5, k=1)
+                               + 0.3 * np.eye(5, k=-1)])
+def test_blocked_solve_equals_per_step_path(monkeypatch, chunk, P):
+    # the blocked forward substitution against the per-step loop on the real bag, with
+    # restarts (segments, one of a single sample) and a window across chunks: the same
+    # recurrence summed in another order (and in P's eigenbasis when P is not diagonal)
+    X = bagio.read_states(ROOT / "bags" / "healthy_train").X    # 600 samples
+    lat = Lattice.from_data(X, m=7)
+    if chunk is not None:
+        monkeypatch.setattr(learning, "_CHUNK", chunk[0])
+        monkeypatch.setattr(learning, "_PANEL", chunk[1])
+    seg = [(0, 130), (130, 131), (131, 384), (384, 600)]
+    for kw in (dict(), dict(segments=seg, window=(100, 450))):
+        ref = steps(X, 0.12, lattice=lat, P=P, **kw)
+        got = train(X, 0.12, lattice=lat, P=P, **kw)
+        assert rel(got.xhat, ref.xhat) < 1e-12
+        assert rel(got.error, ref.error) < 1e-10       # e is ~1e-3 of x
+        np.testing.assert_array_equal(got.indices, ref.indices)
+        assert rel(got.values, ref.values) < 1e-12
+        np.testing.assert_array_equal(got.excitation, ref.excitation)
+        assert abs(got.domain_reference - ref.domain_reference) <= 1e-12 * ref.domain_reference
+        for s0, _ in kw.get("segments", [(0, 600)]):
+            np.testing.assert_array_equal(got.xhat[s0], X[s0])
+
+
+def test_unknown_method_is_refused():
+    X, lat = small_problem()
+    with pytest.raises(ValueError, match="method"):
+        train(X, 0.12, lattice=lat, method="fast")
 
 
 def test_chunked_and_single_chunk_agree_with_segments(monkeypatch):
@@ -132,22 +177,25 @@ def test_chunked_and_single_chunk_agree_with_segments(monkeypatch):
         np.testing.assert_array_equal(got.xhat[s0], X[s0])
 
 
+@pytest.mark.parametrize("method", ["blocked", "steps"])
 @pytest.mark.parametrize("chunk", [None, (128, 32)])
-def test_prefix_of_a_run_gives_bit_identical_xhat(monkeypatch, chunk):
-    # same code, same first samples: the kernel panels have fixed shapes (zero-padded past
-    # the data), so xhat of any prefix is bit for bit that of the whole run, within the
-    # first chunk and (small chunks) across chunk edges.  The bag, not the synthetic cycle:
-    # OpenBLAS's shape-dependent rounding shows on the real data.
+def test_prefix_of_a_run_gives_bit_identical_xhat(monkeypatch, chunk, method):
+    # same code, same first samples: the kernel panels, the blocks of the triangular solve
+    # and the What reads have fixed shapes (zero-padded past the data), so xhat of any
+    # prefix is bit for bit that of the whole run, within the first chunk and (small
+    # chunks) across chunk edges.  The bag, not the synthetic cycle: OpenBLAS's
+    # shape-dependent rounding shows on the real data.
     X = bagio.read_states(ROOT / "bags" / "healthy_train").X    # 600 samples
     lat = Lattice.from_data(X, m=7)
     if chunk is not None:
         monkeypatch.setattr(learning, "_CHUNK", chunk[0])
         monkeypatch.setattr(learning, "_PANEL", chunk[1])
-    ref = train(X, 0.12, lattice=lat)
+    ref = train(X, 0.12, lattice=lat, method=method)
     for k1 in range(3, 600, 7):
-        np.testing.assert_array_equal(train(X[:k1], 0.12, lattice=lat).xhat, ref.xhat[:k1])
+        np.testing.assert_array_equal(train(X[:k1], 0.12, lattice=lat, method=method).xhat,
+                                      ref.xhat[:k1])
     seg = [(0, 129), (129, 600)]
-    r = train(X, 0.12, lattice=lat, segments=seg)
+    r = train(X, 0.12, lattice=lat, segments=seg, method=method)
     np.testing.assert_array_equal(r.xhat[:129], ref.xhat[:129])
     np.testing.assert_array_equal(r.xhat[129], X[129])
 
