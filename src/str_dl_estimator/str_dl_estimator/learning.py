@@ -46,18 +46,43 @@ their boxes, so their inner product is a product of n 1-D dot products over the
 overlap of the 1-D index ranges (zero if one dimension does not overlap).
 |S_loc(x[p])|^2 = G(p, p) likewise.
 
+Blocked solve (``method="blocked"``, the default).  Within a chunk [c0, c1) the
+identifier errors and the update terms are linked LINEARLY.  With
+D[k+1] = e[k+1] - a e[k] (the error increment Eq. 3 produces) and
+beta_q = -1 / (1 + lambda_max(P) |S_loc(x[q-1])|^2) (0 where no Eq. 4 update runs),
+U_q = beta_q alpha P D[q], and Eq. 3 reads
+
+    D[k+1] = Ts (What[c0]^T S_loc(x[k]) + G(k, c0-1) U_c0
+                 + sum_{c0 < q <= k} G(k, q-1) beta_q alpha P D[q]) + x[k] - x[k+1]
+
+(D[k+1] = 0 where Eq. 3 does not run: the last sample of a segment).  In the
+eigenbasis of P (no rotation when P is diagonal: the default P = p I) the n outputs
+decouple and each is a unit lower-triangular system in D with the coefficients
+-Ts alpha lambda_j G(k, q-1) beta_q; outputs with the same eigenvalue share one
+matrix.  It is solved by blocked forward substitution, _PANEL (64) rows at a time:
+the rows of the earlier blocks enter through one matrix product
+(kernel panel x D of those rows), each diagonal block is one 64 x 64 solve
+(np.linalg.solve; the matrix is unit lower triangular, so the LU factors are the
+matrix itself, exactly), and e[k+1] = a e[k] + D[k+1] is one product with the
+a^(i-j) powers per block (one row at a time from a segment restart on).  Then
+U_q = beta_q alpha P D[q] for the whole chunk at once.  No Python statement per
+sample remains; the per-step loop is kept as ``method="steps"`` (reference, tests).
+
 Code.  The samples are taken in chunks of _CHUNK (1024) starting at c = 0, 1024, ...
-Within a chunk the steps go in order:
+For each chunk:
   - G(k, q-1) for k, q in the chunk comes from n small matrix products of the 1-D
     factors, each placed on the whole index range 0..m-1 (zero outside its box),
-    _PANEL rows at a time;
-  - each step costs a dot of one kernel row with the chunk's U (Eq. 3) plus the
-    n x n Eq. 4 update;
-  - What[c]^T S_loc(x[k]) is read once per sample from What at the chunk start
-    (zero in the first chunk);
+    _PANEL rows at a time, into preallocated buffers;
+  - What[c]^T S_loc(x[k]) is read from What at the chunk start (zero in the first
+    chunk): blocked path, one matrix product per distinct box over its samples
+    (a box with one sample padded to two rows: BLAS's one-row path rounds
+    differently); steps path, one product per sample;
+  - Eqs. 3-4: the blocked solve above, or (steps) a dot of one kernel row with the
+    chunk's U plus the n x n Eq. 4 update per sample;
   - at the end of the chunk its terms are added to What with one matrix product and
-    one box-sized addition per distinct box.  With S_loc = left (x) right over the
-    dimensions [0, h) and [h, n), the terms on one box sum to left^T (right (x) U).
+    one box-sized addition per distinct box (the terms sorted by box).  With
+    S_loc = left (x) right over the dimensions [0, h) and [h, n), the terms on one
+    box sum to left^T (right (x) U).
 The 600-sample training run has ~100 distinct boxes and is a single chunk, so What
 is never materialised.  Only Wbar is, as the weighted sum above.  Eq. 5 in the code:
   - the terms of the last chunk go in with their weights w (w = 0 skipped);
@@ -65,13 +90,19 @@ is never materialised.  Only Wbar is, as the weighted sum above.  Eq. 5 in the c
     Those with w != 1 (only when the window starts before the last chunk) get
     -(1 - w) D at the end, and nodes without a term of nonzero weight are then set
     to exactly zero.
-The excitation (max of s_i over the core of each box) is one vectorised
-maximum.at.  The in-domain masses use one matrix product per distinct box.
+The excitation (max of s_i over the core of each box) groups the samples by their
+nearest node: one maximum per group, one maximum.at.  The in-domain masses use one
+matrix product per distinct box over the whole run.
 Memory: one weight matrix, plus O(K n) arrays and O(_CHUNK x box) temporaries
-(1.6 x N*n*8 at 12^5 on 600 samples).  The kernel panels have fixed shapes, zero-padded
-past the data, because BLAS results depend on the matrix shape.  Together with the
-per-sample reads, this keeps xhat of a run bit-identical to the xhat of any prefix
-of it.  Against the plain per-step loop (every step: S on the box, What[box] +=
+(1.6 x N*n*8 at 12^5 on 600 samples).  The kernel panels, the solve's blocks and the
+What reads have fixed shapes (zero-padded past the data), because BLAS results
+depend on the matrix shape.  This keeps xhat of a run bit-identical to the xhat of
+any prefix of it, for both paths (tested on the committed healthy bag; it rests on
+OpenBLAS computing a row of a product of >= 2 rows the same whatever the other
+rows, and on the solve not pivoting: its off-diagonal entries, at most ~Ts alpha in
+size, stay below 1, as at the default gains and Ts = 0.12).  The blocked and the per-step path agree to ~1e-15 relative (the
+same recurrence summed in another order; tested to 1e-12, the excitation exactly).
+Against the plain per-step loop (every step: S on the box, What[box] +=
 S (x) U, read What[box]), the results agree up to floating-point summation order,
 ~1e-15 relative.  ``train_dense`` is the plain reference that evaluates every node
 every step and sums What[k] explicitly.
@@ -210,6 +241,8 @@ def train(X, ts: float, *, lattice: Lattice | None = None, m: int = DEFAULT_M,
              identifier restarts at each segment's first sample (xhat = x, e = 0, no Eq. 4
              update there). Default: one segment, the whole run.
     progress: optional callable progress(done, total), called now and then.
+    method:  "blocked" (default: the chunk's Eqs. 3-4 as one triangular system, see the
+             module docstring) or "steps" (the per-step reference loop); equal to ~1e-15.
     """
     X = _check_X(X)
     lat = _make_lattice(X, lattice, m, margin, width_factor, truncation)
