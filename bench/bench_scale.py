@@ -15,6 +15,11 @@ beside today's per-sample path in the same run.  Prints figures; asserts nothing
   parts: read_states, the learning (``learning.train``) and the per-sample check
   ``estimate_series(batch=False)`` over the training data (what train did before).
 * ``--with-load``: a CPU-bound process (a Python busy loop) runs during the measurements.
+* ``--train-only``: only the train part: the whole command ``--runs`` times (median and
+  min), and in this process the learning by the per-step path (``method="steps"``,
+  the loop train ran before the blocked solve, the same numbers bit for bit) beside
+  the blocked solve, with their agreement; ``--compare-install DIR`` also times the
+  ``train`` of another install (e.g. ``/work/main/install``) on the same run.
 
 Load average and the BLAS thread settings are printed with the figures.
 """
@@ -95,6 +100,10 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=9)
     ap.add_argument("--with-load", action="store_true")
     ap.add_argument("--quick", action="store_true", help="repeat 2, train on 12,000 samples")
+    ap.add_argument("--train-only", action="store_true", help="only the train part")
+    ap.add_argument("--runs", type=int, default=3, help="--train-only: whole-command runs")
+    ap.add_argument("--compare-install", metavar="DIR",
+                    help="--train-only: also time DIR/str_dl_estimator/.../train")
     args = ap.parse_args(argv)
     repeat = 2 if args.quick else args.repeat
     train_loops = 100 if args.quick else 500
@@ -103,7 +112,11 @@ def main(argv=None) -> int:
         load = subprocess.Popen([sys.executable, "-c", "while True: pass"])
     try:
         with tempfile.TemporaryDirectory(prefix="bench_scale_") as td:
-            _bench(pathlib.Path(td), repeat, train_loops, args.with_load)
+            if args.train_only:
+                _bench_train(pathlib.Path(td), train_loops, args.with_load, args.runs,
+                             args.compare_install)
+            else:
+                _bench(pathlib.Path(td), repeat, train_loops, args.with_load)
     finally:
         if load is not None:
             load.kill()
@@ -185,6 +198,54 @@ def _bench(td, repeat, train_loops, with_load):
           f"{t_read_new:.2f} s (today's reader {t_read_old:.2f} s), learning {t_learn:.2f} s, "
           f"check {t_check_new:.2f} s (today's per-sample check {t_check_old:.2f} s); "
           f"today's train ~ {t_read_old + t_learn + t_check_old:.2f} s + start-up")
+    print(f"bench_scale: load average after {os.getloadavg()[0]:.2f}")
+
+
+def _bench_train(td, train_loops, with_load, runs, compare):
+    import statistics
+    print(f"bench_scale --train-only: OPENBLAS_NUM_THREADS="
+          f"{os.environ.get('OPENBLAS_NUM_THREADS')}; other CPU-bound process: "
+          f"{'yes (busy loop)' if with_load else 'no'}; load average before "
+          f"{os.getloadavg()[0]:.2f}")
+    long = td / "long"
+    run([exe("str_driver", "simulate"), "-o", str(long), "--loops", str(train_loops),
+         "--seed", "7"])
+    cmds = {"this install": [exe("str_dl_estimator", "train")]}
+    if compare:
+        # that checkout's own environment (its env.sh: venv, PYTHONPATH of its install),
+        # not this one's, which would import this install's packages
+        root = pathlib.Path(compare).resolve().parent
+        cmds[compare] = ["env", "-u", "PYTHONPATH", "-u", "AMENT_PREFIX_PATH", "bash", "-c",
+                         f'source "{root}/scripts/env.sh" >/dev/null && exec "$0" "$@"',
+                         str(root / "install" / "str_dl_estimator" / "lib"
+                             / "str_dl_estimator" / "train")]
+    times = {k: [] for k in cmds}
+    for i in range(runs):                    # interleaved, so both see the same load
+        for k, c in cmds.items():
+            dt, out = run([*c, str(long), "-o", str(td / "w.npz"), "--json"])
+            times[k].append((dt, json.loads(out)["training_time_s"]))
+    for k, v in times.items():
+        whole = [a for a, _ in v]
+        print(f"train, {train_loops * 120:,} samples, {k}: whole command median "
+              f"{statistics.median(whole):.2f} s (min {min(whole):.2f}, runs "
+              f"{', '.join(f'{a:.2f}' for a in whole)}); learning in it median "
+              f"{statistics.median(b for _, b in v):.2f} s")
+    from str_dl_estimator import learning
+    from str_driver import bagio
+    X = bagio.read_run(long, injections=False).states.X
+    t = time.perf_counter()
+    ref = learning.train(X, 0.12, method="steps")
+    t_steps = time.perf_counter() - t
+    t = time.perf_counter()
+    got = learning.train(X, 0.12)
+    t_blocked = time.perf_counter() - t
+
+    def rel(a, b):
+        return float(np.abs(a - b).max() / np.abs(b).max())
+    print(f"learning.train in-process: per-step path {t_steps:.2f} s, blocked solve "
+          f"{t_blocked:.2f} s; max relative difference xhat {rel(got.xhat, ref.xhat):.1e}, "
+          f"Wbar {rel(got.values, ref.values):.1e}, same nodes "
+          f"{bool(np.array_equal(got.indices, ref.indices))}")
     print(f"bench_scale: load average after {os.getloadavg()[0]:.2f}")
 
 

@@ -100,8 +100,9 @@ depend on the matrix shape.  This keeps xhat of a run bit-identical to the xhat 
 any prefix of it, for both paths (tested on the committed healthy bag; it rests on
 OpenBLAS computing a row of a product of >= 2 rows the same whatever the other
 rows, and on the solve not pivoting: its off-diagonal entries, at most ~Ts alpha in
-size, stay below 1, as at the default gains and Ts = 0.12).  The blocked and the per-step path agree to ~1e-15 relative (the
-same recurrence summed in another order; tested to 1e-12, the excitation exactly).
+size, stay below 1, as at the default gains and Ts = 0.12).  The blocked and the
+per-step path agree to ~1e-15 relative (the same recurrence summed in another order;
+tested to 1e-12, the excitation exactly).
 Against the plain per-step loop (every step: S on the box, What[box] +=
 S (x) U, read What[box]), the results agree up to floating-point summation order,
 ~1e-15 relative.  ``train_dense`` is the plain reference that evaluates every node
