@@ -600,8 +600,10 @@ def _box_read_fixed(W5, starts, left, right, L, ids):
     ls[:J] = left[order]
     t = np.empty((J + 1, lb * k_out))
     st = starts[order[lo]].tolist()
+    blk = np.empty((la, lb * k_out))                     # reused: no fresh temporaries
+    blk_box = blk.reshape(tuple(L) + (k_out,))
     for i, (a, b) in enumerate(zip(lo, hi)):
-        blk = W5[_box(st[i], L)].reshape(la, lb * k_out)
+        np.copyto(blk_box, W5[_box(st[i], L)])
         if b - a > 1:
             np.matmul(ls[a:b], blk, out=t[a:b])
         else:
@@ -660,6 +662,8 @@ def _box_scatter(W5, starts, left, right, U, coef, L, touched=None, mark=None):
     marks = (np.logical_or.reduceat(np.asarray(mark)[order], lo).tolist()
              if touched is not None else None)
     st = keys[order][lo].tolist()
+    acc = np.empty((ls.shape[1], ru.shape[1]))           # reused: no fresh temporaries
+    acc_box = acc.reshape(shp)
     for i, (a, b, kc) in enumerate(zip(lo, hi, kcount)):
         box = _box(st[i], L)
         if marks is not None and marks[i]:
@@ -671,7 +675,8 @@ def _box_scatter(W5, starts, left, right, U, coef, L, touched=None, mark=None):
         else:
             sel = np.flatnonzero(keep[a:b]) + a
             la, r = ls[sel], ru[sel]
-        W5[box] += np.dot(la.T, r).reshape(shp)
+        np.matmul(la.T, r, out=acc)
+        W5[box] += acc_box
 
 
 def _box_read(W5, starts, left, right, L):
@@ -725,11 +730,13 @@ def _excitation(exc, lat, starts, nearest, F, L, rc) -> None:
     for c0 in range(0, K, _EXC_CHUNK):
         o = order[c0:c0 + _EXC_CHUNK]
         g = o.size
-        vals = vs[0][o]
+        # samples along the last (contiguous) axis: long inner loops; the same products
+        # in the same order ((v0 v1) v2) ... as the per-sample outer product
+        vals = vs[0][o].T
         for v in vs[1:]:
-            vals = (vals[:, :, None] * v[o][:, None, :]).reshape(g, -1)
+            vals = (vals[:, None, :] * v[o].T[None, :, :]).reshape(-1, g)
         cuts = np.concatenate(([0], np.flatnonzero(np.diff(sid[c0:c0 + g])) + 1))
-        gmax = np.maximum.reduceat(vals, cuts, axis=0)                # (groups, core)
+        gmax = np.maximum.reduceat(vals, cuts, axis=1).T              # (groups, core)
         flat = None
         for d in range(lat.n):
             near = nearest[o[cuts], d:d + 1]
