@@ -547,7 +547,7 @@ class _Kernels:
 
     def __init__(self, starts, F, m, n_samples):
         B, C = _PANEL, _CHUNK
-        nb = C // B
+        nb = -(-min(C, n_samples) // B)                  # panels a chunk can need
         self._buf = np.empty(B * B * nb * (nb + 1) // 2)
         self._tmp = np.empty(B * C)
         self._args = starts, F, m, n_samples
