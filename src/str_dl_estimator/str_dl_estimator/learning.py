@@ -46,18 +46,43 @@ their boxes, so their inner product is a product of n 1-D dot products over the
 overlap of the 1-D index ranges (zero if one dimension does not overlap).
 |S_loc(x[p])|^2 = G(p, p) likewise.
 
+Blocked solve (``method="blocked"``, the default).  Within a chunk [c0, c1) the
+identifier errors and the update terms are linked LINEARLY.  With
+D[k+1] = e[k+1] - a e[k] (the error increment Eq. 3 produces) and
+beta_q = -1 / (1 + lambda_max(P) |S_loc(x[q-1])|^2) (0 where no Eq. 4 update runs),
+U_q = beta_q alpha P D[q], and Eq. 3 reads
+
+    D[k+1] = Ts (What[c0]^T S_loc(x[k]) + G(k, c0-1) U_c0
+                 + sum_{c0 < q <= k} G(k, q-1) beta_q alpha P D[q]) + x[k] - x[k+1]
+
+(D[k+1] = 0 where Eq. 3 does not run: the last sample of a segment).  In the
+eigenbasis of P (no rotation when P is diagonal: the default P = p I) the n outputs
+decouple and each is a unit lower-triangular system in D with the coefficients
+-Ts alpha lambda_j G(k, q-1) beta_q; outputs with the same eigenvalue share one
+matrix.  It is solved by blocked forward substitution, _PANEL (64) rows at a time:
+the rows of the earlier blocks enter through one matrix product
+(kernel panel x D of those rows), each diagonal block is one 64 x 64 solve
+(np.linalg.solve; the matrix is unit lower triangular, so the LU factors are the
+matrix itself, exactly), and e[k+1] = a e[k] + D[k+1] is one product with the
+a^(i-j) powers per block (one row at a time from a segment restart on).  Then
+U_q = beta_q alpha P D[q] for the whole chunk at once.  No Python statement per
+sample remains; the per-step loop is kept as ``method="steps"`` (reference, tests).
+
 Code.  The samples are taken in chunks of _CHUNK (1024) starting at c = 0, 1024, ...
-Within a chunk the steps go in order:
+For each chunk:
   - G(k, q-1) for k, q in the chunk comes from n small matrix products of the 1-D
     factors, each placed on the whole index range 0..m-1 (zero outside its box),
-    _PANEL rows at a time;
-  - each step costs a dot of one kernel row with the chunk's U (Eq. 3) plus the
-    n x n Eq. 4 update;
-  - What[c]^T S_loc(x[k]) is read once per sample from What at the chunk start
-    (zero in the first chunk);
+    _PANEL rows at a time, into preallocated buffers;
+  - What[c]^T S_loc(x[k]) is read from What at the chunk start (zero in the first
+    chunk): blocked path, one matrix product per distinct box over its samples
+    (a box with one sample padded to two rows: BLAS's one-row path rounds
+    differently); steps path, one product per sample;
+  - Eqs. 3-4: the blocked solve above, or (steps) a dot of one kernel row with the
+    chunk's U plus the n x n Eq. 4 update per sample;
   - at the end of the chunk its terms are added to What with one matrix product and
-    one box-sized addition per distinct box.  With S_loc = left (x) right over the
-    dimensions [0, h) and [h, n), the terms on one box sum to left^T (right (x) U).
+    one box-sized addition per distinct box (the terms sorted by box).  With
+    S_loc = left (x) right over the dimensions [0, h) and [h, n), the terms on one
+    box sum to left^T (right (x) U).
 The 600-sample training run has ~100 distinct boxes and is a single chunk, so What
 is never materialised.  Only Wbar is, as the weighted sum above.  Eq. 5 in the code:
   - the terms of the last chunk go in with their weights w (w = 0 skipped);
@@ -65,13 +90,20 @@ is never materialised.  Only Wbar is, as the weighted sum above.  Eq. 5 in the c
     Those with w != 1 (only when the window starts before the last chunk) get
     -(1 - w) D at the end, and nodes without a term of nonzero weight are then set
     to exactly zero.
-The excitation (max of s_i over the core of each box) is one vectorised
-maximum.at.  The in-domain masses use one matrix product per distinct box.
+The excitation (max of s_i over the core of each box) groups the samples by their
+nearest node: one maximum per group, one maximum.at.  The in-domain masses use one
+matrix product per distinct box over the whole run.
 Memory: one weight matrix, plus O(K n) arrays and O(_CHUNK x box) temporaries
-(1.6 x N*n*8 at 12^5 on 600 samples).  The kernel panels have fixed shapes, zero-padded
-past the data, because BLAS results depend on the matrix shape.  Together with the
-per-sample reads, this keeps xhat of a run bit-identical to the xhat of any prefix
-of it.  Against the plain per-step loop (every step: S on the box, What[box] +=
+(1.6 x N*n*8 at 12^5 on 600 samples).  The kernel panels, the solve's blocks and the
+What reads have fixed shapes (zero-padded past the data), because BLAS results
+depend on the matrix shape.  This keeps xhat of a run bit-identical to the xhat of
+any prefix of it, for both paths (tested on the committed healthy bag; it rests on
+OpenBLAS computing a row of a product of >= 2 rows the same whatever the other
+rows, and on the solve not pivoting: its off-diagonal entries, at most ~Ts alpha in
+size, stay below 1, as at the default gains and Ts = 0.12).  The blocked and the
+per-step path agree to ~1e-15 relative (the same recurrence summed in another order;
+tested to 1e-12, the excitation exactly).
+Against the plain per-step loop (every step: S on the box, What[box] +=
 S (x) U, read What[box]), the results agree up to floating-point summation order,
 ~1e-15 relative.  ``train_dense`` is the plain reference that evaluates every node
 every step and sums What[k] explicitly.
@@ -199,7 +231,8 @@ def train(X, ts: float, *, lattice: Lattice | None = None, m: int = DEFAULT_M,
           margin: float = DEFAULT_MARGIN, width_factor: float = DEFAULT_WIDTH_FACTOR,
           truncation: float = DEFAULT_TRUNCATION, a: float = DEFAULT_A,
           alpha: float = DEFAULT_ALPHA, P=None, window=None,
-          iota: float = DEFAULT_IOTA, segments=None, progress=None) -> TrainResult:
+          iota: float = DEFAULT_IOTA, segments=None, progress=None,
+          method: str = "blocked") -> TrainResult:
     """Fast sparse DL training (Eqs. 3-5) on X (n_samples, n) sampled every ts s.
 
     lattice: given, or built from X (m, margin, width_factor, truncation).
@@ -209,6 +242,8 @@ def train(X, ts: float, *, lattice: Lattice | None = None, m: int = DEFAULT_M,
              identifier restarts at each segment's first sample (xhat = x, e = 0, no Eq. 4
              update there). Default: one segment, the whole run.
     progress: optional callable progress(done, total), called now and then.
+    method:  "blocked" (default: the chunk's Eqs. 3-4 as one triangular system, see the
+             module docstring) or "steps" (the per-step reference loop); equal to ~1e-15.
     """
     X = _check_X(X)
     lat = _make_lattice(X, lattice, m, margin, width_factor, truncation)
@@ -216,12 +251,13 @@ def train(X, ts: float, *, lattice: Lattice | None = None, m: int = DEFAULT_M,
     if segments is None:
         segments = [(0, X.shape[0])]
     return _learn(X, ts, segments, lattice=lat, a=a, alpha=alpha, P=P, window=window,
-                  iota=iota, progress=progress)
+                  iota=iota, progress=progress, method=method)
 
 
 def _learn(X, ts: float, segments, *, lattice: Lattice, a: float = DEFAULT_A,
                    alpha: float = DEFAULT_ALPHA, P=None, window=None,
-                   iota: float = DEFAULT_IOTA, progress=None) -> TrainResult:
+                   iota: float = DEFAULT_IOTA, progress=None,
+                   method: str = "blocked") -> TrainResult:
     """Eqs. 3-5 on X (n_samples, n) split into segments [(s0, s1), ...] (s1 exclusive,
     contiguous, covering 0..n_samples-1 in order).  Weights carry over from segment to
     segment; the identifier restarts at each segment's first sample (xhat = x, e = 0,
@@ -231,6 +267,8 @@ def _learn(X, ts: float, segments, *, lattice: Lattice, a: float = DEFAULT_A,
     """
     if not (math.isfinite(ts) and ts > 0):
         raise ValueError(f"sample period ts must be > 0, got {ts!r}")
+    if method not in ("blocked", "steps"):
+        raise ValueError(f"method must be 'blocked' or 'steps', got {method!r}")
     X = np.asarray(X, dtype=np.float64)
     if X.ndim != 2 or X.shape[1] != lattice.n or X.shape[0] < 1:
         raise ValueError(f"training data must be (n_samples, {lattice.n}), got {X.shape}")
@@ -278,40 +316,44 @@ def _learn(X, ts: float, segments, *, lattice: Lattice, a: float = DEFAULT_A,
     first_l, eq3_l, upd_l = first.tolist(), eq3.tolist(), upd.tolist()
     ssl = ss.tolist()
     e_prev = np.zeros(n)
+    blocked = method == "blocked"
+    rc = _core_radius(lat, iota)
+    exc = np.zeros(lat.N)                                # excitation (N,)
+    if blocked:
+        # the recurrence in the eigenbasis of P (Q = I for a diagonal P: no rotation)
+        if np.count_nonzero(P - np.diag(np.diag(P))) == 0:
+            Q, lam_c = None, alpha * np.diag(P)
+        else:
+            ev, Q = np.linalg.eigh(P)
+            lam_c = alpha * ev
+        lam_u, lam_i = np.unique(lam_c, return_inverse=True)
+        lam_groups = [(float(v), np.flatnonzero(lam_i == j)) for j, v in enumerate(lam_u)]
+        beta = np.zeros(n_samples)                       # U_q = beta_q alpha P (e_q - a e_q-1)
+        beta[1:] = -1.0 / (1.0 + lam * ss[:-1])
+        beta[~upd] = 0.0
+        dX = np.zeros((n_samples, n))                    # x[k] - x[k+1] where Eq. 3 runs
+        dX[:-1] = X[:-1] - X[1:]
+        dX[~eq3] = 0.0
+        er = np.zeros((n_samples, n))                    # e (rotated by Q if P is not diagonal)
+        box_id = _box_ids(starts, m)
+        xhat[0] = X[0]
+        ws = _Work(a)
+        kern = _Kernels(starts, F, m, n_samples)
     for c0 in range(0, n_samples, _CHUNK):
         c1 = min(c0 + _CHUNK, n_samples)
         rows = np.arange(c0 - 1, c1)                     # sample c0-1: box of the 1st update
         left, right = _half_products(F, np.maximum(rows, 0))
-        # What[c0]^T S_loc(x[k]) per box (What[0] = 0)
-        base = _box_read_each(W5, starts[c0:c1], left[1:], right[1:], L) if c0 else None
-        # per-dimension 1-D factors on the whole index range (zero outside the box and
-        # for the rows past the data: every kernel panel has the same shape whatever K,
-        # so a run and its prefix give bit-identical xhat; BLAS results depend on shape)
-        E = _extended(np.arange(c0 - 1, c0 + _CHUNK), starts, F, m)   # n x (C + 1, m)
-        for r0 in range(c0, c1, _PANEL):
-            r1, re = min(r0 + _PANEL, c1), r0 - c0 + _PANEL
-            # G[k - r0, q - c0] = S_loc(x[k]) . S_loc(x[q-1]),  k in [r0, r1), q in [c0, r1)
-            G = E[0][r0 - c0 + 1:re + 1] @ E[0][:re].T
-            for d in range(1, n):
-                G *= E[d][r0 - c0 + 1:re + 1] @ E[d][:re].T
-            for k in range(r0, r1):
-                if first_l[k]:
-                    xhat[k] = X[k]                       # identifier restart: e[s0] = 0
-                    e_prev = np.zeros(n)                 # e[s0 - 1] := 0
-                if not eq3_l[k]:
-                    continue
-                e_k = xhat[k] - X[k]
-                if upd_l[k]:                             # Eq. 4 on the box of S(x[k-1])
-                    U[k] = (aP @ (e_k - a * e_prev)) * (-1.0 / (1.0 + lam * ssl[k - 1]))
-                # Eq. 3: What[k+1]^T S(x[k]) = What[c0]^T S(x[k]) + sum_q G[k, q] U[q]
-                y = G[k - r0, :k + 1 - c0] @ U[c0:k + 1]
-                if base is not None:
-                    y += base[k - c0]
-                xhat[k + 1] = X[k] + a * e_k + ts * y
-                e_prev = e_k
-                if progress is not None and k % tick == 0:
-                    progress(k, n_samples)
-        del G, E, base
+        if blocked:
+            panels = kern.panels(c0)
+            base = (_box_read_fixed(W5, starts[c0:c1], left[1:], right[1:], L,
+                                    box_id[c0:c1]) if c0 else None)
+            _chunk_blocked(c0, c1, panels, base, er, U, xhat, X, dX, beta, eq3, upd, ts,
+                           a, aP, Q, lam_groups, n_samples, progress, ws)
+            del panels, base
+        else:
+            e_prev = _chunk_steps(c0, c1, W5, starts, F, m, left, right, L, U, xhat, X,
+                                  first_l, eq3_l, upd_l, ssl, lam, aP, a, ts, e_prev,
+                                  progress, tick, n_samples)
         q = np.flatnonzero(upd[c0:c1]) + c0
         # the update of step q is on the box of sample q - 1 = row q - c0 of left/right
         if c1 < n_samples:                               # What: weight 1, fix Wbar later
@@ -322,6 +364,7 @@ def _learn(X, ts: float, segments, *, lattice: Lattice, a: float = DEFAULT_A,
         _box_scatter(W5, starts[q - 1], left[q - c0], right[q - c0], U[q], coef, L,
                      touched, wq[q] != 0)
         del left, right
+    _excitation(exc, lat, starts, nearest, F, L, rc)
     corr = np.concatenate(corr) if corr else np.zeros(0, np.int64)
     for i in range(0, corr.size, _CHUNK):                # Wbar = What - (1 - w) D_q
         qc = corr[i:i + _CHUNK]
@@ -333,18 +376,8 @@ def _learn(X, ts: float, segments, *, lattice: Lattice, a: float = DEFAULT_A,
     if progress is not None:
         progress(n_samples, n_samples)
 
-    exc = np.zeros(lat.N)                                # excitation (N,)
-    rc = _core_radius(lat, iota)
-    for c0 in range(0, n_samples, _EXC_CHUNK):
-        c1 = min(c0 + _EXC_CHUNK, n_samples)
-        _excitation(exc, lat, starts[c0:c1], nearest[c0:c1], [f[c0:c1] for f in F], L, rc)
     trained5 = (exc >= iota).reshape(shape)
-    masses = np.empty(n_samples)
-    for c0 in range(0, n_samples, _CHUNK):
-        c1 = min(c0 + _CHUNK, n_samples)
-        left, right = _half_products(F, np.arange(c0, c1))
-        masses[c0:c1] = _box_read(trained5, starts[c0:c1], left, right, L)
-        del left, right
+    masses = _masses(trained5, starts, F, L, _box_ids(starts, m))
     del trained5
     cand = np.flatnonzero(touched)                       # all other rows are exactly zero
     del touched
@@ -360,8 +393,9 @@ def _learn(X, ts: float, segments, *, lattice: Lattice, a: float = DEFAULT_A,
 
 
 _CHUNK = 1024       # samples per kernel chunk (What materialised between chunks)
-_PANEL = 128        # kernel rows computed at a time (divides _CHUNK)
-_EXC_CHUNK = 256    # samples per excitation update
+_PANEL = 64         # kernel rows computed (and solved, blocked path) at a time (divides _CHUNK)
+_READ_BATCH = 16    # samples per What read (blocked path)
+_EXC_CHUNK = 4096   # samples per excitation / in-domain mass pass (bounds the memory)
 
 
 def _extended(rows, starts, F, m):
@@ -378,14 +412,207 @@ def _extended(rows, starts, F, m):
 
 
 def _groups(keys):
-    """Rows with equal keys (2-D int array), grouped: list of index arrays."""
+    """Rows with equal keys (2-D nonnegative int array), grouped: list of index arrays,
+    the groups in the lexicographic order of their keys, each in ascending row order."""
     if keys.shape[0] == 0:
         return []
-    _, inv = np.unique(keys, axis=0, return_inverse=True)
-    inv = inv.reshape(-1)
-    order = np.argsort(inv, kind="stable")
-    cuts = np.flatnonzero(np.diff(inv[order])) + 1
+    keys = np.asarray(keys, dtype=np.int64)
+    flat = np.ravel_multi_index(tuple(keys.T), tuple(int(v) + 1 for v in keys.max(axis=0)))
+    return _split_ids(flat)
+
+
+def _split_ids(ids):
+    """Rows with equal (1-D int) ids, grouped in the order of the ids, each group in
+    ascending row order."""
+    order = np.argsort(ids, kind="stable")
+    cuts = np.flatnonzero(np.diff(ids[order])) + 1
     return np.split(order, cuts)
+
+
+def _box_ids(starts, m):
+    """(K,) int64: the flat index of each sample's box start (equal boxes, equal ids;
+    ordered like the box starts, lexicographically)."""
+    return np.ravel_multi_index(tuple(np.asarray(starts, np.int64).T), (m,) * starts.shape[1])
+
+
+def _chunk_blocked(c0, c1, panels, base, er, U, xhat, X, dX, beta, eq3, upd, ts, a, aP, Q,
+                   lam_groups, n_samples, progress, ws):
+    """Eqs. 3-4 on the chunk [c0, c1) as one lower-triangular linear system, solved by
+    blocked forward substitution (module docstring, "Blocked solve").  Writes
+    er[c0+1 .. c1] (e, in the eigenbasis of P when Q is not None), xhat[c0+1 .. c1] and
+    U[c0 .. c1-1].  panels: the chunk's kernel panels (_Kernels, modified here);
+    base: What[c0]^T S_loc(x[k]) for k in the chunk (None: What[c0] = 0); ws: work
+    buffers (_Work)."""
+    n = X.shape[1]
+    C, B, cn = _CHUNK, _PANEL, c1 - c0
+    rot = (lambda v: v) if Q is None else (lambda v: v @ Q)
+    unrot = (lambda v: v) if Q is None else (lambda v: v @ Q.T)
+    bq = np.zeros(C)                                     # rows past the data: no Eq. 3/4
+    bq[:cn] = beta[c0:c1]
+    q3 = np.zeros((C, 1))
+    q3[:cn, 0] = eq3[c0:c1]
+    reset = np.zeros(C, bool)                            # e[c0+1+i] = 0 (next segment)
+    reset[:cn] = ~eq3[c0:c1]
+    if c1 == n_samples:
+        reset[cn - 1] = False                            # e[n_samples]: not a sample
+    rc = np.zeros((C, n))                                # ts What[c0]^T S + x[k] - x[k+1]
+    rc[:cn] = dX[c0:c1] if base is None else ts * base + dX[c0:c1]
+    if Q is not None:
+        rc[:cn] = rot(rc[:cn])
+    if upd[c0]:                                          # Eq. 4 at the chunk's first step
+        U[c0] = (aP @ unrot(er[c0] - a * er[c0 - 1])) * beta[c0]
+    u0 = ts * rot(U[c0])
+    D = np.zeros((C, n))                                 # D[i] = e[c0+1+i] - a e[c0+i]
+    Ez = np.zeros((C, n))                                # Ez[i] = e[c0+1+i]
+    e_before = er[c0]
+    eye = ws.eye
+    for b0 in range(0, C, B):
+        if b0 >= cn:
+            break
+        b1 = b0 + B
+        G = panels[b0 // B]            # G[i, j] = S_loc(x[c0+b0+i]) . S_loc(x[c0+j-1])
+        r = rc[b0:b1] + G[:, :1] * u0                    # + ts G(k, c0-1) U[c0]
+        G *= bq[:b1]                                     # H[i, j] = G[i, j] beta[c0+j]
+        q3b = q3[b0:b1]
+        Hd = ws.hd
+        Hd[:, :B - 1] = np.tril(G[:, b0 + 1:b1], -1)     # D[p] enters row i for p < i
+        known = G[:, 1:b0 + 1] @ D[:b0] if b0 else None
+        for lam_v, cols in lam_groups:
+            tl = ts * lam_v
+            rhs = r[:, cols] if known is None else r[:, cols] + tl * known[:, cols]
+            T = eye - (tl * q3b) * Hd
+            D[b0:b1, cols] = np.linalg.solve(T, rhs * q3b)
+        # e[k+1] = a e[k] + D: a^(i-j) powers over the block; from a restart on (rare)
+        # one row at a time (the rows before it as without the restart: a segment
+        # gives the same numbers as a run that ends there)
+        Ez[b0:b1] = ws.apow @ D[b0:b1] + ws.apow1 * e_before
+        rs = np.flatnonzero(reset[b0:b1])
+        if rs.size:
+            e_prev = None
+            for i in range(b0 + int(rs[0]), b1):
+                e_prev = np.zeros(n) if reset[i] else a * e_prev + D[i]
+                Ez[i] = e_prev
+        e_before = Ez[b1 - 1]
+        if progress is not None:
+            progress(min(c0 + b1, n_samples), n_samples)
+    hi = min(c1 + 1, n_samples)                          # e[c0+1 .. c1] (c1 < n_samples)
+    er[c0 + 1:hi] = Ez[:hi - c0 - 1]
+    xhat[c0 + 1:hi] = X[c0 + 1:hi] + unrot(Ez[:hi - c0 - 1])
+    if cn > 1:                                           # Eq. 4 at steps c0+1 .. c1-1
+        U[c0 + 1:c1] = (unrot(D[:cn - 1]) @ aP.T) * beta[c0 + 1:c1, None]
+
+
+def _chunk_steps(c0, c1, W5, starts, F, m, left, right, L, U, xhat, X, first_l, eq3_l,
+                 upd_l, ssl, lam, aP, a, ts, e_prev, progress, tick, n_samples):
+    """The per-step reference path (``method="steps"``) on the chunk [c0, c1): a
+    Python statement per sample, one kernel-row dot (Eq. 3) and the n x n Eq. 4 update.
+    Returns e[c1 - 1]."""
+    n = X.shape[1]
+    # per-dimension 1-D factors on the whole index range (zero outside the box and
+    # for the rows past the data: every kernel panel has the same shape whatever K,
+    # so a run and its prefix give bit-identical xhat; BLAS results depend on shape)
+    E = _extended(np.arange(c0 - 1, c0 + _CHUNK), starts, F, m)   # n x (C + 1, m)
+    base = _box_read_each(W5, starts[c0:c1], left[1:], right[1:], L) if c0 else None
+    for r0 in range(c0, c1, _PANEL):
+        r1, re = min(r0 + _PANEL, c1), r0 - c0 + _PANEL
+        # G[k - r0, q - c0] = S_loc(x[k]) . S_loc(x[q-1]),  k in [r0, r1), q in [c0, r1)
+        G = E[0][r0 - c0 + 1:re + 1] @ E[0][:re].T
+        for d in range(1, n):
+            G *= E[d][r0 - c0 + 1:re + 1] @ E[d][:re].T
+        for k in range(r0, r1):
+            if first_l[k]:
+                xhat[k] = X[k]                           # identifier restart: e[s0] = 0
+                e_prev = np.zeros(n)                     # e[s0 - 1] := 0
+            if not eq3_l[k]:
+                continue
+            e_k = xhat[k] - X[k]
+            if upd_l[k]:                                 # Eq. 4 on the box of S(x[k-1])
+                U[k] = (aP @ (e_k - a * e_prev)) * (-1.0 / (1.0 + lam * ssl[k - 1]))
+            # Eq. 3: What[k+1]^T S(x[k]) = What[c0]^T S(x[k]) + sum_q G[k, q] U[q]
+            y = G[k - r0, :k + 1 - c0] @ U[c0:k + 1]
+            if base is not None:
+                y += base[k - c0]
+            xhat[k + 1] = X[k] + a * e_k + ts * y
+            e_prev = e_k
+            if progress is not None and k % tick == 0:
+                progress(k, n_samples)
+    return e_prev
+
+
+class _Kernels:
+    """Kernel panels of a chunk (blocked path): panel b holds
+    G[i, j] = S_loc(x[c0+b0+i]) . S_loc(x[c0+j-1]) for the rows b0 .. b0+_PANEL-1 of the
+    chunk and j < b0+_PANEL, always of that shape (zero-padded past the data), computed
+    into preallocated buffers (fresh temporaries of this size cost ~3x as much)."""
+
+    def __init__(self, starts, F, m, n_samples):
+        B, C = _PANEL, _CHUNK
+        nb = -(-min(C, n_samples) // B)                  # panels a chunk can need
+        self._buf = np.empty(B * B * nb * (nb + 1) // 2)
+        self._tmp = np.empty(B * C)
+        self._args = starts, F, m, n_samples
+
+    def panels(self, c0):
+        starts, F, m, n_samples = self._args
+        buf = self._buf
+        B, C = _PANEL, _CHUNK
+        E = _extended(np.arange(c0 - 1, c0 + C), starts, F, m)       # n x (C + 1, m)
+        panels, off = [], 0
+        for b0 in range(0, min(C, n_samples - c0), B):
+            b1 = b0 + B
+            G = buf[off:off + B * b1].reshape(B, b1)
+            T1 = self._tmp[:B * b1].reshape(B, b1)
+            off += B * b1
+            np.matmul(E[0][b0 + 1:b1 + 1], E[0][:b1].T, out=G)
+            for d in range(1, len(E)):
+                np.matmul(E[d][b0 + 1:b1 + 1], E[d][:b1].T, out=T1)
+                G *= T1
+            panels.append(G)
+        return panels
+
+
+class _Work:
+    """Work buffers of the blocked path (fixed shapes)."""
+
+    def __init__(self, a):
+        B = _PANEL
+        self.hd = np.zeros((B, B))
+        self.eye = np.eye(B)
+        i = np.arange(B)
+        p = np.subtract.outer(i, i)
+        self.apow = np.where(p >= 0, float(a) ** np.maximum(p, 0), 0.0)   # a^(i-j), j <= i
+        self.apow1 = (float(a) ** (i + 1.0))[:, None]                      # a^(i+1)
+
+
+def _box_read_fixed(W5, starts, left, right, L, ids):
+    """(J, k): W^T S_loc(x_j) like _box_read, one matrix product per box over its
+    samples (sorted by box, so each box's rows are one contiguous slice); a box with a
+    single sample is padded to two rows (one-row products take BLAS's matrix-vector
+    path, which rounds differently), so a sample's numbers do not depend on how many
+    later samples share its box: a run and its prefix agree (tested)."""
+    k_out = W5.shape[-1]
+    J, la, lb = starts.shape[0], left.shape[1], right.shape[1]
+    order = np.argsort(ids, kind="stable")
+    cuts = np.flatnonzero(np.diff(ids[order])) + 1
+    lo = np.concatenate(([0], cuts)).tolist()
+    hi = np.concatenate((cuts, [J])).tolist()
+    ls = np.zeros((J + 1, la))                           # one spare zero row for padding
+    ls[:J] = left[order]
+    t = np.empty((J + 1, lb * k_out))
+    st = starts[order[lo]].tolist()
+    blk = np.empty((la, lb * k_out))                     # reused: no fresh temporaries
+    blk_box = blk.reshape(tuple(L) + (k_out,))
+    for i, (a, b) in enumerate(zip(lo, hi)):
+        np.copyto(blk_box, W5[_box(st[i], L)])
+        if b - a > 1:
+            np.matmul(ls[a:b], blk, out=t[a:b])
+        else:
+            pad = np.zeros((2, la))
+            pad[0] = ls[a]
+            t[a] = (pad @ blk)[0]
+    out = np.empty((J, k_out))
+    out[order] = (t[:J].reshape(J, lb, k_out) * right[order][:, :, None]).sum(axis=1)
+    return out
 
 
 def _khatri_rao(mats):
@@ -414,21 +641,42 @@ def _box(start, L):
 def _box_scatter(W5, starts, left, right, U, coef, L, touched=None, mark=None):
     """W += sum_j coef_j S_loc_j (x) U_j over the terms with coef_j != 0, one matrix
     product per box (S_loc_j = left_j (x) right_j on the box at starts[j]); sets touched
-    on the boxes of the terms with mark_j."""
+    on the boxes of the terms with mark_j.  The terms are sorted by box first, so each
+    box's terms are one contiguous slice (the same products as gathering them)."""
+    J = starts.shape[0]
+    if J == 0:
+        return
     shp = L + (U.shape[1],)
-    for grp in _groups(starts):
-        box = _box(starts[grp[0]].tolist(), L)
-        if touched is not None and mark[grp].any():
+    keys = np.asarray(starts, dtype=np.int64)
+    flat = np.ravel_multi_index(tuple(keys.T), tuple(int(v) + 1 for v in keys.max(axis=0)))
+    order = np.argsort(flat, kind="stable")
+    cuts = np.flatnonzero(np.diff(flat[order])) + 1
+    lo = np.concatenate(([0], cuts)).tolist()
+    hi = np.concatenate((cuts, [J])).tolist()
+    coef = np.asarray(coef, dtype=np.float64)[order]
+    keep = coef != 0
+    kcount = np.add.reduceat(keep.astype(np.int64), lo).tolist()
+    ls = left[order]
+    # coef * U == U bit for bit where coef == 1
+    ru = (right[order][:, :, None] * (coef[:, None] * U[order])[:, None, :]).reshape(J, -1)
+    marks = (np.logical_or.reduceat(np.asarray(mark)[order], lo).tolist()
+             if touched is not None else None)
+    st = keys[order][lo].tolist()
+    acc = np.empty((ls.shape[1], ru.shape[1]))           # reused: no fresh temporaries
+    acc_box = acc.reshape(shp)
+    for i, (a, b, kc) in enumerate(zip(lo, hi, kcount)):
+        box = _box(st[i], L)
+        if marks is not None and marks[i]:
             touched[box] = True
-        cg = coef[grp]
-        keep = cg != 0
-        if not keep.all():
-            if not keep.any():
-                continue
-            grp, cg = grp[keep], cg[keep]
-        cu = U[grp] if np.all(cg == 1.0) else cg[:, None] * U[grp]
-        ru = (right[grp][:, :, None] * cu[:, None, :]).reshape(grp.size, -1)
-        W5[box] += np.dot(left[grp].T, ru).reshape(shp)
+        if kc == 0:
+            continue
+        if kc == b - a:
+            la, r = ls[a:b], ru[a:b]
+        else:
+            sel = np.flatnonzero(keep[a:b]) + a
+            la, r = ls[sel], ru[sel]
+        np.matmul(la.T, r, out=acc)
+        W5[box] += acc_box
 
 
 def _box_read(W5, starts, left, right, L):
@@ -461,24 +709,55 @@ def _box_read_each(W5, starts, left, right, L):
 def _excitation(exc, lat, starts, nearest, F, L, rc) -> None:
     """exc_i = max(exc_i, s_i(x[k])) over the core of each box: the nodes within rc of
     the nearest node (clipped to the box).  The activations are the products of
-    Lattice.outer, bit for bit; positions outside the core contribute 0 (exc >= 0)."""
-    g = starts.shape[0]
-    vals, flat = None, None
-    for d, f in enumerate(F):
+    Lattice.outer, bit for bit; positions outside the core contribute 0 (exc >= 0).
+    The samples are grouped by their nearest node (which fixes the box and the core's
+    node indices): one maximum over each group's activations, then one scatter."""
+    K = starts.shape[0]
+    if K == 0:
+        return
+    vs = []
+    for d, f in enumerate(F):                                         # (K, 2 rc + 1) each
         off = np.arange(-int(rc[d]), int(rc[d]) + 1)
-        j = nearest[:, d:d + 1] + off                                 # (g, 2 rc + 1)
+        j = nearest[:, d:d + 1] + off
         lo = np.maximum(nearest[:, d:d + 1] - rc[d], starts[:, d:d + 1])
         hi = np.minimum(nearest[:, d:d + 1] + rc[d] + 1, starts[:, d:d + 1] + L[d])
         inside = (j >= lo) & (j < hi)
         col = np.clip(j - starts[:, d:d + 1], 0, L[d] - 1)
-        v = np.where(inside, np.take_along_axis(f, col, axis=1), 0.0)
-        jj = np.clip(j, 0, lat.m - 1)
-        if vals is None:
-            vals, flat = v, jj
-        else:
-            vals = (vals[:, :, None] * v[:, None, :]).reshape(g, -1)
-            flat = (flat[:, :, None] * lat.m + jj[:, None, :]).reshape(g, -1)
-    np.maximum.at(exc, flat.ravel(), vals.ravel())
+        vs.append(np.where(inside, np.take_along_axis(f, col, axis=1), 0.0))
+    ids = np.ravel_multi_index(tuple(np.asarray(nearest, np.int64).T), (lat.m,) * lat.n)
+    order = np.argsort(ids, kind="stable")
+    sid = ids[order]
+    for c0 in range(0, K, _EXC_CHUNK):
+        o = order[c0:c0 + _EXC_CHUNK]
+        g = o.size
+        # samples along the last (contiguous) axis: long inner loops; the same products
+        # in the same order ((v0 v1) v2) ... as the per-sample outer product
+        vals = vs[0][o].T
+        for v in vs[1:]:
+            vals = (vals[:, None, :] * v[o].T[None, :, :]).reshape(-1, g)
+        cuts = np.concatenate(([0], np.flatnonzero(np.diff(sid[c0:c0 + g])) + 1))
+        gmax = np.maximum.reduceat(vals, cuts, axis=1).T              # (groups, core)
+        flat = None
+        for d in range(lat.n):
+            near = nearest[o[cuts], d:d + 1]
+            jj = np.clip(near + np.arange(-int(rc[d]), int(rc[d]) + 1), 0, lat.m - 1)
+            flat = jj if flat is None else (flat[:, :, None] * lat.m
+                                            + jj[:, None, :]).reshape(cuts.size, -1)
+        np.maximum.at(exc, flat.ravel(), gmax.ravel())
+
+
+def _masses(trained5, starts, F, L, ids):
+    """(K,): S_loc(x_k) . 1[trained] for every sample, one product per box (the
+    samples grouped by box over the whole run, _EXC_CHUNK at a time)."""
+    out = np.empty(starts.shape[0])
+    for grp in _split_ids(ids):
+        blk = trained5[_box(starts[grp[0]].tolist(), L)]
+        blk = blk.reshape((-1, int(np.prod(L[(len(L) + 1) // 2:])))).astype(np.float64)
+        for i in range(0, grp.size, _EXC_CHUNK):
+            g = grp[i:i + _EXC_CHUNK]
+            left, right = _half_products(F, g)
+            out[g] = np.einsum("gb,gb->g", np.dot(left, blk), right)
+    return out
 
 
 def _core_radius(lat: Lattice, iota: float) -> np.ndarray:
