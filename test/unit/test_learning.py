@@ -260,3 +260,62 @@ def test_input_validation():
         train(X[:, :2], 0.12, lattice=lat)
     a = -0.5                                      # negative a is allowed (0 < |a| < 1)
     assert np.all(np.isfinite(train(X, 0.12, lattice=lat, a=a).xhat))
+
+
+_FORK_SCRIPT = r'''
+import sys
+import numpy as np
+from str_dl_estimator import forking, learning
+from str_dl_estimator.lattice import Lattice
+from str_driver import bagio
+X = bagio.read_states(sys.argv[1]).X
+learning._CHUNK, learning._PANEL = 128, 32                 # several chunks: double buffer
+lat = Lattice.from_data(X, m=7)
+seg = [(0, 130), (130, 131), (131, 384), (384, 600)]
+assert forking.single_threaded()
+import os
+forks = []
+_fork = os.fork
+def counting_fork():
+    pid = _fork()
+    if pid:
+        forks.append(pid)
+    return pid
+os.fork = counting_fork
+out = {}
+for name, kw in (("plain", {}), ("fork", {"fork": True})):
+    r = learning.train(X, 0.12, lattice=lat, segments=seg, window=(100, 450), **kw)
+    out.update({f"{name}_{k}": getattr(r, k) for k in ("xhat", "indices", "values",
+                                                           "excitation")})
+    out[f"{name}_dref"] = np.array(r.domain_reference)
+    assert len(forks) == (2 if kw else 0), forks           # excitation + panel feed
+real = learning._chunk_inputs
+def dying(kern, c0, slot=None):                            # the child fails at chunk 3
+    if slot is not None and c0 >= 3 * learning._CHUNK:
+        raise RuntimeError("child gone")
+    return real(kern, c0, slot)
+learning._chunk_inputs = dying
+r = learning.train(X, 0.12, lattice=lat, segments=seg, window=(100, 450), fork=True)
+out.update({f"dying_{k}": getattr(r, k) for k in ("xhat", "indices", "values", "excitation")})
+out["dying_dref"] = np.array(r.domain_reference)
+np.savez(sys.argv[2], **out)
+'''
+
+
+def test_fork_gives_the_same_numbers(tmp_path):
+    """train(fork=True) -- the excitation and the chunks' kernel panels computed by
+    forked children beside the learning (what the train command does) -- equals the
+    single-process path bit for bit, also when the panel child dies half-way (the
+    learning goes on computing them itself).  Run in a fresh single-threaded process,
+    where forking is allowed."""
+    import subprocess
+    import sys
+    out = tmp_path / "r.npz"
+    p = subprocess.run([sys.executable, "-c", _FORK_SCRIPT,
+                        str(ROOT / "bags" / "healthy_train"), str(out)],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr[-2000:]
+    r = np.load(out)
+    for other in ("fork", "dying"):
+        for k in ("xhat", "indices", "values", "excitation", "dref"):
+            np.testing.assert_array_equal(r[f"{other}_{k}"], r[f"plain_{k}"], err_msg=k)

@@ -146,7 +146,7 @@ class EstimatorBank:
 
 
     # ------------------------------------------------------------------ batch path
-    def series(self, X) -> SeriesResult:
+    def series(self, X, wbar=None) -> SeriesResult:
         """Eq. 6 over a whole run X (K, n) from a fresh start (xbar[0] = x[0]); arrays
         (K, M, n) / (K, M).  The state is reset before and left as after X[-1].
 
@@ -157,13 +157,19 @@ class EstimatorBank:
         the same operations as ``update`` otherwise).  Equal to K calls of
         :meth:`update` up to rounding: the box sum and the recurrence are added in
         another order (relative differences ~1e-15; tested to 1e-12 of each quantity's
-        scale).
+        scale).  ``wbar``: :meth:`wbar_s` of X when already computed (e.g. in parts by
+        several processes: its rows do not depend on each other).
         """
         X = self._check_series(X)
         if X.shape[0] == 0 or not self.lattice._uniform_box:
             self.reset()
             return _run(self, X, False)
-        return self._series_from(X, self.wbar_s(X))
+        if wbar is None:
+            wbar = self.wbar_s(X)
+        elif np.shape(wbar) != (X.shape[0], self._lookup.shape[-1]):
+            raise ValueError(f"estimator: wbar must be ({X.shape[0]}, "
+                             f"{self._lookup.shape[-1]}), got {np.shape(wbar)}")
+        return self._series_from(X, wbar)
 
     def series_many(self, runs) -> list:
         """:meth:`series` of every run in ``runs`` (each from a fresh start): one

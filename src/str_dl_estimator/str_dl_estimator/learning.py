@@ -125,12 +125,15 @@ P = 10 I.
 from __future__ import annotations
 
 import math
+import mmap
+import os
 from dataclasses import dataclass
 
 import numpy as np
 
 from .lattice import (DEFAULT_M, DEFAULT_MARGIN, DEFAULT_TRUNCATION, DEFAULT_WIDTH_FACTOR,
                       Lattice)
+from .forking import fork_call, single_threaded
 from .weights import as_gain_matrix
 
 DEFAULT_A = 0.5
@@ -232,7 +235,7 @@ def train(X, ts: float, *, lattice: Lattice | None = None, m: int = DEFAULT_M,
           truncation: float = DEFAULT_TRUNCATION, a: float = DEFAULT_A,
           alpha: float = DEFAULT_ALPHA, P=None, window=None,
           iota: float = DEFAULT_IOTA, segments=None, progress=None,
-          method: str = "blocked") -> TrainResult:
+          method: str = "blocked", fork: bool = False) -> TrainResult:
     """Fast sparse DL training (Eqs. 3-5) on X (n_samples, n) sampled every ts s.
 
     lattice: given, or built from X (m, margin, width_factor, truncation).
@@ -244,6 +247,9 @@ def train(X, ts: float, *, lattice: Lattice | None = None, m: int = DEFAULT_M,
     progress: optional callable progress(done, total), called now and then.
     method:  "blocked" (default: the chunk's Eqs. 3-4 as one triangular system, see the
              module docstring) or "steps" (the per-step reference loop); equal to ~1e-15.
+    fork:    compute the excitation and the in-domain masses (which do not depend on the
+             learning) in a forked child beside the learning, when this process has a
+             single thread (:mod:`.forking`); the same numbers either way.
     """
     X = _check_X(X)
     lat = _make_lattice(X, lattice, m, margin, width_factor, truncation)
@@ -251,13 +257,13 @@ def train(X, ts: float, *, lattice: Lattice | None = None, m: int = DEFAULT_M,
     if segments is None:
         segments = [(0, X.shape[0])]
     return _learn(X, ts, segments, lattice=lat, a=a, alpha=alpha, P=P, window=window,
-                  iota=iota, progress=progress, method=method)
+                  iota=iota, progress=progress, method=method, fork=fork)
 
 
 def _learn(X, ts: float, segments, *, lattice: Lattice, a: float = DEFAULT_A,
                    alpha: float = DEFAULT_ALPHA, P=None, window=None,
                    iota: float = DEFAULT_IOTA, progress=None,
-                   method: str = "blocked") -> TrainResult:
+                   method: str = "blocked", fork: bool = False) -> TrainResult:
     """Eqs. 3-5 on X (n_samples, n) split into segments [(s0, s1), ...] (s1 exclusive,
     contiguous, covering 0..n_samples-1 in order).  Weights carry over from segment to
     segment; the identifier restarts at each segment's first sample (xhat = x, e = 0,
@@ -318,7 +324,9 @@ def _learn(X, ts: float, segments, *, lattice: Lattice, a: float = DEFAULT_A,
     e_prev = np.zeros(n)
     blocked = method == "blocked"
     rc = _core_radius(lat, iota)
-    exc = np.zeros(lat.N)                                # excitation (N,)
+    # excitation (N,) and in-domain masses depend only on X: beside the learning
+    side = fork_call(_excitation_and_masses, lat, starts, nearest, F, L, rc, iota, m,
+                     enabled=fork)
     if blocked:
         # the recurrence in the eigenbasis of P (Q = I for a diagonal P: no rotation)
         if np.count_nonzero(P - np.diag(np.diag(P))) == 0:
@@ -339,32 +347,38 @@ def _learn(X, ts: float, segments, *, lattice: Lattice, a: float = DEFAULT_A,
         xhat[0] = X[0]
         ws = _Work(a)
         kern = _Kernels(starts, F, m, n_samples)
-    for c0 in range(0, n_samples, _CHUNK):
-        c1 = min(c0 + _CHUNK, n_samples)
-        rows = np.arange(c0 - 1, c1)                     # sample c0-1: box of the 1st update
-        left, right = _half_products(F, np.maximum(rows, 0))
+        feed = _PanelFeed(kern, list(range(0, n_samples, _CHUNK)), fork)
+    try:
+        for c0 in range(0, n_samples, _CHUNK):
+            c1 = min(c0 + _CHUNK, n_samples)
+            rows = np.arange(c0 - 1, c1)                     # sample c0-1: box of the 1st update
+            if blocked:
+                panels, left, right = feed.panels(c0)
+            else:
+                left, right = _half_products(F, np.maximum(rows, 0))
+            if blocked:
+                base = (_box_read_fixed(W5, starts[c0:c1], left[1:], right[1:], L,
+                                        box_id[c0:c1]) if c0 else None)
+                _chunk_blocked(c0, c1, panels, base, er, U, xhat, X, dX, beta, eq3, upd, ts,
+                               a, aP, Q, lam_groups, n_samples, progress, ws)
+                del panels, base
+            else:
+                e_prev = _chunk_steps(c0, c1, W5, starts, F, m, left, right, L, U, xhat, X,
+                                      first_l, eq3_l, upd_l, ssl, lam, aP, a, ts, e_prev,
+                                      progress, tick, n_samples)
+            q = np.flatnonzero(upd[c0:c1]) + c0
+            # the update of step q is on the box of sample q - 1 = row q - c0 of left/right
+            if c1 < n_samples:                               # What: weight 1, fix Wbar later
+                coef = np.ones(q.size)
+                corr.append(q[wq[q] != 1.0])
+            else:
+                coef = wq[q]
+            _box_scatter(W5, starts[q - 1], left[q - c0], right[q - c0], U[q], coef, L,
+                         touched, wq[q] != 0)
+            del left, right
+    finally:
         if blocked:
-            panels = kern.panels(c0)
-            base = (_box_read_fixed(W5, starts[c0:c1], left[1:], right[1:], L,
-                                    box_id[c0:c1]) if c0 else None)
-            _chunk_blocked(c0, c1, panels, base, er, U, xhat, X, dX, beta, eq3, upd, ts,
-                           a, aP, Q, lam_groups, n_samples, progress, ws)
-            del panels, base
-        else:
-            e_prev = _chunk_steps(c0, c1, W5, starts, F, m, left, right, L, U, xhat, X,
-                                  first_l, eq3_l, upd_l, ssl, lam, aP, a, ts, e_prev,
-                                  progress, tick, n_samples)
-        q = np.flatnonzero(upd[c0:c1]) + c0
-        # the update of step q is on the box of sample q - 1 = row q - c0 of left/right
-        if c1 < n_samples:                               # What: weight 1, fix Wbar later
-            coef = np.ones(q.size)
-            corr.append(q[wq[q] != 1.0])
-        else:
-            coef = wq[q]
-        _box_scatter(W5, starts[q - 1], left[q - c0], right[q - c0], U[q], coef, L,
-                     touched, wq[q] != 0)
-        del left, right
-    _excitation(exc, lat, starts, nearest, F, L, rc)
+            feed.close()
     corr = np.concatenate(corr) if corr else np.zeros(0, np.int64)
     for i in range(0, corr.size, _CHUNK):                # Wbar = What - (1 - w) D_q
         qc = corr[i:i + _CHUNK]
@@ -376,9 +390,7 @@ def _learn(X, ts: float, segments, *, lattice: Lattice, a: float = DEFAULT_A,
     if progress is not None:
         progress(n_samples, n_samples)
 
-    trained5 = (exc >= iota).reshape(shape)
-    masses = _masses(trained5, starts, F, L, _box_ids(starts, m))
-    del trained5
+    exc, masses = side.result()
     cand = np.flatnonzero(touched)                       # all other rows are exactly zero
     del touched
     values = W[cand]
@@ -552,23 +564,132 @@ class _Kernels:
         self._tmp = np.empty(B * C)
         self._args = starts, F, m, n_samples
 
-    def panels(self, c0):
+    def views(self, c0, buf):
+        """The panels of the chunk at c0 as views of buf (its layout)."""
+        n_samples = self._args[3]
+        B, out, off = _PANEL, [], 0
+        for b0 in range(0, min(_CHUNK, n_samples - c0), B):
+            b1 = b0 + B
+            out.append(buf[off:off + B * b1].reshape(B, b1))
+            off += B * b1
+        return out
+
+    def panels(self, c0, buf=None):
         starts, F, m, n_samples = self._args
-        buf = self._buf
+        buf = self._buf if buf is None else buf
         B, C = _PANEL, _CHUNK
         E = _extended(np.arange(c0 - 1, c0 + C), starts, F, m)       # n x (C + 1, m)
-        panels, off = [], 0
-        for b0 in range(0, min(C, n_samples - c0), B):
+        panels = self.views(c0, buf)
+        for G, b0 in zip(panels, range(0, C, B)):
             b1 = b0 + B
-            G = buf[off:off + B * b1].reshape(B, b1)
             T1 = self._tmp[:B * b1].reshape(B, b1)
-            off += B * b1
             np.matmul(E[0][b0 + 1:b1 + 1], E[0][:b1].T, out=G)
             for d in range(1, len(E)):
                 np.matmul(E[d][b0 + 1:b1 + 1], E[d][:b1].T, out=T1)
                 G *= T1
-            panels.append(G)
         return panels
+
+
+def _chunk_inputs(kern: "_Kernels", c0: int, slot=None):
+    """(kernel panels, left, right) of the chunk at c0: the parts of a chunk that depend
+    only on X; into ``slot`` (a flat buffer: panels, then left, then right) when given."""
+    starts, F, m, n_samples = kern._args
+    rows = np.maximum(np.arange(c0 - 1, min(c0 + _CHUNK, n_samples)), 0)
+    if slot is None:
+        return (kern.panels(c0),) + _half_products(F, rows)
+    panels = kern.panels(c0, slot[:kern._buf.size])
+    left, right = _half_products(F, rows)
+    lv, rv = _half_views(kern, c0, slot)
+    lv[...] = left
+    rv[...] = right
+    return panels, lv, rv
+
+
+def _half_views(kern: "_Kernels", c0: int, slot):
+    starts, F, m, n_samples = kern._args
+    h = (len(F) + 1) // 2
+    la = int(np.prod([f.shape[1] for f in F[:h]]))
+    lb = int(np.prod([f.shape[1] for f in F[h:]])) if h < len(F) else 1
+    r = min(c0 + _CHUNK, n_samples) - (c0 - 1)
+    o = kern._buf.size
+    return (slot[o:o + r * la].reshape(r, la),
+            slot[o + r * la:o + r * (la + lb)].reshape(r, lb))
+
+
+def _slot_size(kern: "_Kernels") -> int:
+    F = kern._args[1]
+    h = (len(F) + 1) // 2
+    la = int(np.prod([f.shape[1] for f in F[:h]]))
+    lb = int(np.prod([f.shape[1] for f in F[h:]])) if h < len(F) else 1
+    return kern._buf.size + (_CHUNK + 1) * (la + lb)
+
+
+class _PanelFeed:
+    """``_chunk_inputs(kern, c0)`` of the chunks in order, computed by a forked child one chunk
+    ahead into two buffers in shared memory (the kernel panels depend only on X, the
+    learning waits only when it is faster than the child), when ``enabled`` and this
+    process has a single thread (:mod:`.forking`); otherwise here, at the call.  The
+    same code fills the same shapes: the same numbers either way.  A child that dies is
+    replaced by computing here."""
+
+    def __init__(self, kern: _Kernels, chunk_starts: list, enabled: bool):
+        self.kern, self.pid, self.i = kern, None, 0
+        if not enabled or len(chunk_starts) < 2 or not hasattr(os, "fork") \
+                or not single_threaded():
+            return
+        size = _slot_size(kern)
+        self._maps = [mmap.mmap(-1, max(8, 8 * size)) for _ in range(2)]
+        self._slots = [np.frombuffer(mm, dtype=np.float64, count=size) for mm in self._maps]
+        r_ready, w_ready = os.pipe()
+        r_free, w_free = os.pipe()
+        pid = os.fork()
+        if pid == 0:                                   # child: panels, one chunk ahead
+            try:
+                os.close(r_ready)
+                os.close(w_free)
+                for j, c0 in enumerate(chunk_starts):
+                    if j >= 2 and os.read(r_free, 1) != b"1":   # wait: slot j % 2 free
+                        break
+                    _chunk_inputs(kern, c0, self._slots[j % 2])
+                    os.write(w_ready, b"1")
+            except BaseException:  # noqa: BLE001 - the parent computes what is missing
+                pass
+            finally:
+                os._exit(0)
+        os.close(w_ready)
+        os.close(r_free)
+        self.pid, self._ready, self._free = pid, r_ready, w_free
+
+    def panels(self, c0):
+        """(kernel panels, left, right) of the chunk at c0 (the next one in order)."""
+        i, self.i = self.i, self.i + 1
+        if self.pid is None:
+            return _chunk_inputs(self.kern, c0)
+        if i >= 1:                 # chunk i - 1 is done: its slot may take chunk i + 1
+            try:
+                os.write(self._free, b"1")
+            except OSError:
+                pass
+        if os.read(self._ready, 1) != b"1":            # the child is gone: go on here
+            self.close()
+            return _chunk_inputs(self.kern, c0)
+        slot = self._slots[i % 2]
+        return (self.kern.views(c0, slot[:self.kern._buf.size]),) + \
+            _half_views(self.kern, c0, slot)
+
+    def close(self) -> None:
+        if self.pid is None:
+            return
+        for fd in (self._ready, self._free):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        try:
+            os.waitpid(self.pid, 0)
+        except ChildProcessError:
+            pass
+        self.pid = None
 
 
 class _Work:
@@ -704,6 +825,14 @@ def _box_read_each(W5, starts, left, right, L):
         for j in grp.tolist():
             out[j] = right[j] @ (left[j] @ blk).reshape(lb, k_out)
     return out
+
+
+def _excitation_and_masses(lat, starts, nearest, F, L, rc, iota, m):
+    """(excitation (N,), in-domain mass of every sample (K,))."""
+    exc = np.zeros(lat.N)
+    _excitation(exc, lat, starts, nearest, F, L, rc)
+    trained5 = (exc >= iota).reshape(lat.shape)
+    return exc, _masses(trained5, starts, F, L, _box_ids(starts, m))
 
 
 def _excitation(exc, lat, starts, nearest, F, L, rc) -> None:

@@ -61,7 +61,8 @@ import numpy as np
 from str_driver.fsutil import atomic_write
 
 from . import learning, modes
-from .estimator import DEFAULT_DOMAIN_FRACTION, estimate_series
+from .estimator import DEFAULT_DOMAIN_FRACTION, EstimatorBank
+from .forking import fork_call
 from .lattice import DEFAULT_M, DEFAULT_MARGIN, DEFAULT_TRUNCATION, DEFAULT_WIDTH_FACTOR, Lattice
 from .learning import (DEFAULT_A, DEFAULT_ALPHA, DEFAULT_IOTA, DEFAULT_P_GAIN,
                        DEFAULT_WINDOW_LEN, resolve_params)
@@ -72,6 +73,7 @@ from .weights import (DEFAULT_B, MAX_WIDTH_RATIO, WeightsError, as_gain_matrix,
 PROG = 'train'
 LOOP_LEN = 120              # one reference loop (6 moves x 20 samples)
 EVAL_SKIP = 120             # estimator error: samples after the first loop of each bag
+CHECK_SPLIT_MIN = 20_000    # the check is split over two processes from 2 x this many samples
 AXES = ('x', 'y', 'z')
 TIP = slice(2, 5)           # columns x, y, z of the state (u1, u2, x, y, z)
 
@@ -324,7 +326,8 @@ def run(args, bar: Progress) -> dict:
     try:
         result = learning.train(X, ts, segments=segments, lattice=lattice, a=args.a,
                                 alpha=args.alpha, P=args.P, window=window, iota=args.iota,
-                                progress=lambda d, t: bar.update(d, t, 'learning'))
+                                progress=lambda d, t: bar.update(d, t, 'learning'),
+                                fork=True)
     except (ValueError, MemoryError) as exc:
         raise TrainError(f'learning failed: {exc}') from None
     train_time = time.perf_counter() - t0
@@ -332,12 +335,17 @@ def run(args, bar: Progress) -> dict:
     w = weights_from_result(result, bag_paths=args.bags, B=args.B)
 
     # check: Eq. 6 with the averaged weights on the training data (fresh start per segment)
+    # (W̄ᵀS of the rows in two halves, one in a forked child: rows are independent)
+    bank = EstimatorBank([w], domain_fraction=DEFAULT_DOMAIN_FRACTION)
+    half = K // 2 if K >= 2 * CHECK_SPLIT_MIN else K
+    side = fork_call(bank.wbar_s, X[half:], enabled=half < K)
+    wbar = np.concatenate([bank.wbar_s(X[:half]), side.result()])
     est_err, est_dom, done = [], [], 0
     for s0, s1 in segments:
-        r = estimate_series(w, X[s0:s1], domain_fraction=DEFAULT_DOMAIN_FRACTION)
+        r = bank.series(X[s0:s1], wbar=wbar[s0:s1])
         keep = pos_in_bag[s0:s1] >= EVAL_SKIP
-        est_err.append(r.error[keep][:, TIP])
-        est_dom.append(r.in_domain)
+        est_err.append(r.error[keep][:, 0][:, TIP])
+        est_dom.append(r.in_domain[:, 0])
         done += s1 - s0
         bar.update(done, K, 'checking')
     est_err = np.concatenate(est_err)
