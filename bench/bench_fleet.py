@@ -131,8 +131,10 @@ def one(n, seconds, wf, tf, td):
         seen[i].add(m.step)
         if "t0" not in cpu:
             cpu["t0"], cpu["c0"] = time.monotonic(), cpu_seconds(host.pid)
-        if m.step == total - 1:
+            cpu["p0"], cpu["l0"] = cpu_seconds(pub.pid), time.process_time()
+        if m.step == total - 1 and "c1" not in cpu:
             cpu["t1"], cpu["c1"] = time.monotonic(), cpu_seconds(host.pid)
+            cpu["p1"], cpu["l1"] = cpu_seconds(pub.pid), time.process_time()
 
     for i in range(n):
         node.create_subscription(NormError, f"/robot_{i:0{width}d}/str/norm_error",
@@ -144,7 +146,9 @@ def one(n, seconds, wf, tf, td):
     end = time.monotonic() + 2.0
     while time.monotonic() < end:
         ex.spin_once(timeout_sec=0.05)
-    used = (cpu["c1"] - cpu["c0"]) / (cpu["t1"] - cpu["t0"]) if "c1" in cpu else float("nan")
+    span = cpu["t1"] - cpu["t0"] if "c1" in cpu else float("nan")
+    used, pub_used, listen_used = ((cpu[b] - cpu[a]) / span if "c1" in cpu else float("nan")
+                                   for a, b in (("c0", "c1"), ("p0", "p1"), ("l0", "l1")))
     out = pub.stdout.read()
     host.send_signal(signal.SIGINT)
     try:
@@ -159,7 +163,8 @@ def one(n, seconds, wf, tf, td):
     a = np.array(lat) * 1e3 if lat else np.array([np.nan])
     return dict(n=n, p50=np.percentile(a, 50), p99=np.percentile(a, 99), max=a.max(),
                 lost=lost, received=received, cpu_per_robot=100 * used / n,
-                cpu_total=100 * used, pub=out.strip())
+                cpu_total=100 * used, cpu_pub=100 * pub_used, cpu_listen=100 * listen_used,
+                pub=out.strip())
 
 
 def main(argv=None) -> int:
@@ -192,14 +197,16 @@ def main(argv=None) -> int:
                   f"{os.getloadavg()[0]:.2f}; {seconds:.0f} s measured per N at "
                   f"{1 / TS:.2f} Hz per robot")
             print(f"{'robots':>6} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} {'lost':>6} "
-                  f"{'CPU/robot %':>11} {'CPU host %':>10}  publisher")
+                  f"{'CPU/robot %':>11} {'CPU host %':>10} {'pub %':>6} {'listen %':>8}  "
+                  f"publisher")
             best = None
             for n in robots:
                 r = one(n, seconds, wf, tf, td)
                 ok = r["p99"] <= 20.0 and r["lost"] == 0
                 best = n if ok else best
                 print(f"{n:>6} {r['p50']:7.2f} {r['p99']:7.2f} {r['max']:7.2f} "
-                      f"{r['lost']:>6} {r['cpu_per_robot']:11.2f} {r['cpu_total']:10.1f}  "
+                      f"{r['lost']:>6} {r['cpu_per_robot']:11.2f} {r['cpu_total']:10.1f} "
+                      f"{r['cpu_pub']:6.1f} {r['cpu_listen']:8.1f}  "
                       f"{r['pub']} {'ok' if ok else 'OVER'}", flush=True)
             print(f"largest N with p99 <= 20 ms and 0 lost: {best}; load average "
                   f"{os.getloadavg()[0]:.2f}")

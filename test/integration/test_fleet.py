@@ -1,6 +1,8 @@
 """The installed `fleet` host: 5 robots' estimators and monitors in one process over real
 DDS; a fault in one robot gives events in its namespace only, at the offline step; bad
-samples of another robot do not stop anyone."""
+samples of another robot do not stop anyone.  Both pipelines: direct (the default: the
+estimator hands each estimate to the monitor in process) and dds (str/estimate between
+them)."""
 
 import math
 
@@ -22,7 +24,8 @@ def _states(bag):
     return bagio.read_states(bag)
 
 
-def test_five_robots_fault_in_one_namespace_only(launch, ros_node, model, tmp_path):
+@pytest.mark.parametrize('pipeline', ['direct', 'dds'])
+def test_five_robots_fault_in_one_namespace_only(launch, ros_node, model, tmp_path, pipeline):
     from str_driver.rosutil import QOS_FAULT, QOS_STREAM
     from str_msgs.msg import FaultEvent, NormError, TrunkState
 
@@ -33,7 +36,8 @@ def test_five_robots_fault_in_one_namespace_only(launch, ros_node, model, tmp_pa
     params.write_text('/**:\n  ros__parameters:\n    startup_grace: 3600.0\n'
                       '    stale_periods: 100000\n')
     host = launch('str_fault_monitor', 'fleet', '--robots', str(ROBOTS), '--weights',
-                  str(weights), '--thresholds', str(thresholds), '--params-file', str(params))
+                  str(weights), '--thresholds', str(thresholds), '--params-file', str(params),
+                  '--pipeline', pipeline)
     bags = [BAGS / f'healthy_val_{11 + i:02d}' for i in range(ROBOTS)]
     bags[FAULTY] = BAGS / 'motor_trial1'
     runs = [_states(b) for b in bags]
@@ -46,10 +50,12 @@ def test_five_robots_fault_in_one_namespace_only(launch, ros_node, model, tmp_pa
                                      lambda m, n=n: events[n].append(m), QOS_FAULT)
         ros_node.create_subscription(NormError, f'{n}/str/norm_error',
                                      lambda m, n=n: norms[n].append(m.step), QOS_STREAM)
-    # every robot's estimator and monitor subscribed to its str/state, and we to theirs
+    # every robot's estimator subscribed to its str/state, and we to theirs; with
+    # --pipeline dds the monitor to the estimator's str/estimate too (direct: in process)
     assert spin_until(ros_node, lambda: all(p.get_subscription_count() >= 1 for p in pubs)
                       and all(ros_node.count_publishers(f'{n}/str/norm_error') >= 1
-                              and ros_node.count_subscribers(f'{n}/str/estimate') >= 1
+                              and (pipeline == 'direct'
+                                   or ros_node.count_subscribers(f'{n}/str/estimate') >= 1)
                               for n in ns), 60, [host]), (
         [p.get_subscription_count() for p in pubs],
         [ros_node.count_publishers(f'{n}/str/norm_error') for n in ns])

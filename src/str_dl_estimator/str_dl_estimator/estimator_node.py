@@ -109,6 +109,11 @@ class EstimatorNode(Node):
         self._t_sum = 0.0
         self._t_max = 0.0
         self._t_max_period = 0.0
+        # in-process consumers (the fleet host's direct pipeline wires its monitor here):
+        # state_hook(step, now) at every str/state arrival, estimate_hook(msg) after every
+        # published str/estimate; None (the node's own executable): nothing extra
+        self.state_hook = None
+        self.estimate_hook = None
 
         self.pub = self.create_publisher(StateEstimate, TOPIC_ESTIMATE, QOS_STREAM)
         self.pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS,
@@ -117,8 +122,10 @@ class EstimatorNode(Node):
         # liveness of str/state against Ts, on a steady clock (works when /clock stops)
         self.watch = InputWatch(self.ts, stale_periods, grace, time.monotonic())
         steady = steady_clock()
-        self.create_timer(min(0.05, self.watch.limit / 10), self.check_input, clock=steady)
-        self.create_timer(1.0, self.publish_diagnostics, clock=steady)
+        # the fleet host replaces these two by one shared timer (fleet.SharedTimers)
+        self.check_timer = self.create_timer(min(0.05, self.watch.limit / 10),
+                                             self.check_input, clock=steady)
+        self.diag_timer = self.create_timer(1.0, self.publish_diagnostics, clock=steady)
         p = self.w.provenance
         self.get_logger().info(
             f'weights {path}: {self.w.indices.size} nodes learned, lattice m={self.w.lattice.m}, '
@@ -129,7 +136,10 @@ class EstimatorNode(Node):
     # ------------------------------------------------------------------ samples
     def on_state(self, msg: TrunkState):
         step = int(msg.step)
-        if self.watch.sample(step, time.monotonic()) is not None:
+        now = time.monotonic()
+        if self.state_hook is not None:
+            self.state_hook(step, now)
+        if self.watch.sample(step, now) is not None:
             self.get_logger().info(f'{TOPIC_STATE} flowing again (step {step})')
             self.publish_diagnostics()
         x = np.array([msg.u1, msg.u2, msg.tip.x, msg.tip.y, msg.tip.z], dtype=np.float64)
@@ -185,6 +195,8 @@ class EstimatorNode(Node):
         self._last_in_domain = m.in_domain
         if not m.in_domain:
             self.out_of_domain += 1
+        if self.estimate_hook is not None:
+            self.estimate_hook(m)
 
     # ------------------------------------------------------------------ liveness
     def check_input(self):

@@ -51,6 +51,55 @@ def robot_namespaces(robots: int, prefix: str = "robot_", names: str | None = No
     return [f"/{p}{i:0{width}d}" for i in range(robots)]
 
 
+class SharedTimers:
+    """One steady timer for every node of the host instead of two per node (direct mode).
+
+    Each node has a liveness check (``check_input``, every ``check_timer`` period: 0.05 s
+    by default) and 1 Hz diagnostics (``publish_diagnostics``).  Per node that is 21
+    wake-ups a second; for 50 robots (100 nodes) 2,100, which cost the idle host ~17 % of
+    a core.  Here one timer ticks at the shortest check period, calls every node's
+    ``check_input`` and the ``publish_diagnostics`` of the nodes in this tick's slot:
+    node i publishes in slot i mod S, S = round(diagnostics period / tick), so each node
+    still publishes once a second and the publications are spread over the second (no
+    burst of 100 at once).  An exception of one node is logged and the others go on.
+    """
+
+    def __init__(self, nodes, log):
+        self.nodes = list(nodes)
+        self.log = log
+        self.errors = 0
+        periods = [n.check_timer.timer_period_ns for n in self.nodes]
+        self.tick_ns = min(periods)
+        diag_ns = min(n.diag_timer.timer_period_ns for n in self.nodes)
+        self.slots = max(1, round(diag_ns / self.tick_ns))
+        self.k = 0
+        for n in self.nodes:
+            n.destroy_timer(n.check_timer)
+            n.destroy_timer(n.diag_timer)
+            n.check_timer = n.diag_timer = None
+
+    def start(self, owner, clock):
+        self.timer = owner.create_timer(self.tick_ns * 1e-9, self.tick, clock=clock)
+        return self
+
+    def _call(self, fn):
+        try:
+            fn()
+        except Exception as exc:  # noqa: BLE001 - one robot must not stop the others
+            self.errors += 1
+            self.log.error(f"fleet: {getattr(fn, '__qualname__', fn)} raised "
+                           f"{type(exc).__name__}: {' '.join(str(exc).split())[:300]} "
+                           f"(error {self.errors}); the other robots continue")
+
+    def tick(self):
+        slot = self.k % self.slots
+        self.k += 1
+        for i, n in enumerate(self.nodes):
+            self._call(n.check_input)
+            if i % self.slots == slot:
+                self._call(n.publish_diagnostics)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description=(
         "Estimator and monitor of N namespaced robots in one process."))
@@ -61,6 +110,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", required=True, help="averaged weights .npz (every robot)")
     p.add_argument("--thresholds", required=True, help="thresholds YAML (every robot)")
     p.add_argument("--params-file", default=None, help="ROS parameters YAML for the nodes")
+    p.add_argument("--pipeline", choices=("direct", "dds"), default="direct",
+                   help="direct (default): each robot's estimator hands its StateEstimate "
+                        "(and the str/state arrivals) to the monitor in the same callback, "
+                        "no DDS hop between them; str/estimate is still published. dds: the "
+                        "monitor subscribes to str/estimate (and str/state) like the "
+                        "separate executables")
     p.add_argument("--executor", choices=("events", "single"), default="events",
                    help="rclpy executor: events (rclpy.experimental.EventsExecutor, cost "
                         "per callback independent of the number of nodes; default) or "
@@ -108,13 +163,21 @@ def main(argv=None) -> int:
     try:
         for ns in namespaces:
             hw = Parameter("hardware_id", value=ns.strip("/"))
-            nodes.append(EstimatorNode(namespace=ns, parameter_overrides=[
-                Parameter("weights", value=args.weights), hw]))
-            nodes.append(MonitorNode(namespace=ns, parameter_overrides=[
-                Parameter("thresholds", value=args.thresholds), hw]))
+            direct = args.pipeline == "direct"
+            est = EstimatorNode(namespace=ns, parameter_overrides=[
+                Parameter("weights", value=args.weights), hw])
+            nodes.append(est)
+            mon = MonitorNode(direct=direct, namespace=ns, parameter_overrides=[
+                Parameter("thresholds", value=args.thresholds), hw])
+            nodes.append(mon)
+            if direct:
+                est.state_hook, est.estimate_hook = mon.state_arrived, mon.on_estimate
+        log = nodes[0].get_logger()
+        if args.pipeline == "direct":
+            from str_driver.rosutil import steady_clock
+            SharedTimers(nodes, log).start(nodes[0], steady_clock())
         for n in nodes:
             executor.add_node(n)
-        log = nodes[0].get_logger()
         log.info(f"fleet: {len(namespaces)} robot(s): {', '.join(namespaces[:5])}"
                  f"{' ...' if len(namespaces) > 5 else ''}")
         errors = 0

@@ -47,10 +47,15 @@ OK, WARN, ERROR = 0, 1, 2       # DiagnosticStatus levels (the message constants
 
 
 class MonitorNode(Node):
-    def __init__(self, **node_kwargs):
+    def __init__(self, direct: bool = False, **node_kwargs):
         # node_kwargs (namespace, parameter_overrides, ...): several robots' nodes in one
-        # process (str_fault_monitor fleet); none for the node's own executable
+        # process (str_fault_monitor fleet); none for the node's own executable.
+        # direct=True (fleet --pipeline direct): this process's estimator node calls
+        # on_estimate with each StateEstimate it publishes and state_arrived at each
+        # str/state sample (EstimatorNode.estimate_hook / state_hook), so the monitor
+        # subscribes to neither topic; everything it publishes is unchanged
         super().__init__('monitor', **node_kwargs)
+        self.direct = bool(direct)
         path = declare(self, 'thresholds', '', 'threshold profiles YAML (from `calibrate`)')
         self.clear_samples = declare(self, 'clear_samples', 10, 'samples back under threshold '
                                      'before a fault clears (hysteresis)', min_value=1,
@@ -100,11 +105,15 @@ class MonitorNode(Node):
         self.pub_fault = self.create_publisher(FaultEvent, TOPIC_FAULT, QOS_FAULT)
         self.pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS,
                                               QOS_DIAGNOSTICS)
-        self.create_subscription(StateEstimate, TOPIC_ESTIMATE, self.on_estimate, QOS_STREAM)
+        if not self.direct:
+            self.create_subscription(StateEstimate, TOPIC_ESTIMATE, self.on_estimate,
+                                     QOS_STREAM)
         self.create_service(Trigger, 'str/reset', self.on_reset)
         steady = steady_clock()          # keeps running under use_sim_time when /clock stops
-        self.create_timer(min(0.05, self.watch.limit / 10), self.check_input, clock=steady)
-        self.create_timer(1.0, self.publish_diagnostics, clock=steady)
+        # the fleet host replaces these two by one shared timer (fleet.SharedTimers)
+        self.check_timer = self.create_timer(min(0.05, self.watch.limit / 10),
+                                             self.check_input, clock=steady)
+        self.diag_timer = self.create_timer(1.0, self.publish_diagnostics, clock=steady)
         self.get_logger().info(f'thresholds {path}: profiles {", ".join(self.th.names())}, '
                                f'window {self.th.window}, latch={self.latch}; input stale '
                                f'after {stale_periods} x {self.ts:g} s = {self.watch.limit:.2f} s '
@@ -196,11 +205,18 @@ class MonitorNode(Node):
     def _watch_state(self):
         """Start watching str/state (liveness only), once start-up handshakes are over."""
         self.state_watch = InputWatch(self.ts, self._stale_periods, 0.0, time.monotonic())
-        self.create_subscription(TrunkState, TOPIC_STATE, self.on_state, QOS_LIVENESS)
+        if not self.direct:
+            self.create_subscription(TrunkState, TOPIC_STATE, self.on_state, QOS_LIVENESS)
 
     def on_state(self, msg: TrunkState):
-        self.state_watch.sample(int(msg.step), time.monotonic())
-        self.state_watch.poll(time.monotonic())   # keep its stale flag current
+        self.state_arrived(int(msg.step), time.monotonic())
+
+    def state_arrived(self, step: int, now: float):
+        """A str/state sample arrived at ``now`` (its subscription, or the estimator of
+        this process in direct mode); ignored until the state watch has started."""
+        if self.state_watch is not None:
+            self.state_watch.sample(step, now)
+            self.state_watch.poll(now)            # keep its stale flag current
 
     def check_input(self):
         now = time.monotonic()
