@@ -102,3 +102,82 @@ def test_fleet_bad_arguments_one_line(launch):
                   '/nonexistent/w.npz', '--thresholds', 'y.yaml')
     assert host.wait(60) == 2
     assert 'fleet: error:' in host.output() and 'w.npz' in host.output()
+
+
+@pytest.mark.parametrize('pipeline', ['direct', 'dds'])
+def test_fleet_liveness_and_diagnostics_per_robot(launch, ros_node, model, tmp_path, pipeline):
+    """Every node's /diagnostics status appears (direct: from the host's shared timer);
+    one robot's silent str/state gives input_stale DETECTED in its namespace only, naming
+    the driver, ERROR in its monitor's status, and CLEARED when it flows again."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from str_driver.rosutil import QOS_DIAGNOSTICS, QOS_FAULT, QOS_STREAM
+    from str_msgs.msg import FaultEvent, NormError, TrunkState
+
+    weights, thresholds = model
+    params = tmp_path / 'fleet.yaml'
+    params.write_text('/**:\n  ros__parameters:\n    startup_grace: 3600.0\n')
+    host = launch('str_fault_monitor', 'fleet', '--robots', '2', '--weights', str(weights),
+                  '--thresholds', str(thresholds), '--params-file', str(params),
+                  '--pipeline', pipeline)
+    ns = ['/robot_00', '/robot_01']
+    run = _states(BAGS / 'healthy_val_11')
+    pubs = [ros_node.create_publisher(TrunkState, f'{n}/str/state', QOS_STREAM) for n in ns]
+    events = {n: [] for n in ns}
+    norms = {n: [] for n in ns}
+    status = {}
+    for n in ns:
+        ros_node.create_subscription(FaultEvent, f'{n}/str/fault',
+                                     lambda m, n=n: events[n].append(m), QOS_FAULT)
+        ros_node.create_subscription(NormError, f'{n}/str/norm_error',
+                                     lambda m, n=n: norms[n].append(m.step), QOS_STREAM)
+
+    def on_diag(arr):
+        for s in arr.status:
+            status.setdefault(s.name, []).append(s)
+
+    ros_node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, QOS_DIAGNOSTICS)
+    assert spin_until(ros_node, lambda: all(p.get_subscription_count() >= 1 for p in pubs)
+                      and all(ros_node.count_publishers(f'{n}/str/norm_error') >= 1
+                              for n in ns), 60, [host])
+    k = 0
+
+    def send(which):
+        nonlocal k
+        for i in which:
+            m = TrunkState()
+            m.header.frame_id = run.frame_id
+            m.step = k
+            m.u1, m.u2 = float(run.X[k, 0]), float(run.X[k, 1])
+            m.tip.x, m.tip.y, m.tip.z = (float(v) for v in run.X[k, 2:5])
+            pubs[i].publish(m)
+        k += 1
+        spin_until(ros_node, lambda: False, 0.1)
+
+    for _ in range(20):
+        send((0, 1))
+    assert spin_until(ros_node, lambda: all(len(norms[n]) >= 20 for n in ns), 30, [host])
+    names = [f'{n.strip("/")}/{node}: {task}' for n in ns for node, task in
+             (('estimator', 'Dynamic estimator'), ('monitor', 'Fault monitor'))]
+    assert spin_until(ros_node, lambda: all(x in status for x in names), 10, [host]), \
+        sorted(status)
+    # robot_01's str/state stops, robot_00's flows on
+    stale = [e for e in events[ns[1]] if e.profile == 'input_stale']
+    for _ in range(40):
+        send((0,))
+        stale = [e for e in events[ns[1]] if e.profile == 'input_stale']
+        if stale:
+            break
+    assert stale and stale[0].kind == FaultEvent.DETECTED, host.output()[-3000:]
+    assert 'silent too' in stale[0].detail, stale[0].detail
+    mon1 = f'{ns[1].strip("/")}/monitor: Fault monitor'
+    n_before = len(status[mon1])
+    assert spin_until(ros_node, lambda: any(
+        s.level == b'\x02' and 'input stale' in s.message for s in status[mon1][n_before:]),
+        5, [host]), [s.message for s in status[mon1][-3:]]
+    assert events[ns[0]] == []
+    for _ in range(5):
+        send((0, 1))
+    assert spin_until(ros_node, lambda: [e.kind for e in events[ns[1]]
+                                         if e.profile == 'input_stale'][-1:] ==
+                      [FaultEvent.CLEARED], 10, [host]), events[ns[1]]
+    assert events[ns[0]] == [] and host.alive()
