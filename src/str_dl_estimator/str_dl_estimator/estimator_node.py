@@ -50,6 +50,7 @@ weights, weights_sha256 (first 16 hex), B, ts, nodes.
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -142,7 +143,8 @@ class EstimatorNode(Node):
         if self.watch.sample(step, now) is not None:
             self.get_logger().info(f'{TOPIC_STATE} flowing again (step {step})')
             self.publish_diagnostics()
-        x = np.array([msg.u1, msg.u2, msg.tip.x, msg.tip.y, msg.tip.z], dtype=np.float64)
+        tip = msg.tip
+        xl = [msg.u1, msg.u2, tip.x, tip.y, tip.z]     # plain floats: 5 values, no numpy
         prev, self._prev_step = self._prev_step, step
         restart = self._need_restart
         if prev is not None:
@@ -158,13 +160,14 @@ class EstimatorNode(Node):
                 restart = True
                 self.get_logger().info(f'{TOPIC_STATE} step went from {prev} to {step}: '
                                        'new run, estimator restarted')
-        problem = state_problem(x)           # non-finite or outside the stated bounds
+        problem = state_problem(xl)          # non-finite or outside the stated bounds
         if problem is not None:
             self.rejected += 1
             self._period['rejected'] += 1
             self._need_restart = True        # a missing sample: restart at the next one
-            what = 'non-finite state' if not np.all(np.isfinite(x)) else 'state out of bounds'
-            self.get_logger().warn(f'step {step}: {what} {x.tolist()} rejected ({problem}; '
+            what = ('non-finite state' if not all(map(math.isfinite, xl))
+                    else 'state out of bounds')
+            self.get_logger().warn(f'step {step}: {what} {xl} rejected ({problem}; '
                                    'no estimate; the estimator restarts at the next sample)')
             return
         self._need_restart = False
@@ -172,6 +175,7 @@ class EstimatorNode(Node):
             self.restarts += 1
         if restart:
             self.est.reset()
+        x = np.array(xl, dtype=np.float64)
         t0 = time.perf_counter()
         out = self.est.update(x)
         dt = time.perf_counter() - t0
@@ -182,11 +186,11 @@ class EstimatorNode(Node):
         m = StateEstimate()
         m.header = msg.header
         m.step = msg.step
-        m.estimate = [float(v) for v in out.estimate]
-        m.error = [float(v) for v in out.error]
+        m.estimate = out.estimate            # float64[5] fields: numpy copies, same values
+        m.error = out.error
         m.in_domain = bool(out.in_domain)
-        m.state = [float(v) for v in x]
-        m.one_step_error = [float(v) for v in out.one_step_error]
+        m.state = x
+        m.one_step_error = out.one_step_error
         m.one_step_valid = bool(out.one_step_valid)
         m.domain_mass = float(self.est.last_mass / self.w.domain_reference)
         self.pub.publish(m)

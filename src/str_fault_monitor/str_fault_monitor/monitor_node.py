@@ -21,6 +21,7 @@ the driver (or its tracker) stopped.
 
 from __future__ import annotations
 
+import math
 import os
 import time
 
@@ -102,6 +103,11 @@ class MonitorNode(Node):
         self.pub_stats = self.create_publisher(ProfileStatistics, TOPIC_STATISTICS, QOS_STREAM)
         self._stat_names = self.th.names()
         self._stat_kinds = [self.th.profiles[n].kind for n in self._stat_names]
+        # per-sample constants of str/norm_error and str/statistics, built once
+        self._norm_threshold = [float(v) for v in self.th.profiles[self.norm_profile].threshold]
+        self._stat_thresholds = [1.0 if not self.th.profiles[n].scalar
+                                 else float(self.th.profiles[n].threshold)
+                                 for n in self._stat_names]
         self.pub_fault = self.create_publisher(FaultEvent, TOPIC_FAULT, QOS_FAULT)
         self.pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS,
                                               QOS_DIAGNOSTICS)
@@ -133,17 +139,21 @@ class MonitorNode(Node):
                                    'detector restarts its windows, as the estimator does')
         err = np.asarray(msg.error[2:5], dtype=float)
         state = np.asarray(msg.state, dtype=float)
-        why = ('error is NaN or infinite' if not np.all(np.isfinite(err)) else
-               f'|error| {np.abs(err).max():.3g} m beyond {TIP_BOUND_M:g} m'
-               if np.abs(err).max() > TIP_BOUND_M else
-               state_problem(state) if state.any() else None)
+        # the checks on 3 + 5 plain floats (numpy calls on such tiny arrays cost more)
+        el, sl = err.tolist(), state.tolist()
+        if not all(map(math.isfinite, el)):
+            why = 'error is NaN or infinite'
+        else:
+            emax = max(map(abs, el))
+            why = (f'|error| {emax:.3g} m beyond {TIP_BOUND_M:g} m' if emax > TIP_BOUND_M
+                   else state_problem(sl) if any(sl) else None)
         if why:
             self.rejected += 1
             self._rejected_period += 1
             self.get_logger().warn(f'step {msg.step}: estimate rejected ({why})')
             return
         one_step = np.asarray(msg.one_step_error[2:5], dtype=float)
-        valid = bool(msg.one_step_valid) and bool(np.all(np.isfinite(one_step)))
+        valid = bool(msg.one_step_valid) and all(map(math.isfinite, one_step.tolist()))
         out = self.det.update(int(msg.step), err, bool(msg.in_domain),
                               one_step=one_step if valid else None, one_step_valid=valid,
                               u=state[0:2], tip=state[2:5],
@@ -152,12 +162,11 @@ class MonitorNode(Node):
         self.samples += 1
         self.last = out
         self._last_stamp = msg.header.stamp
-        prof = self.th.profiles[self.norm_profile]
         nm = NormError()
         nm.header = msg.header
         nm.step = msg.step
-        nm.norm_error = [float(v) for v in out.norm_error]
-        nm.threshold = [float(v) for v in prof.threshold]
+        nm.norm_error = out.norm_error              # float64[3]: a numpy copy
+        nm.threshold = self._norm_threshold
         nm.exceeded = [bool(v) for v in out.exceeded[self.norm_profile]]
         nm.profile = self.norm_profile
         self.pub_norm.publish(nm)
@@ -169,8 +178,7 @@ class MonitorNode(Node):
         profs = self.th.profiles
         st.statistic = [profs[n].score(out.statistics.get(n)) if not profs[n].scalar
                         else float(out.statistics.get(n) or 0.0) for n in self._stat_names]
-        st.threshold = [1.0 if not profs[n].scalar else float(profs[n].threshold)
-                        for n in self._stat_names]
+        st.threshold = self._stat_thresholds
         st.active = [n not in out.inactive for n in self._stat_names]
         st.fault = [self.det.in_fault(n) for n in self._stat_names]
         self.pub_stats.publish(st)
