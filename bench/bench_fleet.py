@@ -1,7 +1,7 @@
 """Fleet benchmark (issue 13): how many robots one `fleet` host watches at 8.33 Hz.
 
     python bench/bench_fleet.py [--robots 10,25,50,75,100] [--seconds 20] [--with-load]
-                                [--quick]
+                                [--processes K] [--pipeline direct|dds] [--quick]
 
 Per N: the installed `fleet --robots N` (weights + thresholds from `train` / `calibrate`
 on the committed bags), a publisher PROCESS of its own (this file with --_publish) that
@@ -12,7 +12,9 @@ to every /robot_i/str/norm_error (the monitor copies the state's stamp) and meas
 
 * latency state -> norm error (receive wall time - stamp): p50 / p99 / max;
 * samples lost: published - received norm errors, per robot summed;
-* CPU of the fleet process (utime + stime from /proc) per robot, in % of one core;
+* CPU of the fleet process (utime + stime from /proc; with --processes K, of the K
+  host processes too) per robot, in % of one core; the publisher's and this listener's
+  own CPU (they share the machine's cores with it);
 * the publisher's own tick overruns (if the publisher cannot keep 8.33 Hz the row says so).
 
 Then the largest N with p99 <= 20 ms and nothing lost.  The first 5 s of each run (start-up,
@@ -96,7 +98,22 @@ def cpu_seconds(pid: int) -> float:
     return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def one(n, seconds, wf, tf, td):
+def tree_cpu_seconds(pid: int) -> float:
+    """CPU of pid and its running children (fleet --processes K: the K hosts)."""
+    total = cpu_seconds(pid)
+    try:
+        kids = open(f"/proc/{pid}/task/{pid}/children").read().split()
+    except OSError:
+        kids = []
+    for k in kids:
+        try:
+            total += cpu_seconds(int(k))
+        except OSError:
+            pass
+    return total
+
+
+def one(n, seconds, wf, tf, td, extra=()):
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from str_driver.rosutil import QOS_STREAM
@@ -106,7 +123,7 @@ def one(n, seconds, wf, tf, td):
     params.write_text("/**:\n  ros__parameters:\n    startup_grace: 3600.0\n")
     host = subprocess.Popen([exe("str_fault_monitor", "fleet"), "--robots", str(n),
                              "--weights", str(wf), "--thresholds", str(tf),
-                             "--params-file", str(params)],
+                             "--params-file", str(params), *extra],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
@@ -130,10 +147,10 @@ def one(n, seconds, wf, tf, td):
         lat.append(now - (m.header.stamp.sec + m.header.stamp.nanosec * 1e-9))
         seen[i].add(m.step)
         if "t0" not in cpu:
-            cpu["t0"], cpu["c0"] = time.monotonic(), cpu_seconds(host.pid)
+            cpu["t0"], cpu["c0"] = time.monotonic(), tree_cpu_seconds(host.pid)
             cpu["p0"], cpu["l0"] = cpu_seconds(pub.pid), time.process_time()
         if m.step == total - 1 and "c1" not in cpu:
-            cpu["t1"], cpu["c1"] = time.monotonic(), cpu_seconds(host.pid)
+            cpu["t1"], cpu["c1"] = time.monotonic(), tree_cpu_seconds(host.pid)
             cpu["p1"], cpu["l1"] = cpu_seconds(pub.pid), time.process_time()
 
     for i in range(n):
@@ -173,6 +190,11 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--with-load", action="store_true")
     ap.add_argument("--quick", action="store_true", help="robots 5,20, 6 s each")
+    ap.add_argument("--processes", type=int, default=1,
+                    help="fleet --processes K (K host processes, a share of the robots each)")
+    ap.add_argument("--pipeline", choices=("direct", "dds"), default="direct",
+                    help="fleet --pipeline (direct: the default; dds: the separate-node "
+                         "wiring over str/estimate)")
     ap.add_argument("--_publish", nargs=2, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args._publish:
@@ -192,7 +214,8 @@ def main(argv=None) -> int:
                               [f"healthy_val_{i:02d}" for i in range(1, 11)]],
                             "-o", str(tf)], check=True, capture_output=True)
             print(f"bench_fleet: BLAS OPENBLAS_NUM_THREADS="
-                  f"{os.environ.get('OPENBLAS_NUM_THREADS')}, cores {os.cpu_count()}, other "
+                  f"{os.environ.get('OPENBLAS_NUM_THREADS')}, cores {os.cpu_count()}, fleet "
+                  f"--pipeline {args.pipeline} --processes {args.processes}, other "
                   f"CPU-bound process: {'yes' if load else 'no'}, load average "
                   f"{os.getloadavg()[0]:.2f}; {seconds:.0f} s measured per N at "
                   f"{1 / TS:.2f} Hz per robot")
@@ -201,7 +224,8 @@ def main(argv=None) -> int:
                   f"publisher")
             best = None
             for n in robots:
-                r = one(n, seconds, wf, tf, td)
+                r = one(n, seconds, wf, tf, td, ("--processes", str(args.processes),
+                                                 "--pipeline", args.pipeline))
                 ok = r["p99"] <= 20.0 and r["lost"] == 0
                 best = n if ok else best
                 print(f"{n:>6} {r['p50']:7.2f} {r['p99']:7.2f} {r['max']:7.2f} "

@@ -181,3 +181,64 @@ def test_fleet_liveness_and_diagnostics_per_robot(launch, ros_node, model, tmp_p
                                          if e.profile == 'input_stale'][-1:] ==
                       [FaultEvent.CLEARED], 10, [host]), events[ns[1]]
     assert events[ns[0]] == [] and host.alive()
+
+
+def test_shares_split_evenly():
+    from str_fault_monitor.fleet import shares
+    ns = [f'/r{i}' for i in range(7)]
+    assert shares(ns, 2) == [ns[:4], ns[4:]]
+    assert shares(ns, 3) == [ns[:3], ns[3:5], ns[5:]]
+    assert shares(ns[:1], 4) == [ns[:1]]
+    assert sum(shares(ns, 7), []) == ns
+
+
+def test_fleet_processes_split_the_robots(launch, ros_node, model, tmp_path):
+    """--processes 2: three robots over two child hosts, every robot's norm errors come,
+    Ctrl-C stops them all with exit 0; --processes 0 is refused in one line."""
+    import os
+    import signal
+
+    from str_driver.rosutil import QOS_STREAM
+    from str_msgs.msg import NormError, TrunkState
+
+    weights, thresholds = model
+    params = tmp_path / 'fleet.yaml'
+    params.write_text('/**:\n  ros__parameters:\n    startup_grace: 3600.0\n'
+                      '    stale_periods: 100000\n')
+    host = launch('str_fault_monitor', 'fleet', '--robots', '3', '--processes', '2',
+                  '--weights', str(weights), '--thresholds', str(thresholds),
+                  '--params-file', str(params))
+    ns = [f'/robot_{i:02d}' for i in range(3)]
+    run = _states(BAGS / 'healthy_val_12')
+    pubs = [ros_node.create_publisher(TrunkState, f'{n}/str/state', QOS_STREAM) for n in ns]
+    norms = {n: [] for n in ns}
+    for n in ns:
+        ros_node.create_subscription(NormError, f'{n}/str/norm_error',
+                                     lambda m, n=n: norms[n].append(m.step), QOS_STREAM)
+    assert spin_until(ros_node, lambda: all(p.get_subscription_count() >= 1 for p in pubs)
+                      and all(ros_node.count_publishers(f'{n}/str/norm_error') >= 1
+                              for n in ns), 60, [host])
+    # two host processes (children of the one started), not one
+    kids = open(f'/proc/{host.popen.pid}/task/{host.popen.pid}/children').read().split()
+    assert len(kids) == 2, kids
+    for k in range(30):
+        for p in pubs:
+            m = TrunkState()
+            m.step = k
+            m.u1, m.u2 = float(run.X[k, 0]), float(run.X[k, 1])
+            m.tip.x, m.tip.y, m.tip.z = (float(v) for v in run.X[k, 2:5])
+            p.publish(m)
+        ros_node.executor_for_test.spin_once(timeout_sec=0.002)
+    assert spin_until(ros_node, lambda: all(len(v) >= 30 for v in norms.values()), 60,
+                      [host]), {n: len(v) for n, v in norms.items()}
+    assert {n: v for n, v in norms.items()} == {n: list(range(30)) for n in ns}
+    os.kill(host.popen.pid, signal.SIGINT)         # the parent only: it forwards
+    assert host.wait(30) == 0, host.output()[-3000:]
+    for k in kids:
+        assert not os.path.exists(f'/proc/{k}') or \
+            open(f'/proc/{k}/stat').read().split()[2] == 'Z'
+    bad = launch('str_fault_monitor', 'fleet', '--robots', '2', '--processes', '0',
+                 '--weights', 'x.npz', '--thresholds', 'y.yaml')
+    assert bad.wait(30) == 2
+    assert bad.output().strip().splitlines()[-1] == \
+        'fleet: error: --processes must be in 1..16, got 0'

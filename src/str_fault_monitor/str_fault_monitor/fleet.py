@@ -32,6 +32,7 @@ import sys
 
 PROG = "fleet"
 MAX_ROBOTS = 1000
+MAX_PROCESSES = 16
 
 
 def robot_namespaces(robots: int, prefix: str = "robot_", names: str | None = None):
@@ -100,6 +101,76 @@ class SharedTimers:
                 self._call(n.publish_diagnostics)
 
 
+def shares(namespaces, k: int):
+    """The namespaces split into k contiguous shares of sizes differing by at most one
+    (fewer shares when there are fewer robots)."""
+    k = max(1, min(k, len(namespaces)))
+    q, r = divmod(len(namespaces), k)
+    out, a = [], 0
+    for i in range(k):
+        b = a + q + (1 if i < r else 0)
+        out.append(namespaces[a:b])
+        a = b
+    return out
+
+
+def _die_with_parent():
+    """In a child host, before exec: SIGTERM when the parent dies (Linux prctl)."""
+    import ctypes
+    import signal
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def run_processes(args, namespaces, ros) -> int:
+    """--processes K: one child host per share of the robots; Ctrl-C / SIGTERM are
+    forwarded; exit code the worst of the children's (2 if any refused its arguments)."""
+    import signal
+    import subprocess
+
+    base = [sys.executable, "-m", "str_fault_monitor.fleet", "--weights", args.weights,
+            "--thresholds", args.thresholds, "--pipeline", args.pipeline,
+            "--executor", args.executor]
+    if args.params_file:
+        base += ["--params-file", args.params_file]
+    children = []
+
+    def forward(signum, _frame):
+        for c in children:
+            if c.poll() is None:
+                c.send_signal(signum)
+
+    old = {sig: signal.signal(sig, forward) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        for share in shares(namespaces, args.processes):
+            names = ",".join(ns.strip("/") for ns in share)
+            # a session of their own: a Ctrl-C of the terminal's process group reaches
+            # them once, forwarded by this process; they die with it (SIGTERM) if it is
+            # killed outright
+            children.append(subprocess.Popen(base + ["--namespaces", names] + list(ros),
+                                             start_new_session=True,
+                                             preexec_fn=_die_with_parent))
+        codes = []
+        for c in children:
+            while True:
+                try:
+                    codes.append(c.wait())
+                    break
+                except KeyboardInterrupt:      # a second Ctrl-C: keep waiting
+                    forward(signal.SIGINT, None)
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+        for c in children:
+            if c.poll() is None:
+                c.kill()
+                c.wait()
+    # a child stopped by the forwarded SIGINT exits 0; by a signal it did not handle < 0
+    return 2 if 2 in codes else max((abs(c) for c in codes), default=0)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description=(
         "Estimator and monitor of N namespaced robots in one process."))
@@ -116,6 +187,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "no DDS hop between them; str/estimate is still published. dds: the "
                         "monitor subscribes to str/estimate (and str/state) like the "
                         "separate executables")
+    p.add_argument("--processes", type=int, default=1,
+                   help="split the robots over this many host processes (1..16, default 1): "
+                        "this one starts K children (`fleet --namespaces <share>`, same "
+                        "other arguments), forwards SIGINT / SIGTERM to them and exits with "
+                        "the worst of their codes; each child is one DDS participant and one "
+                        "executor thread, so the robots' callbacks can run on K cores")
     p.add_argument("--executor", choices=("events", "single"), default="events",
                    help="rclpy executor: events (rclpy.experimental.EventsExecutor, cost "
                         "per callback independent of the number of nodes; default) or "
@@ -137,6 +214,12 @@ def main(argv=None) -> int:
     except ValueError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
+    if not 1 <= args.processes <= MAX_PROCESSES:
+        print(f"{PROG}: error: --processes must be in 1..{MAX_PROCESSES}, got "
+              f"{args.processes}", file=sys.stderr)
+        return 2
+    if args.processes > 1:
+        return run_processes(args, namespaces, ros)
     if args.params_file:
         ros = (ros or ["--ros-args"]) + ["--params-file", args.params_file]
 
