@@ -1,7 +1,8 @@
 """``fleet``: the estimator and the monitor of N robots in ONE process (a monitoring host).
 
     fleet --robots N --weights W.npz --thresholds T.yaml [--prefix robot_]
-          [--namespaces /a,/b,...] [--params-file graph.yaml] [--ros-args ...]
+          [--namespaces /a,/b,...] [--params-file graph.yaml] [--pipeline direct|dds]
+          [--processes K] [--executor events|single] [--ros-args ...]
 
 Robot i gets the namespace ``/<prefix><i>`` (``robot_00``, ``robot_01``, ...; or the
 names given by ``--namespaces``); in it run one :class:`str_dl_estimator.estimator_node.
@@ -14,6 +15,23 @@ nodes share one executor and one DDS participant; the executor is rclpy's
 ``EventsExecutor`` (``rclpy.experimental``) unless ``--executor single``: the classic
 executor rebuilds its wait set over every node's entities for each callback, which made
 20 robots cost a full core (docs/scale.md).
+
+``--pipeline direct`` (the default): the estimator node calls its monitor's
+``on_estimate`` with each StateEstimate right after publishing it, and tells it of every
+str/state arrival (the monitor's who-is-silent watch), in the same callback: no
+str/estimate subscription, no second str/state subscription, no DDS hop between them.
+Everything published is unchanged (str/estimate, str/norm_error, str/statistics,
+str/fault, /diagnostics: same topics, types, QoS and contents); the monitor's
+rejection of bad estimates and its liveness (input_stale) run as they do over DDS.  The
+two liveness checks and the two 1 Hz diagnostics timers of each robot are replaced by one
+steady timer for the host (:class:`SharedTimers`; the diagnostics spread over the
+second).  ``--pipeline dds``: the monitor subscribes to str/estimate like the separate
+executables, each node with its own timers (the wiring before; for comparison).
+
+``--processes K`` starts K child hosts (``python -m str_fault_monitor.fleet
+--namespaces <share>``), each one DDS participant and one executor thread with a share
+of the robots, so the callbacks can use K cores; SIGINT / SIGTERM are forwarded and the
+exit code is the worst of theirs.
 
 One robot's bad input never stops the others: the nodes reject bad samples themselves
 (NaN, out of bounds, gaps -> restart), and an exception escaping any callback is logged
