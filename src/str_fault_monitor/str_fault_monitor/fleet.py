@@ -46,6 +46,7 @@ that refuses its configuration (one line), 0 on Ctrl-C.
 from __future__ import annotations
 
 import argparse
+import gc
 import sys
 
 PROG = "fleet"
@@ -279,6 +280,11 @@ def main(argv=None) -> int:
             SharedTimers(nodes, log).start(nodes[0], steady_clock())
         for n in nodes:
             executor.add_node(n)
+        # the start-up objects (nodes, weights, thresholds: ~60,000 for 50 robots) are
+        # never garbage: out of the cyclic collector's reach, a full collection in the
+        # sample path costs ~0.1 ms instead of ~20 ms
+        gc.collect()
+        gc.freeze()
         log.info(f"fleet: {len(namespaces)} robot(s): {', '.join(namespaces[:5])}"
                  f"{' ...' if len(namespaces) > 5 else ''}")
         errors = 0
