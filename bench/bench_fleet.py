@@ -1,7 +1,7 @@
 """Fleet benchmark (issue 13): how many robots one `fleet` host watches at 8.33 Hz.
 
     python bench/bench_fleet.py [--robots 10,25,50,75,100] [--seconds 20] [--with-load]
-                                [--quick]
+                                [--processes K] [--pipeline direct|dds] [--quick]
 
 Per N: the installed `fleet --robots N` (weights + thresholds from `train` / `calibrate`
 on the committed bags), a publisher PROCESS of its own (this file with --_publish) that
@@ -12,7 +12,9 @@ to every /robot_i/str/norm_error (the monitor copies the state's stamp) and meas
 
 * latency state -> norm error (receive wall time - stamp): p50 / p99 / max;
 * samples lost: published - received norm errors, per robot summed;
-* CPU of the fleet process (utime + stime from /proc) per robot, in % of one core;
+* CPU of the fleet process (utime + stime from /proc; with --processes K, of the K
+  host processes too) per robot, in % of one core; the publisher's and this listener's
+  own CPU (they share the machine's cores with it);
 * the publisher's own tick overruns (if the publisher cannot keep 8.33 Hz the row says so).
 
 Then the largest N with p99 <= 20 ms and nothing lost.  The first 5 s of each run (start-up,
@@ -96,7 +98,22 @@ def cpu_seconds(pid: int) -> float:
     return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def one(n, seconds, wf, tf, td):
+def tree_cpu_seconds(pid: int) -> float:
+    """CPU of pid and its running children (fleet --processes K: the K hosts)."""
+    total = cpu_seconds(pid)
+    try:
+        kids = open(f"/proc/{pid}/task/{pid}/children").read().split()
+    except OSError:
+        kids = []
+    for k in kids:
+        try:
+            total += cpu_seconds(int(k))
+        except OSError:
+            pass
+    return total
+
+
+def one(n, seconds, wf, tf, td, extra=()):
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from str_driver.rosutil import QOS_STREAM
@@ -106,7 +123,7 @@ def one(n, seconds, wf, tf, td):
     params.write_text("/**:\n  ros__parameters:\n    startup_grace: 3600.0\n")
     host = subprocess.Popen([exe("str_fault_monitor", "fleet"), "--robots", str(n),
                              "--weights", str(wf), "--thresholds", str(tf),
-                             "--params-file", str(params)],
+                             "--params-file", str(params), *extra],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
@@ -130,9 +147,11 @@ def one(n, seconds, wf, tf, td):
         lat.append(now - (m.header.stamp.sec + m.header.stamp.nanosec * 1e-9))
         seen[i].add(m.step)
         if "t0" not in cpu:
-            cpu["t0"], cpu["c0"] = time.monotonic(), cpu_seconds(host.pid)
-        if m.step == total - 1:
-            cpu["t1"], cpu["c1"] = time.monotonic(), cpu_seconds(host.pid)
+            cpu["t0"], cpu["c0"] = time.monotonic(), tree_cpu_seconds(host.pid)
+            cpu["p0"], cpu["l0"] = cpu_seconds(pub.pid), time.process_time()
+        if m.step == total - 1 and "c1" not in cpu:
+            cpu["t1"], cpu["c1"] = time.monotonic(), tree_cpu_seconds(host.pid)
+            cpu["p1"], cpu["l1"] = cpu_seconds(pub.pid), time.process_time()
 
     for i in range(n):
         node.create_subscription(NormError, f"/robot_{i:0{width}d}/str/norm_error",
@@ -144,7 +163,9 @@ def one(n, seconds, wf, tf, td):
     end = time.monotonic() + 2.0
     while time.monotonic() < end:
         ex.spin_once(timeout_sec=0.05)
-    used = (cpu["c1"] - cpu["c0"]) / (cpu["t1"] - cpu["t0"]) if "c1" in cpu else float("nan")
+    span = cpu["t1"] - cpu["t0"] if "c1" in cpu else float("nan")
+    used, pub_used, listen_used = ((cpu[b] - cpu[a]) / span if "c1" in cpu else float("nan")
+                                   for a, b in (("c0", "c1"), ("p0", "p1"), ("l0", "l1")))
     out = pub.stdout.read()
     host.send_signal(signal.SIGINT)
     try:
@@ -159,7 +180,8 @@ def one(n, seconds, wf, tf, td):
     a = np.array(lat) * 1e3 if lat else np.array([np.nan])
     return dict(n=n, p50=np.percentile(a, 50), p99=np.percentile(a, 99), max=a.max(),
                 lost=lost, received=received, cpu_per_robot=100 * used / n,
-                cpu_total=100 * used, pub=out.strip())
+                cpu_total=100 * used, cpu_pub=100 * pub_used, cpu_listen=100 * listen_used,
+                pub=out.strip())
 
 
 def main(argv=None) -> int:
@@ -168,6 +190,11 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--with-load", action="store_true")
     ap.add_argument("--quick", action="store_true", help="robots 5,20, 6 s each")
+    ap.add_argument("--processes", type=int, default=1,
+                    help="fleet --processes K (K host processes, a share of the robots each)")
+    ap.add_argument("--pipeline", choices=("direct", "dds"), default="direct",
+                    help="fleet --pipeline (direct: the default; dds: the separate-node "
+                         "wiring over str/estimate)")
     ap.add_argument("--_publish", nargs=2, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args._publish:
@@ -187,19 +214,23 @@ def main(argv=None) -> int:
                               [f"healthy_val_{i:02d}" for i in range(1, 11)]],
                             "-o", str(tf)], check=True, capture_output=True)
             print(f"bench_fleet: BLAS OPENBLAS_NUM_THREADS="
-                  f"{os.environ.get('OPENBLAS_NUM_THREADS')}, cores {os.cpu_count()}, other "
+                  f"{os.environ.get('OPENBLAS_NUM_THREADS')}, cores {os.cpu_count()}, fleet "
+                  f"--pipeline {args.pipeline} --processes {args.processes}, other "
                   f"CPU-bound process: {'yes' if load else 'no'}, load average "
                   f"{os.getloadavg()[0]:.2f}; {seconds:.0f} s measured per N at "
                   f"{1 / TS:.2f} Hz per robot")
             print(f"{'robots':>6} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} {'lost':>6} "
-                  f"{'CPU/robot %':>11} {'CPU host %':>10}  publisher")
+                  f"{'CPU/robot %':>11} {'CPU host %':>10} {'pub %':>6} {'listen %':>8}  "
+                  f"publisher")
             best = None
             for n in robots:
-                r = one(n, seconds, wf, tf, td)
+                r = one(n, seconds, wf, tf, td, ("--processes", str(args.processes),
+                                                 "--pipeline", args.pipeline))
                 ok = r["p99"] <= 20.0 and r["lost"] == 0
                 best = n if ok else best
                 print(f"{n:>6} {r['p50']:7.2f} {r['p99']:7.2f} {r['max']:7.2f} "
-                      f"{r['lost']:>6} {r['cpu_per_robot']:11.2f} {r['cpu_total']:10.1f}  "
+                      f"{r['lost']:>6} {r['cpu_per_robot']:11.2f} {r['cpu_total']:10.1f} "
+                      f"{r['cpu_pub']:6.1f} {r['cpu_listen']:8.1f}  "
                       f"{r['pub']} {'ok' if ok else 'OVER'}", flush=True)
             print(f"largest N with p99 <= 20 ms and 0 lost: {best}; load average "
                   f"{os.getloadavg()[0]:.2f}")

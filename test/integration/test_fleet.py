@@ -1,6 +1,8 @@
 """The installed `fleet` host: 5 robots' estimators and monitors in one process over real
 DDS; a fault in one robot gives events in its namespace only, at the offline step; bad
-samples of another robot do not stop anyone."""
+samples of another robot do not stop anyone.  Both pipelines: direct (the default: the
+estimator hands each estimate to the monitor in process) and dds (str/estimate between
+them)."""
 
 import math
 
@@ -22,7 +24,8 @@ def _states(bag):
     return bagio.read_states(bag)
 
 
-def test_five_robots_fault_in_one_namespace_only(launch, ros_node, model, tmp_path):
+@pytest.mark.parametrize('pipeline', ['direct', 'dds'])
+def test_five_robots_fault_in_one_namespace_only(launch, ros_node, model, tmp_path, pipeline):
     from str_driver.rosutil import QOS_FAULT, QOS_STREAM
     from str_msgs.msg import FaultEvent, NormError, TrunkState
 
@@ -33,7 +36,8 @@ def test_five_robots_fault_in_one_namespace_only(launch, ros_node, model, tmp_pa
     params.write_text('/**:\n  ros__parameters:\n    startup_grace: 3600.0\n'
                       '    stale_periods: 100000\n')
     host = launch('str_fault_monitor', 'fleet', '--robots', str(ROBOTS), '--weights',
-                  str(weights), '--thresholds', str(thresholds), '--params-file', str(params))
+                  str(weights), '--thresholds', str(thresholds), '--params-file', str(params),
+                  '--pipeline', pipeline)
     bags = [BAGS / f'healthy_val_{11 + i:02d}' for i in range(ROBOTS)]
     bags[FAULTY] = BAGS / 'motor_trial1'
     runs = [_states(b) for b in bags]
@@ -46,10 +50,12 @@ def test_five_robots_fault_in_one_namespace_only(launch, ros_node, model, tmp_pa
                                      lambda m, n=n: events[n].append(m), QOS_FAULT)
         ros_node.create_subscription(NormError, f'{n}/str/norm_error',
                                      lambda m, n=n: norms[n].append(m.step), QOS_STREAM)
-    # every robot's estimator and monitor subscribed to its str/state, and we to theirs
+    # every robot's estimator subscribed to its str/state, and we to theirs; with
+    # --pipeline dds the monitor to the estimator's str/estimate too (direct: in process)
     assert spin_until(ros_node, lambda: all(p.get_subscription_count() >= 1 for p in pubs)
                       and all(ros_node.count_publishers(f'{n}/str/norm_error') >= 1
-                              and ros_node.count_subscribers(f'{n}/str/estimate') >= 1
+                              and (pipeline == 'direct'
+                                   or ros_node.count_subscribers(f'{n}/str/estimate') >= 1)
                               for n in ns), 60, [host]), (
         [p.get_subscription_count() for p in pubs],
         [ros_node.count_publishers(f'{n}/str/norm_error') for n in ns])
@@ -96,3 +102,143 @@ def test_fleet_bad_arguments_one_line(launch):
                   '/nonexistent/w.npz', '--thresholds', 'y.yaml')
     assert host.wait(60) == 2
     assert 'fleet: error:' in host.output() and 'w.npz' in host.output()
+
+
+@pytest.mark.parametrize('pipeline', ['direct', 'dds'])
+def test_fleet_liveness_and_diagnostics_per_robot(launch, ros_node, model, tmp_path, pipeline):
+    """Every node's /diagnostics status appears (direct: from the host's shared timer);
+    one robot's silent str/state gives input_stale DETECTED in its namespace only, naming
+    the driver, ERROR in its monitor's status, and CLEARED when it flows again."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from str_driver.rosutil import QOS_DIAGNOSTICS, QOS_FAULT, QOS_STREAM
+    from str_msgs.msg import FaultEvent, NormError, TrunkState
+
+    weights, thresholds = model
+    params = tmp_path / 'fleet.yaml'
+    params.write_text('/**:\n  ros__parameters:\n    startup_grace: 3600.0\n')
+    host = launch('str_fault_monitor', 'fleet', '--robots', '2', '--weights', str(weights),
+                  '--thresholds', str(thresholds), '--params-file', str(params),
+                  '--pipeline', pipeline)
+    ns = ['/robot_00', '/robot_01']
+    run = _states(BAGS / 'healthy_val_11')
+    pubs = [ros_node.create_publisher(TrunkState, f'{n}/str/state', QOS_STREAM) for n in ns]
+    events = {n: [] for n in ns}
+    norms = {n: [] for n in ns}
+    status = {}
+    for n in ns:
+        ros_node.create_subscription(FaultEvent, f'{n}/str/fault',
+                                     lambda m, n=n: events[n].append(m), QOS_FAULT)
+        ros_node.create_subscription(NormError, f'{n}/str/norm_error',
+                                     lambda m, n=n: norms[n].append(m.step), QOS_STREAM)
+
+    def on_diag(arr):
+        for s in arr.status:
+            status.setdefault(s.name, []).append(s)
+
+    ros_node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, QOS_DIAGNOSTICS)
+    assert spin_until(ros_node, lambda: all(p.get_subscription_count() >= 1 for p in pubs)
+                      and all(ros_node.count_publishers(f'{n}/str/norm_error') >= 1
+                              for n in ns), 60, [host])
+    k = 0
+
+    def send(which):
+        nonlocal k
+        for i in which:
+            m = TrunkState()
+            m.header.frame_id = run.frame_id
+            m.step = k
+            m.u1, m.u2 = float(run.X[k, 0]), float(run.X[k, 1])
+            m.tip.x, m.tip.y, m.tip.z = (float(v) for v in run.X[k, 2:5])
+            pubs[i].publish(m)
+        k += 1
+        spin_until(ros_node, lambda: False, 0.1)
+
+    for _ in range(20):
+        send((0, 1))
+    assert spin_until(ros_node, lambda: all(len(norms[n]) >= 20 for n in ns), 30, [host])
+    names = [f'{n.strip("/")}/{node}: {task}' for n in ns for node, task in
+             (('estimator', 'Dynamic estimator'), ('monitor', 'Fault monitor'))]
+    assert spin_until(ros_node, lambda: all(x in status for x in names), 10, [host]), \
+        sorted(status)
+    # robot_01's str/state stops, robot_00's flows on
+    stale = [e for e in events[ns[1]] if e.profile == 'input_stale']
+    for _ in range(40):
+        send((0,))
+        stale = [e for e in events[ns[1]] if e.profile == 'input_stale']
+        if stale:
+            break
+    assert stale and stale[0].kind == FaultEvent.DETECTED, host.output()[-3000:]
+    assert 'silent too' in stale[0].detail, stale[0].detail
+    mon1 = f'{ns[1].strip("/")}/monitor: Fault monitor'
+    n_before = len(status[mon1])
+    assert spin_until(ros_node, lambda: any(
+        s.level == b'\x02' and 'input stale' in s.message for s in status[mon1][n_before:]),
+        5, [host]), [s.message for s in status[mon1][-3:]]
+    assert events[ns[0]] == []
+    for _ in range(5):
+        send((0, 1))
+    assert spin_until(ros_node, lambda: [e.kind for e in events[ns[1]]
+                                         if e.profile == 'input_stale'][-1:] ==
+                      [FaultEvent.CLEARED], 10, [host]), events[ns[1]]
+    assert events[ns[0]] == [] and host.alive()
+
+
+def test_shares_split_evenly():
+    from str_fault_monitor.fleet import shares
+    ns = [f'/r{i}' for i in range(7)]
+    assert shares(ns, 2) == [ns[:4], ns[4:]]
+    assert shares(ns, 3) == [ns[:3], ns[3:5], ns[5:]]
+    assert shares(ns[:1], 4) == [ns[:1]]
+    assert sum(shares(ns, 7), []) == ns
+
+
+def test_fleet_processes_split_the_robots(launch, ros_node, model, tmp_path):
+    """--processes 2: three robots over two child hosts, every robot's norm errors come,
+    Ctrl-C stops them all with exit 0; --processes 0 is refused in one line."""
+    import os
+    import signal
+
+    from str_driver.rosutil import QOS_STREAM
+    from str_msgs.msg import NormError, TrunkState
+
+    weights, thresholds = model
+    params = tmp_path / 'fleet.yaml'
+    params.write_text('/**:\n  ros__parameters:\n    startup_grace: 3600.0\n'
+                      '    stale_periods: 100000\n')
+    host = launch('str_fault_monitor', 'fleet', '--robots', '3', '--processes', '2',
+                  '--weights', str(weights), '--thresholds', str(thresholds),
+                  '--params-file', str(params))
+    ns = [f'/robot_{i:02d}' for i in range(3)]
+    run = _states(BAGS / 'healthy_val_12')
+    pubs = [ros_node.create_publisher(TrunkState, f'{n}/str/state', QOS_STREAM) for n in ns]
+    norms = {n: [] for n in ns}
+    for n in ns:
+        ros_node.create_subscription(NormError, f'{n}/str/norm_error',
+                                     lambda m, n=n: norms[n].append(m.step), QOS_STREAM)
+    assert spin_until(ros_node, lambda: all(p.get_subscription_count() >= 1 for p in pubs)
+                      and all(ros_node.count_publishers(f'{n}/str/norm_error') >= 1
+                              for n in ns), 60, [host])
+    # two host processes (children of the one started), not one
+    kids = open(f'/proc/{host.popen.pid}/task/{host.popen.pid}/children').read().split()
+    assert len(kids) == 2, kids
+    for k in range(30):
+        for p in pubs:
+            m = TrunkState()
+            m.step = k
+            m.u1, m.u2 = float(run.X[k, 0]), float(run.X[k, 1])
+            m.tip.x, m.tip.y, m.tip.z = (float(v) for v in run.X[k, 2:5])
+            p.publish(m)
+        ros_node.executor_for_test.spin_once(timeout_sec=0.002)
+    assert spin_until(ros_node, lambda: all(len(v) >= 30 for v in norms.values()), 60,
+                      [host]), {n: len(v) for n, v in norms.items()}
+    assert {n: v for n, v in norms.items()} == {n: list(range(30)) for n in ns}
+    os.kill(host.popen.pid, signal.SIGINT)         # the parent only: it forwards
+    assert host.wait(30) == 0, host.output()[-3000:]
+    for k in kids:
+        assert not os.path.exists(f'/proc/{k}') or \
+            open(f'/proc/{k}/stat').read().split()[2] == 'Z'
+    bad = launch('str_fault_monitor', 'fleet', '--robots', '2', '--processes', '0',
+                 '--weights', 'x.npz', '--thresholds', 'y.yaml')
+    assert bad.wait(30) == 2
+    assert bad.output().strip().splitlines()[-1] == \
+        'fleet: error: --processes must be in 1..16, got 0'

@@ -1,7 +1,8 @@
 """``fleet``: the estimator and the monitor of N robots in ONE process (a monitoring host).
 
     fleet --robots N --weights W.npz --thresholds T.yaml [--prefix robot_]
-          [--namespaces /a,/b,...] [--params-file graph.yaml] [--ros-args ...]
+          [--namespaces /a,/b,...] [--params-file graph.yaml] [--pipeline direct|dds]
+          [--processes K] [--executor events|single] [--ros-args ...]
 
 Robot i gets the namespace ``/<prefix><i>`` (``robot_00``, ``robot_01``, ...; or the
 names given by ``--namespaces``); in it run one :class:`str_dl_estimator.estimator_node.
@@ -14,6 +15,23 @@ nodes share one executor and one DDS participant; the executor is rclpy's
 ``EventsExecutor`` (``rclpy.experimental``) unless ``--executor single``: the classic
 executor rebuilds its wait set over every node's entities for each callback, which made
 20 robots cost a full core (docs/scale.md).
+
+``--pipeline direct`` (the default): the estimator node calls its monitor's
+``on_estimate`` with each StateEstimate right after publishing it, and tells it of every
+str/state arrival (the monitor's who-is-silent watch), in the same callback: no
+str/estimate subscription, no second str/state subscription, no DDS hop between them.
+Everything published is unchanged (str/estimate, str/norm_error, str/statistics,
+str/fault, /diagnostics: same topics, types, QoS and contents); the monitor's
+rejection of bad estimates and its liveness (input_stale) run as they do over DDS.  The
+two liveness checks and the two 1 Hz diagnostics timers of each robot are replaced by one
+steady timer for the host (:class:`SharedTimers`; the diagnostics spread over the
+second).  ``--pipeline dds``: the monitor subscribes to str/estimate like the separate
+executables, each node with its own timers (the wiring before; for comparison).
+
+``--processes K`` starts K child hosts (``python -m str_fault_monitor.fleet
+--namespaces <share>``), each one DDS participant and one executor thread with a share
+of the robots, so the callbacks can use K cores; SIGINT / SIGTERM are forwarded and the
+exit code is the worst of theirs.
 
 One robot's bad input never stops the others: the nodes reject bad samples themselves
 (NaN, out of bounds, gaps -> restart), and an exception escaping any callback is logged
@@ -28,10 +46,12 @@ that refuses its configuration (one line), 0 on Ctrl-C.
 from __future__ import annotations
 
 import argparse
+import gc
 import sys
 
 PROG = "fleet"
 MAX_ROBOTS = 1000
+MAX_PROCESSES = 16
 
 
 def robot_namespaces(robots: int, prefix: str = "robot_", names: str | None = None):
@@ -51,6 +71,125 @@ def robot_namespaces(robots: int, prefix: str = "robot_", names: str | None = No
     return [f"/{p}{i:0{width}d}" for i in range(robots)]
 
 
+class SharedTimers:
+    """One steady timer for every node of the host instead of two per node (direct mode).
+
+    Each node has a liveness check (``check_input``, every ``check_timer`` period: 0.05 s
+    by default) and 1 Hz diagnostics (``publish_diagnostics``).  Per node that is 21
+    wake-ups a second; for 50 robots (100 nodes) 2,100, which cost the idle host ~17 % of
+    a core.  Here one timer ticks at the shortest check period, calls every node's
+    ``check_input`` and the ``publish_diagnostics`` of the nodes in this tick's slot:
+    node i publishes in slot i mod S, S = round(diagnostics period / tick), so each node
+    still publishes once a second and the publications are spread over the second (no
+    burst of 100 at once).  An exception of one node is logged and the others go on.
+    """
+
+    def __init__(self, nodes, log):
+        self.nodes = list(nodes)
+        self.log = log
+        self.errors = 0
+        periods = [n.check_timer.timer_period_ns for n in self.nodes]
+        self.tick_ns = min(periods)
+        diag_ns = min(n.diag_timer.timer_period_ns for n in self.nodes)
+        self.slots = max(1, round(diag_ns / self.tick_ns))
+        self.k = 0
+        for n in self.nodes:
+            n.destroy_timer(n.check_timer)
+            n.destroy_timer(n.diag_timer)
+            n.check_timer = n.diag_timer = None
+
+    def start(self, owner, clock):
+        self.timer = owner.create_timer(self.tick_ns * 1e-9, self.tick, clock=clock)
+        return self
+
+    def _call(self, fn):
+        try:
+            fn()
+        except Exception as exc:  # noqa: BLE001 - one robot must not stop the others
+            self.errors += 1
+            self.log.error(f"fleet: {getattr(fn, '__qualname__', fn)} raised "
+                           f"{type(exc).__name__}: {' '.join(str(exc).split())[:300]} "
+                           f"(error {self.errors}); the other robots continue")
+
+    def tick(self):
+        slot = self.k % self.slots
+        self.k += 1
+        for i, n in enumerate(self.nodes):
+            self._call(n.check_input)
+            if i % self.slots == slot:
+                self._call(n.publish_diagnostics)
+
+
+def shares(namespaces, k: int):
+    """The namespaces split into k contiguous shares of sizes differing by at most one
+    (fewer shares when there are fewer robots)."""
+    k = max(1, min(k, len(namespaces)))
+    q, r = divmod(len(namespaces), k)
+    out, a = [], 0
+    for i in range(k):
+        b = a + q + (1 if i < r else 0)
+        out.append(namespaces[a:b])
+        a = b
+    return out
+
+
+def _die_with_parent():
+    """In a child host, before exec: SIGTERM when the parent dies (Linux prctl)."""
+    import ctypes
+    import signal
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def run_processes(args, namespaces, ros) -> int:
+    """--processes K: one child host per share of the robots; Ctrl-C / SIGTERM are
+    forwarded; exit code the worst of the children's (2 if any refused its arguments)."""
+    import signal
+    import subprocess
+
+    base = [sys.executable, "-m", "str_fault_monitor.fleet", "--weights", args.weights,
+            "--thresholds", args.thresholds, "--pipeline", args.pipeline,
+            "--executor", args.executor]
+    if args.params_file:
+        base += ["--params-file", args.params_file]
+    children = []
+
+    def forward(signum, _frame):
+        for c in children:
+            if c.poll() is None:
+                c.send_signal(signum)
+
+    old = {sig: signal.signal(sig, forward) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        for share in shares(namespaces, args.processes):
+            names = ",".join(ns.strip("/") for ns in share)
+            # a session of their own: a Ctrl-C of the terminal's process group reaches
+            # them once, forwarded by this process; they die with it (SIGTERM) if it is
+            # killed outright
+            children.append(subprocess.Popen(base + ["--namespaces", names] + list(ros),
+                                             start_new_session=True,
+                                             preexec_fn=_die_with_parent))
+        codes = []
+        for c in children:
+            while True:
+                try:
+                    codes.append(c.wait())
+                    break
+                except KeyboardInterrupt:      # a second Ctrl-C: keep waiting
+                    forward(signal.SIGINT, None)
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+        for c in children:
+            if c.poll() is None:
+                c.kill()
+                c.wait()
+    # a child stopped by the forwarded SIGINT exits 0; by a signal it did not handle < 0
+    return 2 if 2 in codes else max((abs(c) for c in codes), default=0)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description=(
         "Estimator and monitor of N namespaced robots in one process."))
@@ -61,6 +200,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", required=True, help="averaged weights .npz (every robot)")
     p.add_argument("--thresholds", required=True, help="thresholds YAML (every robot)")
     p.add_argument("--params-file", default=None, help="ROS parameters YAML for the nodes")
+    p.add_argument("--pipeline", choices=("direct", "dds"), default="direct",
+                   help="direct (default): each robot's estimator hands its StateEstimate "
+                        "(and the str/state arrivals) to the monitor in the same callback, "
+                        "no DDS hop between them; str/estimate is still published. dds: the "
+                        "monitor subscribes to str/estimate (and str/state) like the "
+                        "separate executables")
+    p.add_argument("--processes", type=int, default=1,
+                   help="split the robots over this many host processes (1..16, default 1): "
+                        "this one starts K children (`fleet --namespaces <share>`, same "
+                        "other arguments), forwards SIGINT / SIGTERM to them and exits with "
+                        "the worst of their codes; each child is one DDS participant and one "
+                        "executor thread, so the robots' callbacks can run on K cores")
     p.add_argument("--executor", choices=("events", "single"), default="events",
                    help="rclpy executor: events (rclpy.experimental.EventsExecutor, cost "
                         "per callback independent of the number of nodes; default) or "
@@ -82,6 +233,12 @@ def main(argv=None) -> int:
     except ValueError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
+    if not 1 <= args.processes <= MAX_PROCESSES:
+        print(f"{PROG}: error: --processes must be in 1..{MAX_PROCESSES}, got "
+              f"{args.processes}", file=sys.stderr)
+        return 2
+    if args.processes > 1:
+        return run_processes(args, namespaces, ros)
     if args.params_file:
         ros = (ros or ["--ros-args"]) + ["--params-file", args.params_file]
 
@@ -108,13 +265,26 @@ def main(argv=None) -> int:
     try:
         for ns in namespaces:
             hw = Parameter("hardware_id", value=ns.strip("/"))
-            nodes.append(EstimatorNode(namespace=ns, parameter_overrides=[
-                Parameter("weights", value=args.weights), hw]))
-            nodes.append(MonitorNode(namespace=ns, parameter_overrides=[
-                Parameter("thresholds", value=args.thresholds), hw]))
+            direct = args.pipeline == "direct"
+            est = EstimatorNode(namespace=ns, parameter_overrides=[
+                Parameter("weights", value=args.weights), hw])
+            nodes.append(est)
+            mon = MonitorNode(direct=direct, namespace=ns, parameter_overrides=[
+                Parameter("thresholds", value=args.thresholds), hw])
+            nodes.append(mon)
+            if direct:
+                est.state_hook, est.estimate_hook = mon.state_arrived, mon.on_estimate
+        log = nodes[0].get_logger()
+        if args.pipeline == "direct":
+            from str_driver.rosutil import steady_clock
+            SharedTimers(nodes, log).start(nodes[0], steady_clock())
         for n in nodes:
             executor.add_node(n)
-        log = nodes[0].get_logger()
+        # the start-up objects (nodes, weights, thresholds: ~60,000 for 50 robots) are
+        # never garbage: out of the cyclic collector's reach, a full collection in the
+        # sample path costs ~0.1 ms instead of ~20 ms
+        gc.collect()
+        gc.freeze()
         log.info(f"fleet: {len(namespaces)} robot(s): {', '.join(namespaces[:5])}"
                  f"{' ...' if len(namespaces) > 5 else ''}")
         errors = 0

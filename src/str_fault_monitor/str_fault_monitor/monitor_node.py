@@ -21,6 +21,7 @@ the driver (or its tracker) stopped.
 
 from __future__ import annotations
 
+import math
 import os
 import time
 
@@ -47,10 +48,15 @@ OK, WARN, ERROR = 0, 1, 2       # DiagnosticStatus levels (the message constants
 
 
 class MonitorNode(Node):
-    def __init__(self, **node_kwargs):
+    def __init__(self, direct: bool = False, **node_kwargs):
         # node_kwargs (namespace, parameter_overrides, ...): several robots' nodes in one
-        # process (str_fault_monitor fleet); none for the node's own executable
+        # process (str_fault_monitor fleet); none for the node's own executable.
+        # direct=True (fleet --pipeline direct): this process's estimator node calls
+        # on_estimate with each StateEstimate it publishes and state_arrived at each
+        # str/state sample (EstimatorNode.estimate_hook / state_hook), so the monitor
+        # subscribes to neither topic; everything it publishes is unchanged
         super().__init__('monitor', **node_kwargs)
+        self.direct = bool(direct)
         path = declare(self, 'thresholds', '', 'threshold profiles YAML (from `calibrate`)')
         self.clear_samples = declare(self, 'clear_samples', 10, 'samples back under threshold '
                                      'before a fault clears (hysteresis)', min_value=1,
@@ -97,14 +103,23 @@ class MonitorNode(Node):
         self.pub_stats = self.create_publisher(ProfileStatistics, TOPIC_STATISTICS, QOS_STREAM)
         self._stat_names = self.th.names()
         self._stat_kinds = [self.th.profiles[n].kind for n in self._stat_names]
+        # per-sample constants of str/norm_error and str/statistics, built once
+        self._norm_threshold = [float(v) for v in self.th.profiles[self.norm_profile].threshold]
+        self._stat_thresholds = [1.0 if not self.th.profiles[n].scalar
+                                 else float(self.th.profiles[n].threshold)
+                                 for n in self._stat_names]
         self.pub_fault = self.create_publisher(FaultEvent, TOPIC_FAULT, QOS_FAULT)
         self.pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS,
                                               QOS_DIAGNOSTICS)
-        self.create_subscription(StateEstimate, TOPIC_ESTIMATE, self.on_estimate, QOS_STREAM)
+        if not self.direct:
+            self.create_subscription(StateEstimate, TOPIC_ESTIMATE, self.on_estimate,
+                                     QOS_STREAM)
         self.create_service(Trigger, 'str/reset', self.on_reset)
         steady = steady_clock()          # keeps running under use_sim_time when /clock stops
-        self.create_timer(min(0.05, self.watch.limit / 10), self.check_input, clock=steady)
-        self.create_timer(1.0, self.publish_diagnostics, clock=steady)
+        # the fleet host replaces these two by one shared timer (fleet.SharedTimers)
+        self.check_timer = self.create_timer(min(0.05, self.watch.limit / 10),
+                                             self.check_input, clock=steady)
+        self.diag_timer = self.create_timer(1.0, self.publish_diagnostics, clock=steady)
         self.get_logger().info(f'thresholds {path}: profiles {", ".join(self.th.names())}, '
                                f'window {self.th.window}, latch={self.latch}; input stale '
                                f'after {stale_periods} x {self.ts:g} s = {self.watch.limit:.2f} s '
@@ -124,17 +139,21 @@ class MonitorNode(Node):
                                    'detector restarts its windows, as the estimator does')
         err = np.asarray(msg.error[2:5], dtype=float)
         state = np.asarray(msg.state, dtype=float)
-        why = ('error is NaN or infinite' if not np.all(np.isfinite(err)) else
-               f'|error| {np.abs(err).max():.3g} m beyond {TIP_BOUND_M:g} m'
-               if np.abs(err).max() > TIP_BOUND_M else
-               state_problem(state) if state.any() else None)
+        # the checks on 3 + 5 plain floats (numpy calls on such tiny arrays cost more)
+        el, sl = err.tolist(), state.tolist()
+        if not all(map(math.isfinite, el)):
+            why = 'error is NaN or infinite'
+        else:
+            emax = max(map(abs, el))
+            why = (f'|error| {emax:.3g} m beyond {TIP_BOUND_M:g} m' if emax > TIP_BOUND_M
+                   else state_problem(sl) if any(sl) else None)
         if why:
             self.rejected += 1
             self._rejected_period += 1
             self.get_logger().warn(f'step {msg.step}: estimate rejected ({why})')
             return
         one_step = np.asarray(msg.one_step_error[2:5], dtype=float)
-        valid = bool(msg.one_step_valid) and bool(np.all(np.isfinite(one_step)))
+        valid = bool(msg.one_step_valid) and all(map(math.isfinite, one_step.tolist()))
         out = self.det.update(int(msg.step), err, bool(msg.in_domain),
                               one_step=one_step if valid else None, one_step_valid=valid,
                               u=state[0:2], tip=state[2:5],
@@ -143,12 +162,11 @@ class MonitorNode(Node):
         self.samples += 1
         self.last = out
         self._last_stamp = msg.header.stamp
-        prof = self.th.profiles[self.norm_profile]
         nm = NormError()
         nm.header = msg.header
         nm.step = msg.step
-        nm.norm_error = [float(v) for v in out.norm_error]
-        nm.threshold = [float(v) for v in prof.threshold]
+        nm.norm_error = out.norm_error              # float64[3]: a numpy copy
+        nm.threshold = self._norm_threshold
         nm.exceeded = [bool(v) for v in out.exceeded[self.norm_profile]]
         nm.profile = self.norm_profile
         self.pub_norm.publish(nm)
@@ -160,8 +178,7 @@ class MonitorNode(Node):
         profs = self.th.profiles
         st.statistic = [profs[n].score(out.statistics.get(n)) if not profs[n].scalar
                         else float(out.statistics.get(n) or 0.0) for n in self._stat_names]
-        st.threshold = [1.0 if not profs[n].scalar else float(profs[n].threshold)
-                        for n in self._stat_names]
+        st.threshold = self._stat_thresholds
         st.active = [n not in out.inactive for n in self._stat_names]
         st.fault = [self.det.in_fault(n) for n in self._stat_names]
         self.pub_stats.publish(st)
@@ -196,11 +213,18 @@ class MonitorNode(Node):
     def _watch_state(self):
         """Start watching str/state (liveness only), once start-up handshakes are over."""
         self.state_watch = InputWatch(self.ts, self._stale_periods, 0.0, time.monotonic())
-        self.create_subscription(TrunkState, TOPIC_STATE, self.on_state, QOS_LIVENESS)
+        if not self.direct:
+            self.create_subscription(TrunkState, TOPIC_STATE, self.on_state, QOS_LIVENESS)
 
     def on_state(self, msg: TrunkState):
-        self.state_watch.sample(int(msg.step), time.monotonic())
-        self.state_watch.poll(time.monotonic())   # keep its stale flag current
+        self.state_arrived(int(msg.step), time.monotonic())
+
+    def state_arrived(self, step: int, now: float):
+        """A str/state sample arrived at ``now`` (its subscription, or the estimator of
+        this process in direct mode); ignored until the state watch has started."""
+        if self.state_watch is not None:
+            self.state_watch.sample(step, now)
+            self.state_watch.poll(now)            # keep its stale flag current
 
     def check_input(self):
         now = time.monotonic()
