@@ -52,6 +52,9 @@ else
       --cmake-args -DPython3_EXECUTABLE="$VENV/bin/python" -DBUILD_TESTING=OFF \
       --event-handlers console_cohesion- status- summary+ > "$ROOT/log/colcon_build.out" 2>&1 \
       || { tail -50 "$ROOT/log/colcon_build.out" >&2; log "colcon build failed (full log: log/colcon_build.out)"; exit 1; }
+    # byte-compile the installed packages: with PYTHONDONTWRITEBYTECODE set (as on these
+    # machines) every command would otherwise compile them from source at each start
+    python -m compileall -q "$ROOT/install" > /dev/null
   )
   echo "$src_hash" > "$bstamp"
 fi

@@ -372,3 +372,38 @@ def test_fault_injection_decoder_equals_the_typestore():
                                 little_endian=False))
     for bad in (be, good[:-6], good[:10], b'', good[:-1] + b'x', good + b'\0' * 8):
         assert _decode_fault_injection(bad) is None
+
+
+def test_read_run_message_blocks_split_by_channel_and_size(tmp_path):
+    """The fast walker's blocks (runs of records of one channel and one size) end at a
+    record of another channel with the same size, at a payload of another size (a
+    longer frame_id) and at the fault injections: read_run equals the generic reader."""
+    from str_driver.bagio import (T_TRUNK_STATE, TOPIC_FAULT_INJECTION, TOPIC_STATE,
+                                  BagWriter, make_fault_injection, make_trunk_state)
+    bag = tmp_path / 'mixed'
+    rng = np.random.default_rng(3)
+    with BagWriter(bag) as w:
+        w.add_topic(TOPIC_STATE, T_TRUNK_STATE)
+        w.add_topic('/other/str/state', T_TRUNK_STATE)
+        w.add_topic(TOPIC_FAULT_INJECTION, 'str_msgs/msg/FaultInjection')
+        k = 0
+        for run in (40, 1, 17, 15, 3, 60, 16):
+            for _ in range(run):
+                t = 1_000_000 + k * 120_000_000
+                frame = 'base' if k % 50 != 7 else 'a_longer_frame'
+                w.write(TOPIC_STATE, t, make_trunk_state(t, k, *rng.normal(size=2),
+                                                         rng.normal(size=3), frame))
+                k += 1
+            w.write('/other/str/state', t + 1, make_trunk_state(t + 1, 9000 + k, 0.0, 0.0,
+                                                                np.zeros(3), 'base'))
+            if run == 3:
+                w.write(TOPIC_FAULT_INJECTION, t + 2, make_fault_injection(t + 2, k, 2, 'b'))
+    items = bagio._walk_mcap(next(bag.glob('*.mcap')))
+    assert sum(isinstance(m, bagio._MessageBlock) for m in items) >= 3   # the fast path ran
+    run = bagio.read_run(bag)
+    s, inj = bagio.read_states(bag), bagio.read_fault_injections(bag)
+    assert np.array_equal(run.states.step, s.step) and np.array_equal(run.states.X, s.X)
+    assert np.array_equal(run.states.stamp, s.stamp) and run.injections == inj
+    assert run.states.n == 152 and len(inj) == 1
+    other = bagio.read_run(bag, topic='/other/str/state')
+    assert other.states.n == 7 and np.all(other.states.step >= 9000)

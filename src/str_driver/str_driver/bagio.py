@@ -503,6 +503,36 @@ class RunData:
     injections: list
 
 
+@dataclasses.dataclass
+class _MessageBlock:
+    """Consecutive MCAP message records of one channel with payloads of one size, as
+    found by the fast walker: payloads (count, size) uint8 (a view of the file's bytes)
+    and their log times; ``messages()`` gives them as BagMessages."""
+
+    topic: str
+    msgtype: str
+    log_time_ns: np.ndarray
+    payloads: np.ndarray
+
+    def messages(self) -> list:
+        return [BagMessage(self.topic, self.msgtype, int(t), bytes(p))
+                for t, p in zip(self.log_time_ns.tolist(), self.payloads)]
+
+
+def _expand(items) -> list:
+    """BagMessages of a walker's list (message blocks expanded)."""
+    out = []
+    for m in items:
+        if isinstance(m, _MessageBlock):
+            out.extend(m.messages())
+        else:
+            out.append(m)
+    return out
+
+
+_MIN_BLOCK = 16          # same-size records checked as one block from this many on
+
+
 _MCAP_MAGIC = b'\x89MCAP0\r\n'
 _REC_HEAD = struct.Struct('<BQ')          # opcode, record length
 _MSG_HEAD = struct.Struct('<HIQ')         # channel id, sequence, log time
@@ -516,7 +546,8 @@ def read_run(path: str | os.PathLike, topic: str = TOPIC_STATE,
 
     Fast path for the common bag (complete MCAP files with uncompressed chunks, the
     files named by ``metadata.yaml`` read with the C YAML loader, or the folder's .mcap
-    files): the file is read once, its records walked with ``struct``, and the
+    files): the file is read once, its records walked with ``struct`` (a run of records
+    of one channel and one size is taken as one block, checked with numpy), and the
     TrunkState payloads (CDR little endian, one frame_id length) decoded as columns
     with numpy.  Anything else (compressed chunks, an unfinished recording, another
     storage) takes the generic reader (:func:`read_messages`), once, for both topics.
@@ -546,8 +577,10 @@ def read_run(path: str | os.PathLike, topic: str = TOPIC_STATE,
     if not states:
         have = ', '.join(sorted(bag_topics(path))) or 'none'
         raise BagError(f'{path}: no messages on topic {topic} (topics in the bag: {have})')
-    cols = _decode_trunk_states([m.data for m in states])
+    cols = _decode_trunk_states([m.payloads if isinstance(m, _MessageBlock) else m.data
+                                 for m in states])
     if cols is None:
+        states = _expand(states)
         rows, steps, stamps = [], [], []
         for i, m in enumerate(states):
             msg = m.decode(str(path), i)
@@ -558,7 +591,7 @@ def read_run(path: str | os.PathLike, topic: str = TOPIC_STATE,
         cols = (np.asarray(steps, dtype=np.int64), np.asarray(stamps, dtype=np.float64),
                 np.asarray(rows, dtype=np.float64), frame)
     series = _state_series(path, topic, *cols, allow_nan)
-    return RunData(series, _injections(path, inj_msgs))
+    return RunData(series, _injections(path, _expand(inj_msgs)))
 
 
 def _mcap_files(path: pathlib.Path) -> list[pathlib.Path] | None:
@@ -616,9 +649,10 @@ def _plain_metadata_files(text: str) -> list[str] | None:
     return names
 
 
-def _walk_mcap(file: pathlib.Path) -> list[BagMessage] | None:
+def _walk_mcap(file: pathlib.Path) -> list | None:
     """The messages of a complete MCAP file whose chunks are uncompressed, in file
-    order; None for anything else (the generic reader handles it)."""
+    order (BagMessages, and _MessageBlocks for runs of records of one channel and one
+    size); None for anything else (the generic reader handles it)."""
     try:
         buf = file.read_bytes()
     except OSError:
@@ -627,6 +661,7 @@ def _walk_mcap(file: pathlib.Path) -> list[BagMessage] | None:
         return None
     unpack = struct.unpack_from
     head, mhead = _REC_HEAD.unpack_from, _MSG_HEAD.unpack_from
+    arr = np.frombuffer(buf, dtype=np.uint8)
     schemas: dict[int, str] = {}
     channels: dict[int, tuple[str, str]] = {}
     out: list[BagMessage] = []
@@ -643,6 +678,19 @@ def _walk_mcap(file: pathlib.Path) -> list[BagMessage] | None:
             if pos > hi:
                 return False
             if op == _OP_MESSAGE:
+                S = 9 + ln                      # a run of records like this one?
+                n_max = (hi - (c - 9)) // S
+                if ln >= 22 and n_max >= _MIN_BLOCK:
+                    run = _same_records(arr, c - 9, S, n_max)
+                    if run >= _MIN_BLOCK:
+                        cid, _, _ = mhead(buf, c)
+                        topic, msgtype = channels[cid]
+                        v = arr[c - 9:c - 9 + run * S].reshape(run, S)
+                        add(_MessageBlock(topic, msgtype,
+                                          np.ascontiguousarray(v[:, 15:23]).view('<u8')[:, 0],
+                                          v[:, 31:]))
+                        pos = c - 9 + run * S
+                        continue
                 cid, _, t = mhead(buf, c)
                 topic, msgtype = channels[cid]
                 add(BagMessage(topic, msgtype, t, buf[c + 22:pos]))
@@ -671,16 +719,34 @@ def _walk_mcap(file: pathlib.Path) -> list[BagMessage] | None:
     return out if ok else None
 
 
+def _same_records(arr: np.ndarray, p0: int, S: int, n_max: int) -> int:
+    """How many records from byte p0 on have the first one's opcode, length (so size S)
+    and channel id: rows of S bytes compared with numpy."""
+    v = arr[p0:p0 + n_max * S].reshape(n_max, S)
+    ok = (v[:, :11] == v[0, :11]).all(axis=1)      # opcode, record length, channel id
+    return n_max if ok.all() else int(np.argmin(ok))
+
+
 def _decode_trunk_states(payloads: list) -> tuple | None:
     """Columns (step (n,), stamp (n,) s, X (n, 5), frame_id) of TrunkState CDR payloads,
     vectorised; None unless every payload is little-endian CDR of one length with one
     frame_id length (then the per-message decoder is used)."""
     if not payloads:
         return None
-    size = len(payloads[0])
-    if size < 16 or any(len(d) != size for d in payloads):
+    size = payloads[0].shape[1] if isinstance(payloads[0], np.ndarray) else len(payloads[0])
+    if size < 16:
         return None
-    raw = np.frombuffer(b''.join(payloads), dtype=np.uint8).reshape(-1, size)
+    parts = []
+    for d in payloads:                 # bytes, or (count, size) blocks of the fast walker
+        if isinstance(d, np.ndarray):
+            if d.shape[1] != size:
+                return None
+            parts.append(d)
+        else:
+            if len(d) != size:
+                return None
+            parts.append(np.frombuffer(d, dtype=np.uint8).reshape(1, size))
+    raw = parts[0] if len(parts) == 1 else np.concatenate(parts)
     if not (np.all(raw[:, 0] == 0) and np.all(raw[:, 1] == 1)):   # CDR_LE encapsulation
         return None
     body = raw[:, 4:]
