@@ -171,9 +171,15 @@ def test_fleet_liveness_and_diagnostics_per_robot(launch, ros_node, model, tmp_p
     assert 'silent too' in stale[0].detail, stale[0].detail
     mon1 = f'{ns[1].strip("/")}/monitor: Fault monitor'
     n_before = len(status[mon1])
-    assert spin_until(ros_node, lambda: any(
-        s.level == b'\x02' and 'input stale' in s.message for s in status[mon1][n_before:]),
-        5, [host]), [s.message for s in status[mon1][-3:]]
+
+    def mon1_error():
+        return any(s.level == b'\x02' and 'input stale' in s.message
+                   for s in status[mon1][n_before:])
+    for _ in range(50):           # robot_00 keeps flowing while we wait (up to 1 s apart)
+        if mon1_error():
+            break
+        send((0,))
+    assert mon1_error(), [s.message for s in status[mon1][-3:]]
     assert events[ns[0]] == []
     for _ in range(5):
         send((0, 1))
