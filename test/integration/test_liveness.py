@@ -145,16 +145,23 @@ def _kill(g, exe):
     return time.monotonic()
 
 
+def _kill_until_stale(g, ear, exe):
+    """SIGKILL the graph's ``exe``; wait for input_stale DETECTED: (t_kill, its event)."""
+    from str_msgs.msg import FaultEvent
+    assert ear.running([g])
+    t_kill = _kill(g, exe)
+    assert ear.spin_until(lambda: ear.stale(FaultEvent.DETECTED, t_kill), 8, [g]), \
+        g.output()[-3000:]
+    t_det, det = next((t, m) for t, m in ear.events if t >= t_kill and m.profile == STALE)
+    print(f'\n  {exe} killed -> input_stale DETECTED after {t_det - t_kill:.2f} s')
+    return t_kill, det
+
+
 def test_killed_driver_gives_input_stale_then_cleared(graph):
     from str_msgs.msg import FaultEvent
 
     g, ear, _ = graph
-    assert ear.running([g])
-    t_kill = _kill(g, 'driver')
-    assert ear.spin_until(lambda: ear.stale(FaultEvent.DETECTED, t_kill), 8, [g]), \
-        g.output()[-3000:]
-    t_det, det = next((t, m) for t, m in ear.events if t >= t_kill and m.profile == STALE)
-    print(f'\n  driver killed -> input_stale DETECTED after {t_det - t_kill:.2f} s')
+    t_kill, det = _kill_until_stale(g, ear, 'driver')
     assert det.kind == FaultEvent.DETECTED
     assert 'str/estimate' in det.detail and 'driver' in det.detail, det.detail
     assert 'str/state silent too' in det.detail, det.detail
@@ -182,12 +189,7 @@ def test_killed_estimator_gives_input_stale_naming_it(graph):
     from str_msgs.msg import FaultEvent
 
     g, ear, _ = graph
-    assert ear.running([g])
-    t_kill = _kill(g, 'estimator')
-    assert ear.spin_until(lambda: ear.stale(FaultEvent.DETECTED, t_kill), 8, [g]), \
-        g.output()[-3000:]
-    t_det, det = next((t, m) for t, m in ear.events if t >= t_kill and m.profile == STALE)
-    print(f'\n  estimator killed -> input_stale DETECTED after {t_det - t_kill:.2f} s')
+    t_kill, det = _kill_until_stale(g, ear, 'estimator')
     assert 'str/state still flowing: the estimator stopped' in det.detail, det.detail
     assert ear.spin_until(lambda: any(_level(s) == 2 for s in ear.statuses(MONITOR, t_kill)),
                           5, [g])

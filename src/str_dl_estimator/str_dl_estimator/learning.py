@@ -605,11 +605,18 @@ def _chunk_inputs(kern: "_Kernels", c0: int, slot=None):
     return panels, lv, rv
 
 
-def _half_views(kern: "_Kernels", c0: int, slot):
-    starts, F, m, n_samples = kern._args
+def _half_widths(F) -> tuple[int, int]:
+    """Columns of _half_products' (left, right)."""
     h = (len(F) + 1) // 2
     la = int(np.prod([f.shape[1] for f in F[:h]]))
     lb = int(np.prod([f.shape[1] for f in F[h:]])) if h < len(F) else 1
+    return la, lb
+
+
+def _half_views(kern: "_Kernels", c0: int, slot):
+    """(left, right) of the chunk at c0 as views of a feed slot (after the panels)."""
+    n_samples = kern._args[3]
+    la, lb = _half_widths(kern._args[1])
     r = min(c0 + _CHUNK, n_samples) - (c0 - 1)
     o = kern._buf.size
     return (slot[o:o + r * la].reshape(r, la),
@@ -617,11 +624,8 @@ def _half_views(kern: "_Kernels", c0: int, slot):
 
 
 def _slot_size(kern: "_Kernels") -> int:
-    F = kern._args[1]
-    h = (len(F) + 1) // 2
-    la = int(np.prod([f.shape[1] for f in F[:h]]))
-    lb = int(np.prod([f.shape[1] for f in F[h:]])) if h < len(F) else 1
-    return kern._buf.size + (_CHUNK + 1) * (la + lb)
+    """Floats of one feed slot: the panels, then the largest left and right."""
+    return kern._buf.size + (_CHUNK + 1) * sum(_half_widths(kern._args[1]))
 
 
 class _PanelFeed:

@@ -217,12 +217,9 @@ def _fast(th, errors, in_domain, steps, *, clear_samples, latch, warn_fraction, 
             act, vals = valid.copy(), np.zeros(n)
             R = np.where(valid[:, None], Bv, np.nan)
             seq_res[name] = R
-            # active runs, cut at segment starts (the pipeline resets there)
-            edges = np.flatnonzero(np.diff(np.r_[0, act.astype(np.int8), 0]))
-            for c, d in zip(edges[::2].tolist(), edges[1::2].tolist()):
-                cuts = [c] + [k for k in range(c + 1, d) if seg0[k] == k] + [d]
-                for c1, d1 in zip(cuts[:-1], cuts[1:]):
-                    vals[c1:d1], _ = _glr_values(pipe.statistic, R[c1:d1])
+            for a, b in segs:                 # active runs of each segment (it resets)
+                for c, d in _runs(act[a:b]):
+                    vals[a + c:a + d], _ = _glr_values(pipe.statistic, R[a + c:a + d])
         else:
             act, vals, seq_res[name] = _loop_values(res, pipe.statistic, Bv, valid, U, segs,
                                                     st_list)
@@ -284,7 +281,7 @@ def _fast(th, errors, in_domain, steps, *, clear_samples, latch, warn_fraction, 
                 trans = [("DETECTED", k1)] + _loop_after(
                     pipe.residual, pipe.statistic, prof.threshold, C, latch, Bv, valid, U,
                     dom, segs, st_list, act, vals, seq_res[name], k1)
-        if statistics is not None:
+        if statistics is not None and act is not seq_act[name]:    # changed after k1
             statistics[name] = np.where(act, vals, 0.0)
         holds = act & (vals > prof.threshold)
         emit(name, prof, trans, holds, dflt_thr, dflt_exc, lambda k, v=vals: float(v[k]))

@@ -24,7 +24,8 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from str_driver.rosutil import ParameterError, declare, import_msg_type, run_node
+from str_driver.rosutil import (QOS_EVENTS, ParameterError, declare, import_msg_type,
+                                run_node)
 
 from .live_topics import (LATCHED_TOPICS, LIVE_TOPICS, MESSAGE_ENCODING, SCHEMA_ENCODING,
                           ros2msg_schema)
@@ -34,11 +35,9 @@ from .live_topics import (LATCHED_TOPICS, LIVE_TOPICS, MESSAGE_ENCODING, SCHEMA_
 QOS_VIEW = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
                       reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
-QOS_VIEW_LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
-                              reliability=ReliabilityPolicy.RELIABLE,
-                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
+QOS_VIEW_LATCHED = QOS_EVENTS           # latched topics: the events' own profile
 QOS_VIEW_DIAGNOSTICS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-LATCHED_DEPTH = 100  # as QOS_EVENTS: the last events a late subscriber receives
+LATCHED_DEPTH = QOS_EVENTS.depth        # the last events a late subscriber receives
 
 
 class LatchedReplay:

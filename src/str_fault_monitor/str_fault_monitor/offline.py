@@ -365,8 +365,7 @@ def run_estimators(bags, w: DLWeights, B=None) -> list[BagRun]:
                                    for f in ("estimate", "error", "in_domain", "mass",
                                              "one_step_error"))
         valid = np.ones(s.n, dtype=bool)
-        for a, _ in bagio.segments(s.step):
-            valid[a] = False
+        valid[[a for a, _ in segs if a < s.n]] = False   # no one-step prediction at a restart
         out.append(BagRun(bag, ts, s.step, s.stamp, s.X, est, err, dom, mass, tip_columns(w),
                           onset, int(kind), detail, one_step=r1, one_step_valid=valid,
                           domain_mass=mass / float(w.domain_reference)))

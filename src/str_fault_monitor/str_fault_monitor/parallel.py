@@ -19,6 +19,8 @@ import os
 import sys
 import time
 
+from str_dl_estimator.forking import single_threaded
+
 from .offline import evaluate_run, run_estimators
 
 _CTX: dict = {}          # the job of the forked workers (set before the pool is made)
@@ -33,13 +35,6 @@ def default_jobs() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except (AttributeError, OSError):
         return max(1, os.cpu_count() or 1)
-
-
-def _single_threaded() -> bool:
-    try:
-        return len(os.listdir("/proc/self/task")) == 1
-    except OSError:
-        return False
 
 
 def _init(ctx: dict) -> None:
@@ -100,7 +95,7 @@ def evaluate_bags(bags, w, B, th, paper_th=None, *, clear_samples=10, latch=Fals
             it = map(_task, tasks)
             pool = None
         else:
-            if _single_threaded():
+            if single_threaded():
                 pool = multiprocessing.get_context("fork").Pool(jobs)
             else:
                 w_plain = copy.copy(w)           # without its (large) cached lookup
