@@ -1,6 +1,6 @@
 from glob import glob
 
-from setuptools import find_packages, setup
+from setuptools import Extension, find_packages, setup
 
 package_name = 'str_dl_estimator'
 
@@ -14,9 +14,15 @@ setup(
         ('share/' + package_name + '/config', glob('config/*.yaml')),
         ('share/' + package_name + '/launch', glob('launch/*.py')),
     ],
+    # the box loops of the learning and of Eq. 6 in C (str_dl_estimator/native.py); optional:
+    # without a C compiler the package installs and every caller takes its numpy path
+    ext_modules=[Extension(package_name + '._dlcore', [package_name + '/_dlcore.c'],
+                           extra_compile_args=['-O3', '-std=gnu99', '-ffp-contract=fast',
+                                               '-pthread', '-Wno-psabi'],
+                           extra_link_args=['-pthread'], optional=True)],
     install_requires=['setuptools'],
     extras_require={'test': ['pytest']},  # colcon test: pytest, see setup.cfg
-    zip_safe=True,
+    zip_safe=False,
     maintainer='STR fault monitor team',
     maintainer_email='str-team@example.com',
     description=('Deterministic learning (RBF lattice, Eqs. 3-5) of the trunk dynamics, '

@@ -45,6 +45,7 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
+from . import native
 from .weights import DLWeights, as_gain_matrix
 
 DEFAULT_DOMAIN_FRACTION = 0.5
@@ -266,6 +267,10 @@ class EstimatorBank:
         K, n = X.shape
         starts, f, _ = lat.local_factors_arrays(X)
         base = np.ravel_multi_index(tuple(starts.T), lat.shape)           # (K,)
+        if native.core is not None:      # the same box sums in C, per sample (native.py)
+            lk = self._lookup
+            return native.read_factors(lk.reshape(lat.N, -1), lat.shape, lat.box,
+                                       starts, f, base)
         order = np.argsort(base, kind="stable")      # work in box order, unsort at the end
         starts, f = starts[order], [g[order] for g in f]
         nb = min(2, n - 1)                               # dimensions folded into T

@@ -134,6 +134,8 @@ import numpy as np
 from .lattice import (DEFAULT_M, DEFAULT_MARGIN, DEFAULT_TRUNCATION, DEFAULT_WIDTH_FACTOR,
                       Lattice)
 from .forking import fork_call, single_threaded
+from . import native
+from .native import f64 as _f64, flat as _flat, i64 as _i64
 from .weights import as_gain_matrix
 
 DEFAULT_A = 0.5
@@ -478,7 +480,17 @@ def _chunk_blocked(c0, c1, panels, base, er, U, xhat, X, dX, beta, eq3, upd, ts,
     Ez = np.zeros((C, n))                                # Ez[i] = e[c0+1+i]
     e_before = er[c0]
     eye = ws.eye
-    for b0 in range(0, C, B):
+    if native.core is not None:          # the same system by plain forward substitution, in C
+        mrow = len(panels) * B
+        tl = np.empty(n)
+        for lam_v, cols in lam_groups:
+            tl[cols] = ts * lam_v
+        native.core.solve(list(panels), B, cn, _f64(rc[:mrow]), _f64(u0), _f64(bq[:mrow]),
+                      _f64(q3[:mrow, 0]), tl, np.ascontiguousarray(reset[:mrow], np.uint8),
+                      float(a), _f64(e_before), D[:mrow], Ez[:mrow])
+        if progress is not None:
+            progress(min(c1, n_samples), n_samples)
+    for b0 in range(0, C if native.core is None else 0, B):
         if b0 >= cn:
             break
         b1 = b0 + B
@@ -719,6 +731,12 @@ def _box_read_fixed(W5, starts, left, right, L, ids):
     J, la, lb = starts.shape[0], left.shape[1], right.shape[1]
     order = np.argsort(ids, kind="stable")
     cuts = np.flatnonzero(np.diff(ids[order])) + 1
+    if native.core is not None:                              # the same loop in C (_dlcore.c)
+        out = np.empty((J, k_out))
+        native.core.read(_flat(W5, k_out), _i64(W5.shape[:-1]), _i64(L), _i64(starts),
+                     _f64(left), _f64(right), order.astype(np.int64),
+                     _i64(np.concatenate(([0], cuts, [J]))), out, native.threads())
+        return out
     lo = np.concatenate(([0], cuts)).tolist()
     hi = np.concatenate((cuts, [J])).tolist()
     ls = np.zeros((J + 1, la))                           # one spare zero row for padding
@@ -776,6 +794,14 @@ def _box_scatter(W5, starts, left, right, U, coef, L, touched=None, mark=None):
     flat = np.ravel_multi_index(tuple(keys.T), tuple(int(v) + 1 for v in keys.max(axis=0)))
     order = np.argsort(flat, kind="stable")
     cuts = np.flatnonzero(np.diff(flat[order])) + 1
+    if native.core is not None:                              # the same loop in C (_dlcore.c)
+        k_out = U.shape[1]
+        tm = None if touched is None else _flat(touched).view(np.uint8)
+        mk = None if touched is None else np.ascontiguousarray(mark, dtype=np.uint8)
+        native.core.scatter(_flat(W5, k_out), _i64(W5.shape[:-1]), _i64(L), _i64(starts),
+                        _f64(left), _f64(right), _f64(U), _f64(coef), order.astype(np.int64),
+                        _i64(np.concatenate(([0], cuts, [J]))), tm, mk, native.threads())
+        return
     lo = np.concatenate(([0], cuts)).tolist()
     hi = np.concatenate((cuts, [J])).tolist()
     coef = np.asarray(coef, dtype=np.float64)[order]
@@ -848,6 +874,12 @@ def _excitation(exc, lat, starts, nearest, F, L, rc) -> None:
     K = starts.shape[0]
     if K == 0:
         return
+    if native.core is not None:                              # the same maxima in C (_dlcore.c)
+        ids = np.ravel_multi_index(tuple(np.asarray(nearest, np.int64).T), tuple(lat.shape))
+        native.core.excitation(exc, _i64(lat.shape), _i64(L), _i64(rc), _i64(starts),
+                           _i64(nearest), [_f64(f) for f in F],
+                           np.argsort(ids, kind="stable").astype(np.int64))
+        return
     vs = []
     for d, f in enumerate(F):                                         # (K, 2 rc + 1) each
         off = np.arange(-int(rc[d]), int(rc[d]) + 1)
@@ -883,6 +915,13 @@ def _masses(trained5, starts, F, L, ids):
     """(K,): S_loc(x_k) . 1[trained] for every sample, one product per box (the
     samples grouped by box over the whole run, _EXC_CHUNK at a time)."""
     out = np.empty(starts.shape[0])
+    if native.core is not None:                              # the box reads in C (_dlcore.c)
+        tr = trained5.astype(np.float64)[..., None]
+        for a in range(0, starts.shape[0], _EXC_CHUNK):
+            rows = slice(a, a + _EXC_CHUNK)
+            out[rows] = native.read_factors(tr, trained5.shape, L, starts[rows],
+                                            [f[rows] for f in F], ids[rows])[:, 0]
+        return out
     for grp in _split_ids(ids):
         blk = trained5[_box(starts[grp[0]].tolist(), L)]
         blk = blk.reshape((-1, int(np.prod(L[(len(L) + 1) // 2:])))).astype(np.float64)

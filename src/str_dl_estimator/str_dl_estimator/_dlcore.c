@@ -1,0 +1,971 @@
+/*
+ * str_dl_estimator._dlcore: the two box loops of the learning (learning.py), in C.
+ *
+ * W is the weight matrix (N, k) of a lattice of shape m_0 x ... x m_{n-1} (C order, node
+ * major: the k outputs of a node are contiguous).  A sample's box activation S_loc is the
+ * outer product left (x) right of its factors over the dimensions [0, h) and [h, n), on
+ * the box that starts at start (L_d nodes per dimension).  Terms are given grouped by box:
+ * order[lo[g] .. lo[g+1]) are the rows of group g, all on one box.
+ *
+ *   scatter:  W[box] += sum_j coef_j S_loc_j (x) U_j      (terms with coef_j != 0)
+ *             and touched[box] = 1 for the groups with any mark_j
+ *   read:     out_j = W[box]^T S_loc_j                       (every row j)
+ *
+ * numpy does the same with one matrix product per box and a strided copy of the box; here
+ * the box is walked in place, row by row (a row: the L_{n-1} nodes of the last dimension
+ * with their k outputs, contiguous in W), each row loaded once per group.  Sums run in a
+ * fixed order: a row's value for one sample in `read` does not depend on the other rows of
+ * its group (a run and any prefix of it give the same numbers), and products are not
+ * contracted into FMAs (-ffp-contract=off), so the avx2 clone and the baseline one give the
+ * same numbers.  The buffers come through the buffer protocol (C-contiguous numpy arrays);
+ * every size and box position is checked here, so a wrong call raises instead of writing out
+ * of bounds.  The GIL is released in the loops.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <pthread.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+#define MAX_DIM 16
+
+/* 4 doubles (GCC vector extension: one AVX register in the avx2 clone, two SSE2 ones in the
+ * baseline one); loads and stores through memcpy (unaligned) */
+typedef double v4 __attribute__((vector_size(32)));
+
+static inline v4 ld4(const double *p) {
+    v4 v;
+    memcpy(&v, p, sizeof(v));
+    return v;
+}
+
+static inline void st4(double *p, v4 v) { memcpy(p, &v, sizeof(v)); }
+
+static inline v4 bc4(double x) { return (v4){x, x, x, x}; }
+
+/* the cache lines of n doubles at p, ahead of use (the rows of a box are scattered over W:
+ * without it every row waits for memory) */
+static inline void prefetch_row(const double *p, Py_ssize_t n, int write) {
+    const char *c = (const char *)p, *e = (const char *)(p + n);
+    for (; c < e; c += 64) {
+        if (write)
+            __builtin_prefetch(c, 1, 3);
+        else
+            __builtin_prefetch(c, 0, 3);
+    }
+    __builtin_prefetch(e - 1, write, 3);
+}
+
+typedef struct {
+    Py_buffer b;
+    int held;
+} buf_t;
+
+static int get_buf(const char *fn, PyObject *obj, buf_t *out, int writable, Py_ssize_t nbytes,
+                   Py_ssize_t itemsize, const char *name) {
+    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, &out->b, flags) != 0) {
+        PyErr_Clear();
+        PyErr_Format(PyExc_TypeError, "_dlcore.%s: %s must be a C-contiguous%s array", fn,
+                     name, writable ? " writable" : "");
+        return -1;
+    }
+    out->held = 1;
+    if (out->b.itemsize != itemsize || (nbytes >= 0 && out->b.len != nbytes)) {
+        PyErr_Format(PyExc_ValueError,
+                     "_dlcore.%s: %s has %zd bytes of %zd-byte items, expected %zd bytes of "
+                     "%zd-byte items", fn, name, out->b.len, out->b.itemsize, nbytes, itemsize);
+        return -1;
+    }
+    return 0;
+}
+
+static void release_all(buf_t *bufs, size_t count) {
+    for (size_t i = 0; i < count; i++)
+        if (bufs[i].held)
+            PyBuffer_Release(&bufs[i].b);
+}
+
+/* fn(a0) here and fn(a1) in a second thread (or here after a0 if no thread can be started) */
+typedef struct {
+    void (*fn)(void *);
+    void *arg;
+} task_t;
+
+static void *task_main(void *p) {
+    task_t *t = p;
+    t->fn(t->arg);
+    return NULL;
+}
+
+static void run_two(void (*fn)(void *), void *a0, void *a1) {
+    pthread_t th;
+    task_t t = {fn, a1};
+    if (pthread_create(&th, NULL, task_main, &t) != 0) {
+        fn(a0);
+        fn(a1);
+        return;
+    }
+    fn(a0);
+    pthread_join(th, NULL);
+}
+
+/* The geometry shared by both loops. */
+typedef struct {
+    Py_ssize_t n, h, k, la, lb, Ll, rowlen, rows_r, L0, la0, m0, sumL;
+    int64_t stride[MAX_DIM];
+    int64_t *off_l;     /* (la,) node offsets of the left indices */
+    int64_t *off_r;     /* (rows_r,) node offsets of the right rows (last dimension: 0) */
+} geo_t;
+
+static void geo_free(geo_t *g) {
+    free(g->off_l);
+    free(g->off_r);
+}
+
+/* shape (n,), L (n,) int64; h = (n + 1) // 2 as learning._half_products splits */
+static int geo_init(const char *fn, geo_t *g, const int64_t *shape, const int64_t *L,
+                    Py_ssize_t n, Py_ssize_t k) {
+    memset(g, 0, sizeof(*g));
+    if (n < 1 || n > MAX_DIM || k < 1) {
+        PyErr_Format(PyExc_ValueError, "_dlcore.%s: need 1 <= n <= %d and k >= 1, got n=%zd, "
+                     "k=%zd", fn, MAX_DIM, n, k);
+        return -1;
+    }
+    for (Py_ssize_t d = 0; d < n; d++)
+        if (L[d] < 1 || shape[d] < L[d]) {
+            PyErr_Format(PyExc_ValueError, "_dlcore.%s: a box of %lld nodes does not fit the "
+                         "%lld nodes of dimension %zd", fn, (long long)L[d],
+                         (long long)shape[d], d);
+            return -1;
+        }
+    g->n = n;
+    g->k = k;
+    g->h = (n + 1) / 2;
+    int64_t acc = 1;
+    for (Py_ssize_t d = n - 1; d >= 0; d--) {
+        g->stride[d] = acc;
+        acc *= shape[d];
+    }
+    g->la = 1;
+    for (Py_ssize_t d = 0; d < g->h; d++)
+        g->la *= L[d];
+    g->lb = 1;
+    for (Py_ssize_t d = g->h; d < n; d++)
+        g->lb *= L[d];
+    /* the right part holds the last dimension, except for n = 1 (no right part) */
+    g->Ll = g->h < n ? L[n - 1] : 1;
+    g->rows_r = g->lb / g->Ll;
+    g->L0 = L[0];
+    g->la0 = g->la / L[0];                              /* left indices per node of dim 0 */
+    g->m0 = shape[0];
+    g->sumL = 0;
+    for (Py_ssize_t d = 0; d < n; d++)
+        g->sumL += L[d];
+    g->rowlen = g->Ll * k;
+    g->off_l = malloc(sizeof(int64_t) * (size_t)g->la);
+    g->off_r = malloc(sizeof(int64_t) * (size_t)g->rows_r);
+    if (!g->off_l || !g->off_r) {
+        geo_free(g);
+        PyErr_NoMemory();
+        return -1;
+    }
+    for (Py_ssize_t i = 0; i < g->la; i++) {           /* C order over dimensions [0, h) */
+        Py_ssize_t rem = i;
+        int64_t off = 0;
+        for (Py_ssize_t d = g->h - 1; d >= 0; d--) {
+            off += (rem % L[d]) * g->stride[d];
+            rem /= L[d];
+        }
+        g->off_l[i] = off;
+    }
+    for (Py_ssize_t i = 0; i < g->rows_r; i++) {       /* C order over [h, n - 1) */
+        Py_ssize_t rem = i;
+        int64_t off = 0;
+        for (Py_ssize_t d = n - 2; d >= g->h; d--) {
+            off += (rem % L[d]) * g->stride[d];
+            rem /= L[d];
+        }
+        g->off_r[i] = off;
+    }
+    return 0;
+}
+
+/* Common argument checks: starts inside the lattice, order a permutation index into 0..J-1,
+ * lo increasing from 0 to J. */
+static int check_groups(const char *fn, const int64_t *starts, const int64_t *shape,
+                        const int64_t *L, Py_ssize_t n, Py_ssize_t J, const int64_t *order,
+                        const int64_t *lo, Py_ssize_t G) {
+    if (G < 0 || lo[0] != 0 || lo[G] != J) {
+        PyErr_Format(PyExc_ValueError, "_dlcore.%s: group bounds must run from 0 to %zd", fn, J);
+        return -1;
+    }
+    for (Py_ssize_t g = 0; g < G; g++)
+        if (lo[g + 1] <= lo[g]) {
+            PyErr_Format(PyExc_ValueError, "_dlcore.%s: group %zd is empty or reversed", fn, g);
+            return -1;
+        }
+    for (Py_ssize_t i = 0; i < J; i++) {
+        int64_t j = order[i];
+        if (j < 0 || j >= J) {
+            PyErr_Format(PyExc_ValueError, "_dlcore.%s: order[%zd] = %lld is outside 0..%zd",
+                         fn, i, (long long)j, J - 1);
+            return -1;
+        }
+        for (Py_ssize_t d = 0; d < n; d++) {
+            int64_t st = starts[j * n + d];
+            if (st < 0 || st > shape[d] - L[d]) {
+                PyErr_Format(PyExc_ValueError, "_dlcore.%s: the box of row %lld starts at %lld "
+                             "in dimension %zd, outside 0..%lld", fn, (long long)j,
+                             (long long)st, d, (long long)(shape[d] - L[d]));
+                return -1;
+            }
+        }
+    }
+    for (Py_ssize_t g = 0; g < G; g++) {               /* one box per group */
+        const int64_t *s0 = starts + order[lo[g]] * n;
+        for (Py_ssize_t i = lo[g] + 1; i < lo[g + 1]; i++)
+            if (memcmp(s0, starts + order[i] * n, sizeof(int64_t) * (size_t)n) != 0) {
+                PyErr_Format(PyExc_ValueError, "_dlcore.%s: group %zd holds rows on different "
+                             "boxes", fn, g);
+                return -1;
+            }
+    }
+    return 0;
+}
+
+static inline int64_t base_of(const geo_t *g, const int64_t *start) {
+    int64_t b = 0;
+    for (Py_ssize_t d = 0; d < g->n; d++)
+        b += start[d] * g->stride[d];
+    return b;
+}
+
+/* ---- scatter ------------------------------------------------------------------------- */
+
+typedef struct {
+    const geo_t *g;
+    double *W;
+    uint8_t *touched;                  /* (N,) or NULL */
+    const uint8_t *mark;               /* (J,) or NULL */
+    const int64_t *starts, *order, *lo;
+    const double *left, *right, *U, *coef;
+    Py_ssize_t G;
+    double *ru, *lq, *v;               /* scratch: (J_g, lb * k), (J_g,), (rowlen,) */
+    Py_ssize_t *sel;                   /* scratch: (J_g,) */
+    int64_t a0_lo, a0_hi;              /* this worker's nodes: dimension-0 index in [lo, hi) */
+} scat_t;
+
+__attribute__((target_clones("arch=x86-64-v3", "default")))
+void dl_scatter(scat_t *s) {
+    const geo_t *g = s->g;
+    const Py_ssize_t k = g->k, la = g->la, lb = g->lb, rowlen = g->rowlen;
+    for (Py_ssize_t gi = 0; gi < s->G; gi++) {
+        const Py_ssize_t a = s->lo[gi], b = s->lo[gi + 1];
+        const int64_t *start = s->starts + s->order[a] * g->n;
+        const int64_t base = base_of(g, start);
+        /* the left indices of this worker's dimension-0 nodes (il is C order, dim 0 first) */
+        const int64_t i0a = s->a0_lo - start[0] > 0 ? s->a0_lo - start[0] : 0;
+        const int64_t i0b = s->a0_hi - start[0] < g->L0 ? s->a0_hi - start[0] : g->L0;
+        if (i0b <= i0a)
+            continue;
+        const Py_ssize_t il0 = (Py_ssize_t)(i0a * g->la0), il1 = (Py_ssize_t)(i0b * g->la0);
+        if (s->touched) {
+            int any = 0;
+            for (Py_ssize_t i = a; i < b; i++)
+                any |= s->mark[s->order[i]] != 0;
+            if (any)
+                for (Py_ssize_t il = il0; il < il1; il++)
+                    for (Py_ssize_t rr = 0; rr < g->rows_r; rr++)
+                        memset(s->touched + base + g->off_l[il] + g->off_r[rr], 1,
+                               (size_t)g->Ll);
+        }
+        Py_ssize_t J = 0;                              /* the terms with coef != 0 */
+        for (Py_ssize_t i = a; i < b; i++) {
+            int64_t j = s->order[i];
+            double c = s->coef[j];
+            if (c == 0.0)
+                continue;
+            double *ru = s->ru + J * lb * k;           /* right (x) (coef U), as numpy */
+            const double *rj = s->right + j * lb, *uj = s->U + j * k;
+            for (Py_ssize_t ir = 0; ir < lb; ir++)
+                for (Py_ssize_t o = 0; o < k; o++)
+                    ru[ir * k + o] = rj[ir] * (c * uj[o]);
+            s->sel[J++] = (Py_ssize_t)j;
+        }
+        if (J == 0)
+            continue;
+        /* W(il, rr)[t] += sum_q left_q[il] ru_q[rr, t], q in order, then added to W */
+        const Py_ssize_t lbk = lb * k;
+        for (Py_ssize_t il = il0; il < il1; il++) {
+            double *lq = s->lq;
+            for (Py_ssize_t q = 0; q < J; q++)
+                lq[q] = s->left[s->sel[q] * la + il];
+            for (Py_ssize_t rr = 0; rr < g->rows_r; rr++) {
+                double *w = s->W + (base + g->off_l[il] + g->off_r[rr]) * k;
+                if (il + 2 < il1)                      /* two rows ahead in this dimension */
+                    prefetch_row(s->W + (base + g->off_l[il + 2] + g->off_r[rr]) * k, rowlen, 1);
+                const double *r0 = s->ru + rr * rowlen;
+                Py_ssize_t t = 0;
+                for (; t + 24 <= rowlen; t += 24) {          /* 6 independent sums */
+                    v4 c[6];
+                    for (int i = 0; i < 6; i++)
+                        c[i] = bc4(lq[0]) * ld4(r0 + t + 4 * i);
+                    for (Py_ssize_t q = 1; q < J; q++) {
+                        const v4 l = bc4(lq[q]);
+                        for (int i = 0; i < 6; i++)
+                            c[i] += l * ld4(r0 + q * lbk + t + 4 * i);
+                    }
+                    for (int i = 0; i < 6; i++)
+                        st4(w + t + 4 * i, ld4(w + t + 4 * i) + c[i]);
+                }
+                for (; t + 8 <= rowlen; t += 8) {
+                    v4 a0 = bc4(lq[0]) * ld4(r0 + t), a1 = bc4(lq[0]) * ld4(r0 + t + 4);
+                    for (Py_ssize_t q = 1; q < J; q++) {
+                        const v4 l = bc4(lq[q]);
+                        a0 += l * ld4(r0 + q * lbk + t);
+                        a1 += l * ld4(r0 + q * lbk + t + 4);
+                    }
+                    st4(w + t, ld4(w + t) + a0);
+                    st4(w + t + 4, ld4(w + t + 4) + a1);
+                }
+                for (; t + 4 <= rowlen; t += 4) {
+                    v4 a0 = bc4(lq[0]) * ld4(r0 + t);
+                    for (Py_ssize_t q = 1; q < J; q++)
+                        a0 += bc4(lq[q]) * ld4(r0 + q * lbk + t);
+                    st4(w + t, ld4(w + t) + a0);
+                }
+                for (; t < rowlen; t++) {
+                    double a0 = lq[0] * r0[t];
+                    for (Py_ssize_t q = 1; q < J; q++)
+                        a0 += lq[q] * r0[q * lbk + t];
+                    w[t] += a0;
+                }
+            }
+        }
+    }
+}
+
+static void scatter_task(void *p) { dl_scatter((scat_t *)p); }
+
+static PyObject *py_scatter(PyObject *self, PyObject *args) {
+    /* scatter(W, shape, L, starts, left, right, U, coef, order, lo, touched, mark, threads) */
+    PyObject *oW, *osh, *oL, *ost, *ol, *orr, *oU, *oc, *oor, *olo, *oto, *omk;
+    int threads = 1;
+    if (!PyArg_ParseTuple(args, "OOOOOOOOOOOO|i:scatter", &oW, &osh, &oL, &ost, &ol, &orr, &oU,
+                          &oc, &oor, &olo, &oto, &omk, &threads))
+        return NULL;
+    const char *fn = "scatter";
+    buf_t B[12] = {{{0}}};
+    PyObject *ret = NULL;
+    geo_t g = {0};
+    scat_t w[2] = {{0}};
+    if (get_buf(fn, osh, &B[0], 0, -1, 8, "shape"))
+        goto done;
+    Py_ssize_t n = B[0].b.len / 8;
+    if (get_buf(fn, oL, &B[1], 0, n * 8, 8, "L") || get_buf(fn, oU, &B[2], 0, -1, 8, "U"))
+        goto done;
+    const int64_t *shape = B[0].b.buf, *L = B[1].b.buf;
+    Py_ssize_t k = B[2].b.ndim == 2 ? B[2].b.shape[1] : 0;
+    Py_ssize_t J = B[2].b.ndim == 2 ? B[2].b.shape[0] : 0;
+    if (geo_init(fn, &g, shape, L, n, k))
+        goto done;
+    Py_ssize_t N = 1;
+    for (Py_ssize_t d = 0; d < n; d++)
+        N *= shape[d];
+    if (get_buf(fn, oW, &B[3], 1, N * k * 8, 8, "W")
+        || get_buf(fn, ost, &B[4], 0, J * n * 8, 8, "starts")
+        || get_buf(fn, ol, &B[5], 0, J * g.la * 8, 8, "left")
+        || get_buf(fn, orr, &B[6], 0, J * g.lb * 8, 8, "right")
+        || get_buf(fn, oc, &B[7], 0, J * 8, 8, "coef")
+        || get_buf(fn, oor, &B[8], 0, J * 8, 8, "order")
+        || get_buf(fn, olo, &B[9], 0, -1, 8, "lo"))
+        goto done;
+    Py_ssize_t G = B[9].b.len / 8 - 1;
+    if (oto != Py_None && (get_buf(fn, oto, &B[10], 1, N, 1, "touched")
+                           || get_buf(fn, omk, &B[11], 0, J, 1, "mark")))
+        goto done;
+    if (check_groups(fn, B[4].b.buf, shape, L, n, J, B[8].b.buf, B[9].b.buf, G))
+        goto done;
+    Py_ssize_t gmax = 0;
+    const int64_t *lo = B[9].b.buf;
+    for (Py_ssize_t i = 0; i < G; i++)
+        if (lo[i + 1] - lo[i] > gmax)
+            gmax = lo[i + 1] - lo[i];
+    int nw = threads >= 2 && G > 1 ? 2 : 1;
+    int64_t cut = g.m0;                               /* dimension-0 split of the two workers */
+    if (nw == 2) {
+        int64_t *load = calloc((size_t)g.m0, sizeof(int64_t)), tot = 0, run = 0, best = -1;
+        if (!load) {
+            PyErr_NoMemory();
+            goto done;
+        }
+        for (Py_ssize_t i = 0; i < G; i++) {
+            const int64_t s0 = ((const int64_t *)B[4].b.buf)[((const int64_t *)B[8].b.buf)[lo[i]] * n];
+            for (int64_t d = s0; d < s0 + g.L0; d++) {
+                load[d] += lo[i + 1] - lo[i];
+                tot += lo[i + 1] - lo[i];
+            }
+        }
+        for (int64_t c = 1; c < g.m0; c++) {          /* the most even split */
+            run += load[c - 1];
+            int64_t dev = 2 * run - tot < 0 ? tot - 2 * run : 2 * run - tot;
+            if (best < 0 || dev < best) {
+                best = dev;
+                cut = c;
+            }
+        }
+        free(load);
+        if (g.m0 < 2)
+            nw = 1, cut = g.m0;
+    }
+    for (int t = 0; t < nw; t++) {
+        w[t] = (scat_t){&g, B[3].b.buf, B[10].held ? B[10].b.buf : NULL,
+                        B[11].held ? B[11].b.buf : NULL, B[4].b.buf, B[8].b.buf, lo, B[5].b.buf,
+                        B[6].b.buf, B[2].b.buf, B[7].b.buf, G,
+                        malloc(sizeof(double) * (size_t)(gmax * g.lb * k + 1)),
+                        malloc(sizeof(double) * (size_t)(gmax + 1)),
+                        malloc(sizeof(double) * (size_t)g.rowlen),
+                        malloc(sizeof(Py_ssize_t) * (size_t)(gmax + 1)),
+                        t == 0 ? 0 : cut, t == 0 && nw == 2 ? cut : g.m0};
+        if (!w[t].ru || !w[t].lq || !w[t].v || !w[t].sel) {
+            PyErr_NoMemory();
+            goto done;
+        }
+    }
+    Py_BEGIN_ALLOW_THREADS
+    if (nw == 2)
+        run_two(scatter_task, &w[0], &w[1]);
+    else
+        dl_scatter(&w[0]);
+    Py_END_ALLOW_THREADS
+    ret = Py_None;
+    Py_INCREF(ret);
+done:
+    for (int t = 0; t < 2; t++) {
+        free(w[t].ru);
+        free(w[t].lq);
+        free(w[t].v);
+        free(w[t].sel);
+    }
+    geo_free(&g);
+    release_all(B, 12);
+    return ret;
+}
+
+/* ---- read ---------------------------------------------------------------------------- */
+
+typedef struct {
+    const geo_t *g;
+    const double *W;
+    const int64_t *starts, *order, *lo;
+    const double *left, *right;
+    double *out;                       /* (J, k) */
+    Py_ssize_t G;
+    double *T;                         /* scratch: (J_g, lb * k) */
+    const double **wrow;               /* scratch: (la,) row pointers */
+    Py_ssize_t g_lo, g_hi;             /* this worker's groups */
+    const double *F;                   /* (J, sum L) packed factors instead of left / right, */
+    const int64_t *L;                  /* with the box sizes (NULL: left and right given) */
+    double *lr;                        /* scratch (F given): (J_g, la + lb) */
+    const double **lrow, **rrow;       /* scratch: (J_g,) the rows of the group */
+} read_t;
+
+/* out[0 .. prod L_d) = ((f_d0 (x) f_d0+1) (x) ...), row-major, over the dimensions
+ * [d0, d1) of one sample's packed factors f (the products of learning._khatri_rao) */
+static void khatri_rao(const double *f, const int64_t *L, Py_ssize_t d0, Py_ssize_t d1,
+                       double *out) {
+    Py_ssize_t off = 0;
+    for (Py_ssize_t d = 0; d < d0; d++)
+        off += L[d];
+    if (d1 <= d0) {
+        out[0] = 1.0;
+        return;
+    }
+    Py_ssize_t len = L[d0];
+    memcpy(out, f + off, sizeof(double) * (size_t)len);
+    off += L[d0];
+    for (Py_ssize_t d = d0 + 1; d < d1; d++) {
+        const Py_ssize_t ld = L[d];
+        for (Py_ssize_t i = len - 1; i >= 0; i--) {      /* in place, from the back */
+            const double v = out[i];
+            for (Py_ssize_t j = ld - 1; j >= 0; j--)
+                out[i * ld + j] = v * f[off + j];
+        }
+        len *= ld;
+        off += ld;
+    }
+}
+
+__attribute__((target_clones("arch=x86-64-v3", "default")))
+void dl_read(read_t *s) {
+    const geo_t *g = s->g;
+    const Py_ssize_t k = g->k, la = g->la, lb = g->lb, rowlen = g->rowlen;
+    for (Py_ssize_t gi = s->g_lo; gi < s->g_hi; gi++) {
+        const Py_ssize_t a = s->lo[gi], J = s->lo[gi + 1] - a;
+        const int64_t base = base_of(g, s->starts + s->order[a] * g->n);
+        for (Py_ssize_t q = 0; q < J; q++) {           /* the group's left and right rows */
+            const int64_t j = s->order[a + q];
+            if (s->F) {
+                double *l = s->lr + q * (la + lb);
+                const double *f = s->F + j * g->sumL;
+                khatri_rao(f, s->L, 0, g->h, l);
+                khatri_rao(f, s->L, g->h, g->n, l + la);
+                s->lrow[q] = l;
+                s->rrow[q] = l + la;
+            } else {
+                s->lrow[q] = s->left + j * la;
+                s->rrow[q] = s->right + j * lb;
+            }
+        }
+        /* T_q[ir, o] = sum_il left_q[il] W[il, ir, o], il in order (for each q on its own:
+         * blocks of 4 q x 8 t in registers, W loaded once per block) */
+        const double **wr = s->wrow;
+        for (Py_ssize_t rr = 0; rr < g->rows_r; rr++) {
+            for (Py_ssize_t il = 0; il < la; il++)
+                wr[il] = s->W + (base + g->off_l[il] + g->off_r[rr]) * k;
+            if (rr == 0)                               /* this group's first rows */
+                for (Py_ssize_t il = 0; il < la && il < 8; il++)
+                    prefetch_row(wr[il], rowlen, 0);
+            /* the rows of the next rr (or the next group's first rows), one per il below */
+            const int64_t nbase = rr + 1 < g->rows_r ? base
+                : (gi + 1 < s->g_hi ? base_of(g, s->starts + s->order[s->lo[gi + 1]] * g->n) : -1);
+            const int64_t nr = rr + 1 < g->rows_r ? g->off_r[rr + 1] : 0;
+            for (Py_ssize_t q0 = 0; q0 < J; q0 += 4) {
+                const Py_ssize_t nq = J - q0 < 4 ? J - q0 : 4;
+                const double *lp[4];
+                for (Py_ssize_t i = 0; i < 4; i++)        /* a short block repeats its last */
+                    lp[i] = s->lrow[q0 + (i < nq ? i : nq - 1)];
+                double *Tq[4];
+                for (Py_ssize_t i = 0; i < 4; i++)
+                    Tq[i] = s->T + (q0 + (i < nq ? i : nq - 1)) * lb * k + rr * rowlen;
+                Py_ssize_t t = 0;
+                for (; t + 8 <= rowlen; t += 8) {
+                    v4 c[8] = {0};
+                    const int pf = q0 == 0 && t == 0 && nbase >= 0;
+                    for (Py_ssize_t il = 0; il < la; il++) {
+                        if (pf)
+                            prefetch_row(s->W + (nbase + g->off_l[il] + nr) * k, rowlen, 0);
+                        const v4 w0 = ld4(wr[il] + t), w1 = ld4(wr[il] + t + 4);
+                        for (int i = 0; i < 4; i++) {
+                            const v4 l = bc4(lp[i][il]);
+                            c[2 * i] += l * w0;
+                            c[2 * i + 1] += l * w1;
+                        }
+                    }
+                    for (Py_ssize_t i = nq - 1; i >= 0; i--) {
+                        st4(Tq[i] + t, c[2 * i]);
+                        st4(Tq[i] + t + 4, c[2 * i + 1]);
+                    }
+                }
+                for (; t + 4 <= rowlen; t += 4) {
+                    v4 c[4] = {0};
+                    for (Py_ssize_t il = 0; il < la; il++) {
+                        const v4 w0 = ld4(wr[il] + t);
+                        for (int i = 0; i < 4; i++)
+                            c[i] += bc4(lp[i][il]) * w0;
+                    }
+                    for (Py_ssize_t i = nq - 1; i >= 0; i--)
+                        st4(Tq[i] + t, c[i]);
+                }
+                for (; t < rowlen; t++) {
+                    double c[4] = {0};
+                    for (Py_ssize_t il = 0; il < la; il++) {
+                        const double w0 = wr[il][t];
+                        for (int i = 0; i < 4; i++)
+                            c[i] += lp[i][il] * w0;
+                    }
+                    for (Py_ssize_t i = nq - 1; i >= 0; i--)
+                        Tq[i][t] = c[i];
+                }
+            }
+        }
+        /* out_q[o] = sum_ir right_q[ir] T_q[ir, o], ir in order */
+        for (Py_ssize_t q = 0; q < J; q++) {
+            const int64_t j = s->order[a + q];
+            const double *r = s->rrow[q], *T = s->T + q * lb * k;
+            double *out = s->out + j * k;
+            for (Py_ssize_t o = 0; o < k; o++)
+                out[o] = 0.0;
+            for (Py_ssize_t ir = 0; ir < lb; ir++)
+                for (Py_ssize_t o = 0; o < k; o++)
+                    out[o] += r[ir] * T[ir * k + o];
+        }
+    }
+}
+
+static void read_task(void *p) { dl_read((read_t *)p); }
+
+static PyObject *read_impl(PyObject *args, int factors) {
+    /* read(W, shape, L, starts, left, right, order, lo, out, threads)
+     * read_f(W, shape, L, starts, F, order, lo, out, threads) */
+    PyObject *oW, *osh, *oL, *ost, *ol = NULL, *orr = NULL, *oor, *olo, *oout;
+    int threads = 1;
+    if (factors) {
+        if (!PyArg_ParseTuple(args, "OOOOOOOO|i:read_f", &oW, &osh, &oL, &ost, &ol, &oor, &olo,
+                              &oout, &threads))
+            return NULL;
+    } else if (!PyArg_ParseTuple(args, "OOOOOOOOO|i:read", &oW, &osh, &oL, &ost, &ol, &orr,
+                                 &oor, &olo, &oout, &threads))
+        return NULL;
+    const char *fn = factors ? "read_f" : "read";
+    buf_t B[9] = {{{0}}};
+    PyObject *ret = NULL;
+    geo_t g = {0};
+    read_t w[2] = {{0}};
+    if (get_buf(fn, osh, &B[0], 0, -1, 8, "shape"))
+        goto done;
+    Py_ssize_t n = B[0].b.len / 8;
+    if (get_buf(fn, oL, &B[1], 0, n * 8, 8, "L") || get_buf(fn, oout, &B[2], 1, -1, 8, "out"))
+        goto done;
+    const int64_t *shape = B[0].b.buf, *L = B[1].b.buf;
+    Py_ssize_t k = B[2].b.ndim == 2 ? B[2].b.shape[1] : 0;
+    Py_ssize_t J = B[2].b.ndim == 2 ? B[2].b.shape[0] : 0;
+    if (geo_init(fn, &g, shape, L, n, k))
+        goto done;
+    Py_ssize_t N = 1;
+    for (Py_ssize_t d = 0; d < n; d++)
+        N *= shape[d];
+    if (get_buf(fn, oW, &B[3], 0, N * k * 8, 8, "W")
+        || get_buf(fn, ost, &B[4], 0, J * n * 8, 8, "starts")
+        || (factors ? get_buf(fn, ol, &B[5], 0, J * g.sumL * 8, 8, "F")
+                    : (get_buf(fn, ol, &B[5], 0, J * g.la * 8, 8, "left")
+                       || get_buf(fn, orr, &B[6], 0, J * g.lb * 8, 8, "right")))
+        || get_buf(fn, oor, &B[7], 0, J * 8, 8, "order")
+        || get_buf(fn, olo, &B[8], 0, -1, 8, "lo"))
+        goto done;
+    Py_ssize_t G = B[8].b.len / 8 - 1;
+    if (check_groups(fn, B[4].b.buf, shape, L, n, J, B[7].b.buf, B[8].b.buf, G))
+        goto done;
+    Py_ssize_t gmax = 0;
+    const int64_t *lo = B[8].b.buf;
+    for (Py_ssize_t i = 0; i < G; i++)
+        if (lo[i + 1] - lo[i] > gmax)
+            gmax = lo[i + 1] - lo[i];
+    int nw = threads >= 2 && G > 1 ? 2 : 1;
+    Py_ssize_t gcut = G;                              /* the groups of worker 0: half the rows */
+    if (nw == 2)
+        for (gcut = 1; gcut < G - 1 && 2 * lo[gcut] < J; gcut++)
+            ;
+    for (int t = 0; t < nw; t++) {
+        w[t] = (read_t){&g, B[3].b.buf, B[4].b.buf, B[7].b.buf, lo,
+                        factors ? NULL : B[5].b.buf, factors ? NULL : B[6].b.buf,
+                        B[2].b.buf, G, malloc(sizeof(double) * (size_t)(gmax * g.lb * k + 1)),
+                        malloc(sizeof(double *) * (size_t)g.la), t == 0 ? 0 : gcut,
+                        t == 0 ? gcut : G, factors ? B[5].b.buf : NULL, L,
+                        factors ? malloc(sizeof(double) * (size_t)(gmax * (g.la + g.lb) + 1))
+                                : NULL,
+                        malloc(sizeof(double *) * (size_t)(gmax + 1)),
+                        malloc(sizeof(double *) * (size_t)(gmax + 1))};
+        if (!w[t].T || !w[t].wrow || (factors && !w[t].lr) || !w[t].lrow || !w[t].rrow) {
+            PyErr_NoMemory();
+            goto done;
+        }
+    }
+    Py_BEGIN_ALLOW_THREADS
+    if (nw == 2)
+        run_two(read_task, &w[0], &w[1]);
+    else
+        dl_read(&w[0]);
+    Py_END_ALLOW_THREADS
+    ret = Py_None;
+    Py_INCREF(ret);
+done:
+    for (int t = 0; t < 2; t++) {
+        free(w[t].T);
+        free((void *)w[t].wrow);
+        free(w[t].lr);
+        free((void *)w[t].lrow);
+        free((void *)w[t].rrow);
+    }
+    geo_free(&g);
+    release_all(B, 9);
+    return ret;
+}
+
+static PyObject *py_read(PyObject *self, PyObject *args) { return read_impl(args, 0); }
+
+static PyObject *py_read_f(PyObject *self, PyObject *args) { return read_impl(args, 1); }
+
+/* ---- solve --------------------------------------------------------------------------- */
+
+/* The chunk's Eqs. 3-4 as one unit lower-triangular system (learning._chunk_blocked), by
+ * plain forward substitution, row by row:
+ *   D[i] = q3[i] (rc[i] + G[i, 0] u0 + tl (x) sum_{p < i} G[i, p+1] bq[p+1] D[p])
+ *   e[i] = 0 if reset[i] else a e[i-1] + D[i]      (e[-1] = e_before)
+ * G[i, :] is row i % B of panel i / B (panel b: B rows of (b + 1) B columns). */
+typedef struct {
+    const double **panel;
+    Py_ssize_t B, cn, n;
+    const double *rc, *u0, *bq, *q3, *tl, *e_before;
+    const uint8_t *reset;
+    double a;
+    double *D, *Ez;
+} solve_t;
+
+__attribute__((target_clones("arch=x86-64-v3", "default")))
+void dl_solve(solve_t *s) {
+    const Py_ssize_t n = s->n, B = s->B;
+    double acc[MAX_DIM], e[MAX_DIM];
+    for (Py_ssize_t o = 0; o < n; o++)
+        e[o] = s->e_before[o];
+    for (Py_ssize_t i = 0; i < s->cn; i++) {
+        const Py_ssize_t b = i / B;
+        const double *g = s->panel[b] + (i % B) * (b + 1) * B;
+        for (Py_ssize_t o = 0; o < n; o++)
+            acc[o] = 0.0;
+        for (Py_ssize_t p = 0; p < i; p++) {
+            const double h = g[p + 1] * s->bq[p + 1];
+            const double *d = s->D + p * n;
+            for (Py_ssize_t o = 0; o < n; o++)
+                acc[o] += h * d[o];
+        }
+        double *d = s->D + i * n, *ez = s->Ez + i * n;
+        const double *rc = s->rc + i * n;
+        for (Py_ssize_t o = 0; o < n; o++) {
+            d[o] = s->q3[i] * ((rc[o] + g[0] * s->u0[o]) + s->tl[o] * acc[o]);
+            e[o] = s->reset[i] ? 0.0 : s->a * e[o] + d[o];
+            ez[o] = e[o];
+        }
+    }
+}
+
+static PyObject *py_solve(PyObject *self, PyObject *args) {
+    /* solve(panels, B, cn, rc, u0, bq, q3, tl, reset, a, e_before, D, Ez) */
+    PyObject *opan, *orc, *ou0, *obq, *oq3, *otl, *ors, *oeb, *oD, *oEz;
+    Py_ssize_t Bp, cn;
+    double a;
+    if (!PyArg_ParseTuple(args, "OnnOOOOOOdOOO:solve", &opan, &Bp, &cn, &orc, &ou0, &obq, &oq3,
+                          &otl, &ors, &a, &oeb, &oD, &oEz))
+        return NULL;
+    const char *fn = "solve";
+    buf_t B[9] = {{{0}}};
+    buf_t *P = NULL;
+    const double **pp = NULL;
+    Py_ssize_t np_ = 0;
+    PyObject *ret = NULL, *seq = PySequence_Fast(opan, "_dlcore.solve: panels must be a list");
+    if (!seq)
+        return NULL;
+    np_ = PySequence_Fast_GET_SIZE(seq);
+    if (Bp < 1 || cn < 0 || cn > np_ * Bp) {
+        PyErr_Format(PyExc_ValueError, "_dlcore.solve: %zd rows do not fit %zd panels of %zd",
+                     cn, np_, Bp);
+        goto done;
+    }
+    if (get_buf(fn, ou0, &B[0], 0, -1, 8, "u0"))
+        goto done;
+    Py_ssize_t n = B[0].b.len / 8, C = np_ * Bp;
+    if (n < 1 || n > MAX_DIM) {
+        PyErr_Format(PyExc_ValueError, "_dlcore.solve: need 1 <= n <= %d, got %zd", MAX_DIM, n);
+        goto done;
+    }
+    if (get_buf(fn, orc, &B[1], 0, C * n * 8, 8, "rc") || get_buf(fn, obq, &B[2], 0, C * 8, 8, "bq")
+        || get_buf(fn, oq3, &B[3], 0, C * 8, 8, "q3") || get_buf(fn, otl, &B[4], 0, n * 8, 8, "tl")
+        || get_buf(fn, ors, &B[5], 0, C, 1, "reset")
+        || get_buf(fn, oeb, &B[6], 0, n * 8, 8, "e_before")
+        || get_buf(fn, oD, &B[7], 1, C * n * 8, 8, "D")
+        || get_buf(fn, oEz, &B[8], 1, C * n * 8, 8, "Ez"))
+        goto done;
+    P = calloc((size_t)np_ + 1, sizeof(buf_t));
+    pp = calloc((size_t)np_ + 1, sizeof(double *));
+    if (!P || !pp) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    for (Py_ssize_t b = 0; b < np_; b++) {
+        if (get_buf(fn, PySequence_Fast_GET_ITEM(seq, b), &P[b], 0, Bp * (b + 1) * Bp * 8, 8,
+                    "a panel"))
+            goto done;
+        pp[b] = P[b].b.buf;
+    }
+    solve_t s = {pp, Bp, cn, n, B[1].b.buf, B[0].b.buf, B[2].b.buf, B[3].b.buf, B[4].b.buf,
+                 B[6].b.buf, B[5].b.buf, a, B[7].b.buf, B[8].b.buf};
+    Py_BEGIN_ALLOW_THREADS
+    dl_solve(&s);
+    Py_END_ALLOW_THREADS
+    ret = Py_None;
+    Py_INCREF(ret);
+done:
+    if (P)
+        release_all(P, (size_t)np_);
+    free(P);
+    free((void *)pp);
+    release_all(B, 9);
+    Py_DECREF(seq);
+    return ret;
+}
+
+/* ---- excitation ---------------------------------------------------------------------- */
+
+/* exc[i] = max(exc[i], s_i(x_k)) over the core of each sample's box: the nodes within rc_d of
+ * the nearest node, clipped to the box.  s_i = ((f_0 f_1) f_2) ... in that order (the
+ * products of Lattice.outer, bit for bit), so the result equals the numpy path exactly. */
+typedef struct {
+    double *exc;
+    const int64_t *shape, *L, *rc, *starts, *nearest;
+    const double **F;
+    const int64_t *order;             /* the samples in this order (cache: equal cores together) */
+    Py_ssize_t K, n;
+} exc_t;
+
+static void dl_excitation(exc_t *s) {
+    const Py_ssize_t n = s->n;
+    int64_t stride[MAX_DIM], lo[MAX_DIM], hi[MAX_DIM], j[MAX_DIM];
+    double pre[MAX_DIM + 1];
+    int64_t acc = 1;
+    for (Py_ssize_t d = n - 1; d >= 0; d--) {
+        stride[d] = acc;
+        acc *= s->shape[d];
+    }
+    for (Py_ssize_t kk = 0; kk < s->K; kk++) {
+        const int64_t k = s->order[kk];
+        const int64_t *st = s->starts + k * n, *nr = s->nearest + k * n;
+        int empty = 0;
+        for (Py_ssize_t d = 0; d < n; d++) {
+            lo[d] = nr[d] - s->rc[d] > st[d] ? nr[d] - s->rc[d] : st[d];
+            hi[d] = nr[d] + s->rc[d] + 1 < st[d] + s->L[d] ? nr[d] + s->rc[d] + 1
+                                                              : st[d] + s->L[d];
+            if (hi[d] <= lo[d])
+                empty = 1;
+            j[d] = lo[d];
+        }
+        if (empty)
+            continue;
+        /* the first n - 1 dimensions by an odometer (pre[d + 1] = f_0 ... f_d, multiplied
+         * left to right), the last one as the inner loop */
+        const Py_ssize_t last = n - 1;
+        const double *fl = s->F[last] + k * s->L[last] - st[last];
+        Py_ssize_t from = 0;
+        for (;;) {
+            int64_t node = 0;
+            for (Py_ssize_t d = from; d < last; d++) {
+                const double f = s->F[d][k * s->L[d] + (j[d] - st[d])];
+                pre[d + 1] = d == 0 ? f : pre[d] * f;
+            }
+            for (Py_ssize_t d = 0; d < last; d++)
+                node += j[d] * stride[d];
+            double *e = s->exc + node;
+            if (last == 0) {
+                for (int64_t jl = lo[0]; jl < hi[0]; jl++)
+                    if (fl[jl] > e[jl])
+                        e[jl] = fl[jl];
+            } else {
+                const double p = pre[last];
+                for (int64_t jl = lo[last]; jl < hi[last]; jl++) {
+                    const double v = p * fl[jl];
+                    if (v > e[jl])
+                        e[jl] = v;
+                }
+            }
+            Py_ssize_t d = last - 1;    /* odometer: the later dimensions faster */
+            while (d >= 0 && ++j[d] >= hi[d]) {
+                j[d] = lo[d];
+                d--;
+            }
+            if (d < 0)
+                break;
+            from = d;
+        }
+    }
+}
+
+static PyObject *py_excitation(PyObject *self, PyObject *args) {
+    /* excitation(exc, shape, L, rc, starts, nearest, F, order) with F a list of n (K, L_d)
+     * arrays and order a permutation of 0..K-1 */
+    PyObject *oexc, *osh, *oL, *orc, *ost, *onr, *oF, *oord;
+    if (!PyArg_ParseTuple(args, "OOOOOOOO:excitation", &oexc, &osh, &oL, &orc, &ost, &onr, &oF,
+                          &oord))
+        return NULL;
+    const char *fn = "excitation";
+    buf_t B[7] = {{{0}}}, FB[MAX_DIM] = {{{0}}};
+    const double *Fp[MAX_DIM];
+    PyObject *ret = NULL, *seq = PySequence_Fast(oF, "_dlcore.excitation: F must be a list");
+    if (!seq)
+        return NULL;
+    if (get_buf(fn, osh, &B[0], 0, -1, 8, "shape"))
+        goto done;
+    Py_ssize_t n = B[0].b.len / 8;
+    if (n < 1 || n > MAX_DIM || PySequence_Fast_GET_SIZE(seq) != n) {
+        PyErr_Format(PyExc_ValueError, "_dlcore.excitation: need 1 <= n <= %d and n factor "
+                     "arrays, got n=%zd and %zd", MAX_DIM, n, PySequence_Fast_GET_SIZE(seq));
+        goto done;
+    }
+    if (get_buf(fn, oL, &B[1], 0, n * 8, 8, "L") || get_buf(fn, orc, &B[2], 0, n * 8, 8, "rc")
+        || get_buf(fn, ost, &B[3], 0, -1, 8, "starts"))
+        goto done;
+    const int64_t *shape = B[0].b.buf, *L = B[1].b.buf, *rc = B[2].b.buf;
+    Py_ssize_t K = B[3].b.len / (8 * n), N = 1;
+    for (Py_ssize_t d = 0; d < n; d++) {
+        if (L[d] < 1 || shape[d] < L[d] || rc[d] < 0) {
+            PyErr_Format(PyExc_ValueError, "_dlcore.excitation: bad box, lattice or radius in "
+                         "dimension %zd", d);
+            goto done;
+        }
+        N *= shape[d];
+    }
+    if (B[3].b.len != K * n * 8 || get_buf(fn, onr, &B[4], 0, K * n * 8, 8, "nearest")
+        || get_buf(fn, oexc, &B[5], 1, N * 8, 8, "exc")) {
+        if (!PyErr_Occurred())
+            PyErr_SetString(PyExc_ValueError, "_dlcore.excitation: starts is not (K, n)");
+        goto done;
+    }
+    for (Py_ssize_t d = 0; d < n; d++) {
+        if (get_buf(fn, PySequence_Fast_GET_ITEM(seq, d), &FB[d], 0, K * L[d] * 8, 8, "F[d]"))
+            goto done;
+        Fp[d] = FB[d].b.buf;
+    }
+    if (get_buf(fn, oord, &B[6], 0, K * 8, 8, "order"))
+        goto done;
+    const int64_t *st = B[3].b.buf, *nr = B[4].b.buf, *ord = B[6].b.buf;
+    for (Py_ssize_t i = 0; i < K; i++)
+        if (ord[i] < 0 || ord[i] >= K) {
+            PyErr_Format(PyExc_ValueError, "_dlcore.excitation: order[%zd] = %lld is outside "
+                         "0..%zd", i, (long long)ord[i], K - 1);
+            goto done;
+        }
+    for (Py_ssize_t i = 0; i < K * n; i++) {
+        Py_ssize_t d = i % n;
+        if (st[i] < 0 || st[i] > shape[d] - L[d] || nr[i] < 0 || nr[i] >= shape[d]) {
+            PyErr_Format(PyExc_ValueError, "_dlcore.excitation: row %zd: box start %lld or "
+                         "nearest node %lld outside the lattice in dimension %zd", i / n,
+                         (long long)st[i], (long long)nr[i], d);
+            goto done;
+        }
+    }
+    exc_t s = {B[5].b.buf, shape, L, rc, st, nr, Fp, ord, K, n};
+    Py_BEGIN_ALLOW_THREADS
+    dl_excitation(&s);
+    Py_END_ALLOW_THREADS
+    ret = Py_None;
+    Py_INCREF(ret);
+done:
+    release_all(B, 7);
+    release_all(FB, MAX_DIM);
+    Py_DECREF(seq);
+    return ret;
+}
+
+static PyMethodDef methods[] = {
+    {"scatter", py_scatter, METH_VARARGS,
+     "scatter(W, shape, L, starts, left, right, U, coef, order, lo, touched, mark): "
+     "W[box] += sum coef_j S_loc_j (x) U_j per group of rows on one box (see learning.py); "
+     "touched (or None) set on the boxes of groups with a mark."},
+    {"solve", py_solve, METH_VARARGS,
+     "solve(panels, B, cn, rc, u0, bq, q3, tl, reset, a, e_before, D, Ez): a chunk's Eqs. 3-4 "
+     "by forward substitution (see learning._chunk_blocked)."},
+    {"excitation", py_excitation, METH_VARARGS,
+     "excitation(exc, shape, L, rc, starts, nearest, F): exc = max(exc, s_i(x_k)) over the "
+     "core of each sample's box (see learning._excitation)."},
+    {"read_f", py_read_f, METH_VARARGS,
+     "read_f(W, shape, L, starts, F, order, lo, out, threads=1): read with the left and right "
+     "products formed here from the packed factors F (J, sum L)."},
+    {"read", py_read, METH_VARARGS,
+     "read(W, shape, L, starts, left, right, order, lo, out): out_j = W[box_j]^T S_loc_j."},
+    {NULL, NULL, 0, NULL}};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_dlcore",
+                                    "The box loops of the learning in C (learning.py).", -1,
+                                    methods};
+
+PyMODINIT_FUNC PyInit__dlcore(void) { return PyModule_Create(&module); }
