@@ -8,7 +8,7 @@ from str_dl_estimator.lattice import Lattice
 from str_dl_estimator.learning import train
 from str_dl_estimator.weights import weights_from_result
 
-from test_learning import limit_cycle, naive_gaussians
+from test_learning import limit_cycle, loops, naive_gaussians  # noqa: F401 (fixture)
 
 
 @pytest.fixture(scope="module")
@@ -78,6 +78,7 @@ def assert_batch_equals_per_sample(batch, per):
 
 @pytest.mark.parametrize("B", [None, 0.8, np.array([0.5, 1.0, 2.0]),
                                np.array([[0.5, 0.1, 0], [0, 0.7, 0], [0.2, 0, 1.0]])])
+@pytest.mark.usefixtures("loops")
 def test_batch_path_equals_per_sample_path(small, B):
     X, w = small
     Xe = X + 0.01 * X.std(axis=0) * np.cos(np.arange(len(X)))[:, None]
@@ -92,6 +93,7 @@ def test_batch_path_equals_per_sample_path(small, B):
                                    estimate_series(w, far, B=B, batch=False))
 
 
+@pytest.mark.usefixtures("loops")
 def test_batch_path_on_the_trunk_lattice_and_state_after(trunk):
     X, w = trunk                                   # 12^5 nodes, box 5^5
     Xe = X + 0.002 * X.std(axis=0) * np.sin(0.7 * np.arange(len(X)))[:, None]

@@ -6,7 +6,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from str_dl_estimator import learning
+from str_dl_estimator import learning, native
 from str_dl_estimator.lattice import Lattice
 from str_dl_estimator.learning import train, train_dense
 from str_driver import bagio
@@ -106,6 +106,17 @@ def test_running_sum_equals_mean_of_history_with_truncation():
         assert changed[r.indices].all()
 
 
+@pytest.fixture(params=["native", "numpy"])
+def loops(request, monkeypatch):
+    """The box loops in C (str_dl_estimator._dlcore, built by the set-up) or the numpy
+    fallback (what a package built without a C compiler runs)."""
+    if request.param == "numpy":
+        monkeypatch.setattr(native, "core", None)
+    else:
+        assert native.available(), "the C extension _dlcore is not built"
+    return request.param
+
+
 @pytest.fixture
 def small_chunks(monkeypatch):
     """Kernel chunks of 12 samples (panels of 4), so the 40-sample problems cross several
@@ -116,7 +127,7 @@ def small_chunks(monkeypatch):
 
 @pytest.mark.parametrize("method", ["blocked", "steps"])
 @pytest.mark.parametrize("P", [2.0, SPD])
-def test_chunked_kernel_path_matches_plain_transcription(small_chunks, method, P):
+def test_chunked_kernel_path_matches_plain_transcription(small_chunks, loops, method, P):
     X, lat = small_problem(m=7, truncation=1.0)   # box 3 < m = 7: sparse updates
     Pm = P * np.eye(3) if np.isscalar(P) else P
     # windows inside the last chunk, straddling chunk boundaries, before the last chunk
@@ -133,7 +144,7 @@ def test_chunked_kernel_path_matches_plain_transcription(small_chunks, method, P
 @pytest.mark.parametrize("P", [None, np.array([1.0, 4.0, 0.5, 10.0, 2.0]),
                                np.diag([2.0, 1, 1, 1, 1]) + 0.3 * np.eye(5, k=1)
                                + 0.3 * np.eye(5, k=-1)])
-def test_blocked_solve_equals_per_step_path(monkeypatch, chunk, P):
+def test_blocked_solve_equals_per_step_path(monkeypatch, loops, chunk, P):
     # the blocked forward substitution against the per-step loop on the real bag, with
     # restarts (segments, one of a single sample) and a window across chunks: the same
     # recurrence summed in another order (and in P's eigenbasis when P is not diagonal)
@@ -179,24 +190,35 @@ def test_chunked_and_single_chunk_agree_with_segments(monkeypatch):
 
 @pytest.mark.parametrize("method", ["blocked", "steps"])
 @pytest.mark.parametrize("chunk", [None, (128, 32)])
-def test_prefix_of_a_run_gives_bit_identical_xhat(monkeypatch, chunk, method):
-    # same code, same first samples: the kernel panels, the blocks of the triangular solve
-    # and the What reads have fixed shapes (zero-padded past the data), so xhat of any
-    # prefix is bit for bit that of the whole run, within the first chunk and (small
-    # chunks) across chunk edges.  The bag, not the synthetic cycle: OpenBLAS's
-    # shape-dependent rounding shows on the real data.
+def test_prefix_of_a_run_gives_bit_identical_xhat(monkeypatch, loops, chunk, method):
+    # same code, same first samples: the kernel panels and the blocks of the triangular
+    # solve have fixed shapes (zero-padded past the data), and the C loops compute each
+    # sample's What read on its own, so xhat of any prefix is bit for bit that of the
+    # whole run, within the first chunk and (small chunks) across chunk edges.  The numpy
+    # fallback reads What with one matrix product per box over that box's samples (a
+    # prefix has fewer): bit for bit only where OpenBLAS computes a row of a product the
+    # same whatever the other rows, which does not hold on every CPU (not on the AMD EPYC
+    # of 2026-12-17 for these shapes); there, and across chunk edges, to rounding.  The
+    # bag, not the synthetic cycle: OpenBLAS's shape-dependent rounding shows on the real
+    # data.
     X = bagio.read_states(ROOT / "bags" / "healthy_train").X    # 600 samples
     lat = Lattice.from_data(X, m=7)
     if chunk is not None:
         monkeypatch.setattr(learning, "_CHUNK", chunk[0])
         monkeypatch.setattr(learning, "_PANEL", chunk[1])
+    exact = loops == "native" or chunk is None or method == "steps"
+
+    def same(a, b):
+        if exact:
+            np.testing.assert_array_equal(a, b)
+        else:
+            assert rel(a, b) < 1e-14
     ref = train(X, 0.12, lattice=lat, method=method)
     for k1 in range(3, 600, 7):
-        np.testing.assert_array_equal(train(X[:k1], 0.12, lattice=lat, method=method).xhat,
-                                      ref.xhat[:k1])
+        same(train(X[:k1], 0.12, lattice=lat, method=method).xhat, ref.xhat[:k1])
     seg = [(0, 129), (129, 600)]
     r = train(X, 0.12, lattice=lat, segments=seg, method=method)
-    np.testing.assert_array_equal(r.xhat[:129], ref.xhat[:129])
+    same(r.xhat[:129], ref.xhat[:129])
     np.testing.assert_array_equal(r.xhat[129], X[129])
 
 
