@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import pathlib
 import sys
 
@@ -51,14 +52,22 @@ def twin_divergence(bag) -> int | None:
         return None
     a = simulate_cli.build_parser().parse_args(['-o', '-', *args])
     healthy = simulate_cli.simulate(a, fault=None)
+    # the faulty run simulated here too: the twins are compared as computed on this CPU
+    # (numpy's vectorised math differs in the last bit between CPUs; make_dataset.py),
+    # and the bag must be that run to STATE_ULPS
+    faulty = simulate_cli.simulate(a, fault=simulate_cli.fault_of(a))
     tip = bagio.read_states(bag).X[:, 2:5]
-    if tip.shape != healthy.tip.shape:
-        raise offline.OfflineError(f'{bag}: {tip.shape[0]} samples, its healthy twin has '
-                                   f'{healthy.tip.shape[0]}; not the committed bag?')
-    if not np.array_equal(tip[:a.onset], healthy.tip[:a.onset]):
-        raise offline.OfflineError(f'{bag}: differs from its healthy twin before the onset '
-                                   f'{a.onset}; not the committed bag?')
-    diff = np.flatnonzero(np.any(tip != healthy.tip, axis=1))
+    if tip.shape != faulty.tip.shape:
+        raise offline.OfflineError(f'{bag}: {tip.shape[0]} samples, its simulated run has '
+                                   f'{faulty.tip.shape[0]}; not the committed bag?')
+    scale = float(np.abs(faulty.tip).max())
+    if not float(np.abs(tip - faulty.tip).max()) <= make_dataset.STATE_ULPS * math.ulp(scale):
+        raise offline.OfflineError(f'{bag}: differs from the run its seed simulates; not the '
+                                   f'committed bag?')
+    if not np.array_equal(faulty.tip[:a.onset], healthy.tip[:a.onset]):
+        raise offline.OfflineError(f'{bag}: the fault changes the run before its onset '
+                                   f'{a.onset}')
+    diff = np.flatnonzero(np.any(faulty.tip != healthy.tip, axis=1))
     return None if diff.size == 0 else int(diff[0] - a.onset)
 
 

@@ -2,12 +2,21 @@
 
     python scripts/make_dataset.py bags          # (re)write bags/
     python scripts/make_dataset.py --check bags  # regenerate in a temp folder and compare
+
+The check compares the files byte for byte.  A bag whose bytes differ is decoded and
+compared field by field: every step, stamp, frame and fault injection exactly, and the
+states to STATE_ULPS units in the last place of the largest state value.  numpy picks its
+vectorised exp / sin / cos by CPU (AVX-512 or AVX2 ...), and those differ in the last bit,
+so on another CPU the simulator reproduces the committed runs to ~1 ulp, not bit for bit
+(seen on an AMD EPYC: at most 1.7e-16 of states up to 19); any change of the simulator
+itself shows as far more than that.
 """
 
 from __future__ import annotations
 
 import argparse
 import filecmp
+import math
 import pathlib
 import shutil
 import sys
@@ -21,6 +30,7 @@ TRAIN_SEED = 1
 VAL_SEED0 = 100        # healthy_val_NN: seed 100 + NN
 FAULT_SEED0 = {'weight': 200, 'band': 300, 'tie': 400, 'motor': 500}  # + trial N
 ONSET = 360
+STATE_ULPS = 64        # tolerance of a bag that is not byte-identical (see the docstring)
 
 
 def runs():
@@ -58,18 +68,58 @@ def main(argv=None) -> int:
         return 0
     with tempfile.TemporaryDirectory() as tmp:
         names = generate(pathlib.Path(tmp))
-        bad = []
+        bad, close = [], []
         for n in names:
+            same = True
             for f in ('metadata.yaml', f'{n}.mcap'):
                 if not (out / n / f).exists() or not filecmp.cmp(out / n / f,
                                                                  pathlib.Path(tmp) / n / f,
                                                                  shallow=False):
-                    bad.append(f'{n}/{f}')
+                    same = False
+            if same:
+                continue
+            why = _decoded_difference(out / n, pathlib.Path(tmp) / n)
+            if why is None:
+                close.append(n)
+            else:
+                bad.append(f'{n} ({why})')
         if bad:
             print('differs from the committed dataset: ' + ', '.join(bad), file=sys.stderr)
             return 1
-        print(f'{len(names)} bags reproduced bit for bit')
+        if close:
+            print(f'{len(names)} bags reproduced: {len(names) - len(close)} bit for bit, '
+                  f'{len(close)} to the last bits of the states (this CPU\'s vectorised math; '
+                  f'steps, stamps and faults exact)')
+        else:
+            print(f'{len(names)} bags reproduced bit for bit')
     return 0
+
+
+def _decoded_difference(committed: pathlib.Path, fresh: pathlib.Path):
+    """None if the two bags hold the same run (states to STATE_ULPS, the rest exactly),
+    else what differs."""
+    import numpy as np
+    from str_driver import bagio
+    try:
+        a, b = bagio.read_run(committed), bagio.read_run(fresh)
+    except Exception as exc:  # noqa: BLE001 - reported as a difference
+        return f'cannot be read: {exc}'
+    sa, sb = a.states, b.states
+    if sa.X.shape != sb.X.shape:
+        return f'{sa.X.shape[0]} vs {sb.X.shape[0]} samples'
+    for f in ('step', 'stamp'):
+        if not np.array_equal(getattr(sa, f), getattr(sb, f)):
+            return f'{f}s differ'
+    if sa.frame_id != sb.frame_id:
+        return 'frame ids differ'
+    if a.injections != b.injections:
+        return 'fault injections differ'
+    scale = float(np.abs(sa.X).max()) if sa.X.size else 0.0
+    tol = STATE_ULPS * math.ulp(scale) if scale > 0 else 0.0
+    dev = float(np.abs(sa.X - sb.X).max()) if sa.X.size else 0.0
+    if not dev <= tol:
+        return f'states differ by up to {dev:.3g} (> {tol:.3g})'
+    return None
 
 
 if __name__ == '__main__':

@@ -14,7 +14,24 @@ def test_make_dataset_reproduces_committed_bags():
     r = subprocess.run([sys.executable, str(ROOT / 'scripts' / 'make_dataset.py'), '--check',
                         str(ROOT / 'bags')], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr + r.stdout[-2000:]
-    assert '33 bags reproduced bit for bit' in r.stdout
+    # bit for bit where numpy's vectorised math is the one that wrote them; on other CPUs
+    # to the last bits of the states (steps, stamps, faults exact): make_dataset.py
+    assert '33 bags reproduced' in r.stdout
+
+
+def test_the_dataset_check_tells_runs_apart():
+    sys.path.insert(0, str(ROOT / 'scripts'))
+    try:
+        import make_dataset
+    finally:
+        sys.path.pop(0)
+    bags = ROOT / 'bags'
+    assert make_dataset._decoded_difference(bags / 'healthy_val_01', bags / 'healthy_val_01') \
+        is None
+    assert 'states differ' in make_dataset._decoded_difference(bags / 'healthy_val_01',
+                                                               bags / 'healthy_val_02')
+    assert 'fault injections differ' in make_dataset._decoded_difference(
+        bags / 'weight_trial1', bags / 'healthy_val_01')
 
 
 def test_dataset_contents():

@@ -31,7 +31,7 @@ def test_twin_divergence_unknown_and_foreign_bags(tmp_path):
     fake = tmp_path / 'weight_trial1'                                    # right name, other seed
     simulate_cli.run(simulate_cli.build_parser().parse_args(
         ['-o', str(fake), '--seed', '7', '--fault', 'weight']))
-    with pytest.raises(offline.OfflineError, match='before the onset'):
+    with pytest.raises(offline.OfflineError, match='not the committed bag'):
         fd_bounds.twin_divergence(fake)
 
 
