@@ -946,6 +946,175 @@ done:
     return ret;
 }
 
+/* ---- kernel panels ------------------------------------------------------------------- */
+
+/* Panel p (rows b0 .. b0+B-1 of a chunk, b0 = p B, b1 = b0 + B columns):
+ *   G[i, j] = prod_d sum_u E_d[b0+1+i, u] E_d[j, u]      (left to right over d)
+ * E_d (R, m_d): the 1-D factors of the chunk's rows on the whole index range (zero off
+ * the box, learning._extended); only row r's box support [start_d, start_d + L_d) enters
+ * the sum (the rest is zero), the columns run as vectors over j. */
+typedef struct {
+    double **G;
+    const double **E;
+    const int64_t *starts, *L, *m;
+    const uint8_t *ok;
+    Py_ssize_t n, R, B, np_;
+    double *ET, *acc;                 /* scratch: sum_d m_d x R, R */
+} pan_t;
+
+__attribute__((target_clones("arch=x86-64-v3", "default")))
+void dl_panels(pan_t *s) {
+    const Py_ssize_t n = s->n, R = s->R, B = s->B;
+    Py_ssize_t off[MAX_DIM];
+    Py_ssize_t o = 0;
+    for (Py_ssize_t d = 0; d < n; d++) {             /* E_d transposed: (m_d, R) */
+        off[d] = o;
+        for (Py_ssize_t r = 0; r < R; r++)
+            for (Py_ssize_t u = 0; u < s->m[d]; u++)
+                s->ET[o + u * R + r] = s->E[d][r * s->m[d] + u];
+        o += s->m[d] * R;
+    }
+    for (Py_ssize_t p = 0; p < s->np_; p++) {
+        const Py_ssize_t b0 = p * B, b1 = b0 + B;
+        for (Py_ssize_t i = 0; i < B; i++) {
+            double *g = s->G[p] + i * b1;
+            const Py_ssize_t r = b0 + 1 + i;
+            if (r >= R || !s->ok[r]) {
+                memset(g, 0, sizeof(double) * (size_t)b1);
+                continue;
+            }
+            /* the row's coefficients and the matching rows of E_d^T, then one pass over
+             * the columns: g[j] = prod_d sum_u c[d][u] ET[d][u][j] (u in order) */
+            const double *cf[MAX_DIM], *et[MAX_DIM];
+            for (Py_ssize_t d = 0; d < n; d++) {
+                const int64_t u0 = s->starts[r * n + d];
+                cf[d] = s->E[d] + r * s->m[d] + u0;
+                et[d] = s->ET + off[d] + u0 * R;
+            }
+            Py_ssize_t j = 0;
+            for (; j + 4 <= b1; j += 4) {
+                v4 gv = {0};
+                for (Py_ssize_t d = 0; d < n; d++) {
+                    const double *e = et[d] + j;
+                    v4 a = bc4(cf[d][0]) * ld4(e);
+                    for (int64_t u = 1; u < s->L[d]; u++)
+                        a += bc4(cf[d][u]) * ld4(e + u * R);
+                    gv = d == 0 ? a : gv * a;
+                }
+                st4(g + j, gv);
+            }
+            for (; j < b1; j++) {
+                double gs = 0.0;
+                for (Py_ssize_t d = 0; d < n; d++) {
+                    const double *e = et[d] + j;
+                    double a = cf[d][0] * e[0];
+                    for (int64_t u = 1; u < s->L[d]; u++)
+                        a += cf[d][u] * e[u * R];
+                    gs = d == 0 ? a : gs * a;
+                }
+                g[j] = gs;
+            }
+        }
+    }
+}
+
+static PyObject *py_panels(PyObject *self, PyObject *args) {
+    /* panels(G_list, E_list, starts (R, n), ok (R,), L (n,), B) */
+    PyObject *oG, *oE, *ost, *ook, *oL;
+    Py_ssize_t Bp;
+    if (!PyArg_ParseTuple(args, "OOOOOn:panels", &oG, &oE, &ost, &ook, &oL, &Bp))
+        return NULL;
+    const char *fn = "panels";
+    buf_t B[3] = {{{0}}}, EB[MAX_DIM] = {{{0}}}, *GB = NULL;
+    double **Gp = NULL, *ET = NULL, *acc = NULL;
+    const double *Ep[MAX_DIM];
+    int64_t mm[MAX_DIM];
+    PyObject *ret = NULL, *gseq = NULL, *eseq = PySequence_Fast(oE, "_dlcore.panels: E must be a list");
+    Py_ssize_t np_ = 0;
+    if (!eseq)
+        return NULL;
+    gseq = PySequence_Fast(oG, "_dlcore.panels: G must be a list");
+    if (!gseq)
+        goto done;
+    Py_ssize_t n = PySequence_Fast_GET_SIZE(eseq);
+    np_ = PySequence_Fast_GET_SIZE(gseq);
+    if (n < 1 || n > MAX_DIM || Bp < 1) {
+        PyErr_Format(PyExc_ValueError, "_dlcore.panels: need 1 <= n <= %d factor arrays and "
+                     "B >= 1", MAX_DIM);
+        goto done;
+    }
+    if (get_buf(fn, oL, &B[0], 0, n * 8, 8, "L") || get_buf(fn, ook, &B[1], 0, -1, 1, "ok"))
+        goto done;
+    Py_ssize_t R = B[1].b.len;
+    if (get_buf(fn, ost, &B[2], 0, R * n * 8, 8, "starts"))
+        goto done;
+    const int64_t *L = B[0].b.buf, *st = B[2].b.buf;
+    const uint8_t *ok = B[1].b.buf;
+    Py_ssize_t sum_m = 0;
+    for (Py_ssize_t d = 0; d < n; d++) {
+        PyObject *e = PySequence_Fast_GET_ITEM(eseq, d);
+        if (get_buf(fn, e, &EB[d], 0, -1, 8, "E[d]"))
+            goto done;
+        if (EB[d].b.ndim != 2 || EB[d].b.shape[0] != R) {
+            PyErr_Format(PyExc_ValueError, "_dlcore.panels: E[%zd] must be (%zd, m)", d, R);
+            goto done;
+        }
+        mm[d] = EB[d].b.shape[1];
+        if (L[d] < 1 || L[d] > mm[d]) {
+            PyErr_Format(PyExc_ValueError, "_dlcore.panels: box %lld does not fit %lld nodes",
+                         (long long)L[d], (long long)mm[d]);
+            goto done;
+        }
+        Ep[d] = EB[d].b.buf;
+        sum_m += mm[d];
+    }
+    for (Py_ssize_t r = 0; r < R; r++)
+        for (Py_ssize_t d = 0; d < n && ok[r]; d++)
+            if (st[r * n + d] < 0 || st[r * n + d] > mm[d] - L[d]) {
+                PyErr_Format(PyExc_ValueError, "_dlcore.panels: row %zd: box start %lld outside "
+                             "0..%lld in dimension %zd", r, (long long)st[r * n + d],
+                             (long long)(mm[d] - L[d]), d);
+                goto done;
+            }
+    if (np_ * Bp > R - 1) {                           /* rows b0 + 1 + i, columns j < b1 */
+        PyErr_Format(PyExc_ValueError, "_dlcore.panels: %zd panels of %zd rows need %zd rows of "
+                     "E, got %zd", np_, Bp, np_ * Bp + 1, R);
+        goto done;
+    }
+    GB = calloc((size_t)np_ + 1, sizeof(buf_t));
+    Gp = calloc((size_t)np_ + 1, sizeof(double *));
+    ET = malloc(sizeof(double) * (size_t)(sum_m * R + 1));
+    acc = malloc(sizeof(double) * (size_t)(np_ * Bp + 1));
+    if (!GB || !Gp || !ET || !acc) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    for (Py_ssize_t p = 0; p < np_; p++) {
+        if (get_buf(fn, PySequence_Fast_GET_ITEM(gseq, p), &GB[p], 1, Bp * (p + 1) * Bp * 8, 8,
+                    "a panel"))
+            goto done;
+        Gp[p] = GB[p].b.buf;
+    }
+    pan_t s = {Gp, Ep, st, L, mm, ok, n, R, Bp, np_, ET, acc};
+    Py_BEGIN_ALLOW_THREADS
+    dl_panels(&s);
+    Py_END_ALLOW_THREADS
+    ret = Py_None;
+    Py_INCREF(ret);
+done:
+    if (GB)
+        release_all(GB, (size_t)np_);
+    free(GB);
+    free(Gp);
+    free(ET);
+    free(acc);
+    release_all(B, 3);
+    release_all(EB, MAX_DIM);
+    Py_XDECREF(gseq);
+    Py_DECREF(eseq);
+    return ret;
+}
+
 static PyMethodDef methods[] = {
     {"scatter", py_scatter, METH_VARARGS,
      "scatter(W, shape, L, starts, left, right, U, coef, order, lo, touched, mark): "
@@ -960,6 +1129,8 @@ static PyMethodDef methods[] = {
     {"read_f", py_read_f, METH_VARARGS,
      "read_f(W, shape, L, starts, F, order, lo, out, threads=1): read with the left and right "
      "products formed here from the packed factors F (J, sum L)."},
+    {"panels", py_panels, METH_VARARGS,
+     "panels(G, E, starts, ok, L, B): the kernel panels of a chunk (see learning._Kernels)."},
     {"read", py_read, METH_VARARGS,
      "read(W, shape, L, starts, left, right, order, lo, out): out_j = W[box_j]^T S_loc_j."},
     {NULL, NULL, 0, NULL}};

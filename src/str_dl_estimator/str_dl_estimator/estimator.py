@@ -259,7 +259,10 @@ class EstimatorBank:
         the block), and no (K, L^n) activation array is ever built.  A group of one
         sample is padded to two rows: BLAS takes another kernel (gemv) for a single row,
         and with at least two rows each row's products do not depend on the other rows
-        (OpenBLAS), so a run gives the same numbers alone or inside a larger batch.
+        (OpenBLAS, on the CPUs where that holds), so a run gives the same numbers alone or
+        inside a larger batch.  With the C loops (native.py, the default where built) the
+        box is walked in place and every sample's sum is computed on its own, in one
+        order: the same numbers alone or in a batch on any CPU, and no gathered blocks.
         Same terms as ``update``, summed in another order: equal to rounding (~1e-15
         relative).
         """

@@ -93,16 +93,27 @@ is never materialised.  Only Wbar is, as the weighted sum above.  Eq. 5 in the c
 The excitation (max of s_i over the core of each box) groups the samples by their
 nearest node: one maximum per group, one maximum.at.  The in-domain masses use one
 matrix product per distinct box over the whole run.
+C loops (native.py, the extension _dlcore built by setup.py; numpy as above when it is
+not built).  The What read and the scatter walk each box in place, row by row (the
+nodes of the last dimension with their n outputs are contiguous in W), one group of
+samples per box, register-blocked and on two threads (each node's sum, and each
+sample's read, computed by one thread in one order: the same numbers on one thread or
+two); the chunk's system is solved by plain forward substitution, row by row; the
+excitation takes the same products and maxima as numpy (equal exactly); the masses
+form the box products from the factors.  Equal to the numpy paths to ~1e-15 relative
+(tested to 1e-12).  At 60,000 samples the learning takes ~0.9 s instead of ~1.9 s.
 Memory: one weight matrix, plus O(K n) arrays and O(_CHUNK x box) temporaries
-(1.6 x N*n*8 at 12^5 on 600 samples).  The kernel panels, the solve's blocks and the
-What reads have fixed shapes (zero-padded past the data), because BLAS results
-depend on the matrix shape.  This keeps xhat of a run bit-identical to the xhat of
-any prefix of it, for both paths (tested on the committed healthy bag; it rests on
-OpenBLAS computing a row of a product of >= 2 rows the same whatever the other
-rows, and on the solve not pivoting: its off-diagonal entries, at most ~Ts alpha in
-size, stay below 1, as at the default gains and Ts = 0.12).  The blocked and the
-per-step path agree to ~1e-15 relative (the same recurrence summed in another order;
-tested to 1e-12, the excitation exactly).
+(1.6 x N*n*8 at 12^5 on 600 samples).  The kernel panels and the solve's blocks have
+fixed shapes (zero-padded past the data), because BLAS results depend on the matrix
+shape, and the C read computes each sample on its own.  This keeps xhat of a run
+bit-identical to the xhat of any prefix of it (tested on the committed healthy bag;
+it also rests on the solve not pivoting: its off-diagonal entries, at most ~Ts alpha
+in size, stay below 1, as at the default gains and Ts = 0.12).  The numpy fallback
+reads What with one product per box over that box's samples: bit for bit only where
+OpenBLAS computes a row of a product of >= 2 rows the same whatever the other rows
+(not on every CPU; elsewhere to rounding).  The blocked and the per-step path agree to
+~1e-15 relative (the same recurrence summed in another order; tested to 1e-12, the
+excitation exactly).
 Against the plain per-step loop (every step: S on the box, What[box] +=
 S (x) U, read What[box]), the results agree up to floating-point summation order,
 ~1e-15 relative.  ``train_dense`` is the plain reference that evaluates every node
@@ -590,8 +601,16 @@ class _Kernels:
         starts, F, m, n_samples = self._args
         buf = self._buf if buf is None else buf
         B, C = _PANEL, _CHUNK
-        E = _extended(np.arange(c0 - 1, c0 + C), starts, F, m)       # n x (C + 1, m)
+        rows = np.arange(c0 - 1, c0 + C)
+        E = _extended(rows, starts, F, m)                             # n x (C + 1, m)
         panels = self.views(c0, buf)
+        if native.core is not None:      # the same sums over each row's box only, in C
+            ok = (rows >= 0) & (rows < n_samples)
+            st = np.zeros((rows.size, starts.shape[1]), np.int64)
+            st[ok] = starts[rows[ok]]
+            native.core.panels(panels, E, st, ok.view(np.uint8),
+                               _i64([f.shape[1] for f in F]), B)
+            return panels
         for G, b0 in zip(panels, range(0, C, B)):
             b1 = b0 + B
             T1 = self._tmp[:B * b1].reshape(B, b1)

@@ -4,7 +4,8 @@ built by setup.py) and the small helpers that call them.
 ``core`` is the extension module, or None when it is not built (no C compiler at install
 time): every caller then takes its numpy path, which computes the same quantities (equal
 to rounding, ~1e-15 relative; the excitation exactly).  Tests set ``core = None`` to run the
-numpy paths.  ``require()`` is for a workspace that must have it (the repo's set-up checks).
+numpy paths, and so does every process started with ``STR_DL_NATIVE=0`` in its environment.
+``require()`` is for a workspace that must have it (the repo's set-up checks).
 
 Each function of ``_dlcore`` checks every size and box position it is given and raises
 ValueError / TypeError instead of reading or writing out of bounds; the loops release the
@@ -24,6 +25,8 @@ try:
     from . import _dlcore as core
 except ImportError:                # built without a C compiler: the numpy paths
     core = None
+if os.environ.get("STR_DL_NATIVE", "1").strip() == "0":
+    core = None                    # asked for the numpy paths (comparisons, debugging)
 
 
 def available() -> bool:
@@ -33,8 +36,7 @@ def available() -> bool:
 
 def require() -> None:
     """Raise ImportError with the reason when the C extension is not built."""
-    if core is None:
-        from . import _dlcore  # noqa: F401  (raises the ImportError that says why)
+    from . import _dlcore  # noqa: F401  (raises the ImportError that says why)
 
 
 def threads() -> int:

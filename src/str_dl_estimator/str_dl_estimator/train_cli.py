@@ -60,7 +60,7 @@ from pathlib import Path
 import numpy as np
 from str_driver.fsutil import atomic_write
 
-from . import learning, modes
+from . import learning, modes, native
 from .estimator import DEFAULT_DOMAIN_FRACTION, EstimatorBank
 from .forking import fork_call
 from .lattice import DEFAULT_M, DEFAULT_MARGIN, DEFAULT_TRUNCATION, DEFAULT_WIDTH_FACTOR, Lattice
@@ -74,6 +74,7 @@ PROG = 'train'
 LOOP_LEN = 120              # one reference loop (6 moves x 20 samples)
 EVAL_SKIP = 120             # estimator error: samples after the first loop of each bag
 CHECK_SPLIT_MIN = 20_000    # the check is split over two processes from 2 x this many samples
+CHECK_FORK_MIN = 20_000     # the check runs in a child beside the writing from this many
 AXES = ('x', 'y', 'z')
 TIP = slice(2, 5)           # columns x, y, z of the state (u1, u2, x, y, z)
 
@@ -260,6 +261,28 @@ def _check_B(B, ts, n):
     return Bm
 
 
+def _check(w, X, segments, pos_in_bag, bar: Progress):
+    """Eq. 6 with the averaged weights on the training data, a fresh start per segment:
+    (tip errors of the samples >= EVAL_SKIP into their bag, in-domain flags)."""
+    bank = EstimatorBank([w], domain_fraction=DEFAULT_DOMAIN_FRACTION)
+    K = X.shape[0]
+    if native.available():           # the C box sums run on two threads themselves
+        wbar = bank.wbar_s(X)
+    else:                            # numpy: the rows in two halves, one in a forked child
+        half = K // 2 if K >= 2 * CHECK_SPLIT_MIN else K
+        side = fork_call(bank.wbar_s, X[half:], enabled=half < K)
+        wbar = np.concatenate([bank.wbar_s(X[:half]), side.result()])
+    est_err, est_dom, done = [], [], 0
+    for s0, s1 in segments:
+        r = bank.series(X[s0:s1], wbar=wbar[s0:s1])
+        keep = pos_in_bag[s0:s1] >= EVAL_SKIP
+        est_err.append(r.error[keep][:, 0][:, TIP])
+        est_dom.append(r.in_domain[:, 0])
+        done += s1 - s0
+        bar.update(done, K, 'checking')
+    return np.concatenate(est_err), np.concatenate(est_dom)
+
+
 def run(args, bar: Progress) -> dict:
     t_start = time.perf_counter()
     n = 5
@@ -334,23 +357,9 @@ def run(args, bar: Progress) -> dict:
 
     w = weights_from_result(result, bag_paths=args.bags, B=args.B)
 
-    # check: Eq. 6 with the averaged weights on the training data (fresh start per segment)
-    # (W̄ᵀS of the rows in two halves, one in a forked child: rows are independent)
-    bank = EstimatorBank([w], domain_fraction=DEFAULT_DOMAIN_FRACTION)
-    half = K // 2 if K >= 2 * CHECK_SPLIT_MIN else K
-    side = fork_call(bank.wbar_s, X[half:], enabled=half < K)
-    wbar = np.concatenate([bank.wbar_s(X[:half]), side.result()])
-    est_err, est_dom, done = [], [], 0
-    for s0, s1 in segments:
-        r = bank.series(X[s0:s1], wbar=wbar[s0:s1])
-        keep = pos_in_bag[s0:s1] >= EVAL_SKIP
-        est_err.append(r.error[keep][:, 0][:, TIP])
-        est_dom.append(r.in_domain[:, 0])
-        done += s1 - s0
-        bar.update(done, K, 'checking')
-    est_err = np.concatenate(est_err)
-    est_dom = np.concatenate(est_dom)
-    bar.done()
+    # check: Eq. 6 with the averaged weights on the training data (fresh start per segment),
+    # in a forked child while the weights are serialised, verified and written here
+    check = fork_call(_check, w, X, segments, pos_in_bag, bar, enabled=K >= CHECK_FORK_MIN)
 
     # never write weights the loader would reject: serialise, load back, then write
     buf = io.BytesIO()
@@ -371,6 +380,8 @@ def run(args, bar: Progress) -> dict:
         raise TrainError(f'{out}: cannot write the weights file ({exc.strerror or exc})') from None
 
     modes.finish_mode_training(args, out)
+    est_err, est_dom = check.result()
+    bar.done()
     last = slice(max(0, K - LOOP_LEN), K)
     ident = _axis_stats(result.error[last, TIP])
     ident['samples'] = [last.start + 1, K]
