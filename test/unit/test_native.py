@@ -122,24 +122,6 @@ def test_excitation_is_exactly_numpys(monkeypatch, bag):
         assert np.count_nonzero(ref) > 0
 
 
-@pytest.mark.parametrize("chunk", [(1024, 64), (128, 32), (12, 4)])
-def test_kernel_panels_equal_numpy(monkeypatch, bag, chunk):
-    X, lat = bag
-    monkeypatch.setattr(learning, "_CHUNK", chunk[0])
-    monkeypatch.setattr(learning, "_PANEL", chunk[1])
-    starts, F, _ = lat.local_factors_arrays(X)
-    kern = learning._Kernels(starts, F, lat.m, X.shape[0])
-    starts_of_chunks = list(range(0, X.shape[0], chunk[0]))
-    for c0 in sorted({starts_of_chunks[0], starts_of_chunks[min(1, len(starts_of_chunks) - 1)],
-                      starts_of_chunks[-1]}):
-        ref, got = numpy_and_c(monkeypatch, lambda: [p.copy() for p in kern.panels(c0)])
-        assert len(got[1]) == len(ref) > 0
-        for a, b in zip(got[1], ref):
-            assert a.shape == b.shape
-            assert rel(a, b) < 1e-13
-        assert np.count_nonzero(ref[0]) > 0
-
-
 @pytest.mark.parametrize("chunk", [None, (128, 32), (12, 4)])
 @pytest.mark.parametrize("P", [None, np.diag([2.0, 1, 1, 1, 1]) + 0.3 * np.eye(5, k=1)
                                + 0.3 * np.eye(5, k=-1)])

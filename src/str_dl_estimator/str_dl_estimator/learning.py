@@ -601,16 +601,8 @@ class _Kernels:
         starts, F, m, n_samples = self._args
         buf = self._buf if buf is None else buf
         B, C = _PANEL, _CHUNK
-        rows = np.arange(c0 - 1, c0 + C)
-        E = _extended(rows, starts, F, m)                             # n x (C + 1, m)
+        E = _extended(np.arange(c0 - 1, c0 + C), starts, F, m)       # n x (C + 1, m)
         panels = self.views(c0, buf)
-        if native.core is not None:      # the same sums over each row's box only, in C
-            ok = (rows >= 0) & (rows < n_samples)
-            st = np.zeros((rows.size, starts.shape[1]), np.int64)
-            st[ok] = starts[rows[ok]]
-            native.core.panels(panels, E, st, ok.view(np.uint8),
-                               _i64([f.shape[1] for f in F]), B)
-            return panels
         for G, b0 in zip(panels, range(0, C, B)):
             b1 = b0 + B
             T1 = self._tmp[:B * b1].reshape(B, b1)
