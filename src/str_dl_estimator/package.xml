@@ -7,6 +7,8 @@
   <maintainer email="str-team@example.com">STR fault monitor team</maintainer>
   <license>Apache-2.0</license>
 
+  <build_depend>python3-dev</build_depend>
+
   <exec_depend>rclpy</exec_depend>
   <exec_depend>str_msgs</exec_depend>
   <exec_depend>str_driver</exec_depend>
