@@ -22,6 +22,13 @@ def test_the_extension_is_built_here():
     native.require()
     assert native.available()
     assert native.threads() in (1, 2)
+    try:
+        native.set_threads(1)                   # what evaluate --jobs 2 workers set
+        assert native.threads() == 1
+        native.set_threads(7)
+        assert native.threads() == 2
+    finally:
+        native.set_threads(None)
 
 
 GEOMETRIES = [  # (lattice shape, box sizes)

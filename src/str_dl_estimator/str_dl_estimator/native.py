@@ -39,8 +39,21 @@ def require() -> None:
     from . import _dlcore  # noqa: F401  (raises the ImportError that says why)
 
 
+_THREADS: int | None = None     # set_threads(); None: from the cores
+
+
+def set_threads(n: int | None) -> None:
+    """Threads of the box loops in this process (1 or 2; None: from the cores).  A pool of
+    worker processes that already fills the cores (``evaluate --jobs 2``) sets 1."""
+    global _THREADS
+    _THREADS = None if n is None else max(1, min(2, int(n)))
+
+
 def threads() -> int:
-    """Threads for the box loops: 2 when this process may run on 2 or more cores."""
+    """Threads for the box loops: set_threads(), else 2 when this process may run on 2 or
+    more cores."""
+    if _THREADS is not None:
+        return _THREADS
     try:
         n = len(os.sched_getaffinity(0))
     except (AttributeError, OSError):

@@ -19,6 +19,7 @@ import os
 import sys
 import time
 
+from str_dl_estimator import native
 from str_dl_estimator.forking import single_threaded
 
 from .offline import evaluate_run, run_estimators
@@ -43,6 +44,7 @@ def _init(ctx: dict) -> None:
 
 def _task(bags):
     c = _CTX
+    native.set_threads(c.get("threads"))     # workers that fill the cores: 1 thread each
     out = []
     for run in run_estimators(bags, c["w"], c["B"]):
         ev = evaluate_run(run, c["th"], clear_samples=c["clear"], latch=c["latch"])
@@ -91,6 +93,7 @@ def evaluate_bags(bags, w, B, th, paper_th=None, *, clear_samples=10, latch=Fals
     try:
         tasks = [bags[i:i + BAGS_PER_TASK] for i in range(0, len(bags), BAGS_PER_TASK)]
         jobs = max(1, min(int(jobs), len(tasks)))
+        _CTX["threads"] = None if jobs == 1 else max(1, default_jobs() // jobs)
         if jobs == 1:
             it = map(_task, tasks)
             pool = None
