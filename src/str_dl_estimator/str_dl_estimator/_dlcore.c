@@ -242,6 +242,28 @@ static inline int64_t base_of(const geo_t *g, const int64_t *start) {
     return b;
 }
 
+/* The arguments both box loops start with: the lattice shape (B[0]), the box sizes (B[1]),
+ * the (J, k) array that sets J and k (B[2]: U of scatter, out of read); then the geometry
+ * and W (B[3], N x k).  0, or -1 with the error set. */
+static int box_args(const char *fn, PyObject *osh, PyObject *oL, PyObject *ojk, int jk_writable,
+                    PyObject *oW, int W_writable, buf_t *B, geo_t *g, Py_ssize_t *J) {
+    if (get_buf(fn, osh, &B[0], 0, -1, 8, "shape"))
+        return -1;
+    Py_ssize_t n = B[0].b.len / 8;
+    if (get_buf(fn, oL, &B[1], 0, n * 8, 8, "L")
+        || get_buf(fn, ojk, &B[2], jk_writable, -1, 8, jk_writable ? "out" : "U"))
+        return -1;
+    const int64_t *shape = B[0].b.buf, *L = B[1].b.buf;
+    Py_ssize_t k = B[2].b.ndim == 2 ? B[2].b.shape[1] : 0;
+    *J = B[2].b.ndim == 2 ? B[2].b.shape[0] : 0;
+    if (geo_init(fn, g, shape, L, n, k))
+        return -1;
+    Py_ssize_t N = 1;
+    for (Py_ssize_t d = 0; d < n; d++)
+        N *= shape[d];
+    return get_buf(fn, oW, &B[3], W_writable, N * k * 8, 8, "W");
+}
+
 /* ---- scatter ------------------------------------------------------------------------- */
 
 typedef struct {
@@ -361,21 +383,15 @@ static PyObject *py_scatter(PyObject *self, PyObject *args) {
     PyObject *ret = NULL;
     geo_t g = {0};
     scat_t w[2] = {{0}};
-    if (get_buf(fn, osh, &B[0], 0, -1, 8, "shape"))
+    Py_ssize_t J = 0;
+    if (box_args(fn, osh, oL, oU, 0, oW, 1, B, &g, &J))
         goto done;
-    Py_ssize_t n = B[0].b.len / 8;
-    if (get_buf(fn, oL, &B[1], 0, n * 8, 8, "L") || get_buf(fn, oU, &B[2], 0, -1, 8, "U"))
-        goto done;
+    const Py_ssize_t n = g.n, k = g.k;
     const int64_t *shape = B[0].b.buf, *L = B[1].b.buf;
-    Py_ssize_t k = B[2].b.ndim == 2 ? B[2].b.shape[1] : 0;
-    Py_ssize_t J = B[2].b.ndim == 2 ? B[2].b.shape[0] : 0;
-    if (geo_init(fn, &g, shape, L, n, k))
-        goto done;
     Py_ssize_t N = 1;
     for (Py_ssize_t d = 0; d < n; d++)
         N *= shape[d];
-    if (get_buf(fn, oW, &B[3], 1, N * k * 8, 8, "W")
-        || get_buf(fn, ost, &B[4], 0, J * n * 8, 8, "starts")
+    if (get_buf(fn, ost, &B[4], 0, J * n * 8, 8, "starts")
         || get_buf(fn, ol, &B[5], 0, J * g.la * 8, 8, "left")
         || get_buf(fn, orr, &B[6], 0, J * g.lb * 8, 8, "right")
         || get_buf(fn, oc, &B[7], 0, J * 8, 8, "coef")
@@ -614,21 +630,12 @@ static PyObject *read_impl(PyObject *args, int factors) {
     PyObject *ret = NULL;
     geo_t g = {0};
     read_t w[2] = {{0}};
-    if (get_buf(fn, osh, &B[0], 0, -1, 8, "shape"))
+    Py_ssize_t J = 0;
+    if (box_args(fn, osh, oL, oout, 1, oW, 0, B, &g, &J))
         goto done;
-    Py_ssize_t n = B[0].b.len / 8;
-    if (get_buf(fn, oL, &B[1], 0, n * 8, 8, "L") || get_buf(fn, oout, &B[2], 1, -1, 8, "out"))
-        goto done;
+    const Py_ssize_t n = g.n, k = g.k;
     const int64_t *shape = B[0].b.buf, *L = B[1].b.buf;
-    Py_ssize_t k = B[2].b.ndim == 2 ? B[2].b.shape[1] : 0;
-    Py_ssize_t J = B[2].b.ndim == 2 ? B[2].b.shape[0] : 0;
-    if (geo_init(fn, &g, shape, L, n, k))
-        goto done;
-    Py_ssize_t N = 1;
-    for (Py_ssize_t d = 0; d < n; d++)
-        N *= shape[d];
-    if (get_buf(fn, oW, &B[3], 0, N * k * 8, 8, "W")
-        || get_buf(fn, ost, &B[4], 0, J * n * 8, 8, "starts")
+    if (get_buf(fn, ost, &B[4], 0, J * n * 8, 8, "starts")
         || (factors ? get_buf(fn, ol, &B[5], 0, J * g.sumL * 8, 8, "F")
                     : (get_buf(fn, ol, &B[5], 0, J * g.la * 8, 8, "left")
                        || get_buf(fn, orr, &B[6], 0, J * g.lb * 8, 8, "right")))
