@@ -497,39 +497,40 @@ def _chunk_blocked(c0, c1, panels, base, er, U, xhat, X, dX, beta, eq3, upd, ts,
         for lam_v, cols in lam_groups:
             tl[cols] = ts * lam_v
         native.core.solve(list(panels), B, cn, _f64(rc[:mrow]), _f64(u0), _f64(bq[:mrow]),
-                      _f64(q3[:mrow, 0]), tl, np.ascontiguousarray(reset[:mrow], np.uint8),
-                      float(a), _f64(e_before), D[:mrow], Ez[:mrow])
+                          _f64(q3[:mrow, 0]), tl, np.ascontiguousarray(reset[:mrow], np.uint8),
+                          float(a), _f64(e_before), D[:mrow], Ez[:mrow])
         if progress is not None:
             progress(min(c1, n_samples), n_samples)
-    for b0 in range(0, C if native.core is None else 0, B):
-        if b0 >= cn:
-            break
-        b1 = b0 + B
-        G = panels[b0 // B]            # G[i, j] = S_loc(x[c0+b0+i]) . S_loc(x[c0+j-1])
-        r = rc[b0:b1] + G[:, :1] * u0                    # + ts G(k, c0-1) U[c0]
-        G *= bq[:b1]                                     # H[i, j] = G[i, j] beta[c0+j]
-        q3b = q3[b0:b1]
-        Hd = ws.hd
-        Hd[:, :B - 1] = np.tril(G[:, b0 + 1:b1], -1)     # D[p] enters row i for p < i
-        known = G[:, 1:b0 + 1] @ D[:b0] if b0 else None
-        for lam_v, cols in lam_groups:
-            tl = ts * lam_v
-            rhs = r[:, cols] if known is None else r[:, cols] + tl * known[:, cols]
-            T = eye - (tl * q3b) * Hd
-            D[b0:b1, cols] = np.linalg.solve(T, rhs * q3b)
-        # e[k+1] = a e[k] + D: a^(i-j) powers over the block; from a restart on (rare)
-        # one row at a time (the rows before it as without the restart: a segment
-        # gives the same numbers as a run that ends there)
-        Ez[b0:b1] = ws.apow @ D[b0:b1] + ws.apow1 * e_before
-        rs = np.flatnonzero(reset[b0:b1])
-        if rs.size:
-            e_prev = None
-            for i in range(b0 + int(rs[0]), b1):
-                e_prev = np.zeros(n) if reset[i] else a * e_prev + D[i]
-                Ez[i] = e_prev
-        e_before = Ez[b1 - 1]
-        if progress is not None:
-            progress(min(c0 + b1, n_samples), n_samples)
+    else:                            # numpy: blocked forward substitution
+        for b0 in range(0, C, B):
+            if b0 >= cn:
+                break
+            b1 = b0 + B
+            G = panels[b0 // B]            # G[i, j] = S_loc(x[c0+b0+i]) . S_loc(x[c0+j-1])
+            r = rc[b0:b1] + G[:, :1] * u0                    # + ts G(k, c0-1) U[c0]
+            G *= bq[:b1]                                     # H[i, j] = G[i, j] beta[c0+j]
+            q3b = q3[b0:b1]
+            Hd = ws.hd
+            Hd[:, :B - 1] = np.tril(G[:, b0 + 1:b1], -1)     # D[p] enters row i for p < i
+            known = G[:, 1:b0 + 1] @ D[:b0] if b0 else None
+            for lam_v, cols in lam_groups:
+                tl = ts * lam_v
+                rhs = r[:, cols] if known is None else r[:, cols] + tl * known[:, cols]
+                T = eye - (tl * q3b) * Hd
+                D[b0:b1, cols] = np.linalg.solve(T, rhs * q3b)
+            # e[k+1] = a e[k] + D: a^(i-j) powers over the block; from a restart on (rare)
+            # one row at a time (the rows before it as without the restart: a segment
+            # gives the same numbers as a run that ends there)
+            Ez[b0:b1] = ws.apow @ D[b0:b1] + ws.apow1 * e_before
+            rs = np.flatnonzero(reset[b0:b1])
+            if rs.size:
+                e_prev = None
+                for i in range(b0 + int(rs[0]), b1):
+                    e_prev = np.zeros(n) if reset[i] else a * e_prev + D[i]
+                    Ez[i] = e_prev
+            e_before = Ez[b1 - 1]
+            if progress is not None:
+                progress(min(c0 + b1, n_samples), n_samples)
     hi = min(c1 + 1, n_samples)                          # e[c0+1 .. c1] (c1 < n_samples)
     er[c0 + 1:hi] = Ez[:hi - c0 - 1]
     xhat[c0 + 1:hi] = X[c0 + 1:hi] + unrot(Ez[:hi - c0 - 1])
@@ -740,14 +741,14 @@ def _box_read_fixed(W5, starts, left, right, L, ids):
     later samples share its box: a run and its prefix agree (tested)."""
     k_out = W5.shape[-1]
     J, la, lb = starts.shape[0], left.shape[1], right.shape[1]
-    order = np.argsort(ids, kind="stable")
-    cuts = np.flatnonzero(np.diff(ids[order])) + 1
     if native.core is not None:                              # the same loop in C (_dlcore.c)
         out = np.empty((J, k_out))
         native.core.read(_flat(W5, k_out), _i64(W5.shape[:-1]), _i64(L), _i64(starts),
-                     _f64(left), _f64(right), order.astype(np.int64),
-                     _i64(np.concatenate(([0], cuts, [J]))), out, native.threads())
+                         _f64(left), _f64(right), *native.box_groups(ids), out,
+                         native.threads())
         return out
+    order = np.argsort(ids, kind="stable")
+    cuts = np.flatnonzero(np.diff(ids[order])) + 1
     lo = np.concatenate(([0], cuts)).tolist()
     hi = np.concatenate((cuts, [J])).tolist()
     ls = np.zeros((J + 1, la))                           # one spare zero row for padding
@@ -803,16 +804,16 @@ def _box_scatter(W5, starts, left, right, U, coef, L, touched=None, mark=None):
     shp = L + (U.shape[1],)
     keys = np.asarray(starts, dtype=np.int64)
     flat = np.ravel_multi_index(tuple(keys.T), tuple(int(v) + 1 for v in keys.max(axis=0)))
-    order = np.argsort(flat, kind="stable")
-    cuts = np.flatnonzero(np.diff(flat[order])) + 1
     if native.core is not None:                              # the same loop in C (_dlcore.c)
         k_out = U.shape[1]
         tm = None if touched is None else _flat(touched).view(np.uint8)
         mk = None if touched is None else np.ascontiguousarray(mark, dtype=np.uint8)
         native.core.scatter(_flat(W5, k_out), _i64(W5.shape[:-1]), _i64(L), _i64(starts),
-                        _f64(left), _f64(right), _f64(U), _f64(coef), order.astype(np.int64),
-                        _i64(np.concatenate(([0], cuts, [J]))), tm, mk, native.threads())
+                            _f64(left), _f64(right), _f64(U), _f64(coef),
+                            *native.box_groups(flat), tm, mk, native.threads())
         return
+    order = np.argsort(flat, kind="stable")
+    cuts = np.flatnonzero(np.diff(flat[order])) + 1
     lo = np.concatenate(([0], cuts)).tolist()
     hi = np.concatenate((cuts, [J])).tolist()
     coef = np.asarray(coef, dtype=np.float64)[order]
@@ -888,8 +889,7 @@ def _excitation(exc, lat, starts, nearest, F, L, rc) -> None:
     if native.core is not None:                              # the same maxima in C (_dlcore.c)
         ids = np.ravel_multi_index(tuple(np.asarray(nearest, np.int64).T), tuple(lat.shape))
         native.core.excitation(exc, _i64(lat.shape), _i64(L), _i64(rc), _i64(starts),
-                           _i64(nearest), [_f64(f) for f in F],
-                           np.argsort(ids, kind="stable").astype(np.int64))
+                               _i64(nearest), [_f64(f) for f in F], native.box_groups(ids)[0])
         return
     vs = []
     for d, f in enumerate(F):                                         # (K, 2 rc + 1) each

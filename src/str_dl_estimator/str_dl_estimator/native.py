@@ -82,7 +82,7 @@ def box_groups(ids):
     ids = np.asarray(ids)
     order = np.argsort(ids, kind="stable")
     cuts = np.flatnonzero(np.diff(ids[order])) + 1
-    return order.astype(np.int64), i64(np.concatenate(([0], cuts, [ids.size])))
+    return order.astype(np.int64, copy=False), i64(np.concatenate(([0], cuts, [ids.size])))
 
 
 def read_factors(W, shape, L, starts, F, ids):

@@ -44,7 +44,8 @@ def _init(ctx: dict) -> None:
 
 def _task(bags):
     c = _CTX
-    native.set_threads(c.get("threads"))     # workers that fill the cores: 1 thread each
+    if c.get("threads") is not None:         # workers that fill the cores: 1 thread each
+        native.set_threads(c["threads"])
     out = []
     for run in run_estimators(bags, c["w"], c["B"]):
         ev = evaluate_run(run, c["th"], clear_samples=c["clear"], latch=c["latch"])
