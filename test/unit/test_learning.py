@@ -287,7 +287,7 @@ def test_input_validation():
 _FORK_SCRIPT = r'''
 import sys
 import numpy as np
-from str_dl_estimator import forking, learning
+from str_dl_estimator import forking, learning, native
 from str_dl_estimator.lattice import Lattice
 from str_driver import bagio
 X = bagio.read_states(sys.argv[1]).X
@@ -310,7 +310,8 @@ for name, kw in (("plain", {}), ("fork", {"fork": True})):
     out.update({f"{name}_{k}": getattr(r, k) for k in ("xhat", "indices", "values",
                                                            "excitation")})
     out[f"{name}_dref"] = np.array(r.domain_reference)
-    assert len(forks) == (2 if kw else 0), forks           # excitation + panel feed
+    # excitation, + the panel feed on the numpy path (the C solve forms the kernel itself)
+    assert len(forks) == ((1 if native.available() else 2) if kw else 0), forks
 real = learning._chunk_inputs
 def dying(kern, c0, slot=None):                            # the child fails at chunk 3
     if slot is not None and c0 >= 3 * learning._CHUNK:
@@ -324,18 +325,22 @@ np.savez(sys.argv[2], **out)
 '''
 
 
-def test_fork_gives_the_same_numbers(tmp_path):
+@pytest.mark.parametrize("native_loops", ["1", "0"])
+def test_fork_gives_the_same_numbers(tmp_path, native_loops):
     """train(fork=True) -- the excitation and the chunks' kernel panels computed by
     forked children beside the learning (what the train command does) -- equals the
     single-process path bit for bit, also when the panel child dies half-way (the
     learning goes on computing them itself).  Run in a fresh single-threaded process,
-    where forking is allowed."""
+    where forking is allowed; with the C loops (one child: the C solve forms the kernel
+    itself, no panel feed) and with the numpy ones (STR_DL_NATIVE=0: two children)."""
+    import os
     import subprocess
     import sys
     out = tmp_path / "r.npz"
     p = subprocess.run([sys.executable, "-c", _FORK_SCRIPT,
                         str(ROOT / "bags" / "healthy_train"), str(out)],
-                       capture_output=True, text=True, timeout=120)
+                       capture_output=True, text=True, timeout=120,
+                       env={**os.environ, "STR_DL_NATIVE": native_loops})
     assert p.returncode == 0, p.stderr[-2000:]
     r = np.load(out)
     for other in ("fork", "dying"):

@@ -150,6 +150,54 @@ def test_training_equals_the_numpy_path(monkeypatch, bag, chunk, P):
     assert abs(r.domain_reference - ref.domain_reference) <= 1e-12 * ref.domain_reference
 
 
+@pytest.mark.parametrize("n, m, truncation", [(5, 12, 1.5), (5, 12, 3.5), (3, 7, 1.5),
+                                             (4, 6, 3.0), (2, 9, 2.5)])
+def test_training_equals_the_numpy_path_on_other_geometries(monkeypatch, n, m, truncation):
+    # the C solve's written-out loops serve 5 dimensions with boxes of 5; these take its
+    # general loops (other n, other box sizes), across chunks of 100 samples
+    X = limit_cycle(n=n)
+    lat = Lattice.from_data(X, m=m, truncation=truncation)
+    assert not (n == 5 and all(lat.box == 5))
+    monkeypatch.setattr(learning, "_CHUNK", 100)
+    monkeypatch.setattr(learning, "_PANEL", 20)
+    ref, got = numpy_and_c(monkeypatch, lambda: learning.train(X, 0.12, lattice=lat,
+                                                               segments=[(0, 250), (250, 600)]))
+    np.testing.assert_array_equal(got[1].xhat, got[2].xhat)
+    assert rel(got[2].xhat, ref.xhat) < 1e-12
+    assert rel(got[2].values, ref.values) < 1e-12
+    np.testing.assert_array_equal(got[2].indices, ref.indices)
+
+
+def solve_k_args(cn=6, c0=2):
+    """A valid solve_k call: 2-D lattice (6, 9), boxes (4, 3), 10 samples."""
+    shape, L = (6, 9), (4, 3)
+    rng = np.random.default_rng(3)
+    K, n = 10, 2
+    starts, F, _ = random_terms(rng, shape, L, K, 3, n)
+    return [np.array(shape, np.int64), np.array(L, np.int64), starts, np.concatenate(F, 1),
+            c0, cn, rng.standard_normal((cn, n)), np.zeros(n), -np.ones(cn), np.ones(cn),
+            np.full(n, 0.1), np.zeros(cn, np.uint8), 0.5, np.zeros(n), np.empty((cn, n)),
+            np.empty((cn, n))]
+
+
+@pytest.mark.parametrize("change, match", [
+    (lambda a: a.__setitem__(4, 5), r"rows 5\.\.10 are outside the 10 samples"),
+    (lambda a: a.__setitem__(4, -1), "outside"),
+    (lambda a: a.__setitem__(2, a[2] + np.array([3, 0])), "outside 0..2"),
+    (lambda a: a.__setitem__(3, a[3][:, :6].copy()), "F has"),
+    (lambda a: a.__setitem__(6, np.zeros((5, 2))), "rc has"),
+    (lambda a: a.__setitem__(1, np.array([7, 3], np.int64)), "does not fit"),
+    (lambda a: a.__setitem__(14, np.empty((6, 2), np.float32)), "D has"),
+])
+def test_bad_solve_k_calls_raise(change, match):
+    args = solve_k_args()
+    native.core.solve_k(*args)                                  # the valid call runs
+    assert np.all(np.isfinite(args[14]))
+    change(args)
+    with pytest.raises(ValueError, match=match):
+        native.core.solve_k(*args)
+
+
 def test_eq6_box_sums_equal_numpy(monkeypatch):
     X = limit_cycle()
     w = weights_from_result(learning.train(X, 0.12))

@@ -1,5 +1,6 @@
 /*
- * str_dl_estimator._dlcore: the two box loops of the learning (learning.py), in C.
+ * str_dl_estimator._dlcore: the loops of the learning (learning.py) and of Eq. 6's box sums
+ * (estimator.py), in C.
  *
  * W is the weight matrix (N, k) of a lattice of shape m_0 x ... x m_{n-1} (C order, node
  * major: the k outputs of a node are contiguous).  A sample's box activation S_loc is the
@@ -9,15 +10,20 @@
  *
  *   scatter:  W[box] += sum_j coef_j S_loc_j (x) U_j      (terms with coef_j != 0)
  *             and touched[box] = 1 for the groups with any mark_j
- *   read:     out_j = W[box]^T S_loc_j                       (every row j)
+ *   read:     out_j = W[box]^T S_loc_j                       (every row j; read_f: left and
+ *             right formed here from the packed factors)
+ *   solve_k:  a chunk's Eqs. 3-4 by forward substitution, the kernel entries
+ *             S_loc(x_k) . S_loc(x_p) formed from the 1-D factors in the loop
+ *   excitation: max of each node's activation over the samples
  *
  * numpy does the same with one matrix product per box and a strided copy of the box; here
  * the box is walked in place, row by row (a row: the L_{n-1} nodes of the last dimension
  * with their k outputs, contiguous in W), each row loaded once per group.  Sums run in a
  * fixed order: a row's value for one sample in `read` does not depend on the other rows of
- * its group (a run and any prefix of it give the same numbers), and products are not
- * contracted into FMAs (-ffp-contract=off), so the avx2 clone and the baseline one give the
- * same numbers.  The buffers come through the buffer protocol (C-contiguous numpy arrays);
+ * its group (a run and any prefix of it give the same numbers), and no result depends on
+ * the thread count.  The avx2/FMA clone of a loop contracts products into fused
+ * multiply-adds (-ffp-contract=fast), the baseline clone does not: the two agree to
+ * rounding.  The buffers come through the buffer protocol (C-contiguous numpy arrays);
  * every size and box position is checked here, so a wrong call raises instead of writing out
  * of bounds.  The GIL is released in the loops.
  */
@@ -695,111 +701,286 @@ static PyObject *py_read(PyObject *self, PyObject *args) { return read_impl(args
 
 static PyObject *py_read_f(PyObject *self, PyObject *args) { return read_impl(args, 1); }
 
-/* ---- solve --------------------------------------------------------------------------- */
+/* ---- solve_k: the same system with the kernel computed in the loop ------------------ */
 
 /* The chunk's Eqs. 3-4 as one unit lower-triangular system (learning._chunk_blocked), by
  * plain forward substitution, row by row:
  *   D[i] = q3[i] (rc[i] + G[i, 0] u0 + tl (x) sum_{p < i} G[i, p+1] bq[p+1] D[p])
  *   e[i] = 0 if reset[i] else a e[i-1] + D[i]      (e[-1] = e_before)
- * G[i, :] is row i % B of panel i / B (panel b: B rows of (b + 1) B columns). */
+ * with G[i, p+1] = S_loc(x[c0+i]) . S_loc(x[c0+p]) (G[i, 0] with x[c0-1]; 0 when c0 = 0)
+ * formed here from the 1-D factors (numpy computes it as kernel panels):
+ * G = prod_d sum_t f_{k,d}(t) E_d[s_{k,d} + t, col], E_d (m_d, W) the factors
+ * of the chunk's samples (column c: sample c0-1+c) placed at their box indices, zero
+ * elsewhere.  Four columns at a time; the update terms enter as DTb[o, col] =
+ * bq[col] D[col-1, o], zero until row col-1 is solved, so the columns past the row add
+ * exact zeros.  Every entry is computed alone (no BLAS): the numbers of a row do not depend
+ * on the chunk's length. */
 typedef struct {
-    const double **panel;
-    Py_ssize_t B, cn, n;
+    Py_ssize_t n, cn, W, c0;
+    const int64_t *starts, *L;
+    const double *F;                   /* (K, sumL) packed factors */
+    Py_ssize_t sumL;
     const double *rc, *u0, *bq, *q3, *tl, *e_before;
     const uint8_t *reset;
     double a;
     double *D, *Ez;
-} solve_t;
+    double *E[MAX_DIM];                /* (m_d, W) each */
+    double *DTb;                       /* (n, W) */
+    int32_t *qlo, *qhi;                /* (W / 4, n): box starts' range over columns 4q+1.. */
+} solvek_t;
 
-__attribute__((target_clones("arch=x86-64-v3", "default")))
-void dl_solve(solve_t *s) {
-    const Py_ssize_t n = s->n, B = s->B;
-    double acc[MAX_DIM], e[MAX_DIM];
+/* One row's view of the chunk: its factors, the rows s_{k,d} of every E_d, the overlap
+ * window of its box starts (lo < start < hi), its sums over the columns so far. */
+typedef struct {
+    const double *f;
+    const double *E0[MAX_DIM];
+    int32_t lo[MAX_DIM], hi[MAX_DIM];
+    v4 acc[MAX_DIM];
+} krow_t;
+
+/* acc += G[row, col .. col+3] DTb[:, col .. col+3] over the column blocks [c_lo, c_hi] (col
+ * = 1 mod 4); a block whose box starts lie, in some dimension, L_d or more from the row's
+ * (no overlap: zero entries, ~half the blocks along a trajectory) is skipped before
+ * anything is loaded.  FIVE: 5 dimensions with boxes of 5 (the default lattice), the loops
+ * written out; else n and the box sizes from s.  The product over the dimensions runs
+ * d = 0, 1, ... (as numpy's panels). */
+static inline __attribute__((always_inline)) void krow_cols(const solvek_t *s, krow_t *r,
+                                                              Py_ssize_t c_lo, Py_ssize_t c_hi,
+                                                              const int FIVE) {
+    const Py_ssize_t n = FIVE ? 5 : s->n, W = s->W;
+    for (Py_ssize_t col = c_lo; col <= c_hi; col += 4) {
+        const Py_ssize_t q = (col - 1) / 4;
+        const int32_t *ql = s->qlo + q * n, *qh = s->qhi + q * n;
+        int apart = 0;
+        for (Py_ssize_t d = 0; d < n; d++)
+            apart |= (qh[d] <= r->lo[d]) | (ql[d] >= r->hi[d]);
+        if (apart)
+            continue;
+        v4 kv;
+        if (FIVE) {
+            const double *f = r->f;
+#define DOT5(d) (bc4(f[5 * d]) * ld4(r->E0[d] + col) + bc4(f[5 * d + 1]) * ld4(r->E0[d] + W + col) \
+                 + bc4(f[5 * d + 2]) * ld4(r->E0[d] + 2 * W + col)                                  \
+                 + bc4(f[5 * d + 3]) * ld4(r->E0[d] + 3 * W + col)                                  \
+                 + bc4(f[5 * d + 4]) * ld4(r->E0[d] + 4 * W + col))
+            kv = DOT5(0) * DOT5(1);
+            kv *= DOT5(2);
+            kv *= DOT5(3);
+            kv *= DOT5(4);
+#undef DOT5
+        } else {
+            Py_ssize_t off = 0;
+            kv = bc4(1.0);
+            for (Py_ssize_t d = 0; d < n; d++) {
+                const double *e0 = r->E0[d] + col;
+                v4 dv = bc4(r->f[off]) * ld4(e0);
+                for (Py_ssize_t t = 1; t < s->L[d]; t++)
+                    dv += bc4(r->f[off + t]) * ld4(e0 + t * W);
+                off += s->L[d];
+                kv = d == 0 ? dv : kv * dv;
+            }
+        }
+        for (Py_ssize_t o = 0; o < n; o++)
+            r->acc[o] += kv * ld4(s->DTb + o * W + col);
+    }
+}
+
+#define KROWS 16       /* rows of a block (a multiple of 4) */
+#define KCOLS 32       /* columns of a block of the known part (a multiple of 4) */
+
+/* The rows in blocks of KROWS: the columns before the block (their D known) for all its
+ * rows, KCOLS columns at a time (the E_d columns of a block stay in L1 across its rows),
+ * then each row's columns within the block and its D, in order. */
+static inline __attribute__((always_inline)) void solve_k_rows(solvek_t *s, const int FIVE) {
+    const Py_ssize_t n = FIVE ? 5 : s->n, W = s->W, sumL = s->sumL;
+    double e[MAX_DIM];
     for (Py_ssize_t o = 0; o < n; o++)
         e[o] = s->e_before[o];
-    for (Py_ssize_t i = 0; i < s->cn; i++) {
-        const Py_ssize_t b = i / B;
-        const double *g = s->panel[b] + (i % B) * (b + 1) * B;
-        for (Py_ssize_t o = 0; o < n; o++)
-            acc[o] = 0.0;
-        for (Py_ssize_t p = 0; p < i; p++) {
-            const double h = g[p + 1] * s->bq[p + 1];
-            const double *d = s->D + p * n;
-            for (Py_ssize_t o = 0; o < n; o++)
-                acc[o] += h * d[o];
+    krow_t rows[KROWS];
+    for (Py_ssize_t r0 = 0; r0 < s->cn; r0 += KROWS) {
+        const Py_ssize_t r1 = r0 + KROWS < s->cn ? r0 + KROWS : s->cn;
+        for (Py_ssize_t i = r0; i < r1; i++) {
+            krow_t *r = &rows[i - r0];
+            const Py_ssize_t k = s->c0 + i;
+            const int64_t *sk = s->starts + k * n;
+            r->f = s->F + k * sumL;
+            for (Py_ssize_t d = 0; d < n; d++) {
+                const Py_ssize_t Ld = FIVE ? 5 : s->L[d];
+                r->E0[d] = s->E[d] + sk[d] * W;
+                r->lo[d] = (int32_t)(sk[d] - Ld);
+                r->hi[d] = (int32_t)(sk[d] + Ld);
+                r->acc[d] = bc4(0.0);
+            }
         }
-        double *d = s->D + i * n, *ez = s->Ez + i * n;
-        const double *rc = s->rc + i * n;
-        for (Py_ssize_t o = 0; o < n; o++) {
-            d[o] = s->q3[i] * ((rc[o] + g[0] * s->u0[o]) + s->tl[o] * acc[o]);
-            e[o] = s->reset[i] ? 0.0 : s->a * e[o] + d[o];
-            ez[o] = e[o];
+        for (Py_ssize_t cb = 1; cb <= r0; cb += KCOLS) {   /* columns 1 .. r0: D known */
+            const Py_ssize_t ce = cb + KCOLS - 4 < r0 - 3 ? cb + KCOLS - 4 : r0 - 3;
+            for (Py_ssize_t i = r0; i < r1; i++)
+                krow_cols(s, &rows[i - r0], cb, ce, FIVE);
+        }
+        for (Py_ssize_t i = r0; i < r1; i++) {
+            krow_t *r = &rows[i - r0];
+            krow_cols(s, r, r0 + 1, i, FIVE);              /* zeros past column i */
+            double g0 = 0.0;                               /* G(k, c0 - 1): column 0 */
+            if (s->c0 > 0) {
+                Py_ssize_t off = 0;
+                for (Py_ssize_t d = 0; d < n; d++) {
+                    const Py_ssize_t Ld = FIVE ? 5 : s->L[d];
+                    double dv = 0.0;
+                    for (Py_ssize_t t = 0; t < Ld; t++)
+                        dv += r->f[off + t] * r->E0[d][t * W];
+                    off += Ld;
+                    g0 = d == 0 ? dv : g0 * dv;
+                }
+            }
+            double *d = s->D + i * n, *ez = s->Ez + i * n;
+            const double *rc = s->rc + i * n;
+            for (Py_ssize_t o = 0; o < n; o++) {
+                const v4 a4 = r->acc[o];
+                const double sum = (a4[0] + a4[1]) + (a4[2] + a4[3]);
+                d[o] = s->q3[i] * ((rc[o] + g0 * s->u0[o]) + s->tl[o] * sum);
+                e[o] = s->reset[i] ? 0.0 : s->a * e[o] + d[o];
+                ez[o] = e[o];
+                if (i + 1 < s->cn)
+                    s->DTb[o * W + i + 1] = s->bq[i + 1] * d[o];
+            }
         }
     }
 }
 
-static PyObject *py_solve(PyObject *self, PyObject *args) {
-    /* solve(panels, B, cn, rc, u0, bq, q3, tl, reset, a, e_before, D, Ez) */
-    PyObject *opan, *orc, *ou0, *obq, *oq3, *otl, *ors, *oeb, *oD, *oEz;
-    Py_ssize_t Bp, cn;
+__attribute__((target_clones("arch=x86-64-v3", "default")))
+void dl_solve_k(solvek_t *s) {
+    int uniform5 = s->n == 5;
+    for (Py_ssize_t d = 0; d < s->n; d++)
+        uniform5 &= s->L[d] == 5;
+    if (uniform5)                  /* the default lattice: 5 dimensions, boxes of 5 */
+        solve_k_rows(s, 1);
+    else
+        solve_k_rows(s, 0);
+}
+
+static PyObject *py_solve_k(PyObject *self, PyObject *args) {
+    /* solve_k(shape, L, starts, F, c0, cn, rc, u0, bq, q3, tl, reset, a, e_before, D, Ez) */
+    PyObject *osh, *oL, *ost, *oF, *orc, *ou0, *obq, *oq3, *otl, *ors, *oeb, *oD, *oEz;
+    Py_ssize_t c0, cn;
     double a;
-    if (!PyArg_ParseTuple(args, "OnnOOOOOOdOOO:solve", &opan, &Bp, &cn, &orc, &ou0, &obq, &oq3,
-                          &otl, &ors, &a, &oeb, &oD, &oEz))
+    if (!PyArg_ParseTuple(args, "OOOOnnOOOOOOdOOO:solve_k", &osh, &oL, &ost, &oF, &c0, &cn,
+                          &orc, &ou0, &obq, &oq3, &otl, &ors, &a, &oeb, &oD, &oEz))
         return NULL;
-    const char *fn = "solve";
-    buf_t B[9] = {{{0}}};
-    buf_t *P = NULL;
-    const double **pp = NULL;
-    Py_ssize_t np_ = 0;
-    PyObject *ret = NULL, *seq = PySequence_Fast(opan, "_dlcore.solve: panels must be a list");
-    if (!seq)
-        return NULL;
-    np_ = PySequence_Fast_GET_SIZE(seq);
-    if (Bp < 1 || cn < 0 || cn > np_ * Bp) {
-        PyErr_Format(PyExc_ValueError, "_dlcore.solve: %zd rows do not fit %zd panels of %zd",
-                     cn, np_, Bp);
+    const char *fn = "solve_k";
+    buf_t B[13] = {{{0}}};
+    PyObject *ret = NULL;
+    solvek_t s = {0};
+    if (get_buf(fn, osh, &B[0], 0, -1, 8, "shape"))
         goto done;
-    }
-    if (get_buf(fn, ou0, &B[0], 0, -1, 8, "u0"))
-        goto done;
-    Py_ssize_t n = B[0].b.len / 8, C = np_ * Bp;
+    const Py_ssize_t n = B[0].b.len / 8;
     if (n < 1 || n > MAX_DIM) {
-        PyErr_Format(PyExc_ValueError, "_dlcore.solve: need 1 <= n <= %d, got %zd", MAX_DIM, n);
+        PyErr_Format(PyExc_ValueError, "_dlcore.solve_k: need 1 <= n <= %d, got %zd", MAX_DIM,
+                     n);
         goto done;
     }
-    if (get_buf(fn, orc, &B[1], 0, C * n * 8, 8, "rc") || get_buf(fn, obq, &B[2], 0, C * 8, 8, "bq")
-        || get_buf(fn, oq3, &B[3], 0, C * 8, 8, "q3") || get_buf(fn, otl, &B[4], 0, n * 8, 8, "tl")
-        || get_buf(fn, ors, &B[5], 0, C, 1, "reset")
-        || get_buf(fn, oeb, &B[6], 0, n * 8, 8, "e_before")
-        || get_buf(fn, oD, &B[7], 1, C * n * 8, 8, "D")
-        || get_buf(fn, oEz, &B[8], 1, C * n * 8, 8, "Ez"))
+    if (get_buf(fn, oL, &B[1], 0, n * 8, 8, "L"))
         goto done;
-    P = calloc((size_t)np_ + 1, sizeof(buf_t));
-    pp = calloc((size_t)np_ + 1, sizeof(double *));
-    if (!P || !pp) {
+    const int64_t *shape = B[0].b.buf, *L = B[1].b.buf;
+    Py_ssize_t sumL = 0;
+    for (Py_ssize_t d = 0; d < n; d++) {
+        if (L[d] < 1 ||  shape[d] < L[d]) {
+            PyErr_Format(PyExc_ValueError, "_dlcore.solve_k: a box of %lld nodes does not "
+                         "fit the %lld nodes of dimension %zd", (long long)L[d],
+                         (long long)shape[d], d);
+            goto done;
+        }
+        sumL += L[d];
+    }
+    if (get_buf(fn, ost, &B[2], 0, -1, 8, "starts"))
+        goto done;
+    const Py_ssize_t K = B[2].b.len / 8 / n;
+    if (K * n * 8 != B[2].b.len) {
+        PyErr_Format(PyExc_ValueError, "_dlcore.solve_k: starts must be (K, %zd)", n);
+        goto done;
+    }
+    if (c0 < 0 || cn < 0 || c0 + cn > K) {
+        PyErr_Format(PyExc_ValueError, "_dlcore.solve_k: rows %zd..%zd are outside the %zd "
+                     "samples", c0, c0 + cn - 1, K);
+        goto done;
+    }
+    if (get_buf(fn, oF, &B[3], 0, K * sumL * 8, 8, "F")
+        || get_buf(fn, orc, &B[4], 0, cn * n * 8, 8, "rc")
+        || get_buf(fn, ou0, &B[5], 0, n * 8, 8, "u0")
+        || get_buf(fn, obq, &B[6], 0, cn * 8, 8, "bq")
+        || get_buf(fn, oq3, &B[7], 0, cn * 8, 8, "q3")
+        || get_buf(fn, otl, &B[8], 0, n * 8, 8, "tl")
+        || get_buf(fn, ors, &B[9], 0, cn, 1, "reset")
+        || get_buf(fn, oeb, &B[10], 0, n * 8, 8, "e_before")
+        || get_buf(fn, oD, &B[11], 1, cn * n * 8, 8, "D")
+        || get_buf(fn, oEz, &B[12], 1, cn * n * 8, 8, "Ez"))
+        goto done;
+    const int64_t *st = B[2].b.buf;
+    for (Py_ssize_t k = c0 > 0 ? c0 - 1 : 0; k < c0 + cn; k++)
+        for (Py_ssize_t d = 0; d < n; d++)
+            if (st[k * n + d] < 0 || st[k * n + d] > shape[d] - L[d]) {
+                PyErr_Format(PyExc_ValueError, "_dlcore.solve_k: the box of row %zd starts at "
+                             "%lld in dimension %zd, outside 0..%lld", k,
+                             (long long)st[k * n + d], d, (long long)(shape[d] - L[d]));
+                goto done;
+            }
+    const Py_ssize_t W = ((cn + 1 + 3) / 4) * 4 + 4;    /* columns, padded for 4-wide loads */
+    const double *F = B[3].b.buf;
+    s = (solvek_t){n, cn, W, c0, st, L, F, sumL, B[4].b.buf, B[5].b.buf, B[6].b.buf,
+                   B[7].b.buf, B[8].b.buf, B[10].b.buf, B[9].b.buf, a, B[11].b.buf,
+                   B[12].b.buf, {0}, NULL};
+    s.DTb = calloc((size_t)(n * W), sizeof(double));
+    s.qlo = malloc(sizeof(int32_t) * (size_t)(W / 4 * n));
+    s.qhi = malloc(sizeof(int32_t) * (size_t)(W / 4 * n));
+    if (!s.DTb || !s.qlo || !s.qhi) {
         PyErr_NoMemory();
         goto done;
     }
-    for (Py_ssize_t b = 0; b < np_; b++) {
-        if (get_buf(fn, PySequence_Fast_GET_ITEM(seq, b), &P[b], 0, Bp * (b + 1) * Bp * 8, 8,
-                    "a panel"))
+    for (Py_ssize_t d = 0; d < n; d++) {
+        s.E[d] = calloc((size_t)(shape[d] * W), sizeof(double));
+        if (!s.E[d]) {
+            PyErr_NoMemory();
             goto done;
-        pp[b] = P[b].b.buf;
+        }
     }
-    solve_t s = {pp, Bp, cn, n, B[1].b.buf, B[0].b.buf, B[2].b.buf, B[3].b.buf, B[4].b.buf,
-                 B[6].b.buf, B[5].b.buf, a, B[7].b.buf, B[8].b.buf};
+    {
+        Py_ssize_t off = 0;
+        for (Py_ssize_t d = 0; d < n; d++) {
+            for (Py_ssize_t c = 0; c <= cn; c++) {     /* column c: sample c0 - 1 + c */
+                const Py_ssize_t k = c0 - 1 + c;
+                if (k < 0 || k >= K)
+                    continue;
+                for (Py_ssize_t t = 0; t < L[d]; t++)
+                    s.E[d][(st[k * n + d] + t) * W + c] = F[k * sumL + off + t];
+            }
+            off += L[d];
+        }
+        for (Py_ssize_t q = 0; q < W / 4; q++)         /* columns 4q+1 .. 4q+4 */
+            for (Py_ssize_t d = 0; d < n; d++) {
+                int32_t mn = INT32_MAX, mx = INT32_MIN;
+                for (Py_ssize_t c = 4 * q + 1; c <= 4 * q + 4 && c <= cn; c++) {
+                    const Py_ssize_t k = c0 - 1 + c;
+                    if (k < 0 || k >= K)
+                        continue;
+                    const int32_t v = (int32_t)st[k * n + d];
+                    mn = v < mn ? v : mn;
+                    mx = v > mx ? v : mx;
+                }
+                s.qlo[q * n + d] = mn;                 /* no sample: never overlaps */
+                s.qhi[q * n + d] = mn == INT32_MAX ? INT32_MIN : mx;
+            }
+    }
     Py_BEGIN_ALLOW_THREADS
-    dl_solve(&s);
+    dl_solve_k(&s);
     Py_END_ALLOW_THREADS
     ret = Py_None;
     Py_INCREF(ret);
 done:
-    if (P)
-        release_all(P, (size_t)np_);
-    free(P);
-    free((void *)pp);
-    release_all(B, 9);
-    Py_DECREF(seq);
+    free(s.DTb);
+    free(s.qlo);
+    free(s.qhi);
+    for (Py_ssize_t d = 0; d < MAX_DIM; d++)
+        free(s.E[d]);
+    release_all(B, 13);
     return ret;
 }
 
@@ -958,9 +1139,9 @@ static PyMethodDef methods[] = {
      "scatter(W, shape, L, starts, left, right, U, coef, order, lo, touched, mark): "
      "W[box] += sum coef_j S_loc_j (x) U_j per group of rows on one box (see learning.py); "
      "touched (or None) set on the boxes of groups with a mark."},
-    {"solve", py_solve, METH_VARARGS,
-     "solve(panels, B, cn, rc, u0, bq, q3, tl, reset, a, e_before, D, Ez): a chunk's Eqs. 3-4 "
-     "by forward substitution (see learning._chunk_blocked)."},
+    {"solve_k", py_solve_k, METH_VARARGS,
+     "solve_k(shape, L, starts, F, c0, cn, rc, u0, bq, q3, tl, reset, a, e_before, D, Ez): "
+     "solve with the kernel formed from the packed factors F (K, sum L) in the loop."},
     {"excitation", py_excitation, METH_VARARGS,
      "excitation(exc, shape, L, rc, starts, nearest, F): exc = max(exc, s_i(x_k)) over the "
      "core of each sample's box (see learning._excitation)."},

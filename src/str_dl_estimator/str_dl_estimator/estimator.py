@@ -239,17 +239,23 @@ class EstimatorBank:
         self._xbar, self._pred, self.last_mass = last, pred[-1], mass[-1].copy()
         return SeriesResult(xbar, err, mass >= self.domain_threshold, mass.copy(), r1)
 
-    def wbar_s(self, X) -> np.ndarray:
+    def wbar_s(self, X, factors=None) -> np.ndarray:
         """[Wbar_j^T S(x[k]) | trained mass_j] for every row of X: (K, M (n + 1)),
-        BATCH_CHUNK rows at a time (bounds the memory)."""
+        BATCH_CHUNK rows at a time (bounds the memory).  factors: (starts, F) of X on
+        this lattice when already computed (``lattice.local_factors_arrays(X)[:2]``, e.g.
+        kept by the learning: TrainResult.local_factors), else computed here."""
         X = np.asarray(X, dtype=np.float64)
         K = X.shape[0]
+        if factors is not None and (len(factors) != 2 or np.shape(factors[0]) != X.shape):
+            raise ValueError(f"estimator: factors must be (starts {X.shape}, F) of X")
         y = np.empty((K, self._lookup.shape[-1]))
         for a in range(0, K, BATCH_CHUNK):
-            y[a:a + BATCH_CHUNK] = self._wbar_s(X[a:a + BATCH_CHUNK])
+            b = a + BATCH_CHUNK
+            part = None if factors is None else (factors[0][a:b], [g[a:b] for g in factors[1]])
+            y[a:b] = self._wbar_s(X[a:b], part)
         return y
 
-    def _wbar_s(self, X) -> np.ndarray:
+    def _wbar_s(self, X, factors=None) -> np.ndarray:
         """[Wbar_j^T S(x[k]) | trained mass_j] for every row of X: (K, M (n + 1)).
 
         The box sum  sum_i s_i(x) L[i]  (s = g_0 (x) ... (x) g_{n-1}, L = the lookup rows
@@ -268,7 +274,7 @@ class EstimatorBank:
         """
         lat = self.lattice
         K, n = X.shape
-        starts, f, _ = lat.local_factors_arrays(X)
+        starts, f = lat.local_factors_arrays(X)[:2] if factors is None else factors
         base = np.ravel_multi_index(tuple(starts.T), lat.shape)           # (K,)
         if native.core is not None:      # the same box sums in C, per sample (native.py)
             lk = self._lookup

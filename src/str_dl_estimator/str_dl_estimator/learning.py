@@ -98,14 +98,20 @@ not built).  The What read and the scatter walk each box in place, row by row (t
 nodes of the last dimension with their n outputs are contiguous in W), one group of
 samples per box, register-blocked and on two threads (each node's sum, and each
 sample's read, computed by one thread in one order: the same numbers on one thread or
-two); the chunk's system is solved by plain forward substitution, row by row; the
+two); the chunk's system is solved by plain forward substitution, row by row, with the
+kernel entries G(k, q-1) formed from the 1-D factors inside the loop (no kernel panels,
+no panel child: blocks of 16 rows x 32 columns, a block of 4 columns skipped where the
+box starts do not overlap, which is about half of them along a trajectory); the
 excitation takes the same products and maxima as numpy (equal exactly); the masses
 form the box products from the factors.  Equal to the numpy paths to ~1e-15 relative
-(tested to 1e-12).  At 60,000 samples the learning takes ~0.9 s instead of ~1.9 s.
+(tested to 1e-12).  At 60,000 samples the learning takes ~0.6 s instead of ~1.9 s
+(~0.9 s with the panels in numpy).
 Memory: one weight matrix, plus O(K n) arrays and O(_CHUNK x box) temporaries
 (1.6 x N*n*8 at 12^5 on 600 samples).  The kernel panels and the solve's blocks have
 fixed shapes (zero-padded past the data), because BLAS results depend on the matrix
-shape, and the C read computes each sample on its own.  This keeps xhat of a run
+shape, and the C read and solve compute each sample and kernel entry on their own
+(a row's sums run over its columns in one order whatever the chunk's length).  This
+keeps xhat of a run
 bit-identical to the xhat of any prefix of it (tested on the committed healthy bag;
 it also rests on the solve not pivoting: its off-diagonal entries, at most ~Ts alpha
 in size, stay below 1, as at the default gains and Ts = 0.12).  The numpy fallback
@@ -138,7 +144,7 @@ from __future__ import annotations
 import math
 import mmap
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -209,6 +215,9 @@ class TrainResult:
     domain_iota, domain_reference: in-domain reference (see estimator.py):
                 median over training samples of the activation mass of the
                 trained nodes (excitation >= iota).
+    local_factors: (starts, factors) of the training samples on the lattice
+                (``lattice.local_factors_arrays(X)[:2]``), for a caller that runs the
+                estimator on the same samples (train's check); None if not kept.
     """
 
     lattice: Lattice
@@ -224,6 +233,7 @@ class TrainResult:
     window: tuple
     domain_iota: float
     domain_reference: float
+    local_factors: tuple | None = field(default=None, repr=False, compare=False)
 
     @property
     def n_samples(self) -> int:
@@ -359,15 +369,20 @@ def _learn(X, ts: float, segments, *, lattice: Lattice, a: float = DEFAULT_A,
         box_id = _box_ids(starts, m)
         xhat[0] = X[0]
         ws = _Work(a)
-        kern = _Kernels(starts, F, m, n_samples)
-        feed = _PanelFeed(kern, list(range(0, n_samples, _CHUNK)), fork)
+        if native.core is not None:      # C: the kernel formed inside the solve, no panels
+            ws.kernel_args = (_i64(shape), _i64(L), _i64(starts), _f64(np.concatenate(F, 1)))
+            feed = None
+        else:
+            kern = _Kernels(starts, F, m, n_samples)
+            feed = _PanelFeed(kern, list(range(0, n_samples, _CHUNK)), fork)
     try:
         for c0 in range(0, n_samples, _CHUNK):
             c1 = min(c0 + _CHUNK, n_samples)
             rows = np.arange(c0 - 1, c1)                     # sample c0-1: box of the 1st update
-            if blocked:
+            if blocked and feed is not None:
                 panels, left, right = feed.panels(c0)
             else:
+                panels = None
                 left, right = _half_products(F, np.maximum(rows, 0))
             if blocked:
                 base = (_box_read_fixed(W5, starts[c0:c1], left[1:], right[1:], L,
@@ -390,7 +405,7 @@ def _learn(X, ts: float, segments, *, lattice: Lattice, a: float = DEFAULT_A,
                          touched, wq[q] != 0)
             del left, right
     finally:
-        if blocked:
+        if blocked and feed is not None:
             feed.close()
     corr = np.concatenate(corr) if corr else np.zeros(0, np.int64)
     for i in range(0, corr.size, _CHUNK):                # Wbar = What - (1 - w) D_q
@@ -414,7 +429,8 @@ def _learn(X, ts: float, segments, *, lattice: Lattice, a: float = DEFAULT_A,
     del W, W5, cand, nz
     excitation = exc[indices]
     return TrainResult(lat, float(a), float(alpha), P, float(ts), indices, values, excitation,
-                       xhat, xhat - X, (ka, kb), float(iota), float(np.median(masses)))
+                       xhat, xhat - X, (ka, kb), float(iota), float(np.median(masses)),
+                       (starts, F))
 
 
 _CHUNK = 1024       # samples per kernel chunk (What materialised between chunks)
@@ -465,7 +481,8 @@ def _chunk_blocked(c0, c1, panels, base, er, U, xhat, X, dX, beta, eq3, upd, ts,
     """Eqs. 3-4 on the chunk [c0, c1) as one lower-triangular linear system, solved by
     blocked forward substitution (module docstring, "Blocked solve").  Writes
     er[c0+1 .. c1] (e, in the eigenbasis of P when Q is not None), xhat[c0+1 .. c1] and
-    U[c0 .. c1-1].  panels: the chunk's kernel panels (_Kernels, modified here);
+    U[c0 .. c1-1].  panels: the chunk's kernel panels (_Kernels, modified here), or None
+    with the C loops (the kernel formed inside native.core.solve_k; ws.kernel_args);
     base: What[c0]^T S_loc(x[k]) for k in the chunk (None: What[c0] = 0); ws: work
     buffers (_Work)."""
     n = X.shape[1]
@@ -491,14 +508,13 @@ def _chunk_blocked(c0, c1, panels, base, er, U, xhat, X, dX, beta, eq3, upd, ts,
     Ez = np.zeros((C, n))                                # Ez[i] = e[c0+1+i]
     e_before = er[c0]
     eye = ws.eye
-    if native.core is not None:          # the same system by plain forward substitution, in C
-        mrow = len(panels) * B
-        tl = np.empty(n)
+    if panels is None:     # C: the same system by plain forward substitution, the kernel
+        tl = np.empty(n)   # entries formed from the factors in the loop (native.py)
         for lam_v, cols in lam_groups:
             tl[cols] = ts * lam_v
-        native.core.solve(list(panels), B, cn, _f64(rc[:mrow]), _f64(u0), _f64(bq[:mrow]),
-                          _f64(q3[:mrow, 0]), tl, np.ascontiguousarray(reset[:mrow], np.uint8),
-                          float(a), _f64(e_before), D[:mrow], Ez[:mrow])
+        native.core.solve_k(*ws.kernel_args, c0, cn, _f64(rc[:cn]), _f64(u0), _f64(bq[:cn]),
+                            _f64(q3[:cn, 0]), tl, np.ascontiguousarray(reset[:cn], np.uint8),
+                            float(a), _f64(e_before), D[:cn], Ez[:cn])
         if progress is not None:
             progress(min(c1, n_samples), n_samples)
     else:                            # numpy: blocked forward substitution
@@ -653,7 +669,8 @@ def _slot_size(kern: "_Kernels") -> int:
 
 
 class _PanelFeed:
-    """``_chunk_inputs(kern, c0)`` of the chunks in order, computed by a forked child one chunk
+    """(numpy path: without the C loops)
+    ``_chunk_inputs(kern, c0)`` of the chunks in order, computed by a forked child one chunk
     ahead into two buffers in shared memory (the kernel panels depend only on X, the
     learning waits only when it is faster than the child), when ``enabled`` and this
     process has a single thread (:mod:`.forking`); otherwise here, at the call.  The

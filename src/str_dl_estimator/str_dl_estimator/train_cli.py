@@ -261,13 +261,14 @@ def _check_B(B, ts, n):
     return Bm
 
 
-def _check(w, X, segments, pos_in_bag, bar: Progress):
+def _check(w, X, segments, pos_in_bag, bar: Progress, factors=None):
     """Eq. 6 with the averaged weights on the training data, a fresh start per segment:
-    (tip errors of the samples >= EVAL_SKIP into their bag, in-domain flags)."""
+    (tip errors of the samples >= EVAL_SKIP into their bag, in-domain flags).  factors:
+    the samples' lattice factors kept by the learning (not computed again)."""
     bank = EstimatorBank([w], domain_fraction=DEFAULT_DOMAIN_FRACTION)
     K = X.shape[0]
     if native.available():           # the C box sums run on two threads themselves
-        wbar = bank.wbar_s(X)
+        wbar = bank.wbar_s(X, factors)
     else:                            # numpy: the rows in two halves, one in a forked child
         half = K // 2 if K >= 2 * CHECK_SPLIT_MIN else K
         side = fork_call(bank.wbar_s, X[half:], enabled=half < K)
@@ -359,7 +360,9 @@ def run(args, bar: Progress) -> dict:
 
     # check: Eq. 6 with the averaged weights on the training data (fresh start per segment),
     # in a forked child while the weights are serialised, verified and written here
-    check = fork_call(_check, w, X, segments, pos_in_bag, bar, enabled=K >= CHECK_FORK_MIN)
+    factors = result.local_factors if w.lattice.same_as(result.lattice) else None
+    check = fork_call(_check, w, X, segments, pos_in_bag, bar, factors,
+                      enabled=K >= CHECK_FORK_MIN)
 
     # never write weights the loader would reject: serialise, load back, then write
     buf = io.BytesIO()
