@@ -111,6 +111,22 @@ def test_batch_path_on_the_trunk_lattice_and_state_after(trunk):
     assert estimate_series(w, Xe[:0]).estimate.shape == (0, 5)
 
 
+@pytest.mark.usefixtures("loops")
+def test_wbar_s_with_the_learnings_factors(trunk, monkeypatch):
+    # train's check passes the factors the learning computed on the same samples: the
+    # same numbers as computing them again, across several BATCH_CHUNK parts
+    import str_dl_estimator.estimator as est_mod
+    X, w = trunk
+    r = train(X, 0.12, lattice=w.lattice)
+    starts, F = r.local_factors
+    assert starts.shape == X.shape and len(F) == X.shape[1]
+    monkeypatch.setattr(est_mod, "BATCH_CHUNK", 256)
+    bank = EstimatorBank([w])
+    np.testing.assert_array_equal(bank.wbar_s(X, r.local_factors), bank.wbar_s(X))
+    with pytest.raises(ValueError, match="factors must be"):
+        bank.wbar_s(X[:10], r.local_factors)
+
+
 def test_tracks_periodic_trajectory_and_flags_out_of_domain(trunk):
     X, w = trunk
     Xe = limit_cycle(loops=6, phase=0.01)          # new samples on the same cycle
