@@ -100,6 +100,17 @@ def test_read_states_refuses_out_of_bound_tip_naming_bag_field_step(tmp_path):
     assert str(bag) in msg and 'step 300' in msg and 'tip.x' in msg and '\n' not in msg
 
 
+@pytest.mark.parametrize('where', [(5, 6), (599, 0), (0, 599)])
+def test_read_states_refuses_duplicate_steps(tmp_path, where):
+    s = bagio.read_states(VAL)
+    step = s.step.copy()
+    step[where[0]] = step[where[1]]                 # in the middle, last, first
+    bag = tmp_path / 'dup'
+    bagio.write_run(bag, step, s.stamp, s.X[:, :2], s.X[:, 2:], np.zeros(s.n, int))
+    with pytest.raises(bagio.BagError, match='duplicate step numbers'):
+        bagio.read_states(bag)
+
+
 def test_train_refuses_out_of_bound_bag_exit_2(tmp_path, capsys):
     s = bagio.read_states(VAL)
     X = s.X.copy()

@@ -147,6 +147,15 @@ def test_indices_unique_and_values_finite(saved, tmp_path):
     idx = w.indices.copy()
     idx[1] = idx[0]
     expect_error(rewrite(path, tmp_path / "dup.npz", wbar_indices=idx), "not unique")
+    # the rows in another order: unique, accepted (the same weights); a repeat among them is not
+    order = np.random.default_rng(0).permutation(idx.size)
+    shuffled = rewrite(path, tmp_path / "perm.npz", wbar_indices=w.indices[order],
+                       wbar_values=w.values[order], wbar_excitation=w.excitation[order])
+    w2 = load_weights(shuffled)
+    np.testing.assert_array_equal(w2.indices, w.indices[order])
+    idx = w.indices[order]
+    idx[-1] = idx[0]
+    expect_error(rewrite(path, tmp_path / "dup2.npz", wbar_indices=idx), "not unique")
     vals = w.values.copy()
     vals[0, 0] = np.inf
     expect_error(rewrite(path, tmp_path / "inf.npz", wbar_values=vals), "NaN or inf")

@@ -368,7 +368,8 @@ def load_weights(path) -> DLWeights:
     idx = data["wbar_indices"].astype(np.int64)
     if K and (idx.min() < 0 or idx.max() >= N):
         fail(f"wbar_indices out of range [0, {N}) for m={m}, n={n}")
-    if np.unique(idx).size != K:
+    # strictly increasing (as train writes them) is unique; otherwise count the distinct ones
+    if K > 1 and not np.all(idx[1:] > idx[:-1]) and np.unique(idx).size != K:
         fail("wbar_indices are not unique")
     a, alpha, ts = float(data["a"]), float(data["alpha"]), float(data["ts"])
     if not 0 < abs(a) < 1:

@@ -437,7 +437,7 @@ def _state_series(path, topic: str, step: np.ndarray, stamps: np.ndarray, X: np.
                            f'({n_bad} such sample(s))')
     order = np.argsort(step, kind='stable')
     step, X, stamp = step[order], X[order], stamps[order]
-    if len(np.unique(step)) != len(step):
+    if step.size > 1 and np.any(step[1:] == step[:-1]):      # sorted: equal neighbours
         raise BagError(f'{path}: duplicate step numbers on {topic}')
     return StateSeries(str(path), step, stamp, X, frame)
 
