@@ -135,6 +135,22 @@ def test_fast_detector_with_gaps_restarts_and_no_extras(runs):
     assert _both(th, big, **inp)
 
 
+def test_out_of_domain_runs_equal_the_per_sample_count():
+    import str_fault_monitor.fastdetect as fd
+    rng = np.random.default_rng(5)
+    for n in (1, 2, 17, 500):
+        dom = rng.random(n) < rng.choice([0.1, 0.5, 0.9])
+        st = np.cumsum(rng.choice([1, 1, 1, 3, -40], n))        # gaps and restarts
+        seg0 = fd._segment_starts(st)
+        want, run = [], 0
+        for k in range(n):                                     # the per-sample count
+            if seg0[k] == k:
+                run = 0
+            run = 0 if dom[k] else run + 1
+            want.append(run)
+        np.testing.assert_array_equal(fd._ood_runs(dom, seg0), want)
+
+
 def test_fast_detector_falls_back_for_bad_input(runs):
     th, rs = runs
     r = rs[0]

@@ -71,6 +71,15 @@ def _stream_norm(A: np.ndarray, W: int) -> np.ndarray:  # A: C-contiguous
     return sums
 
 
+def _ood_runs(dom: np.ndarray, seg0: np.ndarray) -> np.ndarray:
+    """(n,) length of the run of out-of-domain rows ending at each row, restarted at each
+    segment (0 where in domain): the rows since the last in-domain row, or since the row
+    before the segment's first, whichever is later."""
+    idx = np.arange(dom.size)
+    last_in = np.maximum.accumulate(np.where(dom, idx, -1))
+    return idx - np.maximum(last_in, seg0 - 1)
+
+
 class _Unsupported(Exception):
     pass
 
@@ -184,14 +193,7 @@ def _fast(th, errors, in_domain, steps, *, clear_samples, latch, warn_fraction, 
             paper_exc[name] = exc
             holds_any |= exc.any(axis=1) if prof.rule == "any" else exc.all(axis=1)
     # out of domain: consecutive out-of-domain run, restarted per segment
-    ood = np.zeros(n, dtype=np.int64)
-    dl = dom.tolist()
-    run = 0
-    for k in range(n):
-        if seg0[k] == k:
-            run = 0
-        run = 0 if dl[k] else run + 1
-        ood[k] = run
+    ood = _ood_runs(dom, seg0)
     holds_any |= ood >= th.out_of_domain_samples
     # sequential profiles
     seq_val, seq_act, seq_R, seq_res = {}, {}, {}, {}
