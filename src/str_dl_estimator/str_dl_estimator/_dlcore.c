@@ -48,7 +48,10 @@ static inline v4 ld4(const double *p) {
 
 static inline void st4(double *p, v4 v) { memcpy(p, &v, sizeof(v)); }
 
-static inline v4 bc4(double x) { return (v4){x, x, x, x}; }
+/* x in all 4 lanes; a macro, not an inline function: a vector built in a helper without
+ * the clone's target attribute is lowered for the baseline ISA (two instructions per
+ * broadcast in the avx2 clone instead of one vbroadcastsd) */
+#define bc4(x) ({ const double bc4_ = (x); (v4){bc4_, bc4_, bc4_, bc4_}; })
 
 /* the cache lines of n doubles at p, ahead of use (the rows of a box are scattered over W:
  * without it every row waits for memory) */
