@@ -566,7 +566,13 @@ void dl_read(read_t *s) {
                 for (Py_ssize_t i = 0; i < 4; i++)
                     Tq[i] = s->T + (q0 + (i < nq ? i : nq - 1)) * lb * k + rr * rowlen;
                 Py_ssize_t t = 0;
-                for (; t + 8 <= rowlen; t += 8) {
+                /* blocks of 8; a last partial one is taken as the 8 at the row's end: it
+                 * overlaps the block before and stores the same sums again (each element's
+                 * sum runs over il in the same order in every block), at the throughput
+                 * of 8 independent sums instead of the latency of 1-4 */
+                for (; t < rowlen && rowlen >= 8; t += 8) {
+                    if (t + 8 > rowlen)
+                        t = rowlen - 8;
                     v4 c[8] = {0};
                     const int pf = q0 == 0 && t == 0 && nbase >= 0;
                     for (Py_ssize_t il = 0; il < la; il++) {
