@@ -96,7 +96,6 @@ static void release_all(buf_t *bufs, size_t count) {
             PyBuffer_Release(&bufs[i].b);
 }
 
-/* fn(a0) here and fn(a1) in a second thread (or here after a0 if no thread can be started) */
 typedef struct {
     void (*fn)(void *);
     void *arg;
@@ -108,16 +107,22 @@ static void *task_main(void *p) {
     return NULL;
 }
 
-static void run_two(void (*fn)(void *), void *a0, void *a1) {
+/* fn(a0), and fn(a1) when nw == 2 (in a second thread, or here after a0 if no thread can
+ * be started), with the GIL released */
+static void run_workers(void (*fn)(void *), void *a0, void *a1, int nw) {
+    Py_BEGIN_ALLOW_THREADS
     pthread_t th;
     task_t t = {fn, a1};
-    if (pthread_create(&th, NULL, task_main, &t) != 0) {
+    if (nw < 2) {
+        fn(a0);
+    } else if (pthread_create(&th, NULL, task_main, &t) != 0) {
         fn(a0);
         fn(a1);
-        return;
+    } else {
+        fn(a0);
+        pthread_join(th, NULL);
     }
-    fn(a0);
-    pthread_join(th, NULL);
+    Py_END_ALLOW_THREADS
 }
 
 /* The geometry shared by both loops. */
@@ -459,12 +464,7 @@ static PyObject *py_scatter(PyObject *self, PyObject *args) {
             goto done;
         }
     }
-    Py_BEGIN_ALLOW_THREADS
-    if (nw == 2)
-        run_two(scatter_task, &w[0], &w[1]);
-    else
-        dl_scatter(&w[0]);
-    Py_END_ALLOW_THREADS
+    run_workers(scatter_task, &w[0], &w[1], nw);
     ret = Py_None;
     Py_INCREF(ret);
 done:
@@ -685,12 +685,7 @@ static PyObject *read_impl(PyObject *args, int factors) {
             goto done;
         }
     }
-    Py_BEGIN_ALLOW_THREADS
-    if (nw == 2)
-        run_two(read_task, &w[0], &w[1]);
-    else
-        dl_read(&w[0]);
-    Py_END_ALLOW_THREADS
+    run_workers(read_task, &w[0], &w[1], nw);
     ret = Py_None;
     Py_INCREF(ret);
 done:

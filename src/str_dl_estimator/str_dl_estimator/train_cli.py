@@ -360,8 +360,7 @@ def run(args, bar: Progress) -> dict:
 
     # check: Eq. 6 with the averaged weights on the training data (fresh start per segment),
     # in a forked child while the weights are serialised, verified and written here
-    factors = result.local_factors if w.lattice.same_as(result.lattice) else None
-    check = fork_call(_check, w, X, segments, pos_in_bag, bar, factors,
+    check = fork_call(_check, w, X, segments, pos_in_bag, bar, result.local_factors,
                       enabled=K >= CHECK_FORK_MIN)
 
     # never write weights the loader would reject: serialise, load back, then write
