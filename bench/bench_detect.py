@@ -71,7 +71,7 @@ _W = _TH = None                                     # per worker process
 def _init(weights_path, thresholds_path):
     global _W, _TH
     from str_dl_estimator.weights import load_weights
-    from str_fault_monitor.thresholds import load_thresholds
+    from str_fault_monitor.core.thresholds import load_thresholds
     _W = load_weights(weights_path)
     _TH = load_thresholds(thresholds_path)
 
@@ -95,7 +95,7 @@ def _drift(n, seed, ts):
 def _detect(run_u, tip, steps):
     """Estimator + detector over one run -> list of (kind, profile, step)."""
     from str_dl_estimator.estimator import estimate_series
-    from str_fault_monitor.detector import run_detector
+    from str_fault_monitor.core.detector import run_detector
     X = np.hstack([run_u, tip])
     r = estimate_series(_W, X)
     valid = np.ones(len(X), bool)

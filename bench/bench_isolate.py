@@ -48,8 +48,8 @@ _CTX = {}
 
 def _init(w_path, th_path, mode_paths, iso_kw=None):
     from str_dl_estimator.weights import load_weights
-    from str_fault_monitor.isolate_cli import whitener
-    from str_fault_monitor.thresholds import load_thresholds
+    from str_fault_monitor.cli.isolate import whitener
+    from str_fault_monitor.core.thresholds import load_thresholds
     BD._init(w_path, th_path)
     _CTX["w"] = [load_weights(p) for p in mode_paths]
     _CTX["white"] = whitener(load_thresholds(th_path))
@@ -57,7 +57,7 @@ def _init(w_path, th_path, mode_paths, iso_kw=None):
 
 
 def scenario_task(args):
-    from str_fault_monitor.isolate_cli import bank_residuals, isolate_run
+    from str_fault_monitor.cli.isolate import bank_residuals, isolate_run
     from str_driver.simulator import Fault
     seed, kind, mag, loc, onset, spread, drift = args
     n = onset + 2 * BD.LOOP
@@ -113,7 +113,7 @@ def cost(mode_paths, samples: int = 720, bag=BAGS / "motor_trial1") -> str:
     from str_dl_estimator.estimator import Estimator, EstimatorBank
     from str_dl_estimator.weights import load_weights
     from str_driver import bagio
-    from str_fault_monitor import isolation
+    from str_fault_monitor.core import isolation
     ws = [load_weights(p) for p in mode_paths]
     X = bagio.read_states(bag).X[:samples]
     iso = isolation.Isolator(MODES, np.zeros(3), np.eye(3))

@@ -195,7 +195,7 @@ class Bench:
         single-axis profile per axis at the same median: every crossing is an event."""
         from str_dl_estimator.estimator import estimate_series
         from str_dl_estimator.weights import load_weights
-        from str_fault_monitor.thresholds import (Profile, Thresholds, load_thresholds,
+        from str_fault_monitor.core.thresholds import (Profile, Thresholds, load_thresholds,
                                                   save_thresholds)
         cal = load_thresholds(self.calibrated)
         self.cal_th = cal
@@ -224,7 +224,7 @@ class Bench:
     def predicted_events(self, first_step: int, th=None, clear_samples=1) -> set:
         """(step, kind code, profile) the monitor must publish, if its first estimate is
         first_step (the offline pure pipeline: same estimator and detector code)."""
-        from str_fault_monitor.detector import run_detector
+        from str_fault_monitor.core.detector import run_detector
         steps = np.arange(first_step, self.total)
         _, events = run_detector(th or self.bench_th, self.offline_err[first_step:],
                                  self.offline_dom[first_step:], steps=steps,

@@ -34,7 +34,7 @@ TARGET_MS = 0.1
 
 
 def _time(th, runs):
-    from str_fault_monitor.detector import FaultDetector
+    from str_fault_monitor.core.detector import FaultDetector
     per = []
     for run in runs:
         det = FaultDetector(th)
@@ -54,8 +54,8 @@ def _time(th, runs):
 
 def main() -> int:
     from str_dl_estimator.weights import load_weights
-    from str_fault_monitor.offline import run_estimator
-    from str_fault_monitor.thresholds import load_thresholds
+    from str_fault_monitor.offline.runs import run_estimator
+    from str_fault_monitor.core.thresholds import load_thresholds
     load0 = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         w, th = f"{tmp}/weights.npz", f"{tmp}/thresholds.yaml"

@@ -62,8 +62,8 @@ def legacy_events(bags, w, th):
     """Today's per-sample offline path: {bag: [(profile, step) of DETECTED]}, samples."""
     from str_dl_estimator.estimator import estimate_series
     from str_driver import bagio
-    from str_fault_monitor.detector import run_detector
-    from str_fault_monitor.offline import tip_columns
+    from str_fault_monitor.core.detector import run_detector
+    from str_fault_monitor.offline.runs import tip_columns
 
     out, n = {}, 0
     for b in bags:
@@ -89,7 +89,7 @@ def legacy_events(bags, w, th):
 
 
 def new_events(bags, w, th):
-    from str_fault_monitor.offline import evaluate_run, run_estimator
+    from str_fault_monitor.offline.runs import evaluate_run, run_estimator
     return {os.path.basename(os.path.normpath(str(b))):
             [(e.profile, e.step) for e in evaluate_run(run_estimator(b, w), th).events
              if e.kind == "DETECTED"] for b in bags}
@@ -125,9 +125,9 @@ def main(argv=None) -> int:
 
 
 def _bench(td, repeat, train_loops, with_load):
-    from str_fault_monitor.offline import load_checked_weights
-    from str_fault_monitor.parallel import default_jobs
-    from str_fault_monitor.thresholds import load_thresholds
+    from str_fault_monitor.offline.runs import load_checked_weights
+    from str_fault_monitor.offline.parallel import default_jobs
+    from str_fault_monitor.core.thresholds import load_thresholds
 
     print(f"bench_scale: BLAS threads OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}"
           f" OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}; cores {default_jobs()}; "

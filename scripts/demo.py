@@ -56,8 +56,8 @@ def prepare_model(bags: pathlib.Path) -> tuple[pathlib.Path, pathlib.Path]:
     else:
         print(f'using {weights} (newer than the training bag)')
     calib = [bags / 'healthy_train'] + [bags / f'healthy_val_{i:02d}' for i in range(1, 11)]
-    if not newer(thresholds, weights, installed('str_fault_monitor', 'calibrate_cli.py'),
-                 installed('str_fault_monitor', 'sequential.py')):
+    if not newer(thresholds, weights, installed('str_fault_monitor', 'cli/calibrate.py'),
+                 installed('str_fault_monitor', 'core/sequential.py')):
         run([exe('str_fault_monitor', 'calibrate'), '--weights', weights, *calib,
              '-o', thresholds])
     else:
@@ -113,7 +113,7 @@ def main(argv=None) -> int:
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
 
-    from str_fault_monitor.console import Console
+    from str_fault_monitor.nodes.console import Console
 
     rclpy.init()
     console = Console(0.12)

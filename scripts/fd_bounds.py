@@ -31,8 +31,8 @@ import sys
 import numpy as np
 
 from str_driver import bagio, simulate_cli
-from str_fault_monitor import offline
-from str_fault_monitor.calibration import PAPER_TABLE_I, all_rule_lower_bound
+from str_fault_monitor.offline import runs as offline
+from str_fault_monitor.core.calibration import PAPER_TABLE_I, all_rule_lower_bound
 
 HERE = pathlib.Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))

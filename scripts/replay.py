@@ -35,7 +35,7 @@ def main(argv=None) -> int:
                              start_new_session=True)
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
-    from str_fault_monitor.console import Console
+    from str_fault_monitor.nodes.console import Console
 
     rclpy.init()
     console = Console(0.12)

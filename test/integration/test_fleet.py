@@ -190,7 +190,7 @@ def test_fleet_liveness_and_diagnostics_per_robot(launch, ros_node, model, tmp_p
 
 
 def test_shares_split_evenly():
-    from str_fault_monitor.fleet import shares
+    from str_fault_monitor.nodes.fleet import shares
     ns = [f'/r{i}' for i in range(7)]
     assert shares(ns, 2) == [ns[:4], ns[4:]]
     assert shares(ns, 3) == [ns[:3], ns[3:5], ns[5:]]

@@ -42,9 +42,9 @@ def _offline(bank, weights, thresholds, bag):
     from str_dl_estimator import modes
     from str_dl_estimator.weights import load_weights
     from str_driver import bagio
-    from str_fault_monitor.isolate_cli import (bank_residuals, first_detection, isolate_run,
+    from str_fault_monitor.cli.isolate import (bank_residuals, first_detection, isolate_run,
                                                whitener)
-    from str_fault_monitor.thresholds import load_thresholds
+    from str_fault_monitor.core.thresholds import load_thresholds
 
     b, w, th = modes.load_bank(bank), load_weights(weights), load_thresholds(thresholds)
     s = bagio.read_states(bag)
@@ -67,7 +67,7 @@ def test_live_isolation_equals_offline(trial, model, tmp_path):
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.executors import SingleThreadedExecutor
     from str_driver.rosutil import QOS_DIAGNOSTICS
-    from str_fault_monitor.isolator_node import QOS_LATCHED_LAST
+    from str_fault_monitor.nodes.isolator_node import QOS_LATCHED_LAST
     from str_msgs.msg import FaultIsolation
 
     weights, thresholds = model

@@ -77,7 +77,7 @@ def test_websocket_client_receives_and_decodes_norm_error(launch, ros_node):
     from str_msgs.msg import NormError
     from websockets.sync.client import connect
 
-    from str_fault_monitor.live_topics import LIVE_TOPICS, ros2msg_schema
+    from str_fault_monitor.nodes.live_topics import LIVE_TOPICS, ros2msg_schema
 
     lv = launch('str_fault_monitor', 'live_view', params={'port': 0},
                 ros_args=['-r', f'__ns:={NS}'])

@@ -52,9 +52,9 @@ def _ns(stamp) -> int:
 
 def _offline(weights, thresholds, **kw):
     from str_dl_estimator.weights import load_weights
-    from str_fault_monitor.detector import run_detector
-    from str_fault_monitor.offline import run_estimator
-    from str_fault_monitor.thresholds import load_thresholds
+    from str_fault_monitor.core.detector import run_detector
+    from str_fault_monitor.offline.runs import run_estimator
+    from str_fault_monitor.core.thresholds import load_thresholds
 
     run = run_estimator(BAG, load_weights(weights))
     norm, events = run_detector(load_thresholds(thresholds), run.tip_error,
@@ -86,7 +86,7 @@ def model(model, tmp_path_factory):
     one-loop hysteresis): on this bag the state then leaves and re-enters the domain several
     times, which exercises CLEARED, latch and reset over DDS. The calibrated policy
     (one episode, one DETECTED) is tested in test_graph_e2e.py and the unit tests."""
-    from str_fault_monitor.thresholds import load_thresholds, save_thresholds
+    from str_fault_monitor.core.thresholds import load_thresholds, save_thresholds
 
     weights, thresholds = model
     th = load_thresholds(thresholds)

@@ -2,7 +2,7 @@
 
 import pytest
 
-from str_fault_monitor import bringup
+from str_fault_monitor.nodes import bringup
 
 
 @pytest.mark.parametrize('name, rc, policy', [
@@ -46,7 +46,7 @@ def test_respawn_defaults_and_no_respawn():
 def test_dds_profile_env_only_under_localhost_and_never_over_the_users(tmp_path):
     """bringup and the launch file give the nodes the loopback-only Fast DDS profile under
     LOCALHOST when the caller set none (robots without scripts/env.sh)."""
-    from str_fault_monitor.bringup import dds_profile_env
+    from str_fault_monitor.nodes.bringup import dds_profile_env
 
     share = tmp_path / 'share' / 'str_driver' / 'config'
     share.mkdir(parents=True)

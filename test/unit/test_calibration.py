@@ -5,14 +5,14 @@ import pytest
 
 import itertools
 
-from str_fault_monitor.calibration import (PAPER_TABLE_I, all_rule_lower_bound,
+from str_fault_monitor.core.calibration import (PAPER_TABLE_I, all_rule_lower_bound,
                                            analyze_fault_trials, calibrate_default,
                                            calibrate_fault_profile, detection_time,
                                            first_detection_step, format_table_i,
                                            margin_achieved, pareto_max, table_i_rows)
-from str_fault_monitor.detector import run_detector
-from str_fault_monitor.norm_error import norm_error_series
-from str_fault_monitor.thresholds import Profile, Thresholds
+from str_fault_monitor.core.detector import run_detector
+from str_fault_monitor.core.norm_error import norm_error_series
+from str_fault_monitor.core.thresholds import Profile, Thresholds
 
 
 # ----------------------------------------------------------------------------- default

@@ -7,10 +7,10 @@ written directly in threshold units.
 import numpy as np
 import pytest
 
-from str_fault_monitor.detector import (CLEARED, DETECTED, ERROR, OK, WARN, DetectionEvent,
+from str_fault_monitor.core.detector import (CLEARED, DETECTED, ERROR, OK, WARN, DetectionEvent,
                                         FaultDetector, run_detector)
-from str_fault_monitor.norm_error import norm_error_series
-from str_fault_monitor.thresholds import OUT_OF_DOMAIN, Profile, Thresholds
+from str_fault_monitor.core.norm_error import norm_error_series
+from str_fault_monitor.core.thresholds import OUT_OF_DOMAIN, Profile, Thresholds
 
 
 def make_thresholds(window=1, ood=3, **extra):

@@ -8,7 +8,7 @@ import sys
 import pytest
 
 from str_driver import simulate_cli
-from str_fault_monitor import offline
+from str_fault_monitor.offline import runs as offline
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 BAGS = ROOT / 'bags'

@@ -16,9 +16,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from str_dl_estimator import learning, weights
 from str_driver import bagio
-from str_fault_monitor import calibrate_cli, evaluate_cli
-from str_fault_monitor.detector import FaultDetector
-from str_fault_monitor.thresholds import ThresholdsError, load_thresholds
+from str_fault_monitor.cli import calibrate as calibrate_cli
+from str_fault_monitor.cli import evaluate as evaluate_cli
+from str_fault_monitor.core.detector import FaultDetector
+from str_fault_monitor.core.thresholds import ThresholdsError, load_thresholds
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 BAGS = ROOT / 'bags'

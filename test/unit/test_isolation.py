@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from conftest import BAGS, executable
 from str_dl_estimator import modes
-from str_fault_monitor import isolation as I
+from str_fault_monitor.core import isolation as I
 
 NAMES = ("healthy", "a", "b")
 DELTA = {"a": np.array([4.0, 0.0, 0.0]), "b": np.array([0.0, 4.0, 0.0])}   # noise sd 1
@@ -135,8 +135,8 @@ def test_train_mode_without_onset_is_one_line_error(model, tmp_path):
 # ---------------------------------------------------- acceptance: leave-one-trial-out
 def test_leave_one_trial_out_on_the_committed_bags(model):
     from str_dl_estimator.weights import load_weights
-    from str_fault_monitor.isolate_cli import leave_one_out
-    from str_fault_monitor.thresholds import load_thresholds
+    from str_fault_monitor.cli.isolate import leave_one_out
+    from str_fault_monitor.core.thresholds import load_thresholds
 
     weights, thresholds = model
     res = leave_one_out(str(BAGS), load_weights(weights), load_thresholds(thresholds))

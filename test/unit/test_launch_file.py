@@ -85,7 +85,7 @@ def _perform(module, classes, **arguments):
 
 def _bringup_graph(cli: list[str]):
     """{name: (exe path, namespace, params file, {param: value})} as bringup starts them."""
-    from str_fault_monitor import bringup
+    from str_fault_monitor.nodes import bringup
 
     args = bringup.build_parser().parse_args(cli)
     graph = bringup.Graph(args)
@@ -185,7 +185,7 @@ def test_sim_time_never_on_the_driver_and_options_exist(launch_file):
     ('estimator', 0, False),
 ])
 def test_exit_handlers_follow_bringups_policy(launch_file, name, rc, shuts_down):
-    from str_fault_monitor.bringup import exit_policy
+    from str_fault_monitor.nodes.bringup import exit_policy
 
     module, classes = launch_file
     _, nodes, handlers = _perform(module, classes)

@@ -18,7 +18,7 @@ import re
 import pytest
 from mcap.reader import make_reader
 
-from str_fault_monitor import live_topics
+from str_fault_monitor.nodes import live_topics
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 LAYOUT = ROOT / 'src' / 'str_fault_monitor' / 'config' / 'foxglove_layout.json'

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from str_fault_monitor.norm_error import NormErrorWindow, norm_error_series
+from str_fault_monitor.core.norm_error import NormErrorWindow, norm_error_series
 
 
 def reference_norm(E, W):

@@ -16,9 +16,12 @@ from str_dl_estimator import learning, weights
 from str_dl_estimator.estimator import estimate_series
 from str_dl_estimator.lattice import Lattice
 from str_driver import bagio
-from str_fault_monitor import calibrate_cli, evaluate_cli, offline, report_cli
-from str_fault_monitor.calibration import detection_time
-from str_fault_monitor.thresholds import Profile, Thresholds, load_thresholds, save_thresholds
+from str_fault_monitor.cli import calibrate as calibrate_cli
+from str_fault_monitor.cli import evaluate as evaluate_cli
+from str_fault_monitor.cli import report as report_cli
+from str_fault_monitor.offline import runs as offline
+from str_fault_monitor.core.calibration import detection_time
+from str_fault_monitor.core.thresholds import Profile, Thresholds, load_thresholds, save_thresholds
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 BAGS = ROOT / "bags"

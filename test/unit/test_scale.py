@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 from str_driver import bagio
-from str_fault_monitor.detector import run_detector
-from str_fault_monitor.fastdetect import run_detector_fast
-from str_fault_monitor.offline import run_estimator
-from str_fault_monitor.thresholds import (load_thresholds, thresholds_from_dict,
+from str_fault_monitor.core.detector import run_detector
+from str_fault_monitor.core.fastdetect import run_detector_fast
+from str_fault_monitor.offline.runs import run_estimator
+from str_fault_monitor.core.thresholds import (load_thresholds, thresholds_from_dict,
                                           thresholds_to_dict)
 from str_dl_estimator.weights import load_weights
 
@@ -136,7 +136,7 @@ def test_fast_detector_with_gaps_restarts_and_no_extras(runs):
 
 
 def test_out_of_domain_runs_equal_the_per_sample_count():
-    import str_fault_monitor.fastdetect as fd
+    import str_fault_monitor.core.fastdetect as fd
     rng = np.random.default_rng(5)
     for n in (1, 2, 17, 500):
         dom = rng.random(n) < rng.choice([0.1, 0.5, 0.9])
@@ -163,7 +163,7 @@ def test_fast_detector_falls_back_for_bad_input(runs):
 
 
 def test_evaluate_jobs_identical_and_in_input_order(model, capsys):
-    from str_fault_monitor import evaluate_cli
+    from str_fault_monitor.cli import evaluate as evaluate_cli
 
     bags = [str(BAGS / b) for b in ('motor_trial2', 'healthy_val_15', 'tie_trial1',
                                     'healthy_val_12', 'weight_trial3')]
@@ -187,7 +187,7 @@ def test_evaluate_jobs_identical_and_in_input_order(model, capsys):
 
 
 def test_progress_line(capsys):
-    from str_fault_monitor.parallel import Progress
+    from str_fault_monitor.offline.parallel import Progress
 
     p = Progress('evaluate', 3, enabled=True)
     p.update(1, 720)                    # the first second: nothing
@@ -205,7 +205,7 @@ def test_progress_line(capsys):
 
 
 def test_blas_threads_one_per_process_unless_set(launch_file, monkeypatch):  # noqa: F811
-    from str_fault_monitor import bringup
+    from str_fault_monitor.nodes import bringup
 
     from test_launch_file import _perform
 
@@ -255,7 +255,7 @@ def test_fast_detector_many_episodes(runs, scale, opts, monkeypatch):
     """Frozen loop references over several FAULT episodes, clears and re-detections in
     every profile: the vectorised machines equal the per-sample detector event by event
     (and the fast pass itself ran: no fallback)."""
-    import str_fault_monitor.fastdetect as fd
+    import str_fault_monitor.core.fastdetect as fd
     th0, rs = runs
     th = _stress_thresholds(th0, scale)
     ref = run_detector
@@ -290,7 +290,7 @@ def test_fast_detector_many_episodes(runs, scale, opts, monkeypatch):
 def _references_of(res, steps, valid, frozen):
     """The stored step LoopResidual.update reads at every row (-1 none, -2 no base value),
     driving the real LoopResidual with ``frozen`` per row."""
-    from str_fault_monitor.sequential import Sample
+    from str_fault_monitor.core.sequential import Sample
     res.reset()
     out = []
     for k, st in enumerate(steps):
@@ -308,8 +308,8 @@ def test_loop_references_equal_loop_residual(seed):
     """The offline reference rules (vectorised without frozen rows; row by row with the
     profile in FAULT or not, resumed block by block) == what LoopResidual.update reads,
     for random loop lengths, warm-ups, delays, invalid rows and FAULT episodes."""
-    from str_fault_monitor.fastdetect import _LoopState, _loop_refs_vec, _refs_step
-    from str_fault_monitor.sequential import LoopResidual
+    from str_fault_monitor.core.fastdetect import _LoopState, _loop_refs_vec, _refs_step
+    from str_fault_monitor.core.sequential import LoopResidual
     rng = np.random.default_rng(seed)
     for _ in range(40):
         L = int(rng.integers(2, 30))

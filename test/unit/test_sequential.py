@@ -10,13 +10,13 @@ import math
 import numpy as np
 import pytest
 
-from str_fault_monitor.detector import FaultDetector, run_detector
-from str_fault_monitor.norm_error import norm_error_series
-from str_fault_monitor.sequential import (CUSUMStatistic, DirectResidual, GLRStatistic,
+from str_fault_monitor.core.detector import FaultDetector, run_detector
+from str_fault_monitor.core.norm_error import norm_error_series
+from str_fault_monitor.core.sequential import (CUSUMStatistic, DirectResidual, GLRStatistic,
                                           LoopResidual, NormErrorStatistic, Pipeline,
                                           ResidualSpec, Sample, StatisticSpec, chi2_3_sf,
                                           residual_series, samples_of)
-from str_fault_monitor.thresholds import OUT_OF_DOMAIN, Profile, Thresholds
+from str_fault_monitor.core.thresholds import OUT_OF_DOMAIN, Profile, Thresholds
 
 
 # ----------------------------------------------------------------------------- helpers

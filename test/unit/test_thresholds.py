@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import yaml
 
-from str_fault_monitor.thresholds import (OUT_OF_DOMAIN, Profile, Thresholds, ThresholdsError,
+from str_fault_monitor.core.thresholds import (OUT_OF_DOMAIN, Profile, Thresholds, ThresholdsError,
                                           load_thresholds, save_thresholds,
                                           thresholds_from_dict)
 

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import yaml
 
-from str_fault_monitor.sequential import ResidualSpec, StatisticSpec
-from str_fault_monitor.thresholds import (MAX_PROFILES, Profile, Thresholds, ThresholdsError,
+from str_fault_monitor.core.sequential import ResidualSpec, StatisticSpec
+from str_fault_monitor.core.thresholds import (MAX_PROFILES, Profile, Thresholds, ThresholdsError,
                                           load_thresholds, save_thresholds)
 
 V2 = textwrap.dedent("""\

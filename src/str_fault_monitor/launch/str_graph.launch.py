@@ -6,7 +6,7 @@
 
 At parity with the `bringup` executable (what this repository's tests and demo use, since
 launch is not available as wheels here): the same nodes and parameter overrides, built by
-the same functions (str_fault_monitor.bringup.graph_nodes / node_overrides), the same
+the same functions (str_fault_monitor.nodes.bringup.graph_nodes / node_overrides), the same
 parameters file (config/graph.yaml, or params_file:=...), use_sim_time on every node but
 the driver (the clock source), and the same policy when a node dies (docs/liveness.md):
 respawn after respawn_delay s unless respawn:=false (then the rest keeps running); a node
@@ -23,7 +23,7 @@ from launch.event_handlers import OnProcessExit
 from launch.events import Shutdown
 from launch_ros.actions import Node
 
-from str_fault_monitor.bringup import (RESPAWN_DELAY, blas_env, dds_profile_env,
+from str_fault_monitor.nodes.bringup import (RESPAWN_DELAY, blas_env, dds_profile_env,
                                        exit_policy, graph_nodes, node_overrides)
 
 ARGUMENTS = (  # (name, default, description)

@@ -27,10 +27,10 @@ from str_dl_estimator.estimator import EstimatorBank
 from str_dl_estimator.weights import DLWeights, weights_from_result
 from str_driver import bagio
 
-from . import isolation
-from .detector import run_detector
-from .offline import CliParser, load_checked_weights, run_cli, run_estimator
-from .thresholds import load_thresholds
+from ..core import isolation
+from ..core.detector import run_detector
+from ..offline.runs import CliParser, load_checked_weights, run_cli, run_estimator
+from ..core.thresholds import load_thresholds
 
 PROG = "isolate"
 FAULTS = ("weight", "band", "tie", "motor")
@@ -321,7 +321,7 @@ def isolate_bags(bank, bags, w: DLWeights, thresholds, plot_dir=None,
     residuals around the decision as ``<bag>_isolation.png`` (row key ``plot``); with
     ``with_truth`` the bag's str/fault_injection kind as ``truth`` and ``correct``.  Used by
     ``isolate --bank``, ``evaluate --modes`` and ``report --modes``."""
-    from .offline import fault_name
+    from ..offline.runs import fault_name
     mean, A = whitener(thresholds)
     rows = []
     for bag in bags:

@@ -22,7 +22,7 @@ import time
 from str_dl_estimator import native
 from str_dl_estimator.forking import single_threaded
 
-from .offline import evaluate_run, run_estimators
+from .runs import evaluate_run, run_estimators
 
 _CTX: dict = {}          # the job of the forked workers (set before the pool is made)
 # bags per task: their estimator runs share one vectorised pass (run_estimators); the

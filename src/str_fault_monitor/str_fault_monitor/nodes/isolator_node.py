@@ -6,7 +6,7 @@ any profile but input_stale, is the detection instant) in; str/fault_isolation
 i.e. the final decision) out on every sample of evidence until final, and /diagnostics
 (1 Hz) saying the decision.  The bank's modes run together on one S(x) per sample
 (str_dl_estimator.estimator.EstimatorBank); the decision logic is
-str_fault_monitor.isolation.Isolator, the same object `isolate` runs offline.
+str_fault_monitor.core.isolation.Isolator, the same object `isolate` runs offline.
 """
 
 from __future__ import annotations
@@ -25,9 +25,9 @@ from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_FAULT, QOS_STREAM, TOPIC_DI
                                 steady_clock)
 from str_msgs.msg import FaultEvent, FaultIsolation, TrunkState
 
-from . import isolation
-from .isolate_cli import WHITENING_PROFILE, whitener
-from .thresholds import load_thresholds
+from ..core import isolation
+from ..cli.isolate import WHITENING_PROFILE, whitener
+from ..core.thresholds import load_thresholds
 
 TOPIC_STATE = 'str/state'
 TOPIC_FAULT = 'str/fault'

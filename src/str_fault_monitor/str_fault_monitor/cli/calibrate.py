@@ -52,19 +52,19 @@ import sys
 import numpy as np
 from str_dl_estimator.weights import model_sha256, sha256_path
 
-from .calibration import (DEFAULT_MARGIN, DEFAULT_RISE_FRACTION, analyze_fault_trials,
+from ..core.calibration import (DEFAULT_MARGIN, DEFAULT_RISE_FRACTION, analyze_fault_trials,
                           calibrate_default, calibrate_sequential_threshold, ood_level,
                           parse_rate, whitening)
-from .detector import DETECTED
-from .fastdetect import run_detector_fast
-from .norm_error import DEFAULT_WINDOW, norm_error_series, validate_window
-from .offline import (FAULT_LABELS, MAX_OUT_OF_DOMAIN_FRACTION, CliParser, OfflineError,
+from ..core.detector import DETECTED
+from ..core.fastdetect import run_detector_fast
+from ..core.norm_error import DEFAULT_WINDOW, norm_error_series, validate_window
+from ..offline.runs import (FAULT_LABELS, MAX_OUT_OF_DOMAIN_FRACTION, CliParser, OfflineError,
                       add_model_arguments, expand_bags, fault_name, gain_matrix,
                       load_checked_weights, norm_of_run, parse_B, run_cli, run_estimator,
                       run_segments)
-from .sequential import (DEFAULT_GLR_WINDOW, DEFAULT_LOOP_LENGTH, ResidualSpec,
+from ..core.sequential import (DEFAULT_GLR_WINDOW, DEFAULT_LOOP_LENGTH, ResidualSpec,
                          StatisticSpec, residual_series, samples_of)
-from .thresholds import (DEFAULT_OUT_OF_DOMAIN_SAMPLES, DEFAULT_PROFILE, RULES, Profile,
+from ..core.thresholds import (DEFAULT_OUT_OF_DOMAIN_SAMPLES, DEFAULT_PROFILE, RULES, Profile,
                          Thresholds, save_thresholds)
 
 PROG = "calibrate"

@@ -28,7 +28,7 @@ steady timer for the host (:class:`SharedTimers`; the diagnostics spread over th
 second).  ``--pipeline dds``: the monitor subscribes to str/estimate like the separate
 executables, each node with its own timers (the wiring before; for comparison).
 
-``--processes K`` starts K child hosts (``python -m str_fault_monitor.fleet
+``--processes K`` starts K child hosts (``python -m str_fault_monitor.nodes.fleet
 --namespaces <share>``), each one DDS participant and one executor thread with a share
 of the robots, so the callbacks can use K cores; SIGINT / SIGTERM are forwarded and the
 exit code is the worst of theirs.
@@ -149,7 +149,7 @@ def run_processes(args, namespaces, ros) -> int:
     import signal
     import subprocess
 
-    base = [sys.executable, "-m", "str_fault_monitor.fleet", "--weights", args.weights,
+    base = [sys.executable, "-m", "str_fault_monitor.nodes.fleet", "--weights", args.weights,
             "--thresholds", args.thresholds, "--pipeline", args.pipeline,
             "--executor", args.executor]
     if args.params_file:

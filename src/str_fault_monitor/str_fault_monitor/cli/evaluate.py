@@ -28,12 +28,12 @@ import sys
 
 from str_driver import bagio
 
-from .calibration import PAPER_TABLE_I
-from . import parallel
-from .offline import (BagEvaluation, CliParser, FAULT_LABELS, TABLE_I_ORDER, add_model_arguments,
-                      expand_bags, fault_name, fault_profile, load_checked_weights,
-                      parse_B, run_cli, warn_if_other_weights)
-from .thresholds import load_thresholds
+from ..core.calibration import PAPER_TABLE_I
+from ..offline import parallel
+from ..offline.runs import (BagEvaluation, CliParser, FAULT_LABELS, TABLE_I_ORDER,
+                            add_model_arguments, expand_bags, fault_name, fault_profile,
+                            load_checked_weights, parse_B, run_cli, warn_if_other_weights)
+from ..core.thresholds import load_thresholds
 
 PROG = "evaluate"
 LOOP_HINT = 120          # samples: one loop of the reference trajectory
@@ -268,7 +268,7 @@ def _body(argv) -> int:
             print()
             print(format_table_i(evals, th, paper_evals, fast))
     if args.modes:                              # fault isolation (isolate_cli, issue 12)
-        from .isolate_cli import bank_report
+        from .isolate import bank_report
         print(("" if args.json else "\n") + bank_report(args.modes, bags, w, th, args.json))
     return 0
 

@@ -46,11 +46,11 @@ from str_dl_estimator.weights import (DLWeights, WeightsError, as_gain_matrix, l
 from str_driver import bagio
 from str_driver.simulator import FAULT_NAMES as SIM_FAULT_NAMES
 
-from .calibration import PAPER_FAULT_LABELS, first_detection_step, paper_key
-from .detector import DETECTED, DetectionEvent
-from .fastdetect import run_detector_fast
-from .norm_error import DEFAULT_WINDOW, norm_error_series, validate_window
-from .thresholds import DEFAULT_PROFILE, OUT_OF_DOMAIN, Thresholds, ThresholdsError
+from ..core.calibration import PAPER_FAULT_LABELS, first_detection_step, paper_key
+from ..core.detector import DETECTED, DetectionEvent
+from ..core.fastdetect import run_detector_fast
+from ..core.norm_error import DEFAULT_WINDOW, norm_error_series, validate_window
+from ..core.thresholds import DEFAULT_PROFILE, OUT_OF_DOMAIN, Thresholds, ThresholdsError
 
 # FaultInjection kinds (str_msgs/msg/FaultInjection) -> profile / Table I names.
 FAULT_NAMES = dict(SIM_FAULT_NAMES)          # {1: "weight", 2: "band", 3: "tie", 4: "motor"}

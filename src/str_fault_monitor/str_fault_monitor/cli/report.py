@@ -33,12 +33,12 @@ import sys
 
 import numpy as np
 
-from .norm_error import DEFAULT_WINDOW, validate_window
-from .offline import (BagEvaluation, CliParser, FAULT_LABELS, OfflineError, add_model_arguments,
-                      evaluate_run, expand_bags, fault_name, fault_profile,
-                      load_checked_weights, parse_B, run_cli, run_estimator,
-                      warn_if_other_weights)
-from .thresholds import OUT_OF_DOMAIN, load_thresholds
+from ..core.norm_error import DEFAULT_WINDOW, validate_window
+from ..offline.runs import (BagEvaluation, CliParser, FAULT_LABELS, OfflineError,
+                            add_model_arguments, evaluate_run, expand_bags, fault_name,
+                            fault_profile, load_checked_weights, parse_B, run_cli, run_estimator,
+                            warn_if_other_weights)
+from ..core.thresholds import OUT_OF_DOMAIN, load_thresholds
 
 PROG = "report"
 AXES = ("x", "y", "z")
@@ -346,7 +346,7 @@ def _body(argv) -> int:
                                "detection and whitens with the fast profile)")
         from str_dl_estimator.modes import load_bank
 
-        from .isolate_cli import isolate_bags
+        from .isolate import isolate_bags
         bank = load_bank(args.modes)
         faulty = [e.bag for e in evals if e.faulty]
         for r in isolate_bags(bank, faulty, w, th, args.outdir):

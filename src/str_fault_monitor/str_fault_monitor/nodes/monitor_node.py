@@ -6,7 +6,7 @@ str/fault (FaultEvent, rosutil.QOS_FAULT: RELIABLE + TRANSIENT_LOCAL + livelines
 lease 1 s; on DETECTED and CLEARED) and /diagnostics (1 Hz: OK / WARN near threshold or
 samples lost / ERROR while faulty or while the input is stale) out; the str/reset service
 (std_srvs/Trigger) clears latched faults. The logic is
-str_fault_monitor.detector.FaultDetector.
+str_fault_monitor.core.detector.FaultDetector.
 
 Liveness (docs/liveness.md): a steady-clock timer watches str/estimate (str_driver.liveness.
 InputWatch). No estimate for more than stale_periods x sample_period (7 x 0.12 s = 0.84 s),
@@ -39,8 +39,8 @@ from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_FAULT, QOS_LIVENESS, QOS_ST
                                 refuse_changes_of, run_node, steady_clock)
 from str_msgs.msg import FaultEvent, NormError, ProfileStatistics, StateEstimate, TrunkState
 
-from .detector import FaultDetector
-from .thresholds import DEFAULT_PROFILE, load_thresholds
+from ..core.detector import FaultDetector
+from ..core.thresholds import DEFAULT_PROFILE, load_thresholds
 
 STALE_PROFILE = 'input_stale'
 """FaultEvent profile of a stale input (no str/estimate for stale_periods x sample_period)."""
