@@ -62,6 +62,7 @@ def legacy_events(bags, w, th):
     """Today's per-sample offline path: {bag: [(profile, step) of DETECTED]}, samples."""
     from str_dl_estimator.estimator import estimate_series
     from str_driver import bagio
+    from str_driver.segments import segments
     from str_fault_monitor.core.detector import run_detector
     from str_fault_monitor.offline.runs import tip_columns
 
@@ -70,13 +71,13 @@ def legacy_events(bags, w, th):
         s = bagio.read_states(b)
         inj = bagio.read_fault_injections(b)
         bagio.fault_onset(inj)
-        parts = [estimate_series(w, s.X[a:c], batch=False) for a, c in bagio.segments(s.step)]
+        parts = [estimate_series(w, s.X[a:c], batch=False) for a, c in segments(s.step)]
         err = np.concatenate([p.error for p in parts])
         r1 = np.concatenate([p.one_step_error for p in parts])
         mass = np.concatenate([p.mass for p in parts])
         dom = np.concatenate([p.in_domain for p in parts])
         valid = np.ones(s.n, dtype=bool)
-        for a, _ in bagio.segments(s.step):
+        for a, _ in segments(s.step):
             valid[a] = False
         tc = tip_columns(w)
         _, ev = run_detector(th, err[:, tc], in_domain=dom, steps=s.step, one_step=r1[:, tc],

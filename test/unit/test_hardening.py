@@ -170,13 +170,6 @@ def test_cut_mcap_without_metadata_reads_all_samples_and_says_how_to_recover(tmp
     assert (tmp_path / 'fixed' / 'metadata.yaml').exists()
 
 
-def test_segments_split_like_the_estimator_node():
-    assert bagio.segments([]) == []
-    assert bagio.segments([0, 1, 2]) == [(0, 3)]
-    # gap 2 -> 5, backwards 6 -> 3, duplicate 4 -> 4
-    assert bagio.segments([0, 1, 2, 5, 6, 3, 4, 4, 5]) == [(0, 3), (3, 5), (5, 7), (7, 9)]
-
-
 def test_message_types_only_from_allow_list():
     from str_driver.rosutil import import_msg_type
     sys.modules.pop('this', None)

@@ -314,7 +314,7 @@ def run(args, bar: Progress) -> dict:
 
     # concatenated samples, segments (bag or gap-free part of a bag), index within the bag
     X = np.concatenate([s.X for s in series])
-    from str_driver.bagio import segments as run_segments
+    from str_driver.segments import segments as run_segments
     segments, pos_in_bag, start = [], [], 0
     for s in series:             # one definition of a run segment, as the estimator node
         segments += [(start + a, start + b) for a, b in run_segments(s.step)]

@@ -802,25 +802,6 @@ def write_run(path, step, stamp, u, tip, fault, details: dict[int, str] | None =
                     make_trunk_state(t_ns, int(step[k]), u[k, 0], u[k, 1], tip[k], frame_id))
 
 
-# ---------------------------------------------------------------------------- run segments
-
-def segments(steps) -> list[tuple[int, int]]:
-    """Split a run at its breaks, exactly as the estimator node restarts.
-
-    steps (n,) in arrival order -> [(start, stop)] row ranges (stop exclusive) of the
-    unbroken pieces: a new segment starts at every row whose step is not the previous
-    step + 1, i.e. a gap (step > previous + 1: samples lost) or a step going backwards
-    or repeating (a new run).  The estimator node's restart rule (estimator_node.py,
-    "Restarts") is this one; rejected (non-finite / out-of-bound) samples are removed
-    before, which makes them gaps.  Empty input -> [].
-    """
-    s = np.asarray(steps, dtype=np.int64).reshape(-1)
-    if s.size == 0:
-        return []
-    cut = np.nonzero(np.diff(s) != 1)[0] + 1
-    bounds = [0, *cut.tolist(), int(s.size)]
-    return [(bounds[i], bounds[i + 1]) for i in range(len(bounds) - 1)]
-
 
 def main(argv=None) -> int:
     """``python3 -m str_driver.bagio recover SRC DST``: rewrite an unfinished bag."""

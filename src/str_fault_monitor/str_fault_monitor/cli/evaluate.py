@@ -26,7 +26,7 @@ import json
 import os
 import sys
 
-from str_driver import bagio
+from str_driver.segments import segments
 
 from ..core.calibration import PAPER_TABLE_I
 from ..offline import parallel
@@ -244,7 +244,7 @@ def _body(argv) -> int:
     runs = [e for e, _ in results]
     short = max(th.window, LOOP_HINT)
     for r in runs:
-        segs = bagio.segments(r.steps)
+        segs = segments(r.steps)
         if r.samples < short:
             sys.stderr.write(f"{PROG}: warning: {r.bag}: {r.samples} samples, fewer than "
                              f"{short} (the norm-error window / one loop): too short for the "

@@ -26,6 +26,7 @@ from str_dl_estimator import modes
 from str_dl_estimator.estimator import EstimatorBank
 from str_dl_estimator.weights import DLWeights, weights_from_result
 from str_driver import bagio
+from str_driver.segments import segments
 
 from ..core import isolation
 from ..core.detector import run_detector
@@ -43,7 +44,7 @@ def bank_residuals(X, steps, weights) -> np.ndarray:
     estimator (re)starts (first sample of each gap-free segment).  One S(x) per sample."""
     K = X.shape[0]
     R = np.full((K, len(weights), 3), np.nan)
-    for a, b in bagio.segments(steps) or [(0, K)]:
+    for a, b in segments(steps) or [(0, K)]:
         bank = EstimatorBank(list(weights))
         for k in range(a, b):
             out = bank.update(X[k])

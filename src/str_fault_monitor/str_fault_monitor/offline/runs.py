@@ -44,6 +44,7 @@ from str_dl_estimator.estimator import EstimatorBank
 from str_dl_estimator.weights import (DLWeights, WeightsError, as_gain_matrix, load_weights,
                                       model_sha256, parse_gain, sha256_path)
 from str_driver import bagio
+from str_driver.segments import segments
 from str_driver.simulator import FAULT_NAMES as SIM_FAULT_NAMES
 
 from ..core.calibration import PAPER_FAULT_LABELS, first_detection_step, paper_key
@@ -351,7 +352,7 @@ def run_estimators(bags, w: DLWeights, B=None) -> list[BagRun]:
     pieces = []
     for _, run, _ in reads:
         s = run.states
-        pieces.append(bagio.segments(s.step) or [(0, s.n)])
+        pieces.append(segments(s.step) or [(0, s.n)])
     bank = EstimatorBank([w], B=gain_matrix(w, B))
     parts = iter(bank.series_many([run.states.X[a:c] for (_, run, _), segs in
                                    zip(reads, pieces) for a, c in segs]))
@@ -374,7 +375,7 @@ def run_estimators(bags, w: DLWeights, B=None) -> list[BagRun]:
 
 def run_segments(run: BagRun) -> list[tuple[int, int]]:
     """Row ranges of the run's gap-free segments (:func:`str_driver.bagio.segments`)."""
-    return bagio.segments(run.steps)
+    return segments(run.steps)
 
 
 def _fd(norm, steps, threshold, onset_index, onset_step, ts, rule):

@@ -1,0 +1,54 @@
+"""The segment rule: where a stream of samples breaks into independent pieces.
+
+A *run* is one recording (a bag, or what a node has received since it started); it is
+cut into *segments* at every sample whose step is not the previous step + 1: a gap
+(step > previous + 1, samples were lost) or a step that goes backwards or repeats (a new
+run started).  Everything that carries state from one sample to the next (the Eq. 6
+estimator, the norm-error window, the loop references, the sequential statistics) starts
+over at a segment's first sample; a fault's state machine does not (a fault is not
+forgotten because samples were lost).
+
+The rule is written once, here, in a streaming and a vectorised face; the estimator
+node, the detector, the isolator and every offline reader use it.  Samples are taken in
+arrival order: a reader must not sort them before the rule sees them.
+
+Pure Python / numpy; no ROS imports.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def breaks(prev_step: int | None, step: int) -> bool:
+    """True when ``step`` starts a new segment after ``prev_step`` (None: nothing before)."""
+    return prev_step is None or step != prev_step + 1
+
+
+def break_kind(prev_step: int | None, step: int) -> str:
+    """'' (no break), 'first', 'gap' (samples lost) or 'new_run' (step did not advance)."""
+    if prev_step is None:
+        return "first"
+    if step == prev_step + 1:
+        return ""
+    return "gap" if step > prev_step + 1 else "new_run"
+
+
+def segments(steps) -> list[tuple[int, int]]:
+    """steps (n,) in arrival order -> [(start, stop)] row ranges (stop exclusive) of the
+    unbroken pieces (:func:`breaks` between consecutive rows).  Empty input -> []."""
+    s = np.asarray(steps, dtype=np.int64).reshape(-1)
+    if s.size == 0:
+        return []
+    cut = np.nonzero(np.diff(s) != 1)[0] + 1
+    bounds = [0, *cut.tolist(), int(s.size)]
+    return [(bounds[i], bounds[i + 1]) for i in range(len(bounds) - 1)]
+
+
+def segment_starts(steps) -> np.ndarray:
+    """(n,) row index of the first row of each row's segment."""
+    s = np.asarray(steps, dtype=np.int64).reshape(-1)
+    new = np.ones(s.size, dtype=bool)
+    if s.size > 1:
+        new[1:] = np.diff(s) != 1
+    return np.maximum.accumulate(np.where(new, np.arange(s.size), 0))
