@@ -50,7 +50,7 @@ def generate(out: pathlib.Path) -> list[str]:
         target = out / name
         if target.exists():
             shutil.rmtree(target)
-        print(simulate_cli.run(simulate_cli.build_parser().parse_args(['-o', str(target),
+        print(simulate_cli.write_bag(simulate_cli.build_parser().parse_args(['-o', str(target),
                                                                           *args])))
         names.append(name)
     return names

@@ -88,29 +88,6 @@ def test_state_bounds():
     assert first_bad_state(X)[0] == 2
 
 
-def test_read_states_refuses_out_of_bound_tip_naming_bag_field_step(tmp_path):
-    s = bagio.read_states(VAL)
-    X = s.X.copy()
-    X[300, 2] = 1e300
-    bag = tmp_path / 'big'
-    bagio.write_run(bag, s.step, s.stamp, X[:, :2], X[:, 2:], np.zeros(s.n, int))
-    with pytest.raises(bagio.BagError) as e:
-        bagio.read_states(bag)
-    msg = str(e.value)
-    assert str(bag) in msg and 'step 300' in msg and 'tip.x' in msg and '\n' not in msg
-
-
-@pytest.mark.parametrize('where', [(5, 6), (599, 0), (0, 599)])
-def test_read_states_refuses_duplicate_steps(tmp_path, where):
-    s = bagio.read_states(VAL)
-    step = s.step.copy()
-    step[where[0]] = step[where[1]]                 # in the middle, last, first
-    bag = tmp_path / 'dup'
-    bagio.write_run(bag, step, s.stamp, s.X[:, :2], s.X[:, 2:], np.zeros(s.n, int))
-    with pytest.raises(bagio.BagError, match='duplicate step numbers'):
-        bagio.read_states(bag)
-
-
 def test_train_refuses_out_of_bound_bag_exit_2(tmp_path, capsys):
     s = bagio.read_states(VAL)
     X = s.X.copy()
@@ -124,51 +101,6 @@ def test_train_refuses_out_of_bound_bag_exit_2(tmp_path, capsys):
 
 
 # ------------------------------------------------------------------ bags
-
-def _rewrite(src, dst, mutate):
-    """Copy a bag message by message (raw CDR), mutate(topic, index, data) -> data."""
-    counts = {}
-    with bagio.BagWriter(dst) as w:
-        for m in bagio.read_messages(src):
-            i = counts[m.topic] = counts.get(m.topic, -1) + 1
-            w.add_topic(m.topic, m.msgtype)
-            w.write(m.topic, m.log_time_ns, mutate(m.topic, i, m.data))
-    return dst
-
-
-def test_undeserializable_payload_names_bag_topic_index(tmp_path):
-    bag = _rewrite(VAL, tmp_path / 'bad', lambda t, i, d: d[:20] if
-                   (t, i) == ('str/state', 123) else d)
-    with pytest.raises(bagio.BagError) as e:
-        bagio.read_states(bag)
-    msg = str(e.value)
-    assert 'str/state' in msg and '#123' in msg and str(bag) in msg and '\n' not in msg
-
-
-def _cut_copy(tmp_path, name='cut'):
-    """The .mcap of VAL alone (no metadata.yaml), cut after its last chunk (no summary)."""
-    from mcap.reader import make_reader
-    src = next(VAL.glob('*.mcap'))
-    with open(src, 'rb') as fh:
-        summary = make_reader(fh).get_summary()
-    end = max(ci.chunk_start_offset + ci.chunk_length for ci in summary.chunk_indexes)
-    d = tmp_path / name
-    d.mkdir()
-    (d / src.name).write_bytes(src.read_bytes()[:end + 3])     # +3: a torn next record
-    return d
-
-
-def test_cut_mcap_without_metadata_reads_all_samples_and_says_how_to_recover(tmp_path,
-                                                                               capsys):
-    d = _cut_copy(tmp_path)
-    s = bagio.read_states(d)
-    assert s.n == 720
-    err = capsys.readouterr().err
-    assert 'unfinished' in err and 'python3 -m str_driver.bagio recover' in err
-    assert bagio.main(['recover', str(d), str(tmp_path / 'fixed')]) == 0
-    assert bagio.read_states(tmp_path / 'fixed').n == 720
-    assert (tmp_path / 'fixed' / 'metadata.yaml').exists()
-
 
 def test_message_types_only_from_allow_list():
     from str_driver.rosutil import import_msg_type

@@ -58,10 +58,10 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.node import Node
 from str_driver.limits import state_problem
 from str_driver.liveness import InputWatch
-from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_STREAM, TASK_ESTIMATOR, TOPIC_DIAGNOSTICS,
-                                TOPIC_ESTIMATE, TOPIC_STATE, ParameterError, declare,
-                                declare_hardware_id, declare_liveness, publish_status,
+from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_STREAM, TASK_ESTIMATOR, ParameterError,
+                                declare, declare_hardware_id, declare_liveness, publish_status,
                                 refuse_changes_of, run_node, steady_clock)
+from str_driver.topics import TOPIC_DIAGNOSTICS, TOPIC_ESTIMATE, TOPIC_STATE
 from str_msgs.msg import StateEstimate, TrunkState
 
 from .estimator import DEFAULT_DOMAIN_FRACTION, Estimator

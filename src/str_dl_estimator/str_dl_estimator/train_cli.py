@@ -59,6 +59,7 @@ from pathlib import Path
 
 import numpy as np
 from str_driver.fsutil import atomic_write
+from str_driver.topics import TOPIC_STATE
 
 from . import learning, modes, native
 from .estimator import DEFAULT_DOMAIN_FRACTION, EstimatorBank
@@ -152,7 +153,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('bags', nargs='+', metavar='BAG', help='rosbag2 bag folder(s) or .mcap file(s)')
     p.add_argument('-o', '--output', required=True, metavar='WEIGHTS.npz',
                    help='weights file to write (.npz is appended if missing)')
-    p.add_argument('--topic', default='str/state', help='TrunkState topic (default: str/state)')
+    p.add_argument('--topic', default=TOPIC_STATE, help='TrunkState topic (default: %(default)s)')
     g = p.add_argument_group('lattice')
     g.add_argument('--m', type=int, default=DEFAULT_M,
                    help=f'centres per dimension, N = m^5 nodes (default {DEFAULT_M})')

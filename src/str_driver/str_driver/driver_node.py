@@ -28,9 +28,9 @@ from str_msgs.srv import InjectFault
 from . import reference, simulator
 from .limits import state_problem
 from .rosutil import (QOS_CLOCK, QOS_DIAGNOSTICS, QOS_EVENTS, QOS_STREAM, TASK_DRIVER,
-                      TOPIC_DIAGNOSTICS, TOPIC_FAULT_INJECTION, TOPIC_STATE, ParameterError,
-                      declare, declare_hardware_id, declared_all, publish_status,
-                      refuse_changes_of, run_node)
+                      ParameterError, declare, declare_hardware_id, declared_all,
+                      publish_status, refuse_changes_of, run_node)
+from .topics import SRV_INJECT_FAULT, TOPIC_DIAGNOSTICS, TOPIC_FAULT_INJECTION, TOPIC_STATE
 
 DEFAULT_PINS = [10, 11, 8, 9, 6, 7, 4, 5]  # step/dir of motors 1..4, as on the robot
 
@@ -170,7 +170,7 @@ class DriverNode(Node):
                                               QOS_DIAGNOSTICS)
         self.pub_clock = (self.create_publisher(Clock, '/clock', QOS_CLOCK)
                           if self.publish_clock else None)
-        self.srv = self.create_service(InjectFault, 'str/inject_fault', self.on_inject)
+        self.srv = self.create_service(InjectFault, SRV_INJECT_FAULT, self.on_inject)
 
         if self.backend == 'sim':
             self.sim = simulator.TrunkSimulator(seed=self.seed, noise_std=self.noise_std,

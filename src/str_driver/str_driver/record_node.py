@@ -62,14 +62,13 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
 from . import bagio
-from .rosutil import (QOS_DIAGNOSTICS, QOS_EVENTS, QOS_STREAM, TOPIC_DIAGNOSTICS,
-                      TOPIC_ESTIMATE, TOPIC_FAULT, TOPIC_FAULT_INJECTION, TOPIC_NORM_ERROR,
-                      TOPIC_STATE, TOPIC_STATISTICS, ParameterError, declare, declare_number,
-                      declared_all, import_msg_type, run_node)
+from .rosutil import (QOS_DIAGNOSTICS, QOS_EVENTS, QOS_STREAM, ParameterError, declare,
+                      declare_number, declared_all, import_msg_type, run_node)
+from .topics import (T_DIAGNOSTICS, TOPIC_DIAGNOSTICS, TOPIC_ESTIMATE, TOPIC_FAULT,
+                     TOPIC_FAULT_INJECTION, TOPIC_NORM_ERROR, TOPIC_STATE, TOPIC_STATISTICS)
 
 DEFAULT_TOPICS = [TOPIC_STATE, TOPIC_ESTIMATE, TOPIC_NORM_ERROR, TOPIC_STATISTICS,
                   TOPIC_FAULT, TOPIC_FAULT_INJECTION, TOPIC_DIAGNOSTICS]
-T_DIAGNOSTICS = 'diagnostic_msgs/msg/DiagnosticArray'
 # Never recorded by '*': the recorder's own traffic and the clock.
 EXCLUDED_FROM_ALL = {'/rosout', '/parameter_events', '/clock'}
 DISCOVERY_PERIOD = 0.2  # s, graph polling for topics not subscribed yet

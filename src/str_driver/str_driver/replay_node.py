@@ -55,8 +55,9 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from . import bagio
-from .rosutil import (QOS_CLOCK, TOPIC_STATE, ParameterError, declare, declare_number,
-                      declared_all, import_msg_type, run_node)
+from .rosutil import (QOS_CLOCK, ParameterError, declare, declare_number, declared_all,
+                      import_msg_type, run_node)
+from .topics import TOPIC_STATE
 
 MCAP_MAGIC = b'\x89MCAP0\r\n'
 CLOCK_PERIOD = 0.01   # s of wall time between /clock messages while waiting
@@ -137,7 +138,7 @@ class ReplayNode(Node):
                                         min_value=0.0, max_value=3600.0, read_only=True)
             self.wait_subs = int(declare(self, 'wait_for_subscribers', 0,
                                          'wait until this many subscriptions matched '
-                                         'str/state before starting', min_value=0,
+                                         f'{TOPIC_STATE} before starting', min_value=0,
                                          max_value=1000, read_only=True))
         except ParameterException as exc:
             raise ParameterError(_one_line(exc)) from exc
@@ -153,7 +154,7 @@ class ReplayNode(Node):
         wanted = [t for t in topics if t]
 
         try:
-            bagio._check_bag_path(self.path)
+            bagio.check_bag_path(self.path)
             _check_mcap_files(self.path)
             qos_of = _recorded_qos(self.path)
             msgs = list(bagio.read_messages(self.path, wanted or None))
@@ -215,7 +216,7 @@ class ReplayNode(Node):
             f'playing {self.path}: {len(msgs)} messages over '
             f'{(self.t1 - self.t0) * 1e-9:.2f} s of bag time at rate {self.rate:g} on '
             f'{topics_txt}; /clock {"on" if self.publish_clock else "off"}')
-        self._thread = threading.Thread(target=self._run, name='replay', daemon=True)
+        self._thread = threading.Thread(target=self._play, name='replay', daemon=True)
         self._thread.start()
 
     def counts_in_bag(self, topic: str) -> int:
@@ -286,7 +287,7 @@ class ReplayNode(Node):
             self.counts[m.topic] += 1
         return True
 
-    def _run(self) -> None:
+    def _play(self) -> None:
         completed = False
         try:
             if not self._start_gate():

@@ -24,10 +24,6 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile,
                        ReliabilityPolicy)
 
-# Topic names have one definition (the ROS-free bag I/O); relative, so a namespace moves them.
-from .bagio import (TOPIC_ESTIMATE, TOPIC_FAULT, TOPIC_FAULT_INJECTION,  # noqa: F401
-                    TOPIC_NORM_ERROR, TOPIC_STATE, TOPIC_STATISTICS)
-
 # str/state, str/estimate, str/norm_error: a recursive estimator consumes them sample by
 # sample, so they are RELIABLE with a deep queue (no silent drops under a short stall).
 QOS_STREAM = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
@@ -60,7 +56,6 @@ QOS_LIVENESS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
 QOS_DIAGNOSTICS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 QOS_CLOCK = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
 
-TOPIC_DIAGNOSTICS = '/diagnostics'
 # diagnostic_updater task names: statuses are '<node>: <task>' (status_name)
 TASK_DRIVER = 'Trunk driver'
 TASK_ESTIMATOR = 'Dynamic estimator'
@@ -358,7 +353,7 @@ def _name(node, factory) -> str:
 def run_node(factory: Callable[[], Any], args=None) -> int:
     """The Jazzy main(): init, build the node, spin, clean shutdown on Ctrl-C.
 
-    A node ends its own run by raising SystemExit(code) from a callback.
+    A node stops itself by raising SystemExit(code) from a callback.
 
     A ParameterError or another ValueError raised while building the node is printed as
     one clear line and gives exit code 2.

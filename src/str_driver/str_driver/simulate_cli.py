@@ -51,7 +51,8 @@ def simulate(args, fault: simulator.Fault | None) -> simulator.SimRun:
 MAX_LOOPS = 10_000      # 1.2 M samples (~40 simulated hours at Ts = 0.12 s), ~150 MB of arrays
 
 
-def run(args) -> str:
+def write_bag(args) -> str:
+    """Simulate the run the options describe and write it as a bag; one line saying what."""
     if not 1 <= args.loops <= MAX_LOOPS:
         raise ValueError(f'--loops {args.loops}: expected 1..{MAX_LOOPS}')
     if not (math.isfinite(args.ts) and 0.01 <= args.ts <= 10.0):
@@ -71,7 +72,7 @@ def run(args) -> str:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        print(run(args))
+        print(write_bag(args))
     except (ValueError, bagio.BagError) as exc:
         print(f'simulate: error: {" ".join(str(exc).split())}', file=sys.stderr)
         return 2

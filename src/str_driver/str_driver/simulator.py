@@ -6,7 +6,7 @@ physically plausible.
 
 Frame (REP 103, metres): origin at the centre of the top base, ``z`` along the
 trunk axis pointing DOWN (so the straight trunk's tip is at z = +0.300 m),
-``x``/``y`` across the motor pairs.  The strings run down the periphery at 90
+``x``/``y`` across the motor pairs.  The strings go down the periphery at 90
 degrees apart: string/motor 1 at +y, 2 at +x, 3 at -y, 4 at -x.  Pulling
 string 1 bends the trunk toward +y (pair 1 bends on the y axis), pulling
 string 2 toward +x (pair 2 bends on the x axis).
@@ -328,7 +328,7 @@ def validate_fault(fault) -> "Fault | None":
     if not isinstance(fault, Fault):
         raise ValueError(f"expected a Fault, got {fault!r}")
     Fault(fault.kind, fault.onset_step, fault.magnitude, fault.location,
-          fault.anchor, fault.rest_length)  # re-run the checks
+          fault.anchor, fault.rest_length)  # the constructor's checks, again
     return fault
 
 
@@ -423,8 +423,8 @@ class TrunkSimulator:
         self.params = base.varied(np.random.default_rng(p_seq), param_spread) \
             if param_spread > 0 else base
         # measurement noise: one stream of standard normals (3 per sample) drawn in chunks
-        # of NOISE_CHUNK samples; only the current chunk is kept (memory flat over any
-        # run length).  Generator.standard_normal fills row by row, so chunked draws give
+        # of NOISE_CHUNK samples; only the current chunk is kept (memory flat however long
+        # the run).  Generator.standard_normal fills row by row, so chunked draws give
         # the same numbers as one long draw (the dataset bags stay bit-for-bit identical).
         self._noise_seq = n_seq
         self._noise_rng = np.random.default_rng(n_seq)

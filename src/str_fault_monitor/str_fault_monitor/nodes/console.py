@@ -16,8 +16,8 @@ import sys
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from str_driver.rosutil import (QOS_EVENTS, QOS_STREAM, TOPIC_FAULT, TOPIC_FAULT_INJECTION,
-                                TOPIC_NORM_ERROR, TOPIC_STATE)
+from str_driver.rosutil import QOS_EVENTS, QOS_STREAM
+from str_driver.topics import TOPIC_FAULT, TOPIC_FAULT_INJECTION, TOPIC_NORM_ERROR, TOPIC_STATE
 from str_msgs.msg import FaultEvent, FaultInjection, NormError, TrunkState
 
 FAULT_LABELS = {0: 'none', 1: 'weight', 2: 'elastic band', 3: 'cable tie', 4: 'motor shutdown'}

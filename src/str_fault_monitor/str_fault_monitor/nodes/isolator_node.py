@@ -19,19 +19,17 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from str_dl_estimator import modes
 from str_dl_estimator.estimator import EstimatorBank
-from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_FAULT, QOS_STREAM, TOPIC_DIAGNOSTICS,
-                                ParameterError, declare, declare_hardware_id, declare_number,
-                                declared_all, publish_status, refuse_changes_of, run_node,
-                                steady_clock)
+from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_FAULT, QOS_STREAM, ParameterError,
+                                declare, declare_hardware_id, declare_number, declared_all,
+                                publish_status, refuse_changes_of, run_node, steady_clock)
+from str_driver.topics import TOPIC_DIAGNOSTICS, TOPIC_FAULT, TOPIC_STATE
+from str_driver.topics import TOPIC_FAULT_ISOLATION as TOPIC_ISOLATION
 from str_msgs.msg import FaultEvent, FaultIsolation, TrunkState
 
 from ..core import isolation
 from ..cli.isolate import WHITENING_PROFILE, whitener
 from ..core.thresholds import load_thresholds
 
-TOPIC_STATE = 'str/state'
-TOPIC_FAULT = 'str/fault'
-TOPIC_ISOLATION = 'str/fault_isolation'
 TASK_ISOLATOR = 'Fault isolator'
 STALE_PROFILE = 'input_stale'
 QOS_LATCHED_LAST = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,

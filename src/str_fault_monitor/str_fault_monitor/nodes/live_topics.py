@@ -10,20 +10,13 @@ bag channel of one type carry the same bytes and the same Foxglove layout reads 
 
 from __future__ import annotations
 
-# (topic relative to the robot's namespace, ROS type): the order the live view advertises.
-LIVE_TOPICS: tuple[tuple[str, str], ...] = (
-    ('str/state', 'str_msgs/msg/TrunkState'),
-    ('str/estimate', 'str_msgs/msg/StateEstimate'),
-    ('str/norm_error', 'str_msgs/msg/NormError'),
-    ('str/statistics', 'str_msgs/msg/ProfileStatistics'),
-    ('str/fault', 'str_msgs/msg/FaultEvent'),
-    ('str/fault_injection', 'str_msgs/msg/FaultInjection'),
-    ('/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray'),
-)
+from str_driver.topics import LATCHED_TOPICS, TOPIC_TYPES  # noqa: F401 - LATCHED_TOPICS below
 
-# Topics whose publishers latch (RELIABLE + TRANSIENT_LOCAL): the viewer asks for the same,
-# so a viewer started late still shows the last events.
-LATCHED_TOPICS = frozenset({'str/fault', 'str/fault_injection'})
+# (topic relative to the robot's namespace, ROS type): the order the live view advertises.
+LIVE_TOPICS: tuple[tuple[str, str], ...] = tuple(TOPIC_TYPES.items())
+
+# LATCHED_TOPICS: topics whose publishers latch (RELIABLE + TRANSIENT_LOCAL): the viewer
+# asks for the same, so a viewer started late still shows the last events.
 
 SCHEMA_ENCODING = 'ros2msg'
 MESSAGE_ENCODING = 'cdr'

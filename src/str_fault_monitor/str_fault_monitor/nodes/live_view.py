@@ -26,6 +26,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from str_driver.rosutil import (QOS_EVENTS, ParameterError, declare, import_msg_type,
                                 run_node)
+from str_driver.topics import TOPIC_DIAGNOSTICS
 
 from .live_topics import (LATCHED_TOPICS, LIVE_TOPICS, MESSAGE_ENCODING, SCHEMA_ENCODING,
                           ros2msg_schema)
@@ -95,8 +96,8 @@ class LiveViewNode(Node):
         self.channels = {}
         self.latched = LatchedReplay()
         for topic, msgtype in LIVE_TOPICS:
-            cls = DiagnosticArray if topic == '/diagnostics' else import_msg_type(msgtype)
-            qos = (QOS_VIEW_DIAGNOSTICS if topic == '/diagnostics' else
+            cls = DiagnosticArray if topic == TOPIC_DIAGNOSTICS else import_msg_type(msgtype)
+            qos = (QOS_VIEW_DIAGNOSTICS if topic == TOPIC_DIAGNOSTICS else
                    QOS_VIEW_LATCHED if topic in LATCHED_TOPICS else QOS_VIEW)
             schema = foxglove.Schema(name=msgtype, encoding=SCHEMA_ENCODING,
                                      data=ros2msg_schema(msgtype).encode())

@@ -32,11 +32,11 @@ from std_srvs.srv import Trigger
 from str_driver.limits import TIP_BOUND_M, state_problem
 from str_driver.liveness import InputWatch
 from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_FAULT, QOS_LIVENESS, QOS_STREAM,
-                                TASK_MONITOR, TOPIC_DIAGNOSTICS, TOPIC_ESTIMATE, TOPIC_FAULT,
-                                TOPIC_NORM_ERROR, TOPIC_STATE, TOPIC_STATISTICS,
-                                ParameterError, declare, declare_hardware_id,
+                                TASK_MONITOR, ParameterError, declare, declare_hardware_id,
                                 declare_liveness, declare_number, publish_status,
                                 refuse_changes_of, run_node, steady_clock)
+from str_driver.topics import (SRV_RESET, TOPIC_DIAGNOSTICS, TOPIC_ESTIMATE, TOPIC_FAULT,
+                               TOPIC_NORM_ERROR, TOPIC_STATE, TOPIC_STATISTICS)
 from str_msgs.msg import FaultEvent, NormError, ProfileStatistics, StateEstimate, TrunkState
 
 from ..core.detector import FaultDetector
@@ -114,7 +114,7 @@ class MonitorNode(Node):
         if not self.direct:
             self.create_subscription(StateEstimate, TOPIC_ESTIMATE, self.on_estimate,
                                      QOS_STREAM)
-        self.create_service(Trigger, 'str/reset', self.on_reset)
+        self.create_service(Trigger, SRV_RESET, self.on_reset)
         steady = steady_clock()          # keeps running under use_sim_time when /clock stops
         # the fleet host replaces these two by one shared timer (fleet.SharedTimers)
         self.check_timer = self.create_timer(min(0.05, self.watch.limit / 10),

@@ -1,0 +1,346 @@
+"""Reading bags of the STR graph: every message (:func:`read_messages`), and the run (one
+recording) as the offline tools use it: the states (:func:`read_states`), the fault
+injections (:func:`read_fault_injections`), both in one read (:func:`read_run`).
+
+The generic reader is rosbags for a bag folder with ``metadata.yaml``, and a tolerant
+sequential scan (the mcap library's stream reader) for a bare .mcap file or a folder
+without ``metadata.yaml``, the layout a killed recorder leaves: every complete record is
+read, a truncated tail ignored, and the user told once per file on stderr how to make it a
+complete bag (:mod:`.recovery`). :func:`read_run` first tries the fast path
+(:mod:`.mcapscan`) and takes the generic reader, once, for anything it declines.
+
+Invariants:
+
+- Same data and same errors whichever path reads a bag (tested on every committed bag).
+- Every problem is a one-line :class:`BagError` naming the bag: no such bag, not a bag,
+  corrupt data, a payload that does not deserialize (topic and message index), a topic of
+  the wrong type, no messages on the topic, states out of the stated bounds
+  (:mod:`str_driver.limits`, unless ``allow_nan``), duplicate step numbers.
+- States come sorted by step (stable); injections sorted by step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import pathlib
+import struct
+import sys
+import zlib
+from typing import Iterable, Iterator
+
+import numpy as np
+
+from ..limits import STATE_BOUNDS, first_bad_state
+from ..topics import T_FAULT_INJECTION, T_TRUNK_STATE, TOPIC_FAULT_INJECTION, TOPIC_STATE
+from . import mcapscan
+from .common import BagError, BagMessage, norm_topic, one_line, stamp_ns
+
+
+def check_bag_path(path: pathlib.Path) -> None:
+    """BagError unless ``path`` exists and is a .mcap file or a folder with a
+    metadata.yaml or a .mcap file."""
+    if not path.exists():
+        raise BagError(f'{path}: no such bag')
+    if path.is_dir() and not (path / 'metadata.yaml').exists() and not list(path.glob('*.mcap')):
+        raise BagError(f'{path}: not a rosbag2 bag (no metadata.yaml and no .mcap file)')
+
+
+def bag_topics(path: str | os.PathLike) -> dict[str, tuple[str, int]]:
+    """{topic: (msgtype, count)} of a bag."""
+    out: dict[str, list] = {}
+    for m in read_messages(path):
+        entry = out.setdefault(m.topic, [m.msgtype, 0])
+        entry[1] += 1
+    return {k: (v[0], v[1]) for k, v in out.items()}
+
+
+def read_messages(path: str | os.PathLike,
+                  topics: Iterable[str] | None = None) -> Iterator[BagMessage]:
+    """Yield the messages of a bag in log-time order (optionally only some topics)."""
+    path = pathlib.Path(path)
+    check_bag_path(path)
+    wanted = set(norm_topic(t) for t in topics) if topics is not None else None
+    if path.is_dir() and (path / 'metadata.yaml').exists():
+        yield from _read_rosbags(path, wanted)
+    else:
+        mcaps = [path] if path.is_file() else sorted(path.glob('*.mcap'))
+        for f in mcaps:
+            yield from _scan_mcap(f, wanted, path)
+
+
+def _read_rosbags(path: pathlib.Path, wanted) -> Iterator[BagMessage]:
+    from rosbags.rosbag2 import Reader
+    try:
+        reader = Reader(path)
+        reader.open()
+    except Exception as exc:  # rosbags raises several error types for corrupt files
+        raise BagError(f'{path}: cannot open bag: {exc}') from exc
+    try:
+        conns = [c for c in reader.connections
+                 if wanted is None or norm_topic(c.topic) in wanted]
+        if not conns:  # rosbags reads every topic for an empty filter
+            return
+        try:
+            for conn, t_ns, raw in reader.messages(connections=conns):
+                yield BagMessage(norm_topic(conn.topic), conn.msgtype, int(t_ns), bytes(raw))
+        except BagError:
+            raise
+        except Exception as exc:
+            raise BagError(f'{path}: corrupt bag data: {exc}') from exc
+    finally:
+        reader.close()
+
+
+def _scan_mcap(file: pathlib.Path, wanted, bag: pathlib.Path | None = None
+               ) -> Iterator[BagMessage]:
+    """Tolerant sequential read of an MCAP file that may lack its summary (killed recorder).
+
+    Every complete record is returned; a truncated tail is ignored.
+    """
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Chunk, Message, Schema
+    from mcap.stream_reader import StreamReader
+
+    schemas: dict[int, str] = {}
+    channels: dict[int, tuple[str, str]] = {}
+
+    def handle(rec):
+        if isinstance(rec, Schema):
+            schemas[rec.id] = rec.name
+        elif isinstance(rec, Channel):
+            channels[rec.id] = (norm_topic(rec.topic), schemas.get(rec.schema_id, ''))
+        elif isinstance(rec, Message):
+            topic, msgtype = channels[rec.channel_id]
+            if wanted is None or topic in wanted:
+                return BagMessage(topic, msgtype, int(rec.log_time), bytes(rec.data))
+        return None
+
+    from mcap.records import Footer
+
+    complete, count = False, 0
+    with open(file, 'rb') as fh:
+        try:
+            reader = StreamReader(fh, skip_magic=False, emit_chunks=False)
+            for rec in reader.records:
+                if isinstance(rec, Chunk):
+                    continue
+                if isinstance(rec, Footer):
+                    complete = True
+                    continue
+                out = handle(rec)
+                if out is not None:
+                    count += 1
+                    yield out
+        except KeyError as exc:
+            raise BagError(f'{file}: message on an undeclared channel') from exc
+        except (McapError, EOFError, ValueError, OSError, struct.error, zlib.error):
+            pass  # truncated or corrupt tail: keep what was read
+        except Exception as exc:  # noqa: BLE001 - any other decoder failure of the tail
+            if count == 0:
+                raise BagError(f'{file}: not readable as MCAP ({type(exc).__name__}: '
+                               f'{one_line(exc)})') from exc
+    if not complete:
+        _note_unfinished(file, count, bag or file)
+
+
+_NOTED: set[str] = set()
+
+
+def _note_unfinished(file: pathlib.Path, count: int, bag: pathlib.Path) -> None:
+    """Tell the user (once per file, one line on stderr) that a bag is unfinished and how
+    to make it a complete one."""
+    key = str(file)
+    if key in _NOTED:
+        return
+    _NOTED.add(key)
+    src = bag
+    print(f'note: {file} is an unfinished recording (no MCAP footer: the recorder was '
+          f'killed or the file was cut); read the {count} complete message(s) of the '
+          f'selected topics; to write a complete bag: python3 -m str_driver.bagio recover '
+          f'{src} {src}_recovered', file=sys.stderr, flush=True)
+
+
+# ---------------------------------------------------------------------------- STR runs
+
+@dataclasses.dataclass
+class StateSeries:
+    """The str/state samples of a bag. Shapes: step (n,), stamp (n,) s, X (n, 5) u1 u2 x y z."""
+
+    path: str
+    step: np.ndarray
+    stamp: np.ndarray
+    X: np.ndarray
+    frame_id: str
+
+    @property
+    def n(self) -> int:
+        return len(self.step)
+
+    def sample_period(self) -> float:
+        """Median stamp difference per step, seconds."""
+        if self.n < 2:
+            raise BagError(f'{self.path}: fewer than 2 samples on {TOPIC_STATE}; '
+                           'cannot tell the sample period')
+        dt = np.diff(self.stamp) / np.maximum(np.diff(self.step.astype(np.int64)), 1)
+        return float(np.median(dt))
+
+    def gaps(self) -> list[tuple[int, int]]:
+        """[(last step before the gap, first step after)] where steps are not consecutive."""
+        d = np.diff(self.step.astype(np.int64))
+        return [(int(self.step[i]), int(self.step[i + 1])) for i in np.nonzero(d != 1)[0]]
+
+
+def read_states(path: str | os.PathLike, topic: str = TOPIC_STATE,
+                allow_nan: bool = False) -> StateSeries:
+    """Read the TrunkState samples of a bag; a clear BagError when they are missing or bad."""
+    topic = norm_topic(topic)
+    rows, steps, stamps, frame = [], [], [], ''
+    for i, m in enumerate(read_messages(path, [topic])):
+        if m.msgtype != T_TRUNK_STATE:
+            raise BagError(f'{path}: topic {topic} has type {m.msgtype}, expected {T_TRUNK_STATE}')
+        msg = m.decode(str(path), i)
+        steps.append(int(msg.step))
+        stamps.append(stamp_ns(msg.header) * 1e-9)
+        rows.append((msg.u1, msg.u2, msg.tip.x, msg.tip.y, msg.tip.z))
+        frame = msg.header.frame_id
+    if not rows:
+        have = ', '.join(sorted(bag_topics(path))) or 'none'
+        raise BagError(f'{path}: no messages on topic {topic} (topics in the bag: {have})')
+    return _state_series(path, topic, np.asarray(steps, dtype=np.int64),
+                         np.asarray(stamps, dtype=np.float64),
+                         np.asarray(rows, dtype=np.float64), frame, allow_nan)
+
+
+def _state_series(path, topic: str, step: np.ndarray, stamps: np.ndarray, X: np.ndarray,
+                  frame: str, allow_nan: bool) -> StateSeries:
+    """The checks and the ordering of read_states on decoded columns."""
+    if not allow_nan:
+        # limits.py: finite, |u| <= U_BOUND_STEPS, tip inside the workspace box
+        bad = first_bad_state(X)
+        if bad is not None:
+            n_bad = int((~np.isfinite(X).all(axis=1)
+                         | (np.abs(np.nan_to_num(X)) > np.asarray(STATE_BOUNDS)).any(axis=1))
+                        .sum())
+            raise BagError(f'{path}: {topic} step {int(step[bad[0]])}: {bad[1]} '
+                           f'({n_bad} such sample(s))')
+    order = np.argsort(step, kind='stable')
+    step, X, stamp = step[order], X[order], stamps[order]
+    if step.size > 1 and np.any(step[1:] == step[:-1]):      # sorted: equal neighbours
+        raise BagError(f'{path}: duplicate step numbers on {topic}')
+    return StateSeries(str(path), step, stamp, X, frame)
+
+
+@dataclasses.dataclass
+class Injection:
+    step: int
+    fault: int
+    detail: str
+    stamp: float
+
+
+def read_fault_injections(path: str | os.PathLike) -> list[Injection]:
+    return _injections(path, read_messages(path, [TOPIC_FAULT_INJECTION]))
+
+
+def _injections(path, msgs) -> list[Injection]:
+    """FaultInjection messages (read_messages items) -> Injections sorted by step."""
+    out = []
+    for i, m in enumerate(msgs):
+        if m.msgtype != T_FAULT_INJECTION:
+            raise BagError(f'{path}: topic {TOPIC_FAULT_INJECTION} has type {m.msgtype}, '
+                           f'expected {T_FAULT_INJECTION}')
+        got = decode_fault_injection(m.data)
+        if got is None:            # not the plain layout: the typestore decodes (or words
+            msg = m.decode(str(path), i)           # the error)
+            got = Injection(int(msg.step), int(msg.fault), str(msg.detail),
+                            stamp_ns(msg.header) * 1e-9)
+        out.append(got)
+    return sorted(out, key=lambda i: i.step)
+
+
+def decode_fault_injection(data: bytes) -> Injection | None:
+    """A FaultInjection CDR payload (little endian) without the rosbags typestore (an
+    offline process that reads only bags of the plain layout never imports it); None for
+    anything unexpected."""
+    try:
+        if len(data) < 4 or data[0] != 0 or data[1] != 1:
+            return None
+        b = memoryview(data)[4:]
+        sec, nsec, n_frame = struct.unpack_from('<iII', b, 0)
+        if n_frame < 1 or b[12 + n_frame - 1] != 0:
+            return None
+        o = (12 + n_frame + 3) // 4 * 4
+        step, fault = struct.unpack_from('<IB', b, o)
+        o = (o + 5 + 3) // 4 * 4
+        n_det, = struct.unpack_from('<I', b, o)
+        end = o + 4 + n_det
+        if n_det < 1 or end > len(b) or b[end - 1] != 0 or len(b) - end > 3:
+            return None
+        detail = bytes(b[o + 4:end - 1]).decode('utf-8')
+    except (struct.error, IndexError, UnicodeDecodeError):
+        return None
+    return Injection(int(step), int(fault), detail, (sec * 1_000_000_000 + nsec) * 1e-9)
+
+
+def fault_onset(injections: list[Injection]) -> tuple[int | None, int]:
+    """(first step with a fault active, its kind) or (None, 0) for a healthy run."""
+    for inj in injections:
+        if inj.fault != 0:
+            return inj.step, inj.fault
+    return None, 0
+
+
+# ---------------------------------------------------------------------------- one pass
+
+@dataclasses.dataclass
+class RunData:
+    """What the offline tools read from a bag: the states and the fault injections."""
+
+    states: StateSeries
+    injections: list
+
+
+def read_run(path: str | os.PathLike, topic: str = TOPIC_STATE,
+             allow_nan: bool = False, injections: bool = True) -> RunData:
+    """read_states + read_fault_injections in ONE read of the bag (same results, same
+    errors).
+
+    Fast path for the common bag (:mod:`.mcapscan`: complete MCAP files with uncompressed
+    chunks, the files named by ``metadata.yaml`` or the folder's .mcap files): the file
+    is read once, its records walked with ``struct``, and the TrunkState payloads (CDR
+    little endian, one frame_id length) decoded as columns with numpy.  Anything else
+    (compressed chunks, an unfinished recording, another storage) takes the generic
+    reader (:func:`read_messages`), once, for both topics.
+    injections=False: the states only (read_states, fast), ``injections`` is [].
+    """
+    topic = norm_topic(topic)
+    p = pathlib.Path(path)
+    check_bag_path(p)
+    msgs = mcapscan.read_fast(p)
+    if msgs is None:    # generic path, one pass over both topics
+        msgs = list(read_messages(p, [topic, TOPIC_FAULT_INJECTION] if injections
+                                  else [topic]))
+    states = [m for m in msgs if m.topic == topic]
+    inj_msgs = [m for m in msgs if m.topic == TOPIC_FAULT_INJECTION] if injections else []
+    for m in states:
+        if m.msgtype != T_TRUNK_STATE:
+            raise BagError(f'{path}: topic {topic} has type {m.msgtype}, expected {T_TRUNK_STATE}')
+    if not states:
+        have = ', '.join(sorted(bag_topics(path))) or 'none'
+        raise BagError(f'{path}: no messages on topic {topic} (topics in the bag: {have})')
+    cols = mcapscan.decode_trunk_states([m.payloads if isinstance(m, mcapscan.MessageBlock)
+                                         else m.data for m in states])
+    if cols is None:
+        states = mcapscan.expand(states)
+        rows, steps, stamps = [], [], []
+        for i, m in enumerate(states):
+            msg = m.decode(str(path), i)
+            steps.append(int(msg.step))
+            stamps.append(stamp_ns(msg.header) * 1e-9)
+            rows.append((msg.u1, msg.u2, msg.tip.x, msg.tip.y, msg.tip.z))
+            frame = msg.header.frame_id
+        cols = (np.asarray(steps, dtype=np.int64), np.asarray(stamps, dtype=np.float64),
+                np.asarray(rows, dtype=np.float64), frame)
+    series = _state_series(path, topic, *cols, allow_nan)
+    return RunData(series, _injections(path, mcapscan.expand(inj_msgs)))
