@@ -132,3 +132,25 @@ def test_fault_injection_decoder_equals_the_typestore():
                                 little_endian=False))
     for bad in (be, good[:-6], good[:10], b'', good[:-1] + b'x', good + b'\0' * 8):
         assert decode_fault_injection(bad) is None
+
+
+def test_mcap_magic_checked_naming_the_file(tmp_path):
+    bagio.check_mcap_magic(VAL)                                   # committed bag: fine
+    bare = tmp_path / 'bare'
+    bare.mkdir()
+    shutil.copy(next(VAL.glob('*.mcap')), bare / 'a.mcap')
+    (bare / 'b.mcap').write_bytes(b'\x89MCAP1\r\n' + b'\0' * 64)
+    with pytest.raises(bagio.BagError) as e:
+        bagio.check_mcap_magic(bare)
+    assert str(e.value) == f'{bare / "b.mcap"}: not an MCAP file (bad magic bytes)'
+
+
+def test_recorded_qos_of_a_bag_with_metadata_only():
+    from rosbags.interfaces import QosDurability
+    qos = bagio.recorded_qos(VAL)
+    assert set(qos) == {'str/state', 'str/fault_injection'}
+    assert (qos['str/state'].durability, qos['str/state'].depth) == (QosDurability.VOLATILE,
+                                                                      1000)
+    assert (qos['str/fault_injection'].durability,
+            qos['str/fault_injection'].depth) == (QosDurability.TRANSIENT_LOCAL, 10)
+    assert bagio.recorded_qos(next(VAL.glob('*.mcap'))) == {}     # no metadata.yaml

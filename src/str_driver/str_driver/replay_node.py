@@ -55,44 +55,14 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from . import bagio
+from .bagio.common import one_line
 from .rosutil import (QOS_CLOCK, ParameterError, declare, declare_number, declared_all,
                       import_msg_type, run_node)
 from .topics import TOPIC_STATE
 
-MCAP_MAGIC = b'\x89MCAP0\r\n'
 CLOCK_PERIOD = 0.01   # s of wall time between /clock messages while waiting
 LINGER = 0.5          # s after the last message
 ACK_TIMEOUT = 2.0     # s to wait for reliable subscribers to acknowledge
-
-
-def _one_line(text: str) -> str:
-    return ' '.join(str(text).split())
-
-
-def _check_mcap_files(path: pathlib.Path) -> None:
-    files = [path] if path.is_file() else sorted(path.glob('*.mcap'))
-    for f in files:
-        with open(f, 'rb') as fh:
-            head = fh.read(len(MCAP_MAGIC))
-        if head != MCAP_MAGIC:
-            raise bagio.BagError(f'{f}: not an MCAP file (bad magic bytes)')
-
-
-def _recorded_qos(path: pathlib.Path) -> dict[str, object]:
-    """{topic (no leading '/'): rosbags Qos} from metadata.yaml, or {} when unavailable."""
-    if not (path.is_dir() and (path / 'metadata.yaml').exists()):
-        return {}
-    from rosbags.rosbag2 import Reader
-    out = {}
-    try:
-        with Reader(path) as reader:
-            for c in reader.connections:
-                profiles = getattr(c.ext, 'offered_qos_profiles', None) or []
-                if profiles:
-                    out[c.topic.lstrip('/')] = profiles[0]
-    except Exception as exc:
-        raise bagio.BagError(f'{path}: cannot open bag: {exc}') from exc
-    return out
 
 
 def _rclpy_qos(topic: str, recorded) -> QoSProfile:
@@ -141,7 +111,7 @@ class ReplayNode(Node):
                                          f'{TOPIC_STATE} before starting', min_value=0,
                                          max_value=1000, read_only=True))
         except ParameterException as exc:
-            raise ParameterError(_one_line(exc)) from exc
+            raise ParameterError(one_line(exc)) from exc
         declared_all(self)
         if not bag:
             raise ParameterError("parameter 'bag' is required: --ros-args -p bag:=<bag folder>")
@@ -155,13 +125,13 @@ class ReplayNode(Node):
 
         try:
             bagio.check_bag_path(self.path)
-            _check_mcap_files(self.path)
-            qos_of = _recorded_qos(self.path)
+            bagio.check_mcap_magic(self.path)
+            qos_of = bagio.recorded_qos(self.path)
             msgs = list(bagio.read_messages(self.path, wanted or None))
         except bagio.BagError as exc:
-            raise ParameterError(_one_line(exc)) from exc
+            raise ParameterError(one_line(exc)) from exc
         except OSError as exc:
-            raise ParameterError(_one_line(f'{self.path}: cannot read bag: {exc}')) from exc
+            raise ParameterError(one_line(f'{self.path}: cannot read bag: {exc}')) from exc
         if self.publish_clock:
             msgs = [m for m in msgs if m.topic != 'clock']
         if not msgs:
@@ -177,7 +147,7 @@ class ReplayNode(Node):
                 if m.msgtype in known:
                     m.decode(str(self.path), i)
         except bagio.BagError as exc:
-            raise ParameterError(_one_line(exc)) from exc
+            raise ParameterError(one_line(exc)) from exc
         msgs.sort(key=lambda m: m.log_time_ns)  # stable: keeps the recorded order on ties
         self.msgs = msgs
         present = {m.topic for m in msgs}
@@ -304,7 +274,7 @@ class ReplayNode(Node):
             self._wait(LINGER, self.t1)
             completed = True
         except Exception as exc:  # report, do not hang the process
-            self.get_logger().error(_one_line(exc))
+            self.get_logger().error(one_line(exc))
             self.exit_code = 1
         finally:
             if not self._stop.is_set():

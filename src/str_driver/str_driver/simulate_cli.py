@@ -14,6 +14,7 @@ import math
 import sys
 
 from . import bagio, simulator
+from .bagio.common import one_line
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -74,7 +75,7 @@ def main(argv=None) -> int:
     try:
         print(write_bag(args))
     except (ValueError, bagio.BagError) as exc:
-        print(f'simulate: error: {" ".join(str(exc).split())}', file=sys.stderr)
+        print(f'simulate: error: {one_line(exc)}', file=sys.stderr)
         return 2
     return 0
 

@@ -22,8 +22,9 @@ from ..topics import (T_FAULT_EVENT, T_FAULT_INJECTION, T_NORM_ERROR, T_STATE_ES
                       T_TRUNK_STATE, TOPIC_ESTIMATE, TOPIC_FAULT, TOPIC_FAULT_INJECTION,
                       TOPIC_NORM_ERROR, TOPIC_STATE, TOPIC_STATISTICS)
 from .common import STR_MSG_NAMES, BagError, BagMessage, stamp_ns, str_msgs_definitions, typestore
-from .reader import (Injection, RunData, StateSeries, bag_topics, check_bag_path, fault_onset,
-                     read_fault_injections, read_messages, read_run, read_states)
+from .reader import (Injection, RunData, StateSeries, bag_topics, check_bag_path,
+                     check_mcap_magic, fault_onset, read_fault_injections, read_messages,
+                     read_run, read_states, recorded_qos)
 from .recovery import main, recover_bag
 from .writer import (BAG_VERSION, GRAPH_TOPICS, BagWriter, make_fault_injection, make_header,
                      make_trunk_state, qos_profile, write_run)
@@ -36,8 +37,9 @@ __all__ = [
     # common
     'STR_MSG_NAMES', 'BagError', 'BagMessage', 'stamp_ns', 'str_msgs_definitions', 'typestore',
     # reading
-    'Injection', 'RunData', 'StateSeries', 'bag_topics', 'check_bag_path', 'fault_onset',
-    'read_fault_injections', 'read_messages', 'read_run', 'read_states',
+    'Injection', 'RunData', 'StateSeries', 'bag_topics', 'check_bag_path', 'check_mcap_magic',
+    'fault_onset', 'read_fault_injections', 'read_messages', 'read_run', 'read_states',
+    'recorded_qos',
     # recovery
     'main', 'recover_bag',
     # writing

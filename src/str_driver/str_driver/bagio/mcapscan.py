@@ -30,7 +30,7 @@ from .common import BagMessage, norm_topic
 
 _MIN_BLOCK = 16          # same-size records checked as one block from this many on
 
-_MCAP_MAGIC = b'\x89MCAP0\r\n'
+MCAP_MAGIC = b'\x89MCAP0\r\n'
 _REC_HEAD = struct.Struct('<BQ')          # opcode, record length
 _MSG_HEAD = struct.Struct('<HIQ')         # channel id, sequence, log time
 _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x02, 0x03, 0x04, 0x05, 0x06
@@ -141,7 +141,7 @@ def walk_mcap(file: pathlib.Path) -> list | None:
         buf = file.read_bytes()
     except OSError:
         return None
-    if len(buf) < 16 or buf[:8] != _MCAP_MAGIC or buf[-8:] != _MCAP_MAGIC:
+    if len(buf) < 16 or buf[:8] != MCAP_MAGIC or buf[-8:] != MCAP_MAGIC:
         return None
     unpack = struct.unpack_from
     head, mhead = _REC_HEAD.unpack_from, _MSG_HEAD.unpack_from

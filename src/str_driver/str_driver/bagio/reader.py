@@ -7,7 +7,8 @@ sequential scan (the mcap library's stream reader) for a bare .mcap file or a fo
 without ``metadata.yaml``, the layout a killed recorder leaves: every complete record is
 read, a truncated tail ignored, and the user told once per file on stderr how to make it a
 complete bag (:mod:`.recovery`). :func:`read_run` first tries the fast path
-(:mod:`.mcapscan`) and takes the generic reader, once, for anything it declines.
+(:mod:`.mcapscan`) and takes the generic reader, once, for anything it declines. The
+replay also reads here the QoS each topic was recorded with (:func:`recorded_qos`).
 
 Invariants:
 
@@ -44,6 +45,34 @@ def check_bag_path(path: pathlib.Path) -> None:
         raise BagError(f'{path}: no such bag')
     if path.is_dir() and not (path / 'metadata.yaml').exists() and not list(path.glob('*.mcap')):
         raise BagError(f'{path}: not a rosbag2 bag (no metadata.yaml and no .mcap file)')
+
+
+def check_mcap_magic(path: pathlib.Path) -> None:
+    """BagError naming the first .mcap file of the bag that does not start with the MCAP
+    magic bytes."""
+    files = [path] if path.is_file() else sorted(path.glob('*.mcap'))
+    for f in files:
+        with open(f, 'rb') as fh:
+            head = fh.read(len(mcapscan.MCAP_MAGIC))
+        if head != mcapscan.MCAP_MAGIC:
+            raise BagError(f'{f}: not an MCAP file (bad magic bytes)')
+
+
+def recorded_qos(path: pathlib.Path) -> dict[str, object]:
+    """{topic (no leading '/'): rosbags Qos} from metadata.yaml, or {} when unavailable."""
+    if not (path.is_dir() and (path / 'metadata.yaml').exists()):
+        return {}
+    from rosbags.rosbag2 import Reader
+    out = {}
+    try:
+        with Reader(path) as reader:
+            for c in reader.connections:
+                profiles = getattr(c.ext, 'offered_qos_profiles', None) or []
+                if profiles:
+                    out[norm_topic(c.topic)] = profiles[0]
+    except Exception as exc:
+        raise BagError(f'{path}: cannot open bag: {exc}') from exc
+    return out
 
 
 def bag_topics(path: str | os.PathLike) -> dict[str, tuple[str, int]]:
@@ -195,21 +224,36 @@ def read_states(path: str | os.PathLike, topic: str = TOPIC_STATE,
                 allow_nan: bool = False) -> StateSeries:
     """Read the TrunkState samples of a bag; a clear BagError when they are missing or bad."""
     topic = norm_topic(topic)
+    cols = _decode_states(path, topic, read_messages(path, [topic]))
+    if not cols[0].size:
+        _no_states(path, topic)
+    return _state_series(path, topic, *cols, allow_nan)
+
+
+def _check_state_type(path, topic: str, m) -> None:
+    if m.msgtype != T_TRUNK_STATE:
+        raise BagError(f'{path}: topic {topic} has type {m.msgtype}, expected {T_TRUNK_STATE}')
+
+
+def _no_states(path, topic: str) -> None:
+    have = ', '.join(sorted(bag_topics(path))) or 'none'
+    raise BagError(f'{path}: no messages on topic {topic} (topics in the bag: {have})')
+
+
+def _decode_states(path, topic: str, msgs) -> tuple:
+    """Columns (step (n,), stamp (n,) s, X (n, 5), frame_id) of TrunkState BagMessages
+    decoded one by one with the typestore, in order; the first message of another type or
+    that does not deserialize -> BagError naming it."""
     rows, steps, stamps, frame = [], [], [], ''
-    for i, m in enumerate(read_messages(path, [topic])):
-        if m.msgtype != T_TRUNK_STATE:
-            raise BagError(f'{path}: topic {topic} has type {m.msgtype}, expected {T_TRUNK_STATE}')
+    for i, m in enumerate(msgs):
+        _check_state_type(path, topic, m)
         msg = m.decode(str(path), i)
         steps.append(int(msg.step))
         stamps.append(stamp_ns(msg.header) * 1e-9)
         rows.append((msg.u1, msg.u2, msg.tip.x, msg.tip.y, msg.tip.z))
         frame = msg.header.frame_id
-    if not rows:
-        have = ', '.join(sorted(bag_topics(path))) or 'none'
-        raise BagError(f'{path}: no messages on topic {topic} (topics in the bag: {have})')
-    return _state_series(path, topic, np.asarray(steps, dtype=np.int64),
-                         np.asarray(stamps, dtype=np.float64),
-                         np.asarray(rows, dtype=np.float64), frame, allow_nan)
+    return (np.asarray(steps, dtype=np.int64), np.asarray(stamps, dtype=np.float64),
+            np.asarray(rows, dtype=np.float64), frame)
 
 
 def _state_series(path, topic: str, step: np.ndarray, stamps: np.ndarray, X: np.ndarray,
@@ -324,23 +368,12 @@ def read_run(path: str | os.PathLike, topic: str = TOPIC_STATE,
     states = [m for m in msgs if m.topic == topic]
     inj_msgs = [m for m in msgs if m.topic == TOPIC_FAULT_INJECTION] if injections else []
     for m in states:
-        if m.msgtype != T_TRUNK_STATE:
-            raise BagError(f'{path}: topic {topic} has type {m.msgtype}, expected {T_TRUNK_STATE}')
+        _check_state_type(path, topic, m)
     if not states:
-        have = ', '.join(sorted(bag_topics(path))) or 'none'
-        raise BagError(f'{path}: no messages on topic {topic} (topics in the bag: {have})')
+        _no_states(path, topic)
     cols = mcapscan.decode_trunk_states([m.payloads if isinstance(m, mcapscan.MessageBlock)
                                          else m.data for m in states])
     if cols is None:
-        states = mcapscan.expand(states)
-        rows, steps, stamps = [], [], []
-        for i, m in enumerate(states):
-            msg = m.decode(str(path), i)
-            steps.append(int(msg.step))
-            stamps.append(stamp_ns(msg.header) * 1e-9)
-            rows.append((msg.u1, msg.u2, msg.tip.x, msg.tip.y, msg.tip.z))
-            frame = msg.header.frame_id
-        cols = (np.asarray(steps, dtype=np.int64), np.asarray(stamps, dtype=np.float64),
-                np.asarray(rows, dtype=np.float64), frame)
+        cols = _decode_states(path, topic, mcapscan.expand(states))
     series = _state_series(path, topic, *cols, allow_nan)
     return RunData(series, _injections(path, mcapscan.expand(inj_msgs)))
