@@ -73,7 +73,7 @@ def test_inject_service_and_diagnostics(launch, ros_node):
     assert not bad.accepted and 'magnitude' in bad.message
     bad = call(fault=1, detail='colour=red')
     assert not bad.accepted and 'colour' in bad.message
-    # issue 14: magnitudes beyond the stated physical range (1e308 made the simulator NaN)
+    # magnitudes beyond the stated physical range (1e308 would make the simulator NaN)
     bad = call(fault=1, detail='magnitude=1e308')
     assert not bad.accepted and 'physical range' in bad.message, bad.message
     bad = call(fault=2, detail='magnitude=501')
@@ -173,7 +173,7 @@ def test_firmata_missing_port_is_a_clear_error(launch):
 
 @pytest.mark.parametrize('exe, param', [('driver', 'pins'), ('record', 'topics')])
 def test_empty_list_parameter_one_line_exit_2(launch, tmp_path, exe, param):
-    """Issue 14: `pins:=[]` / `topics:=[]` gave a TypeError traceback."""
+    """`pins:=[]` / `topics:=[]`: one line naming the parameter, exit 2, no traceback."""
     p = launch('str_driver', exe, ros_args=['-p', f'{param}:=[]'], name=f'{exe}_empty')
     assert p.wait(30) == 2, p.output()
     out = p.output()
@@ -183,7 +183,7 @@ def test_empty_list_parameter_one_line_exit_2(launch, tmp_path, exe, param):
 
 
 def test_non_finite_simulator_output_stops_with_error(ros_node):
-    """Issue 14: a simulator that produces a non-finite tip (here: its measure() is made
+    """A simulator that produces a non-finite tip (here: its measure() is made
     to return NaN) stops sampling with ERROR diagnostics and publishes nothing non-finite.
     The driver is a real node in this process (its own context), listened to over DDS."""
     import math
@@ -229,7 +229,7 @@ def test_non_finite_simulator_output_stops_with_error(ros_node):
 
 
 def test_firmata_out_of_bound_poses_rejected(launch, ros_node):
-    """Issue 14: tracker poses outside the workspace box (|tip| <= 10 m) or NaN are not
+    """Tracker poses outside the workspace box (|tip| <= 10 m) or NaN are not
     measurements: no sample from them, counted in rejected_poses, tracker goes stale."""
     from str_driver.firmata_emulator import FirmataEmulator
     from str_msgs.msg import TrunkState

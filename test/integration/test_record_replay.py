@@ -123,7 +123,7 @@ def test_record_survives_sigkill(launch, ros_node, tmp_path):
         assert r.message_count == s.n
     assert np.array_equal(bagio.read_states(fixed).step, s.step)
 
-    # issue 14: the user is told (recorder start line, readers) and the CLI recovers it
+    # the user is told (recorder start line, readers) and the CLI recovers it
     assert f'python3 -m str_driver.bagio recover {out}' in rec.output()
     import subprocess
     import sys

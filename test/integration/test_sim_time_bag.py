@@ -1,6 +1,6 @@
-"""Bags recorded on simulated time play (issue 11, item 2), over real DDS.
+"""Bags recorded on simulated time play, over real DDS.
 
-A speed-up run as `make demo SPEED=10` makes it (driver publish_clock + speedup, record
+A sped-up run as `make demo SPEED=10` makes it (driver publish_clock + speedup, record
 use_sim_time), recorded and then replayed with the project's replay: the bag has no time 0,
 its metadata.yaml starting_time / duration are those of the run, and the replay delivers
 every sample in order. A wall-time recording has a wall-clock start and a sane duration.

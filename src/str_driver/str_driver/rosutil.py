@@ -37,9 +37,9 @@ QOS_EVENTS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
 # its process runs (quiet or not); when the process dies, a subscriber that REQUESTS
 # AUTOMATIC with a lease of FAULT_LEASE_S gets its liveliness-changed callback
 # (alive_count 0) within that lease. Fast DDS times the lease on the reader with the
-# reader's requested lease (measured: requested 1 s -> 0.7 s after SIGKILL, requested 5 s ->
-# 4.7 s, requested default/infinite -> never), and a requested lease shorter than the
-# offered one does not match, so subscribers use exactly QOS_FAULT (see docs/liveness.md).
+# reader's requested lease (a reader requesting the default, infinite lease is never told),
+# and a requested lease shorter than the offered one does not match, so subscribers use
+# exactly QOS_FAULT (see docs/liveness.md).
 # A subscriber with the plain QOS_EVENTS (default liveliness) still matches and gets the
 # events, only no liveliness callback.
 FAULT_LEASE_S = 1.0
