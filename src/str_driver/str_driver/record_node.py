@@ -283,6 +283,17 @@ class RecordNode(Node):
                 + (f'; {self._early_dropped} dropped (more than {EARLY_LIMIT} held)'
                    if self._early_dropped else ''))
 
+    def _release_on_clock(self) -> bool:
+        """Write the held messages as soon as /clock has started, even when no message came
+        since (they are not held longer); False while use_sim_time has no clock yet."""
+        if self._clock_started:
+            return True
+        t_ns = self.get_clock().now().nanoseconds
+        if t_ns <= 0:
+            return False
+        self._release_early(t_ns)
+        return True
+
     def _write(self, t: _Topic, t_ns: int, data: bytes):
         if not t.in_bag:
             self._writer.add_topic(t.stored, t.msgtype, qos=t.bag_qos)
@@ -293,10 +304,7 @@ class RecordNode(Node):
     def _flush(self):
         if self._writer is None:
             return
-        if not self._clock_started:
-            t_ns = self.get_clock().now().nanoseconds
-            if t_ns > 0:  # /clock runs but no message came since: do not hold them longer
-                self._release_early(t_ns)
+        self._release_on_clock()
         self._writer.flush()
 
     # ------------------------------------------------------------------ end
@@ -332,15 +340,11 @@ class RecordNode(Node):
         self._closed = True
         if self._writer is None:
             return
-        if not self._clock_started:
-            t_ns = self.get_clock().now().nanoseconds
-            if t_ns > 0:
-                self._release_early(t_ns)
-            elif self._early or self._early_dropped:
-                self.get_logger().warning(
-                    f'use_sim_time is on but no /clock arrived: '
-                    f'{len(self._early) + self._early_dropped} message(s) not written '
-                    '(a bag must not hold time 0)')
+        if not self._release_on_clock() and (self._early or self._early_dropped):
+            self.get_logger().warning(
+                f'use_sim_time is on but no /clock arrived: '
+                f'{len(self._early) + self._early_dropped} message(s) not written '
+                '(a bag must not hold time 0)')
         try:
             self._writer.close()
         finally:
