@@ -154,3 +154,21 @@ def test_recorded_qos_of_a_bag_with_metadata_only():
     assert (qos['str/fault_injection'].durability,
             qos['str/fault_injection'].depth) == (QosDurability.TRANSIENT_LOCAL, 10)
     assert bagio.recorded_qos(next(VAL.glob('*.mcap'))) == {}     # no metadata.yaml
+
+
+def test_bad_states_counted_first_named_and_allowed_on_request(tmp_path):
+    s = bagio.read_states(VAL)
+    X = s.X.copy()
+    X[40, 3] = np.nan                 # first bad row: named
+    X[41, 0] = np.inf
+    X[500, 1] = -1000.5               # |u2| > 1000 steps
+    X[501, 4] = 10.0                  # on the bound: fine
+    bag = tmp_path / 'bad'
+    bagio.write_run(bag, s.step, s.stamp, X[:, :2], X[:, 2:], np.zeros(s.n, int))
+    for read in (bagio.read_states, lambda b: bagio.read_run(b).states):
+        with pytest.raises(bagio.BagError) as e:
+            read(bag)
+        assert str(e.value) == (f'{bag}: str/state step 40: tip.y = nan is NaN or infinite '
+                                '(3 such sample(s))')
+    got = bagio.read_states(bag, allow_nan=True)
+    np.testing.assert_array_equal(got.X, X)

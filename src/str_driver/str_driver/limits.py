@@ -39,13 +39,19 @@ def state_problem(x) -> str | None:
     return None
 
 
-def first_bad_state(X) -> tuple[int, str] | None:
-    """(row index, reason) of the first row of X (n, 5) that state_problem refuses, or None."""
+def bad_state_rows(X) -> np.ndarray:
+    """(n,) bool: the rows of X (n, 5) that state_problem refuses (vectorised)."""
     X = np.asarray(X, dtype=np.float64)
     bound = np.asarray(STATE_BOUNDS)
     with np.errstate(invalid='ignore'):
         ok = np.isfinite(X).all(axis=1) & (np.abs(X) <= bound).all(axis=1)
-    bad = np.nonzero(~ok)[0]
+    return ~ok
+
+
+def first_bad_state(X) -> tuple[int, str] | None:
+    """(row index, reason) of the first row of X (n, 5) that state_problem refuses, or None."""
+    X = np.asarray(X, dtype=np.float64)
+    bad = np.nonzero(bad_state_rows(X))[0]
     if not len(bad):
         return None
     i = int(bad[0])

@@ -32,7 +32,7 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
-from ..limits import STATE_BOUNDS, first_bad_state
+from ..limits import bad_state_rows, first_bad_state
 from ..topics import T_FAULT_INJECTION, T_TRUNK_STATE, TOPIC_FAULT_INJECTION, TOPIC_STATE
 from . import mcapscan
 from .common import BagError, BagMessage, norm_topic, one_line, stamp_ns
@@ -263,9 +263,7 @@ def _state_series(path, topic: str, step: np.ndarray, stamps: np.ndarray, X: np.
         # limits.py: finite, |u| <= U_BOUND_STEPS, tip inside the workspace box
         bad = first_bad_state(X)
         if bad is not None:
-            n_bad = int((~np.isfinite(X).all(axis=1)
-                         | (np.abs(np.nan_to_num(X)) > np.asarray(STATE_BOUNDS)).any(axis=1))
-                        .sum())
+            n_bad = int(bad_state_rows(X).sum())
             raise BagError(f'{path}: {topic} step {int(step[bad[0]])}: {bad[1]} '
                            f'({n_bad} such sample(s))')
     order = np.argsort(step, kind='stable')
