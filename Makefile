@@ -42,8 +42,13 @@ replay: build
 	@test -n "$(BAG)" || { echo "usage: make replay BAG=bags/motor_trial1 [SPEED=1]"; exit 2; }
 	$(ENV) && bash scripts/replay.sh "$(BAG)" "$(SPEED)"
 
+# Every bench records its headline figures in docs/bench/results.json (bench/results.py);
+# the tables of docs/bench/results.md are generated from it, also when a bench failed.
 bench: build
-	$(ENV) && for b in bench/bench_*.py; do echo "== $$b"; python "$$b"; done
+	$(ENV) && failed=""; for b in bench/bench_*.py; do echo "== $$b"; \
+	  python "$$b" || failed="$$failed $$b"; done; \
+	  python scripts/bench_tables.py; \
+	  if [ -n "$$failed" ]; then echo "make bench: failed:$$failed" >&2; exit 1; fi
 
 bench-detect: build
 	$(ENV) && python bench/bench_detect.py
