@@ -280,6 +280,22 @@ def main(argv=None) -> int:
           f"out_of_domain silent on healthy hours ({ood}) -> {'PASS' if ok else 'FAIL'}")
     print(f"BASELINE paper profile (default), same runs: detected {pfrac:.1%}, median delay "
           f"{_fmt(pp50)} s")
+    from results import record
+    cond = (f"level 1 (+-2 % trial spread): {hrs:.1f} healthy h, {a.scenarios} fault "
+            f"scenarios; {a.jobs} processes")
+    ld = (load0[0], os.getloadavg()[0])
+    record("bench_detect", "fast profile: false alarms in the healthy hours", fa, "alarms",
+           target="0", passed=fa == 0, load=ld,
+           conditions=f"{cond}; 95 % bound {poisson_upper(fa, hrs):.3f}/h")
+    record("bench_detect", "fast profile: data-changing scenarios detected", 100 * frac, "%",
+           baseline=100 * pfrac, baseline_label="norm-error profile, same runs",
+           target=">= 95 %", passed=frac >= 0.95, load=ld, conditions=cond)
+    if p50 is not None:
+        record("bench_detect", "fast profile: median detection delay", p50, "s",
+               baseline=pp50, baseline_label="norm-error profile, same runs",
+               target="<= 0.5 s", passed=p50 <= 0.5, load=ld, conditions=cond)
+    record("bench_detect", "out_of_domain: DETECTED on the healthy hours", ood, "events",
+           target="0", passed=ood == 0, load=ld, conditions=cond)
     return 0
 
 

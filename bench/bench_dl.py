@@ -24,6 +24,7 @@ from str_dl_estimator.learning import train, train_dense
 from str_dl_estimator.weights import weights_from_result
 
 TS = 0.12
+FIGURES = []          # filled by run(), recorded by main()
 
 
 def limit_cycle(loops, per=120, phase=0.0):
@@ -144,6 +145,23 @@ def run(m, X, Xe, dense_prefix, est_dense_n, rows):
                  "(info)", None))
     rows.append((f"training peak memory, {m}^5", f"{peak / one:.2f} x N*n*8", "< 3x",
                  peak < 3 * one))
+    # the same figures as numbers, for the results file: (figure, value, unit, baseline,
+    # baseline label, target, passed)
+    FIGURES.extend([
+        (f"training speed-up fast vs dense, {m}^5", speedup, "x", None, None,
+         ">= 50x" if m == 12 else "(info)", speedup >= 50 if m == 12 else None),
+        (f"training time, fast path, {m}^5", t_fast, "s", t_dense,
+         "dense training" + ("" if p == len(X) else f", extrapolated from {p} samples"),
+         "(info)", None),
+        (f"estimator mean per sample, {m}^5", dt.mean() * 1e3, "ms", dt_dense.mean() * 1e3,
+         "dense estimator", "< 0.5 ms", bool(dt.mean() < 5e-4)),
+        (f"estimator p99 per sample, {m}^5", np.percentile(dt, 99) * 1e3, "ms", None, None,
+         "(info)", None),
+        (f"bank of 3 mean per sample, {m}^5", dt_bank.mean() * 1e3, "ms", dt.mean() * 1e3,
+         "one estimator", "(info)", None),
+        (f"training peak memory, {m}^5", peak / one, "x N*n*8", None, None, "< 3x",
+         bool(peak < 3 * one)),
+    ])
 
 
 def main():
@@ -168,6 +186,11 @@ def main():
         mark = "" if ok is None else ("PASS" if ok else "FAIL")
         print(f"{name:<{w}}  {val:<22} {target:<10} {mark}")
     print("-" * (w + 44))
+    from results import record
+    for name, value, unit, base, label, target, ok in FIGURES:
+        record("bench_dl", name, value, unit, baseline=base, baseline_label=label,
+               target=None if target == "(info)" else target, passed=ok,
+               conditions=f"{source}{'; --quick' if args.quick else ''}")
 
 
 if __name__ == "__main__":

@@ -222,18 +222,29 @@ def main(argv=None) -> int:
             print(f"{'robots':>6} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} {'lost':>6} "
                   f"{'CPU/robot %':>11} {'CPU host %':>10} {'pub %':>6} {'listen %':>8}  "
                   f"publisher")
-            best = None
+            best = r_best = None
             for n in robots:
                 r = one(n, seconds, wf, tf, td, ("--processes", str(args.processes),
                                                  "--pipeline", args.pipeline))
                 ok = r["p99"] <= 20.0 and r["lost"] == 0
-                best = n if ok else best
+                best, r_best = (n, r) if ok else (best, r_best)
                 print(f"{n:>6} {r['p50']:7.2f} {r['p99']:7.2f} {r['max']:7.2f} "
                       f"{r['lost']:>6} {r['cpu_per_robot']:11.2f} {r['cpu_total']:10.1f} "
                       f"{r['cpu_pub']:6.1f} {r['cpu_listen']:8.1f}  "
                       f"{r['pub']} {'ok' if ok else 'OVER'}", flush=True)
             print(f"largest N with p99 <= 20 ms and 0 lost: {best}; load average "
                   f"{os.getloadavg()[0]:.2f}")
+            from results import record
+            tag = " (busy loop beside)" if load else ""
+            record("bench_fleet", f"largest N robots with p99 <= 20 ms and 0 lost{tag}",
+                   best or 0, "robots",
+                   conditions=f"N tried {','.join(map(str, robots))}; {seconds:.0f} s per N "
+                              f"at {1 / TS:.2f} Hz; fleet --pipeline {args.pipeline} "
+                              f"--processes {args.processes}")
+            if r_best is not None:
+                record("bench_fleet", f"CPU per robot at the largest N{tag}",
+                       r_best["cpu_per_robot"], "% of a core",
+                       conditions=f"N = {best}, p99 {r_best['p99']:.2f} ms")
     finally:
         if load is not None:
             load.kill()

@@ -145,6 +145,15 @@ def cost(mode_paths, samples: int = 720, bag=BAGS / "motor_trial1") -> str:
     bank.reset()
     t5 = per_sample(lambda k: (iso.reset() if k == 0 else None, step5(k)))
     lat = ws[0].lattice
+    from results import record
+    where = f"{lat.m}^{lat.n} = {lat.N} nodes, {bag.name}, {len(X)} samples, best of 3"
+    record("bench_isolate", "bank of five per sample (EstimatorBank + Isolator)", t5, "ms",
+           baseline=t1, baseline_label="single mode (Estimator)", target="<= 0.2 ms",
+           passed=t5 <= 0.2, conditions=where)
+    record("bench_isolate", "bank of five memory / five single-mode estimators",
+           m5 / (5 * m1), "x", baseline=m1 / 1e6 * 5, baseline_label="five estimators, MB",
+           target="<= 1.5 x", passed=m5 <= 1.5 * 5 * m1,
+           conditions=f"{where}; bank {m5 / 1e6:.1f} MB traced at construction")
     return (f"cost at {lat.m}^{lat.n} = {lat.N} nodes, {len(X)} samples, best of 3, one "
             f"process (load average {os.getloadavg()[0]:.2f}):\n"
             f"| | ms per sample | memory (traced at construction) |\n|---|---|---|\n"

@@ -528,6 +528,16 @@ class Bench:
             verdict = 'PASS' if s_norm['p99'] < TARGET_P99_MS and n_lost == 0 else 'FAIL'
             print(f'TARGET p99 TrunkState->NormError < {TARGET_P99_MS:g} ms at {a.rate:g} Hz: '
                   f'{s_norm["p99"]:.3f} ms, {n_lost} lost -> {verdict}')
+            from results import record
+            sb = stats_ms(b2) if b2 else {}
+            for q in ('p50', 'p99'):
+                record('bench_latency', f'TrunkState -> NormError {q} at {a.rate:g} Hz',
+                       s_norm[q], 'ms', baseline=sb.get(q),
+                       baseline_label='pure rclpy echo, 2 hops' if sb else None,
+                       target=f'< {TARGET_P99_MS:g} ms' if q == 'p99' else None,
+                       passed=(verdict == 'PASS') if q == 'p99' else None,
+                       conditions=f'{a.samples} samples, {n_lost} lost; real estimator and '
+                                  f'monitor processes over DDS on loopback')
         else:
             print(f'TARGET p99 TrunkState->NormError < {TARGET_P99_MS:g} ms: FAIL (no NormError)')
         print(f'   (estimator + monitor start to matched: {t_matched - t_chain:.1f} s; total '

@@ -84,6 +84,13 @@ def main() -> int:
     print(f"TARGET monitor cost per sample, all default profiles <= {TARGET_MS} ms: "
           f"{m:.4f} ms (paper only {res['paper profile only (baseline)']:.4f} ms) -> "
           f"{'PASS' if m <= TARGET_MS else 'FAIL'}")
+    from results import record
+    record("bench_monitor", "monitor cost per sample, all default profiles (mean)", m, "ms",
+           baseline=res["paper profile only (baseline)"],
+           baseline_label="norm-error profile alone", target=f"<= {TARGET_MS} ms",
+           passed=m <= TARGET_MS, load=(load0, os.getloadavg()[0]),
+           conditions=f"FaultDetector.update over {n} samples (10 held-out healthy runs, "
+                      f"12 faulty trials), BLAS 1 thread")
     return 0
 
 

@@ -130,6 +130,7 @@ def _bench(td, repeat, train_loops, with_load):
     from str_fault_monitor.offline.parallel import default_jobs
     from str_fault_monitor.core.thresholds import load_thresholds
 
+    load0 = os.getloadavg()[0]
     print(f"bench_scale: BLAS threads OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}"
           f" OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}; cores {default_jobs()}; "
           f"other CPU-bound process: {'yes (busy loop)' if with_load else 'no'}; "
@@ -200,6 +201,21 @@ def _bench(td, repeat, train_loops, with_load):
           f"check {t_check_new:.2f} s (today's per-sample check {t_check_old:.2f} s); "
           f"today's train ~ {t_read_old + t_learn + t_check_old:.2f} s + start-up")
     print(f"bench_scale: load average after {os.getloadavg()[0]:.2f}")
+    from results import record
+    beside = "; a CPU-bound busy loop beside it" if with_load else "; quiet"
+    tag = " (busy loop beside)" if with_load else ""
+    for jobs, (dt, n, _) in figs.items():
+        record("bench_scale", f"evaluate --jobs {jobs}, whole command{tag}", n / dt,
+               "samples/s", baseline=n_legacy / t_legacy,
+               baseline_label="per-sample path in-process", load=(load0, os.getloadavg()[0]),
+               conditions=f"{len(corpus)} bags = the committed bags x {repeat}, {n:,} "
+                          f"samples; detections identical {same}, --jobs 1 == --jobs "
+                          f"{default_jobs()} {same_jobs}{beside}")
+    record("bench_scale", f"train {s.n:,} samples, whole command{tag}", dt_train, "s",
+           baseline=t_read_old + t_learn + t_check_old,
+           baseline_label="per-sample reader and check + the learning, in-process, "
+                          "without start-up", load=(load0, os.getloadavg()[0]),
+           conditions=f"simulated healthy run of {train_loops} loops{beside}")
 
 
 def _bench_train(td, train_loops, with_load, runs, compare):
@@ -248,6 +264,19 @@ def _bench_train(td, train_loops, with_load, runs, compare):
           f"Wbar {rel(got.values, ref.values):.1e}, same nodes "
           f"{bool(np.array_equal(got.indices, ref.indices))}")
     print(f"bench_scale: load average after {os.getloadavg()[0]:.2f}")
+    from results import record
+    tag = " (busy loop beside)" if with_load else ""
+    mine = [a for a, _ in times["this install"]]
+    other = [a for a, _ in times[compare]] if compare else None
+    record("bench_scale", f"train {train_loops * 120:,} samples, whole command, median of "
+           f"{runs}{tag}", statistics.median(mine), "s",
+           baseline=statistics.median(other) if other else None,
+           baseline_label=f"{compare}, interleaved" if compare else None,
+           conditions=f"min {min(mine):.2f} s; simulated healthy run"
+                      + ("; a CPU-bound busy loop beside it" if with_load else "; quiet"))
+    record("bench_scale", f"learning.train blocked solve, {train_loops * 120:,} samples{tag}",
+           t_blocked, "s", baseline=t_steps, baseline_label="per-step path, same process",
+           conditions=f"max relative difference xhat {rel(got.xhat, ref.xhat):.1e}")
 
 
 if __name__ == "__main__":

@@ -34,6 +34,10 @@ def main(onset=360, seed=0):
               f"p-p x {hpp[0]:.0f}->{fpp[0]:.0f} y {hpp[1]:.0f}->{fpp[1]:.0f} mm | "
               f"y min {h[:, 1].min():.0f}->{f[:, 1].min():.0f} "
               f"y max {h[:, 1].max():.0f}->{f[:, 1].max():.0f}")
+    from results import record
+    record("bench_sim", "720-sample simulated run, best of 5", min(times) * 1e3, "ms",
+           conditions=f"simulate_run(seed={seed}, loops=6); median "
+                      f"{np.median(times) * 1e3:.0f} ms")
 
 
 if __name__ == "__main__":
