@@ -151,9 +151,9 @@ def cost(mode_paths, samples: int = 720, bag=BAGS / "motor_trial1") -> str:
            baseline=t1, baseline_label="single mode (Estimator)", target="<= 0.2 ms",
            passed=t5 <= 0.2, conditions=where)
     record("bench_isolate", "bank of five memory / five single-mode estimators",
-           m5 / (5 * m1), "x", baseline=m1 / 1e6 * 5, baseline_label="five estimators, MB",
-           target="<= 1.5 x", passed=m5 <= 1.5 * 5 * m1,
-           conditions=f"{where}; bank {m5 / 1e6:.1f} MB traced at construction")
+           m5 / (5 * m1), "x", target="<= 1.5 x", passed=m5 <= 1.5 * 5 * m1,
+           conditions=f"{where}; traced at construction: bank {m5 / 1e6:.1f} MB, one "
+                      f"estimator {m1 / 1e6:.1f} MB")
     return (f"cost at {lat.m}^{lat.n} = {lat.N} nodes, {len(X)} samples, best of 3, one "
             f"process (load average {os.getloadavg()[0]:.2f}):\n"
             f"| | ms per sample | memory (traced at construction) |\n|---|---|---|\n"
