@@ -1,4 +1,4 @@
-"""Driver memory over a long simulated run (issue 14): RSS of the driver's per-sample work.
+"""Driver memory over a long simulated run: RSS of the driver's per-sample work.
 
 The sim driver does, per sample, exactly: sim.measure() then sim.advance(u1, u2) with the
 reference input of the loop.  This runs that loop (no DDS: the node itself holds no
@@ -7,7 +7,8 @@ per-sample state) for N samples and prints the RSS every N/10 samples.
     python bench/driver_memory.py            # 300,000 samples = 10 h at Ts = 0.12 s
     python bench/driver_memory.py 20000      # quick
 
-Measured (this machine, 2 cores shared): see docs/hardening.md.
+Exit 0 when the RSS grows by at most 5 MB after sample 1000; the growth is recorded in
+docs/bench/results.json (bench/results.py).
 """
 
 from __future__ import annotations
@@ -43,6 +44,11 @@ def main(n: int = 300_000) -> int:
     growth = rss_mb() - first
     print(f'RSS growth after sample 1000: {growth:+.1f} MB over {n} samples '
           f'({n * sim.ts / 3600:.1f} h simulated)')
+    from results import record
+    record('driver_memory', 'RSS growth of the simulated driver loop after sample 1000',
+           growth, 'MB', target='within +-5 MB', passed=abs(growth) <= 5.0,
+           conditions=f'{n:,} samples = {n * sim.ts / 3600:.1f} h simulated, no DDS; RSS at '
+                      f'the end {rss_mb():.1f} MB')
     return 0 if abs(growth) <= 5.0 else 1
 
 

@@ -1,8 +1,7 @@
-"""RSS of the real installed `driver` node over a long simulated run at speed-up (issue 14).
+"""RSS of the real installed `driver` node over a long simulated run at speed-up.
 
 Starts install/str_driver/lib/str_driver/driver with publish_clock:=true, speedup:=1000
-and loops:=N (default 2500 = 300,000 samples = 10 h at Ts = 0.12 s; about 5 min of wall
-time here), samples /proc/<pid>/status VmRSS every 10 s and prints the growth from the
+and loops:=N (default 2500 = 300,000 samples = 10 h at Ts = 0.12 s), samples /proc/<pid>/status VmRSS every 10 s and prints the growth from the
 first reading after start-up to the last one.  Needs `source scripts/env.sh` (LOCALHOST,
 own ROS_DOMAIN_ID).  Exit 0 when the growth is within +-5 MB.
 
@@ -56,6 +55,12 @@ def main(loops: int = 2500) -> int:
     growth = readings[-1][1] - readings[0][1]
     print(f'RSS growth {growth:+.1f} MB from {readings[0][0]:.0f} s to {readings[-1][0]:.0f} s '
           f'({loops * 120} samples = {loops * 120 * 0.12 / 3600:.1f} h simulated)')
+    from results import record
+    record('driver_node_rss', 'VmRSS growth of the installed driver node', growth, 'MB',
+           target='within +-5 MB', passed=abs(growth) <= 5.0,
+           conditions=f'{loops * 120:,} samples = {loops * 120 * 0.12 / 3600:.1f} h simulated '
+                      f'at speedup 1000; first reading {readings[0][1]:.1f} MB, peak '
+                      f'{max(r for _, r in readings):.1f} MB')
     return 0 if abs(growth) <= 5.0 else 1
 
 
