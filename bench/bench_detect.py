@@ -1,4 +1,4 @@
-"""Detection benchmark (issue 10): every detection profile on the same simulated runs.
+"""Detection benchmark: every detection profile on the same simulated runs.
 
     python bench/bench_detect.py [--hours 10] [--scenarios 200] [--jobs 2] [--quick]
 
@@ -266,7 +266,7 @@ def main(argv=None) -> int:
     print(f"-- {time.time() - t0:.0f} s on {a.jobs} process(es), BLAS 1 thread each; load "
           f"average before {load0[0]:.2f}, after {os.getloadavg()[0]:.2f} "
           f"({os.cpu_count()} cores)")
-    # acceptance of issue 10 (level 1, fast profile), printed beside the paper's profile
+    # the fast profile's target (level 1), printed beside the norm-error profile's figures
     _, s1, hrs, healthy, _ = reports[0]
     fa = sum(1 for h in healthy for e in h["events"] if e[0] == "DETECTED" and e[1] == "fast")
     ood = sum(1 for h in healthy for e in h["events"]

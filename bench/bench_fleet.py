@@ -1,4 +1,4 @@
-"""Fleet benchmark (issue 13): how many robots one `fleet` host watches at 8.33 Hz.
+"""Fleet benchmark: how many robots one `fleet` host watches at 8.33 Hz.
 
     python bench/bench_fleet.py [--robots 10,25,50,75,100] [--seconds 20] [--with-load]
                                 [--processes K] [--pipeline direct|dds] [--quick]

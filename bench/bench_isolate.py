@@ -1,4 +1,4 @@
-"""Isolation benchmark (issue 12): the isolator and the plain smallest-residual bank on
+"""Isolation benchmark: the isolator and the plain smallest-residual bank on
 random fault scenarios, and the cost of a bank of five modes beside a single mode.
 
     python bench/bench_isolate.py [--scenarios 40] [--jobs 2] [--cost-only]

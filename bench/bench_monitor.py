@@ -1,10 +1,10 @@
-"""Monitor cost per sample: all default profiles vs the paper's profile alone (issue 10).
+"""Monitor cost per sample: all default profiles vs the norm-error profile alone.
 
     python bench/bench_monitor.py
 
 Thresholds as `calibrate` writes them by default (healthy_train + healthy_val_01..10):
 ``default`` (the paper's norm error), ``fast`` (loop(one_step) glr) and out_of_domain.
-The baseline in the same run is the same file with the paper's profile only.  Timed:
+The baseline in the same run is the same file with the norm-error profile only.  Timed:
 FaultDetector.update (what the monitor node calls per StateEstimate) over the estimator
 outputs of the 12 faulty trials and 10 held-out healthy runs (15,840 samples), after a
 warm-up pass.  BLAS pinned to one thread; the load average is printed.

@@ -1,23 +1,23 @@
-"""Scale benchmark (issue 13): `evaluate` and `train` at corpus size, the batch paths
-beside today's per-sample path in the same run.  Prints figures; asserts nothing; exit 0.
+"""Scale benchmark: `evaluate` and `train` at corpus size, the batch paths beside the
+per-sample path in the same run.  Prints figures; asserts nothing; exit 0.
 
     python bench/bench_scale.py [--repeat 9] [--with-load] [--quick]
 
 * evaluate: the committed bags repeated ``--repeat`` times (33 bags x 9 = 297 bags,
   212,760 samples) through the installed `evaluate --json`, with ``--jobs 1`` and with
   the default (the cores); whole command wall time, so process start-up is included.
-  Beside it, in this process, today's per-sample path on one copy of the corpus
+  Beside it, in this process, the per-sample path on one copy of the corpus
   (read_states + read_fault_injections per bag, ``estimate_series(batch=False)``, the
   per-sample ``run_detector``), and a check that the detections (every DETECTED event:
   profile and step, per bag) are identical.
 * train: a simulated healthy run of 60,000 samples (500 loops) through the installed
-  `train` (whole command), beside today's figure assembled in this process from its
+  `train` (whole command), beside the per-sample figure assembled in this process from its
   parts: read_states, the learning (``learning.train``) and the per-sample check
-  ``estimate_series(batch=False)`` over the training data (what train did before).
+  ``estimate_series(batch=False)`` over the training data.
 * ``--with-load``: a CPU-bound process (a Python busy loop) runs during the measurements.
 * ``--train-only``: only the train part: the whole command ``--runs`` times (median and
   min), and in this process the learning by the per-step path (``method="steps"``,
-  the loop train ran before the blocked solve, the same numbers bit for bit) beside
+  one Python step per sample, the same numbers to rounding) beside
   the blocked solve, with their agreement; ``--compare-install DIR`` also times the
   ``train`` of another install (e.g. ``/work/main/install``) on the same run.
 

@@ -10,7 +10,7 @@ case $- in *u*) _str_u=1; set +u;; *) _str_u=0;; esac
 source "$_STR_ROOT/install/local_setup.bash"
 [ "$_str_u" = 1 ] && set -u
 unset _str_u
-# DDS stays on loopback unless the user widens it deliberately (see README "Networking")
+# DDS stays on loopback unless the user widens it deliberately (docs/networking.md)
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
 # With LOCALHOST, a Fast DDS profile binds the participants' receive sockets to 127.0.0.1
 # (docs/hardening.md).  Fast DDS 2.14 (Jazzy) reads FASTRTPS_DEFAULT_PROFILES_FILE; the
@@ -25,9 +25,10 @@ else
 fi
 unset _STR_DDS_PROFILE
 export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-42}"
-# One BLAS thread per process unless the user chose otherwise (docs/scale.md): with the
-# default of one thread per core, a BLAS call under load from other processes ran 3-12x
-# slower; the thread count is fixed when numpy is imported (no node parameter can set it).
+# One BLAS thread per process unless the user chose otherwise (docs/scale.md): the
+# matrices are small, and with the default of one thread per core a BLAS call under load
+# from other processes waits for busy cores; the thread count is fixed when numpy is
+# imported (no node parameter can set it).
 export OPENBLAS_NUM_THREADS="${OPENBLAS_NUM_THREADS:-1}"
 export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}"
 export MKL_NUM_THREADS="${MKL_NUM_THREADS:-1}"
