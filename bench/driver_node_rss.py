@@ -1,8 +1,9 @@
 """RSS of the real installed `driver` node over a long simulated run at speed-up.
 
 Starts install/str_driver/lib/str_driver/driver with publish_clock:=true, speedup:=1000
-and loops:=N (default 2500 = 300,000 samples = 10 h at Ts = 0.12 s), samples /proc/<pid>/status VmRSS every 10 s and prints the growth from the
-first reading after start-up to the last one.  Needs `source scripts/env.sh` (LOCALHOST,
+and loops:=N (default 2500 = 300,000 samples = 10 h at Ts = 0.12 s), samples
+/proc/<pid>/status VmRSS every 10 s and prints the growth from the first reading after
+start-up to the last one.  Needs `source scripts/env.sh` (LOCALHOST,
 own ROS_DOMAIN_ID).  Exit 0 when the growth is within +-5 MB.
 
     python bench/driver_node_rss.py          # 10 simulated hours
