@@ -148,7 +148,7 @@ def cost(mode_paths, samples: int = 720, bag=BAGS / "motor_trial1") -> str:
     from results import record
     where = f"{lat.m}^{lat.n} = {lat.N} nodes, {bag.name}, {len(X)} samples, best of 3"
     record("bench_isolate", "bank of five per sample (EstimatorBank + Isolator)", t5, "ms",
-           baseline=t1, baseline_label="single mode (Estimator)", target="<= 0.2 ms",
+           baseline=t1, baseline_label="one Estimator, healthy mode", target="<= 0.2 ms",
            passed=t5 <= 0.2, conditions=where)
     record("bench_isolate", "bank of five memory / five single-mode estimators",
            m5 / (5 * m1), "x", target="<= 1.5 x", passed=m5 <= 1.5 * 5 * m1,
