@@ -101,3 +101,12 @@ def test_cpu_model_from_cpuinfo(tmp_path):
     assert results.cpu_model(f) == "Test CPU @ 2GHz"
     assert results.cpu_model(tmp_path / "missing") == "unknown"
     assert json.loads(json.dumps(results.machine()))["cores"] >= 1
+
+
+def test_the_committed_tables_are_generated_from_the_committed_results():
+    """docs/bench/results.md is scripts/bench_tables.py's rendering of results.json (after a
+    bench run by hand: `python scripts/bench_tables.py`)."""
+    data = results.read(results.DEFAULT_PATH)
+    md = results.DEFAULT_PATH.with_suffix(".md")
+    assert md.read_text(encoding="utf-8") == results.render(data), \
+        f"{md} is not generated from {results.DEFAULT_PATH}: run python scripts/bench_tables.py"
