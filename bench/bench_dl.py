@@ -1,7 +1,15 @@
 """Benchmark of the DL core: fast (local box) vs dense (every node) training and
-estimation, and training peak memory.  Prints figures; asserts nothing; exit 0.
+estimation, training peak memory, and the per-sample Eq. 6 (``Estimator.update``, the
+path of the estimator node) beside another install's in the same run.  Prints figures;
+asserts nothing; exit 0.  BLAS pinned to one thread.
 
-    PYTHONPATH=src/str_dl_estimator .venv/bin/python bench/bench_dl.py [--quick]
+    python bench/bench_dl.py [--quick] [--compare-install DIR] [--runs 5]
+    python bench/bench_dl.py --update-only --compare-install /work/baseline/install
+
+``--compare-install DIR``: the per-sample timing runs in child processes, alternately
+with this install's packages and with DIR's (that checkout's own scripts/env.sh), on the
+same weights file and samples; each child times ``--passes`` passes over the samples.
+The dense reference (test/unit/dl_oracle.py) is the plain transcription of Eqs. 3-5.
 
 Data: synthetic smooth 5-D limit cycle, Ts = 0.12 s, 120 samples per loop;
 training 600 samples (5 loops), estimation 720 samples (6 loops, shifted phase).
@@ -11,17 +19,29 @@ Targets: training at 12^5 >= 50x faster than dense; estimator < 0.5 ms/sample at
 
 from __future__ import annotations
 
-import argparse
-import time
-import pathlib
-import tracemalloc
+import os
 
-import numpy as np
+for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_v] = "1"
 
-from str_dl_estimator.estimator import Estimator, EstimatorBank
-from str_dl_estimator.lattice import Lattice
-from str_dl_estimator.learning import train, train_dense
-from str_dl_estimator.weights import weights_from_result
+import argparse  # noqa: E402
+import json  # noqa: E402
+import pathlib  # noqa: E402
+import statistics  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+import tracemalloc  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from str_dl_estimator.estimator import Estimator, EstimatorBank  # noqa: E402
+from str_dl_estimator.lattice import Lattice  # noqa: E402
+from str_dl_estimator.learning import train  # noqa: E402
+from str_dl_estimator.weights import weights_from_result  # noqa: E402
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 TS = 0.12
 
@@ -36,7 +56,7 @@ def limit_cycle(loops, per=120, phase=0.0):
 def bench_data():
     """The committed training run and a held-out healthy run (the product's own data);
     the synthetic limit cycle when the bags are not there."""
-    root = pathlib.Path(__file__).resolve().parents[1] / "bags"
+    root = ROOT / "bags"
     try:
         from str_driver import bagio
         X = bagio.read_states(root / "healthy_train").X
@@ -85,6 +105,8 @@ def run(m, X, Xe, dense_prefix, est_dense_n, rows):
           f"(first run {times[0]:.3f} s, incl. page faults of fresh arrays); "
           f"{t_fast / len(X) * 1e3:.3f} ms/sample, {res.indices.size:,} nodes learned")
 
+    sys.path.insert(0, str(ROOT / "test" / "unit"))
+    from dl_oracle import train_dense
     p = len(X) if dense_prefix is None else min(dense_prefix, len(X))
     t0 = time.perf_counter()
     dres = train_dense(X[:p], TS, lattice=lat)
@@ -146,13 +168,99 @@ def run(m, X, Xe, dense_prefix, est_dense_n, rows):
                  peak < 3 * one))
 
 
+def time_update(weights_path, states_path, passes: int, bank_size: int) -> dict:
+    """ms per sample of Estimator.update and of EstimatorBank.update (bank_size copies of
+    the weights), one mean per pass over the samples, the two interleaved pass by pass,
+    in this process (whatever str_dl_estimator it imports)."""
+    from str_dl_estimator.weights import load_weights
+    w = load_weights(weights_path)
+    X = np.load(states_path)
+    est, bank = Estimator(w), EstimatorBank([w] * bank_size)
+    out = {"single": [], "bank": []}
+    for i in range(passes + 1):                   # pass 0: warm-up, not kept
+        for key, obj in (("single", est), ("bank", bank)):
+            obj.reset()
+            t0 = time.perf_counter()
+            for x in X:
+                obj.update(x)
+            if i:
+                out[key].append((time.perf_counter() - t0) / len(X) * 1e3)
+    return out
+
+
+def _child(install, args):
+    """The command that runs this script's --time-update with install's packages."""
+    if install is None:
+        return [sys.executable, __file__, *args]
+    root = pathlib.Path(install).resolve().parent
+    return ["env", "-u", "PYTHONPATH", "-u", "AMENT_PREFIX_PATH", "bash", "-c",
+            f'source "{root}/scripts/env.sh" >/dev/null && exec python "$0" "$@"',
+            __file__, *args]
+
+
+def compare_update(Xe, X, compare, runs: int, passes: int, bank_size: int = 3) -> None:
+    """Estimator.update ms/sample of this install beside ``compare``'s, interleaved."""
+    lat = Lattice.from_data(X, m=12)
+    installs = {"this install": None}
+    if compare:
+        installs[compare] = compare
+    with tempfile.TemporaryDirectory() as td:
+        from str_dl_estimator.weights import save_weights
+        wp, xp = f"{td}/w.npz", f"{td}/X.npy"
+        save_weights(wp, weights_from_result(train(X, TS, lattice=lat)))
+        np.save(xp, Xe)
+        res = {k: {"single": [], "bank": []} for k in installs}
+        load = []
+        for _ in range(runs):                     # interleaved: both see the same load
+            for name, inst in installs.items():
+                load.append(os.getloadavg()[0])
+                p = subprocess.run(_child(inst, ["--time-update", wp, xp, str(passes),
+                                                 str(bank_size)]),
+                                   capture_output=True, text=True)
+                if p.returncode != 0:
+                    sys.exit(f"bench_dl: timing with {name} failed: {p.stderr[-800:]}")
+                got = json.loads(p.stdout.strip().splitlines()[-1])
+                for k in got:
+                    res[name][k].extend(got[k])
+    print(f"\n== Estimator.update per sample, 12^5, {len(Xe)} samples, {runs} runs x "
+          f"{passes} passes, interleaved, OPENBLAS_NUM_THREADS=1; load average "
+          f"{min(load):.2f}..{max(load):.2f} ==")
+    for name, r in res.items():
+        s1, sb = r["single"], r["bank"]
+        print(f"{name:<28} Estimator.update median {statistics.median(s1):.4f} ms "
+              f"(min {min(s1):.4f}, max {max(s1):.4f}); bank of {bank_size} median "
+              f"{statistics.median(sb):.4f} ms (min {min(sb):.4f})")
+    mine = statistics.median(res["this install"]["single"])
+    print(f"TARGET Estimator.update <= 0.06 ms mean per sample at 12^5: {mine:.4f} -> "
+          f"{'PASS' if mine <= 0.06 else 'FAIL'}")
+    if compare:
+        base = statistics.median(res[compare]["single"])
+        print(f"this install / {compare}: {mine / base:.2f} x")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true",
                     help="dense references on short prefixes only")
+    ap.add_argument("--update-only", action="store_true",
+                    help="only the per-sample Estimator.update timing")
+    ap.add_argument("--compare-install", metavar="DIR",
+                    help="also time Estimator.update with this install (e.g. "
+                         "/work/baseline/install), interleaved with this one")
+    ap.add_argument("--runs", type=int, default=5, help="child processes per install")
+    ap.add_argument("--passes", type=int, default=5, help="passes over the samples per child")
+    ap.add_argument("--time-update", nargs=4, metavar=("WEIGHTS", "STATES", "PASSES", "BANK"),
+                    help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.time_update:
+        w, x, passes, bank = args.time_update
+        print(json.dumps(time_update(w, x, int(passes), int(bank))))
+        return
     X, Xe, source = bench_data()
     print(f"data: {source}")
+    compare_update(Xe, X, args.compare_install, args.runs, args.passes)
+    if args.update_only:
+        return
     rows = []
     if args.quick:
         run(12, X, Xe, dense_prefix=60, est_dense_n=50, rows=rows)

@@ -16,9 +16,7 @@ beside today's per-sample path in the same run.  Prints figures; asserts nothing
   ``estimate_series(batch=False)`` over the training data (what train did before).
 * ``--with-load``: a CPU-bound process (a Python busy loop) runs during the measurements.
 * ``--train-only``: only the train part: the whole command ``--runs`` times (median and
-  min), and in this process the learning by the per-step path (``method="steps"``,
-  the loop train ran before the blocked solve, the same numbers bit for bit) beside
-  the blocked solve, with their agreement; ``--compare-install DIR`` also times the
+  min), and in this process the learning alone; ``--compare-install DIR`` also times the
   ``train`` of another install (e.g. ``/work/main/install``) on the same run.
 
 Load average and the BLAS thread settings are printed with the figures.
@@ -235,18 +233,8 @@ def _bench_train(td, train_loops, with_load, runs, compare):
     from str_driver import bagio
     X = bagio.read_run(long, injections=False).states.X
     t = time.perf_counter()
-    ref = learning.train(X, 0.12, method="steps")
-    t_steps = time.perf_counter() - t
-    t = time.perf_counter()
-    got = learning.train(X, 0.12)
-    t_blocked = time.perf_counter() - t
-
-    def rel(a, b):
-        return float(np.abs(a - b).max() / np.abs(b).max())
-    print(f"learning.train in-process: per-step path {t_steps:.2f} s, blocked solve "
-          f"{t_blocked:.2f} s; max relative difference xhat {rel(got.xhat, ref.xhat):.1e}, "
-          f"Wbar {rel(got.values, ref.values):.1e}, same nodes "
-          f"{bool(np.array_equal(got.indices, ref.indices))}")
+    learning.train(X, 0.12)
+    print(f"learning.train in-process: {time.perf_counter() - t:.2f} s")
     print(f"bench_scale: load average after {os.getloadavg()[0]:.2f}")
 
 

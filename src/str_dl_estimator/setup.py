@@ -14,12 +14,12 @@ setup(
         ('share/' + package_name + '/config', glob('config/*.yaml')),
         ('share/' + package_name + '/launch', glob('launch/*.py')),
     ],
-    # the box loops of the learning and of Eq. 6 in C (str_dl_estimator/native.py); optional:
-    # without a C compiler the package installs and every caller takes its numpy path
+    # the box loops of the learning and of Eq. 6 in C (str_dl_estimator/native.py); required:
+    # the package has no other implementation of them
     ext_modules=[Extension(package_name + '._dlcore', [package_name + '/_dlcore.c'],
                            extra_compile_args=['-O3', '-std=gnu99', '-ffp-contract=fast',
                                                '-pthread', '-Wno-psabi'],
-                           extra_link_args=['-pthread'], optional=True)],
+                           extra_link_args=['-pthread'])],
     install_requires=['setuptools'],
     extras_require={'test': ['pytest']},  # colcon test: pytest, see setup.cfg
     zip_safe=False,

@@ -8,7 +8,7 @@ from str_dl_estimator.lattice import Lattice
 from str_dl_estimator.learning import train
 from str_dl_estimator.weights import weights_from_result
 
-from test_learning import limit_cycle, loops, naive_gaussians  # noqa: F401 (fixture)
+from test_learning import limit_cycle, naive_gaussians
 
 
 @pytest.fixture(scope="module")
@@ -64,10 +64,15 @@ def test_series_identical_to_per_sample_and_reset(small):
 
 
 def assert_batch_equals_per_sample(batch, per):
-    """The batch path adds the box terms of Wbar^T S in another order than update's
-    mat-vec, so it equals the per-sample path to rounding, not bit for bit: every
-    quantity to 1e-12 of its own scale (observed ~1e-15), in_domain exactly."""
-    for f in ("estimate", "error", "mass", "one_step_error"):
+    """Both faces take Wbar^T S and the mass from the same box loop on the same factors,
+    so the mass, the one-step error and in_domain are equal bit for bit; the batch path
+    sums the recurrence of Eq. 6 as a prefix scan (diagonal B), so the estimate and the
+    error equal the per-sample path to rounding: 1e-12 of their scale (observed ~1e-15)."""
+    for f in ("mass", "one_step_error"):
+        a, b = getattr(batch, f), getattr(per, f)
+        assert a.shape == b.shape, f
+        np.testing.assert_array_equal(a, b, err_msg=f)
+    for f in ("estimate", "error"):
         a, b = getattr(batch, f), getattr(per, f)
         assert a.shape == b.shape, f
         scale = max(float(np.abs(b).max()), 1.0)
@@ -78,7 +83,6 @@ def assert_batch_equals_per_sample(batch, per):
 
 @pytest.mark.parametrize("B", [None, 0.8, np.array([0.5, 1.0, 2.0]),
                                np.array([[0.5, 0.1, 0], [0, 0.7, 0], [0.2, 0, 1.0]])])
-@pytest.mark.usefixtures("loops")
 def test_batch_path_equals_per_sample_path(small, B):
     X, w = small
     Xe = X + 0.01 * X.std(axis=0) * np.cos(np.arange(len(X)))[:, None]
@@ -93,7 +97,6 @@ def test_batch_path_equals_per_sample_path(small, B):
                                    estimate_series(w, far, B=B, batch=False))
 
 
-@pytest.mark.usefixtures("loops")
 def test_batch_path_on_the_trunk_lattice_and_state_after(trunk):
     X, w = trunk                                   # 12^5 nodes, box 5^5
     Xe = X + 0.002 * X.std(axis=0) * np.sin(0.7 * np.arange(len(X)))[:, None]
@@ -111,7 +114,6 @@ def test_batch_path_on_the_trunk_lattice_and_state_after(trunk):
     assert estimate_series(w, Xe[:0]).estimate.shape == (0, 5)
 
 
-@pytest.mark.usefixtures("loops")
 def test_wbar_s_with_the_learnings_factors(trunk, monkeypatch):
     # train's check passes the factors the learning computed on the same samples: the
     # same numbers as computing them again, across several BATCH_CHUNK parts

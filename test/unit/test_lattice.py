@@ -91,15 +91,24 @@ def test_validation():
         lat.local([0.0, 0.0, 0.0])
 
 
-def test_batch_factors_equal_per_sample():
-    rng = np.random.default_rng(4)
-    lat = Lattice.from_data(rng.random((30, 5)), m=12)
-    X = lat.lower + rng.uniform(-0.2, 1.2, (50, 5)) * (lat.upper - lat.lower)
-    X[0] = lat.lower + 2.5 * lat.spacing          # exact half-way ties
-    for (sl, f, near), x in zip(lat.local_factors_batch(X), X):
-        sl1, f1, near1 = lat.local_factors(x)
-        assert sl == sl1 and near == near1
-        np.testing.assert_array_equal(f, f1)
+def test_packed_factors_are_the_arrays_of_one_sample():
+    """The per-sample face (the estimator's update) takes the numbers of the vectorised
+    one (the series) bit for bit: inside, outside, at half-way ties, far outside (where t
+    is clipped) and on a lattice with boxes of different sizes."""
+    rng = np.random.default_rng(6)
+    uniform = Lattice.from_data(rng.random((30, 5)), m=12)
+    mixed = Lattice([0, 0, 0], [1, 1, 1], 9, [0.125, 0.3, 0.05])
+    for lat in (uniform, mixed):
+        X = lat.lower + rng.uniform(-0.2, 1.2, (40, lat.n)) * (lat.upper - lat.lower)
+        X[0] = lat.lower + 2.5 * lat.spacing
+        X[1] = 1e307
+        X[2] = -1e307
+        starts, factors, _ = lat.local_factors_arrays(X)
+        with np.errstate(over="raise"):          # the overflow guard: no warning either
+            for k, x in enumerate(X):
+                st, f = lat.packed_factors(x)
+                np.testing.assert_array_equal(st, starts[k:k + 1])
+                np.testing.assert_array_equal(f, np.concatenate([g[k:k + 1] for g in factors], 1))
 
 
 def test_factor_arrays_equal_per_sample():

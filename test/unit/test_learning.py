@@ -6,10 +6,12 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from str_dl_estimator import learning, native
+from str_dl_estimator import learning
 from str_dl_estimator.lattice import Lattice
-from str_dl_estimator.learning import train, train_dense
+from str_dl_estimator.learning import train
 from str_driver import bagio
+
+from dl_oracle import per_step_train, train_dense
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 
@@ -71,8 +73,11 @@ SPD = np.array([[2.0, 0.5, 0.1], [0.5, 1.0, -0.3], [0.1, -0.3, 3.0]])   # not di
 
 
 def steps(X, ts, **kw):
-    """The per-step reference path of train (a Python statement per sample)."""
-    return train(X, ts, method="steps", **kw)
+    """The per-step oracle (dl_oracle.per_step_train) with train's result fields."""
+    r = per_step_train(X, ts, **kw)
+    r.dense_wbar = lambda: r.wbar
+    r.error = r.xhat - X
+    return r
 
 
 @pytest.mark.parametrize("P", [None, np.diag([1.0, 4.0, 0.5]), SPD])
@@ -106,71 +111,78 @@ def test_running_sum_equals_mean_of_history_with_truncation():
         assert changed[r.indices].all()
 
 
-@pytest.fixture(params=["native", "numpy"])
-def loops(request, monkeypatch):
-    """The box loops in C (str_dl_estimator._dlcore, built by the set-up) or the numpy
-    fallback (what a package built without a C compiler runs)."""
-    if request.param == "numpy":
-        monkeypatch.setattr(native, "core", None)
-    else:
-        assert native.available(), "the C extension _dlcore is not built"
-    return request.param
-
-
 @pytest.fixture
 def small_chunks(monkeypatch):
-    """Kernel chunks of 12 samples (panels of 4), so the 40-sample problems cross several
-    chunks: What is materialised and read between them."""
+    """Chunks of 12 samples, so the 40-sample problems cross several chunks: What is
+    materialised and read between them."""
     monkeypatch.setattr(learning, "_CHUNK", 12)
-    monkeypatch.setattr(learning, "_PANEL", 4)
 
 
-@pytest.mark.parametrize("method", ["blocked", "steps"])
 @pytest.mark.parametrize("P", [2.0, SPD])
-def test_chunked_kernel_path_matches_plain_transcription(small_chunks, loops, method, P):
+def test_chunked_kernel_path_matches_plain_transcription(small_chunks, P):
     X, lat = small_problem(m=7, truncation=1.0)   # box 3 < m = 7: sparse updates
     Pm = P * np.eye(3) if np.isscalar(P) else P
     # windows inside the last chunk, straddling chunk boundaries, before the last chunk
     for window in [(0, 39), (30, 39), (11, 12), (5, 17), (20, 23), (38, 39), (3, 3)]:
         ka, kb = window
         xhat, Wbar, What = naive_dl(X, 0.12, lat, 0.3, 1.2, Pm, ka, kb, truncated=True)
-        r = train(X, 0.12, lattice=lat, a=0.3, alpha=1.2, P=P, window=window, method=method)
+        r = train(X, 0.12, lattice=lat, a=0.3, alpha=1.2, P=P, window=window)
         assert rel(r.xhat, xhat) < 1e-12
         assert rel(r.dense_wbar(), Wbar) < 1e-12
         np.testing.assert_array_equal(r.indices, np.flatnonzero(np.any(Wbar != 0, axis=1)))
 
 
-@pytest.mark.parametrize("chunk", [None, (128, 32), (12, 4)])
+def assert_equals_the_per_step_oracle(X, lat, **kw):
+    """train against dl_oracle.per_step_train: the same recurrence summed in another
+    order (and in P's eigenbasis when P is not diagonal)."""
+    ref = per_step_train(X, 0.12, lat, **kw)
+    got = train(X, 0.12, lattice=lat, **kw)
+    assert rel(got.xhat, ref.xhat) < 1e-12
+    assert rel(got.error, ref.xhat - X) < 1e-10          # e is ~1e-3 of x
+    np.testing.assert_array_equal(got.indices, np.flatnonzero(np.any(ref.wbar != 0, axis=1)))
+    assert rel(got.values, ref.wbar[got.indices]) < 1e-12
+    # the excitation is exact where it decides (>= iota: the trained nodes)
+    iota = got.domain_iota
+    trained = ref.excitation[got.indices] >= iota
+    np.testing.assert_array_equal(got.excitation >= iota, trained)
+    np.testing.assert_array_equal(got.excitation[trained], ref.excitation[got.indices][trained])
+    assert abs(got.domain_reference - ref.domain_reference) <= 1e-12 * ref.domain_reference
+    for s0, _ in kw.get("segments") or [(0, X.shape[0])]:
+        np.testing.assert_array_equal(got.xhat[s0], X[s0])
+
+
+@pytest.fixture(scope="module")
+def bag():
+    X = bagio.read_states(ROOT / "bags" / "healthy_train").X    # 600 samples
+    return X, Lattice.from_data(X)
+
+
+@pytest.mark.parametrize("chunk", [None, 128, 12])
 @pytest.mark.parametrize("P", [None, np.array([1.0, 4.0, 0.5, 10.0, 2.0]),
                                np.diag([2.0, 1, 1, 1, 1]) + 0.3 * np.eye(5, k=1)
                                + 0.3 * np.eye(5, k=-1)])
-def test_blocked_solve_equals_per_step_path(monkeypatch, loops, chunk, P):
-    # the blocked forward substitution against the per-step loop on the real bag, with
-    # restarts (segments, one of a single sample) and a window across chunks: the same
-    # recurrence summed in another order (and in P's eigenbasis when P is not diagonal)
-    X = bagio.read_states(ROOT / "bags" / "healthy_train").X    # 600 samples
-    lat = Lattice.from_data(X, m=7)
+def test_training_equals_the_per_step_oracle_on_the_bag(monkeypatch, bag, chunk, P):
+    # the real bag on the default 12^5 lattice, with restarts (segments, one of a single
+    # sample) and a window across chunks
+    X, lat = bag
     if chunk is not None:
-        monkeypatch.setattr(learning, "_CHUNK", chunk[0])
-        monkeypatch.setattr(learning, "_PANEL", chunk[1])
+        monkeypatch.setattr(learning, "_CHUNK", chunk)
+    assert_equals_the_per_step_oracle(X, lat, P=P)
     seg = [(0, 130), (130, 131), (131, 384), (384, 600)]
-    for kw in (dict(), dict(segments=seg, window=(100, 450))):
-        ref = steps(X, 0.12, lattice=lat, P=P, **kw)
-        got = train(X, 0.12, lattice=lat, P=P, **kw)
-        assert rel(got.xhat, ref.xhat) < 1e-12
-        assert rel(got.error, ref.error) < 1e-10       # e is ~1e-3 of x
-        np.testing.assert_array_equal(got.indices, ref.indices)
-        assert rel(got.values, ref.values) < 1e-12
-        np.testing.assert_array_equal(got.excitation, ref.excitation)
-        assert abs(got.domain_reference - ref.domain_reference) <= 1e-12 * ref.domain_reference
-        for s0, _ in kw.get("segments", [(0, 600)]):
-            np.testing.assert_array_equal(got.xhat[s0], X[s0])
+    assert_equals_the_per_step_oracle(X, lat, P=P, segments=seg, window=(100, 450))
 
 
-def test_unknown_method_is_refused():
-    X, lat = small_problem()
-    with pytest.raises(ValueError, match="method"):
-        train(X, 0.12, lattice=lat, method="fast")
+@pytest.mark.parametrize("n, m, truncation", [(5, 12, 1.5), (5, 12, 3.5), (3, 7, 1.5),
+                                             (4, 6, 3.0), (2, 9, 2.5)])
+def test_training_equals_the_per_step_oracle_on_other_geometries(monkeypatch, n, m,
+                                                                 truncation):
+    # the C solve's written-out loops serve 5 dimensions with boxes of 5; these take its
+    # general loops (other n, other box sizes), across chunks of 100 samples
+    X = limit_cycle(n=n)
+    lat = Lattice.from_data(X, m=m, truncation=truncation)
+    assert not (n == 5 and all(lat.box == 5))
+    monkeypatch.setattr(learning, "_CHUNK", 100)
+    assert_equals_the_per_step_oracle(X, lat, segments=[(0, 250), (250, 600)])
 
 
 def test_chunked_and_single_chunk_agree_with_segments(monkeypatch):
@@ -178,7 +190,6 @@ def test_chunked_and_single_chunk_agree_with_segments(monkeypatch):
     seg = [(0, 11), (11, 12), (12, 25), (25, 40)]  # restarts at and next to chunk edges
     ref = train(X, 0.12, lattice=lat, segments=seg, window=(8, 30))   # one chunk
     monkeypatch.setattr(learning, "_CHUNK", 12)
-    monkeypatch.setattr(learning, "_PANEL", 4)
     got = train(X, 0.12, lattice=lat, segments=seg, window=(8, 30))
     # different summation order (kernel sums vs What reads): not bit for bit
     assert rel(got.xhat, ref.xhat) < 1e-12
@@ -188,37 +199,21 @@ def test_chunked_and_single_chunk_agree_with_segments(monkeypatch):
         np.testing.assert_array_equal(got.xhat[s0], X[s0])
 
 
-@pytest.mark.parametrize("method", ["blocked", "steps"])
-@pytest.mark.parametrize("chunk", [None, (128, 32)])
-def test_prefix_of_a_run_gives_bit_identical_xhat(monkeypatch, loops, chunk, method):
-    # same code, same first samples: the kernel panels and the blocks of the triangular
-    # solve have fixed shapes (zero-padded past the data), and the C loops compute each
-    # sample's What read on its own, so xhat of any prefix is bit for bit that of the
-    # whole run, within the first chunk and (small chunks) across chunk edges.  The numpy
-    # fallback reads What with one matrix product per box over that box's samples (a
-    # prefix has fewer): bit for bit only where OpenBLAS computes a row of a product the
-    # same whatever the other rows, which does not hold on every CPU (not on the AMD EPYC
-    # of 2026-12-17 for these shapes); there, and across chunk edges, to rounding.  The
-    # bag, not the synthetic cycle: OpenBLAS's shape-dependent rounding shows on the real
-    # data.
+@pytest.mark.parametrize("chunk", [None, 128])
+def test_prefix_of_a_run_gives_bit_identical_xhat(monkeypatch, chunk):
+    # same code, same first samples: the C loops compute each sample's What read and
+    # each kernel entry on their own, so xhat of any prefix is bit for bit that of the
+    # whole run, within the first chunk and (small chunks) across chunk edges
     X = bagio.read_states(ROOT / "bags" / "healthy_train").X    # 600 samples
     lat = Lattice.from_data(X, m=7)
     if chunk is not None:
-        monkeypatch.setattr(learning, "_CHUNK", chunk[0])
-        monkeypatch.setattr(learning, "_PANEL", chunk[1])
-    exact = loops == "native" or chunk is None or method == "steps"
-
-    def same(a, b):
-        if exact:
-            np.testing.assert_array_equal(a, b)
-        else:
-            assert rel(a, b) < 1e-14
-    ref = train(X, 0.12, lattice=lat, method=method)
+        monkeypatch.setattr(learning, "_CHUNK", chunk)
+    ref = train(X, 0.12, lattice=lat)
     for k1 in range(3, 600, 7):
-        same(train(X[:k1], 0.12, lattice=lat, method=method).xhat, ref.xhat[:k1])
+        np.testing.assert_array_equal(train(X[:k1], 0.12, lattice=lat).xhat, ref.xhat[:k1])
     seg = [(0, 129), (129, 600)]
-    r = train(X, 0.12, lattice=lat, segments=seg, method=method)
-    same(r.xhat[:129], ref.xhat[:129])
+    r = train(X, 0.12, lattice=lat, segments=seg)
+    np.testing.assert_array_equal(r.xhat[:129], ref.xhat[:129])
     np.testing.assert_array_equal(r.xhat[129], X[129])
 
 
@@ -285,17 +280,17 @@ def test_input_validation():
 
 
 _FORK_SCRIPT = r'''
+import os
 import sys
 import numpy as np
-from str_dl_estimator import forking, learning, native
+from str_dl_estimator import forking, learning
 from str_dl_estimator.lattice import Lattice
 from str_driver import bagio
 X = bagio.read_states(sys.argv[1]).X
-learning._CHUNK, learning._PANEL = 128, 32                 # several chunks: double buffer
+learning._CHUNK = 128                                      # several chunks
 lat = Lattice.from_data(X, m=7)
 seg = [(0, 130), (130, 131), (131, 384), (384, 600)]
 assert forking.single_threaded()
-import os
 forks = []
 _fork = os.fork
 def counting_fork():
@@ -310,39 +305,22 @@ for name, kw in (("plain", {}), ("fork", {"fork": True})):
     out.update({f"{name}_{k}": getattr(r, k) for k in ("xhat", "indices", "values",
                                                            "excitation")})
     out[f"{name}_dref"] = np.array(r.domain_reference)
-    # excitation, + the panel feed on the numpy path (the C solve forms the kernel itself)
-    assert len(forks) == ((1 if native.available() else 2) if kw else 0), forks
-real = learning._chunk_inputs
-def dying(kern, c0, slot=None):                            # the child fails at chunk 3
-    if slot is not None and c0 >= 3 * learning._CHUNK:
-        raise RuntimeError("child gone")
-    return real(kern, c0, slot)
-learning._chunk_inputs = dying
-r = learning.train(X, 0.12, lattice=lat, segments=seg, window=(100, 450), fork=True)
-out.update({f"dying_{k}": getattr(r, k) for k in ("xhat", "indices", "values", "excitation")})
-out["dying_dref"] = np.array(r.domain_reference)
+    assert len(forks) == (1 if kw else 0), forks          # the excitation's child
 np.savez(sys.argv[2], **out)
 '''
 
 
-@pytest.mark.parametrize("native_loops", ["1", "0"])
-def test_fork_gives_the_same_numbers(tmp_path, native_loops):
-    """train(fork=True) -- the excitation and the chunks' kernel panels computed by
-    forked children beside the learning (what the train command does) -- equals the
-    single-process path bit for bit, also when the panel child dies half-way (the
-    learning goes on computing them itself).  Run in a fresh single-threaded process,
-    where forking is allowed; with the C loops (one child: the C solve forms the kernel
-    itself, no panel feed) and with the numpy ones (STR_DL_NATIVE=0: two children)."""
-    import os
+def test_fork_gives_the_same_numbers(tmp_path):
+    """train(fork=True) -- the excitation and the in-domain masses computed by a forked
+    child beside the learning (what the train command does) -- equals the single-process
+    path bit for bit.  Run in a fresh single-threaded process, where forking is allowed."""
     import subprocess
     import sys
     out = tmp_path / "r.npz"
     p = subprocess.run([sys.executable, "-c", _FORK_SCRIPT,
                         str(ROOT / "bags" / "healthy_train"), str(out)],
-                       capture_output=True, text=True, timeout=120,
-                       env={**os.environ, "STR_DL_NATIVE": native_loops})
+                       capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr[-2000:]
     r = np.load(out)
-    for other in ("fork", "dying"):
-        for k in ("xhat", "indices", "values", "excitation", "dref"):
-            np.testing.assert_array_equal(r[f"{other}_{k}"], r[f"plain_{k}"], err_msg=k)
+    for k in ("xhat", "indices", "values", "excitation", "dref"):
+        np.testing.assert_array_equal(r[f"fork_{k}"], r[f"plain_{k}"], err_msg=k)

@@ -1,26 +1,22 @@
-"""The C loops (str_dl_estimator._dlcore, via native.py) against the numpy paths they
-replace: the box scatter and read of the learning, the chunk's forward substitution (through
-train), the excitation (exactly), the box sums of Eq. 6; one thread or two give the same
-numbers bit for bit; a sample's read does not depend on the other samples of its group;
-bad calls raise instead of touching memory out of bounds."""
+"""The C loops (str_dl_estimator._dlcore, via native.py) against their plain numpy oracles
+(dl_oracle.py): the box read and scatter of the learning, the chunk's forward substitution,
+the excitation (exactly), the box sums of Eq. 6; one thread or two give the same numbers
+bit for bit; a sample's read does not depend on the other samples of its group; bad calls
+raise instead of touching memory out of bounds."""
 
 import numpy as np
 import pytest
 
 from str_dl_estimator import learning, native
-from str_dl_estimator.estimator import EstimatorBank
-from str_dl_estimator.lattice import Lattice
-from str_dl_estimator.weights import weights_from_result
-from str_driver import bagio
 
-from test_learning import ROOT, limit_cycle, rel
+import dl_oracle
+from test_learning import rel
 
 
 def test_the_extension_is_built_here():
     # the set-up compiles it (scripts/bootstrap.sh checks the import); a silent fallback
     # to numpy would hide a broken build
-    native.require()
-    assert native.available()
+    assert native.core.__name__ == "str_dl_estimator._dlcore"
     assert native.threads() in (1, 2)
     try:
         native.set_threads(1)                   # what evaluate --jobs 2 workers set
@@ -50,49 +46,82 @@ def random_terms(rng, shape, L, J, n_boxes, k):
     return starts.astype(np.int64), F, U
 
 
-def numpy_and_c(monkeypatch, fn):
-    """fn() with the numpy loops, then with C on 1 and on 2 threads."""
-    with monkeypatch.context() as m:
-        m.setattr(native, "core", None)
-        ref = fn()
+def c_on_1_and_2_threads(monkeypatch, fn):
+    """{threads: fn()} with the C loops on 1 and on 2 threads."""
     got = {}
     for t in (1, 2):
         with monkeypatch.context() as m:
             m.setattr(native, "threads", lambda t=t: t)
             got[t] = fn()
-    return ref, got
+    return got
 
 
-@pytest.mark.parametrize("shape, L", GEOMETRIES)
-@pytest.mark.parametrize("J, n_boxes", [(1, 1), (9, 2), (200, 17)])
-def test_scatter_and_read_equal_numpy(monkeypatch, shape, L, J, n_boxes):
-    rng = np.random.default_rng(J * 31 + len(shape))
-    k = len(shape)
-    starts, F, U = random_terms(rng, shape, L, J, n_boxes, k)
-    left, right = learning._half_products(F, np.arange(J))
-    coef = rng.choice([1.0, 0.0, 0.25, -0.5], J)
-    mark = coef != 0.0
-    W0 = rng.standard_normal(shape + (k,))
+def kernel_case(kernel, shape, L, J, n_boxes):
+    """run(impl) -> the outputs of ``impl.<kernel>`` on one fixed random input (impl:
+    native or dl_oracle), and whether they must agree exactly."""
+    rng = np.random.default_rng(J * 31 + len(shape) + sum(shape))
+    n = len(shape)
+    starts, F, U = random_terms(rng, shape, L, J, n_boxes, n)
     ids = np.ravel_multi_index(tuple(starts.T), shape)
+    left, right = learning._half_products(F, np.arange(J))
+    W0 = rng.standard_normal(shape + (n,))
+    if kernel == "read":
+        return (lambda impl: (impl.read(W0, starts, left, right, tuple(L), ids),)), False
+    if kernel == "read_factors":
+        W = W0.reshape(-1, n)
+        return (lambda impl: (impl.read_factors(W, shape, L, starts, F, ids),)), False
+    if kernel == "scatter":
+        coef = rng.choice([1.0, 0.0, 0.25, -0.5], J)
 
-    def scatter():
-        W, touched = W0.copy(), np.zeros(shape, bool)
-        learning._box_scatter(W, starts, left, right, U, coef, tuple(L), touched, mark)
-        return W, touched
+        def run(impl):
+            W, touched = W0.copy(), np.zeros(shape, bool)
+            impl.scatter(W, starts, left, right, U, coef, tuple(L), touched, coef != 0.0)
+            return W - W0, touched
+        return run, False
+    if kernel == "excitation":
+        nearest = starts + np.stack([rng.integers(0, L[d], J) for d in range(n)], 1)
+        rc = np.array([rng.integers(0, L[d]) for d in range(n)])
 
-    def read():
-        return learning._box_read_fixed(W0, starts, left, right, tuple(L), ids)
+        def run(impl):
+            exc = np.zeros(int(np.prod(shape)))
+            impl.excitation(exc, shape, starts, nearest, F, tuple(L), rc)
+            return (exc,)
+        return run, True
+    assert kernel == "solve"
+    c0 = min(3, J - 1)
+    cn = J - c0
+    Fp = np.concatenate(F, 1)
+    rc = rng.standard_normal((cn, n))
+    u0 = rng.standard_normal(n) if c0 else np.zeros(n)
+    bq = np.where(rng.random(cn) < 0.9, -1.0 / (1.0 + 10 * rng.random(cn)), 0.0)
+    q3 = (rng.random(cn) < 0.95).astype(np.float64)
+    tl = 0.12 * 1.5 * (1.0 + rng.random(n))
+    reset = rng.random(cn) < 0.05
+    e_before = rng.standard_normal(n)
 
-    (Wr, tr), got = numpy_and_c(monkeypatch, scatter)
-    for W, touched in got.values():
-        assert rel(W - W0, Wr - W0) < 1e-13
-        np.testing.assert_array_equal(touched, tr)
-    np.testing.assert_array_equal(got[1][0], got[2][0])          # bit for bit
-    ref, got = numpy_and_c(monkeypatch, read)
-    assert rel(got[1], ref) < 1e-13
-    np.testing.assert_array_equal(got[1], got[2])
-    # the packed-factor read forms the same left / right products: the same numbers
-    np.testing.assert_array_equal(native.read_factors(W0, shape, L, starts, F, ids), got[2])
+    def run(impl):
+        D, Ez = np.zeros((cn, n)), np.zeros((cn, n))
+        impl.solve(shape, L, starts, Fp, c0, rc, u0, bq, q3, tl, reset, 0.5, e_before, D, Ez)
+        return D, Ez
+    return run, False
+
+
+@pytest.mark.parametrize("kernel", ["read", "read_factors", "scatter", "excitation", "solve"])
+@pytest.mark.parametrize("shape, L", GEOMETRIES)
+@pytest.mark.parametrize("J, n_boxes", [(1, 1), (9, 2), (60, 7)])
+def test_each_c_loop_equals_its_numpy_oracle(monkeypatch, kernel, shape, L, J, n_boxes):
+    """native.<kernel> (C) against dl_oracle.<kernel> (plain numpy): equal to rounding (the
+    excitation exactly), and bit for bit the same on one thread or two."""
+    run, exact = kernel_case(kernel, shape, L, J, n_boxes)
+    want = run(dl_oracle)
+    got = c_on_1_and_2_threads(monkeypatch, lambda: run(native))
+    for g, w in zip(got[1], want):
+        if exact or w.dtype == bool:
+            np.testing.assert_array_equal(g, w)
+        else:
+            assert rel(g, w) < 1e-12, kernel
+    for g1, g2 in zip(got[1], got[2]):
+        np.testing.assert_array_equal(g1, g2)
 
 
 def test_a_reads_numbers_do_not_depend_on_its_group():
@@ -105,67 +134,9 @@ def test_a_reads_numbers_do_not_depend_on_its_group():
     for rows in (np.arange(1), np.arange(0, 300, 7), np.arange(299, -1, -3)):
         part = native.read_factors(W, shape, L, starts[rows], [f[rows] for f in F], ids[rows])
         np.testing.assert_array_equal(part, whole[rows])
-
-
-@pytest.fixture(scope="module")
-def bag():
-    X = bagio.read_states(ROOT / "bags" / "healthy_train").X    # 600 samples
-    return X, Lattice.from_data(X)
-
-
-def test_excitation_is_exactly_numpys(monkeypatch, bag):
-    X, lat = bag
-    starts, F, nearest = lat.local_factors_arrays(X)
-    L = tuple(int(b) for b in lat.box)
-    for iota in (0.11, 0.01, 0.9):
-        rc = learning._core_radius(lat, iota)
-
-        def exc():
-            e = np.zeros(lat.N)
-            learning._excitation(e, lat, starts, nearest, F, L, rc)
-            return e
-        ref, got = numpy_and_c(monkeypatch, exc)
-        np.testing.assert_array_equal(got[1], ref)
-        assert np.count_nonzero(ref) > 0
-
-
-@pytest.mark.parametrize("chunk", [None, (128, 32), (12, 4)])
-@pytest.mark.parametrize("P", [None, np.diag([2.0, 1, 1, 1, 1]) + 0.3 * np.eye(5, k=1)
-                               + 0.3 * np.eye(5, k=-1)])
-def test_training_equals_the_numpy_path(monkeypatch, bag, chunk, P):
-    X, lat = bag
-    if chunk is not None:
-        monkeypatch.setattr(learning, "_CHUNK", chunk[0])
-        monkeypatch.setattr(learning, "_PANEL", chunk[1])
-    seg = [(0, 130), (130, 131), (131, 384), (384, 600)]
-    kw = dict(lattice=lat, P=P, segments=seg, window=(100, 450))
-    ref, got = numpy_and_c(monkeypatch, lambda: learning.train(X, 0.12, **kw))
-    np.testing.assert_array_equal(got[1].xhat, got[2].xhat)
-    np.testing.assert_array_equal(got[1].values, got[2].values)
-    r = got[2]
-    assert rel(r.xhat, ref.xhat) < 1e-12
-    assert rel(r.values, ref.values) < 1e-12
-    np.testing.assert_array_equal(r.indices, ref.indices)
-    np.testing.assert_array_equal(r.excitation, ref.excitation)
-    assert abs(r.domain_reference - ref.domain_reference) <= 1e-12 * ref.domain_reference
-
-
-@pytest.mark.parametrize("n, m, truncation", [(5, 12, 1.5), (5, 12, 3.5), (3, 7, 1.5),
-                                             (4, 6, 3.0), (2, 9, 2.5)])
-def test_training_equals_the_numpy_path_on_other_geometries(monkeypatch, n, m, truncation):
-    # the C solve's written-out loops serve 5 dimensions with boxes of 5; these take its
-    # general loops (other n, other box sizes), across chunks of 100 samples
-    X = limit_cycle(n=n)
-    lat = Lattice.from_data(X, m=m, truncation=truncation)
-    assert not (n == 5 and all(lat.box == 5))
-    monkeypatch.setattr(learning, "_CHUNK", 100)
-    monkeypatch.setattr(learning, "_PANEL", 20)
-    ref, got = numpy_and_c(monkeypatch, lambda: learning.train(X, 0.12, lattice=lat,
-                                                               segments=[(0, 250), (250, 600)]))
-    np.testing.assert_array_equal(got[1].xhat, got[2].xhat)
-    assert rel(got[2].xhat, ref.xhat) < 1e-12
-    assert rel(got[2].values, ref.values) < 1e-12
-    np.testing.assert_array_equal(got[2].indices, ref.indices)
+    # the packed-factor read forms the same left / right products as the two-half read
+    left, right = learning._half_products(F, np.arange(300))
+    np.testing.assert_array_equal(native.read(W, starts, left, right, L, ids), whole)
 
 
 def solve_k_args(cn=6, c0=2):
@@ -196,17 +167,6 @@ def test_bad_solve_k_calls_raise(change, match):
     change(args)
     with pytest.raises(ValueError, match=match):
         native.core.solve_k(*args)
-
-
-def test_eq6_box_sums_equal_numpy(monkeypatch):
-    X = limit_cycle()
-    w = weights_from_result(learning.train(X, 0.12))
-    w1 = weights_from_result(learning.train(X[::-1].copy(), 0.12, lattice=w.lattice))
-    Xe = X + 0.002 * X.std(axis=0) * np.sin(0.7 * np.arange(len(X)))[:, None]
-    for ws in ([w], [w, w1]):
-        ref, got = numpy_and_c(monkeypatch, lambda: EstimatorBank(ws).wbar_s(Xe))
-        assert rel(got[2], ref) < 1e-13
-        np.testing.assert_array_equal(got[1], got[2])
 
 
 def c_args(J=4):

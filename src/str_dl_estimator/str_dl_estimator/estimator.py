@@ -32,8 +32,8 @@ as "healthy".
 Bank of weight sets: ``EstimatorBank`` runs M weight sets (healthy + one per
 fault) on the same samples.  The M sparse Wbar are scattered at construction
 into one dense lookup of shape (m,)*n + (M, n + 1) (last column = trained-node
-indicator), so one sample costs one local-box evaluation, one slice gather of
-(n_local, M (n + 1)) and one mat-vec for all M sets together.
+indicator), so one sample costs one local-box evaluation and one walk of that box in
+the lookup (native.py) for all M sets together.
 """
 
 from __future__ import annotations
@@ -110,6 +110,11 @@ class EstimatorBank:
         # built once per weights object (cached on it: a DLWeights is not changed after
         # loading) so that one estimator per bag / segment costs no rebuild
         self._lookup = _dense_lookup(weights).reshape(lat.shape + (M * (n + 1),))
+        self._cols = M * (n + 1)
+        self._read_args = (self._lookup.reshape(lat.N, self._cols),
+                           np.asarray(lat.shape, np.int64), np.asarray(lat.box, np.int64))
+        diag = all(np.array_equal(b, np.diag(np.diag(b))) for b in Bs)
+        self._bdiag = np.stack([np.diag(b) for b in Bs]) if diag else None   # (M, n)
         self._xbar = None                   # (M, n) xbar[k] for the next sample
         self._pred = None                   # (M, n) one-step prediction of the next x
         self.last_mass = None
@@ -124,27 +129,33 @@ class EstimatorBank:
         """Feed x[k] (n,); returns (xbar[k] (M, n), xbar[k] - x[k] (M, n), in_domain (M,)).
 
         NaN/inf or wrongly sized input raises ValueError and leaves the state as is.
+        [Wbar^T S | mass] is the box sum of :meth:`wbar_s` on this one sample (the same C
+        loop on the same factors), so the two faces give the same numbers bit for bit;
+        the box is read in place (no gathered copy of it).
         """
         x = np.asarray(x, dtype=np.float64).reshape(-1)
         if x.size != self.n:
             raise ValueError(f"estimator: state must have {self.n} entries, got {x.size}")
-        if not np.all(np.isfinite(x)):
+        if not np.isfinite(x).all():
             raise ValueError(f"estimator: state contains NaN or inf: {x.tolist()}")
-        lat, n, M = self.lattice, self.n, self.M
-        slices, factors, _ = lat.local_factors(x)
-        s = lat.outer(factors).ravel()                                  # (n_local,)
-        y = (s @ self._lookup[slices].reshape(s.size, -1)).reshape(M, n + 1)
+        n, M = self.n, self.M
+        starts, f = self.lattice.packed_factors(x)
+        y = np.empty((1, self._cols))
+        native.core.read_f(*self._read_args, starts, f, _ONE_GROUP, _ONE_GROUP_LO, y, 1)
+        y = y.reshape(M, n + 1)
         ws, mass = y[:, :n], y[:, n]                                    # Wbar^T S (M, n), (M,)
         xbar = np.tile(x, (M, 1)) if self._xbar is None else self._xbar  # xbar[k] (M, n)
         err = xbar - x
         valid = self._pred is not None
         r1 = self._pred - x if valid else np.zeros((M, n))
-        # Eq. 6 (stable form): xbar[k+1] = xbar[k] - Ts B (xbar[k] - x[k]) + Ts Wbar^T S(x[k])
-        self._xbar = xbar - self.ts * np.einsum("mij,mj->mi", self.B, err) + self.ts * ws
+        # Eq. 6 (stable form): xbar[k+1] = xbar[k] - Ts B (xbar[k] - x[k]) + Ts Wbar^T S(x[k]);
+        # a diagonal B as its diagonal (the same products: the off-diagonal terms are 0)
+        gain = self._bdiag * err if self._bdiag is not None else \
+            np.einsum("mij,mj->mi", self.B, err)
+        self._xbar = xbar - self.ts * gain + self.ts * ws
         self._pred = x + self.ts * ws                                   # prediction of x[k+1]
         self.last_mass = mass
         return EstimatorOutput(xbar, err, mass >= self.domain_threshold, r1, valid)
-
 
     # ------------------------------------------------------------------ batch path
     def series(self, X, wbar=None) -> SeriesResult:
@@ -152,17 +163,17 @@ class EstimatorBank:
         (K, M, n) / (K, M).  The state is reset before and left as after X[-1].
 
         Batch path: Wbar^T S(x[k]) and the trained-node mass depend only on x[k], so
-        they are computed for all samples at once (:meth:`wbar_s`, vectorised, one
-        lookup block per distinct box); the one-step prediction is elementwise; the
-        linear recurrence of Eq. 6 is a prefix scan when every B is diagonal (a loop of
-        the same operations as ``update`` otherwise).  Equal to K calls of
-        :meth:`update` up to rounding: the box sum and the recurrence are added in
-        another order (relative differences ~1e-15; tested to 1e-12 of each quantity's
-        scale).  ``wbar``: :meth:`wbar_s` of X when already computed (e.g. in parts by
-        several processes: its rows do not depend on each other).
+        they are computed for all samples at once (:meth:`wbar_s`, the same numbers as
+        ``update`` gives sample by sample); the one-step prediction is elementwise (the
+        same numbers too); the linear recurrence of Eq. 6 is a prefix scan when every B is
+        diagonal (a loop of the same operations as ``update`` otherwise).  The estimate and
+        the error equal K calls of :meth:`update` up to rounding: the scan adds the
+        recurrence in another order (relative differences ~1e-15; tested to 1e-12 of each
+        quantity's scale).  ``wbar``: :meth:`wbar_s` of X when already computed (e.g. in
+        parts by several processes: its rows do not depend on each other).
         """
         X = self._check_series(X)
-        if X.shape[0] == 0 or not self.lattice._uniform_box:
+        if X.shape[0] == 0:
             self.reset()
             return _run(self, X, False)
         if wbar is None:
@@ -180,7 +191,7 @@ class EstimatorBank:
         Xs = [self._check_series(X) for X in runs]
         if not Xs:
             return []
-        if not self.lattice._uniform_box or any(X.shape[0] == 0 for X in Xs):
+        if any(X.shape[0] == 0 for X in Xs):
             return [self.series(X) for X in Xs]
         y = self.wbar_s(np.concatenate(Xs))
         out, a = [], 0
@@ -210,13 +221,12 @@ class EstimatorBank:
         pred = X[:, None, :] + ts * ws                               # one-step predictions
         r1 = np.zeros((K, M, n))
         r1[1:] = pred[:-1] - X[1:, None, :]
-        diag = all(np.array_equal(b, np.diag(np.diag(b))) for b in self.B)
-        if diag:
+        if self._bdiag is not None:
             # xbar[k+1] = c xbar[k] + v[k], c = 1 - Ts b, v[k] = Ts (b x[k] + Wbar^T S):
             # xbar[k] = sum_j c^(k-j) u[j] with u[0] = x[0], u[j] = v[j-1], summed by
             # doubling (log2 K vector steps; every factor c^m has |c^m| <= 1 for a
             # stable B, so nothing grows)
-            bd = np.stack([np.diag(b) for b in self.B])              # (M, n)
+            bd = self._bdiag                                         # (M, n)
             c = 1.0 - ts * bd
             A = np.empty((K, M, n))
             A[0] = X[0]
@@ -256,57 +266,19 @@ class EstimatorBank:
         return y
 
     def _wbar_s(self, X, factors=None) -> np.ndarray:
-        """[Wbar_j^T S(x[k]) | trained mass_j] for every row of X: (K, M (n + 1)).
-
-        The box sum  sum_i s_i(x) L[i]  (s = g_0 (x) ... (x) g_{n-1}, L = the lookup rows
-        of the box) is split as  sum_q T[q] sum_p S_a[p] L[p, q]  with S_a the outer
-        product of the first n - 2 factors and T of the last two: samples whose boxes
-        coincide share one gathered block and one matrix product (S_a of the group times
-        the block), and no (K, L^n) activation array is ever built.  A group of one
-        sample is padded to two rows: BLAS takes another kernel (gemv) for a single row,
-        and with at least two rows each row's products do not depend on the other rows
-        (OpenBLAS, on the CPUs where that holds), so a run gives the same numbers alone or
-        inside a larger batch.  With the C loops (native.py, the default where built) the
-        box is walked in place and every sample's sum is computed on its own, in one
-        order: the same numbers alone or in a batch on any CPU, and no gathered blocks.
-        Same terms as ``update``, summed in another order: equal to rounding (~1e-15
-        relative).
-        """
+        """[Wbar_j^T S(x[k]) | trained mass_j] for every row of X: (K, M (n + 1)): the box
+        sum  sum_i s_i(x) L[i]  (s = g_0 (x) ... (x) g_{n-1}, L = the lookup rows of the
+        box) walked in place by the C loop (native.read_factors), every sample's sum on its
+        own, in one order: a run gives the same numbers alone or inside a batch, and the
+        same as :meth:`update` on each of its samples."""
         lat = self.lattice
-        K, n = X.shape
         starts, f = lat.local_factors_arrays(X)[:2] if factors is None else factors
         base = np.ravel_multi_index(tuple(starts.T), lat.shape)           # (K,)
-        if native.core is not None:      # the same box sums in C, per sample (native.py)
-            lk = self._lookup
-            return native.read_factors(lk.reshape(lat.N, -1), lat.shape, lat.box,
-                                       starts, f, base)
-        order = np.argsort(base, kind="stable")      # work in box order, unsort at the end
-        starts, f = starts[order], [g[order] for g in f]
-        nb = min(2, n - 1)                               # dimensions folded into T
-        Sa = f[0]
-        for g in f[1:n - nb]:
-            Sa = (Sa[:, :, None] * g[:, None, :]).reshape(K, -1)         # (K, L^(n-nb))
-        T = np.ones((K, 1))
-        for g in f[n - nb:]:
-            T = (T[:, :, None] * g[:, None, :]).reshape(K, -1)           # (K, L^nb)
-        cols = self._lookup.shape[-1]                                     # M (n + 1)
-        Z = np.empty((K, T.shape[1] * cols))
-        edges = (np.flatnonzero(np.diff(base[order])) + 1).tolist()
-        box = [int(b) for b in lat.box]
-        st = starts.tolist()
-        lookup, p = self._lookup, Sa.shape[1]
-        for g0, g1 in zip([0] + edges, edges + [K]):
-            a = st[g0]
-            block = lookup[tuple(slice(a[d], a[d] + box[d]) for d in range(n))].reshape(p, -1)
-            if g1 - g0 == 1:
-                Z[g0] = (Sa[[g0, g0]] @ block)[0]
-            else:
-                np.matmul(Sa[g0:g1], block, out=Z[g0:g1])
-        out = np.empty((K, cols))
-        out[order] = np.einsum("kqc,kq->kc", Z.reshape(K, T.shape[1], cols), T)
-        return out
+        return native.read_factors(self._read_args[0], lat.shape, lat.box, starts, f, base)
 
 
+_ONE_GROUP = np.zeros(1, np.int64)          # one sample: group order and bounds of read_f
+_ONE_GROUP_LO = np.array([0, 1], np.int64)
 BATCH_CHUNK = 16384      # samples per vectorised lattice pass (~40 MB of temporaries)
 
 
@@ -403,9 +375,10 @@ def estimate_series(weights, X, B=None, ts: float | None = None,
     weights: a DLWeights -> arrays (n_samples, n) / (n_samples,);
              a sequence of DLWeights -> bank, arrays (n_samples, M, n) / (n_samples, M).
     batch=True (default): the vectorised :meth:`EstimatorBank.series`, equal to the
-    numbers of Estimator.update up to rounding (the box sum of Wbar^T S is added in
-    another order; tested to 1e-12 relative); batch=False: the per-sample path itself
-    (``update`` per row, bit for bit what the estimator node computes).
+    numbers of Estimator.update up to rounding (the one-step error and the mass bit for
+    bit; the recurrence of Eq. 6 summed in another order, tested to 1e-12 relative);
+    batch=False: the per-sample path itself (``update`` per row, bit for bit what the
+    estimator node computes).
     """
     single = isinstance(weights, DLWeights)
     bank = EstimatorBank([weights] if single else weights, B=B, ts=ts,

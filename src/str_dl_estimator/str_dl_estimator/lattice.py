@@ -37,6 +37,7 @@ computable per Z from the 1-D sums (``truncation_bound``).
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -219,11 +220,12 @@ class Lattice:
         x = self._check_x(x)
         # nearest node per dimension, box [j0 - r, j0 + r] shifted inside [0, m)
         # (plain Python on n scalars: much cheaper than numpy calls on tiny arrays)
-        m, starts, slices, nearest = self.m, [], [], []
+        m, starts, slices, nearest, huge = self.m, [], [], [], False
         for xd, (lo, h, r, b) in zip(x.tolist(), self._dims_static):
             # t = (x_d - lower_d) / h_d may be +-inf for a huge finite x_d (1e307):
             # compare before round() (round(inf) raises OverflowError)
             t = (xd - lo) / h if math.isfinite(xd) else 0.0
+            huge = huge or not abs(t) < 1e300
             j0 = 0 if not t > 0 else m - 1 if t >= m - 1 else min(max(round(t), 0), m - 1)
             a = min(max(j0 - r, 0), m - b)
             nearest.append(j0)
@@ -231,14 +233,31 @@ class Lattice:
             slices.append(slice(a, a + b))
         slices = tuple(slices)
         if self._uniform_box:
-            # (x_d - mu_d[j]) / eta_d = (t_d - j) * h_d / eta_d,  t_d = (x_d - lower_d) / h_d
-            d = ((self._t_clipped(x)[:, None] - self._box_offsets
+            # (x_d - mu_d[j]) / eta_d = (t_d - j) * h_d / eta_d,  t_d = (x_d - lower_d) / h_d;
+            # t as in _t_clipped (the overflow guard only where t can overflow)
+            if huge:
+                t = self._t_clipped(x)
+            else:
+                t = (x - self.lower) * self._inv_spacing
+                np.minimum(np.maximum(t, -T_CLIP, out=t), self.m - 1 + T_CLIP, out=t)
+            d = ((t[:, None] - self._box_offsets
                   - np.array(starts)[:, None]) * self._h_over_eta[:, None])      # (n, L)
             factors = np.exp(-d * d)
         else:
-            factors = [np.exp(-np.square((x[d] - self._centres[d, slices[d]])
-                                         * self._inv_widths[d])) for d in range(self.n)]
+            with np.errstate(over="ignore") if huge else contextlib.nullcontext():
+                factors = [np.exp(-np.square((x[d] - self._centres[d, slices[d]])
+                                             * self._inv_widths[d])) for d in range(self.n)]
         return slices, factors, nearest
+
+    def packed_factors(self, x) -> tuple[np.ndarray, np.ndarray]:
+        """(starts (1, n) int64, factors (1, sum L_d)) of one finite sample x (n,): the box
+        start and the 1-D factors of local_factors_arrays(x[None]) bit for bit, the factors
+        packed dimension after dimension (the layout of native.read_factors)."""
+        slices, factors, _ = self.local_factors(x)
+        starts = np.array([[sl.start for sl in slices]], dtype=np.int64)
+        if self._uniform_box:
+            return starts, factors.reshape(1, -1)
+        return starts, np.concatenate(factors).reshape(1, -1)
 
     def local_factors_arrays(self, X):
         """local_factors for every row of X (n_samples, n) as arrays, vectorised over
@@ -268,20 +287,6 @@ class Lattice:
         factors = np.exp(-d * d)
         return (starts.astype(np.int64), [factors[:, j] for j in range(self.n)],
                 nearest.astype(np.int64))
-
-    def local_factors_batch(self, X) -> list:
-        """local_factors for every row of X (n_samples, n), vectorised over the
-        samples (same numbers); returns a list of (slices, factors, nearest)."""
-        X = np.asarray(X, dtype=np.float64)
-        if X.ndim != 2 or X.shape[1] != self.n:
-            raise ValueError(f"lattice: X must be (n_samples, {self.n}), got {X.shape}")
-        if not self._uniform_box or not np.all(np.isfinite(X)):
-            return [self.local_factors(x) for x in X]
-        starts, factors, nearest = self.local_factors_arrays(X)
-        factors = np.stack(factors, axis=1)                                  # (K, n, L)
-        b = int(self.box[0])
-        return [(tuple(slice(a, a + b) for a in st), factors[k], near)
-                for k, (st, near) in enumerate(zip(starts.tolist(), nearest.tolist()))]
 
     @staticmethod
     def outer(factors) -> np.ndarray:

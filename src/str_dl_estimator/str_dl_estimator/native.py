@@ -1,18 +1,19 @@
-"""The C loops of the learning and of Eq. 6 over boxes (``_dlcore``, an optional extension
-built by setup.py) and the small helpers that call them.
+"""The box loops of the learning and of Eq. 6: the C extension ``_dlcore`` (built by
+setup.py, required) and the thin calls that hand it arrays.
 
-``core`` is the extension module, or None when it is not built (no C compiler at install
-time): every caller then takes its numpy path, which computes the same quantities (equal
-to rounding, ~1e-15 relative; the excitation exactly).  Tests set ``core = None`` to run the
-numpy paths, and so does every process started with ``STR_DL_NATIVE=0`` in its environment.
-``require()`` is for a workspace that must have it (the repo's set-up checks).
+This module is the one place that binds the learning and the estimator to their loops:
+learning.py and estimator.py call only the functions below (and ``core.read_f`` on one
+sample, the per-sample face of :func:`read_factors`).  test/unit/test_native.py holds a
+plain numpy body of each function (the oracle) and one parametrised test that says they
+agree.
 
 Each function of ``_dlcore`` checks every size and box position it is given and raises
 ValueError / TypeError instead of reading or writing out of bounds; the loops release the
 GIL.  The numbers do not depend on the thread count (every sum is computed by one thread,
-in one order).  Within one machine they are reproducible bit for bit; between machines
-they may differ in the last bits (the AVX2/FMA clone of a loop contracts products into
-fused multiply-adds, the baseline x86-64 clone does not).
+in one order) nor on the other samples of a call (each sample's sum is its own).  Within
+one machine they are reproducible bit for bit; between machines they may differ in the
+last bits (the AVX2/FMA clone of a loop contracts products into fused multiply-adds, the
+baseline x86-64 clone does not).
 """
 
 from __future__ import annotations
@@ -21,23 +22,7 @@ import os
 
 import numpy as np
 
-try:
-    from . import _dlcore as core
-except ImportError:                # built without a C compiler: the numpy paths
-    core = None
-if os.environ.get("STR_DL_NATIVE", "1").strip() == "0":
-    core = None                    # asked for the numpy paths (comparisons, debugging)
-
-
-def available() -> bool:
-    """True when the C extension is built and importable."""
-    return core is not None
-
-
-def require() -> None:
-    """Raise ImportError with the reason when the C extension is not built."""
-    from . import _dlcore  # noqa: F401  (raises the ImportError that says why)
-
+from . import _dlcore as core   # noqa: F401  (ImportError here: the package was built wrong)
 
 _THREADS: int | None = None     # set_threads(); None: from the cores
 
@@ -87,7 +72,8 @@ def box_groups(ids):
 
 def read_factors(W, shape, L, starts, F, ids):
     """(J, k): W[box_j]^T S_loc_j for every row j, S_loc_j the outer product of its factors
-    F (a list of n (J, L_d) arrays) on the box at starts[j]; ids: the rows' box ids."""
+    F (a list of n (J, L_d) arrays) on the box at starts[j]; W (prod shape, k) or
+    shape + (k,); ids: the rows' box ids."""
     k = W.shape[-1]
     J = starts.shape[0]
     out = np.empty((J, k))
@@ -97,3 +83,50 @@ def read_factors(W, shape, L, starts, F, ids):
     core.read_f(flat(W, k), i64(shape), i64(L), i64(starts),
                 f64(np.concatenate(F, axis=1)), order, lo, out, threads())
     return out
+
+
+def read(W5, starts, left, right, L, ids):
+    """(J, k): W^T S_loc(x_j) for every row j, S_loc_j = left_j (x) right_j (the dimensions
+    [0, h) and [h, n), see learning._half_products) on the box at starts[j]; W5 shape + (k,);
+    ids: the rows' box ids."""
+    k = W5.shape[-1]
+    out = np.empty((starts.shape[0], k))
+    if out.shape[0]:
+        core.read(flat(W5, k), i64(W5.shape[:-1]), i64(L), i64(starts), f64(left), f64(right),
+                  *box_groups(ids), out, threads())
+    return out
+
+
+def scatter(W5, starts, left, right, U, coef, L, touched=None, mark=None) -> None:
+    """W5 += sum_j coef_j S_loc_j (x) U_j over the rows with coef_j != 0 (S_loc_j =
+    left_j (x) right_j on the box at starts[j]); sets touched (shape, bool) on the boxes of
+    the rows with mark_j.  Each node's sum runs over its rows in row order."""
+    J = starts.shape[0]
+    if J == 0:
+        return
+    keys = np.asarray(starts, dtype=np.int64)
+    ids = np.ravel_multi_index(tuple(keys.T), tuple(int(v) + 1 for v in keys.max(axis=0)))
+    k = U.shape[1]
+    tm = None if touched is None else flat(touched).view(np.uint8)
+    mk = None if touched is None else np.ascontiguousarray(mark, dtype=np.uint8)
+    core.scatter(flat(W5, k), i64(W5.shape[:-1]), i64(L), i64(starts), f64(left), f64(right),
+                 f64(U), f64(coef), *box_groups(ids), tm, mk, threads())
+
+
+def excitation(exc, shape, starts, nearest, F, L, rc) -> None:
+    """exc_i = max(exc_i, s_i(x_k)) over the core of each row's box: the nodes within rc
+    (per dimension) of its nearest node, clipped to the box; exc (prod shape,) in place."""
+    if starts.shape[0] == 0:
+        return
+    ids = np.ravel_multi_index(tuple(np.asarray(nearest, np.int64).T), tuple(shape))
+    core.excitation(exc, i64(shape), i64(L), i64(rc), i64(starts), i64(nearest),
+                    [f64(f) for f in F], box_groups(ids)[0])
+
+
+def solve(shape, L, starts, Fp, c0, rc, u0, bq, q3, tl, reset, a, e_before, D, Ez) -> None:
+    """The chunk's Eqs. 3-4 as one unit lower-triangular system (learning._chunk), by
+    forward substitution, row by row, the kernel entries formed from the packed factors
+    Fp (K, sum L_d) of all samples; writes D and Ez (cn, n), cn = len(rc)."""
+    core.solve_k(i64(shape), i64(L), i64(starts), f64(Fp), int(c0), rc.shape[0], f64(rc),
+                 f64(u0), f64(bq), f64(q3), f64(tl), np.ascontiguousarray(reset, np.uint8),
+                 float(a), f64(e_before), D, Ez)

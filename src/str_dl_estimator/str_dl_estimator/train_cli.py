@@ -60,7 +60,7 @@ from pathlib import Path
 import numpy as np
 from str_driver.fsutil import atomic_write
 
-from . import learning, modes, native
+from . import learning, modes
 from .estimator import DEFAULT_DOMAIN_FRACTION, EstimatorBank
 from .forking import fork_call
 from .lattice import DEFAULT_M, DEFAULT_MARGIN, DEFAULT_TRUNCATION, DEFAULT_WIDTH_FACTOR, Lattice
@@ -73,7 +73,6 @@ from .weights import (DEFAULT_B, MAX_WIDTH_RATIO, WeightsError, as_gain_matrix,
 PROG = 'train'
 LOOP_LEN = 120              # one reference loop (6 moves x 20 samples)
 EVAL_SKIP = 120             # estimator error: samples after the first loop of each bag
-CHECK_SPLIT_MIN = 20_000    # the check is split over two processes from 2 x this many samples
 CHECK_FORK_MIN = 20_000     # the check runs in a child beside the writing from this many
 AXES = ('x', 'y', 'z')
 TIP = slice(2, 5)           # columns x, y, z of the state (u1, u2, x, y, z)
@@ -267,12 +266,7 @@ def _check(w, X, segments, pos_in_bag, bar: Progress, factors=None):
     the samples' lattice factors kept by the learning (not computed again)."""
     bank = EstimatorBank([w], domain_fraction=DEFAULT_DOMAIN_FRACTION)
     K = X.shape[0]
-    if native.available():           # the C box sums run on two threads themselves
-        wbar = bank.wbar_s(X, factors)
-    else:                            # numpy: the rows in two halves, one in a forked child
-        half = K // 2 if K >= 2 * CHECK_SPLIT_MIN else K
-        side = fork_call(bank.wbar_s, X[half:], enabled=half < K)
-        wbar = np.concatenate([bank.wbar_s(X[:half]), side.result()])
+    wbar = bank.wbar_s(X, factors)   # the C box sums run on the cores themselves
     est_err, est_dom, done = [], [], 0
     for s0, s1 in segments:
         r = bank.series(X[s0:s1], wbar=wbar[s0:s1])
