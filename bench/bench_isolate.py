@@ -2,6 +2,7 @@
 random fault scenarios, and the cost of a bank of five modes beside a single mode.
 
     python bench/bench_isolate.py [--scenarios 40] [--jobs 2] [--cost-only]
+                                  [--cost-runs 3] [--compare-install DIR]
 
 Model as a user makes it: `train` on bags/healthy_train, `calibrate` (healthy-only, the
 `fast` profile), the four fault modes learned (train --mode) from the post-onset part of
@@ -15,9 +16,11 @@ on new seeds and onset phases, and the bank's locations at magnitude x U[0.5, 1.
 Per fault: detected, correct, unknown, wrong name, and the time from detection to the
 isolator's decision (final after 1.92 s); the plain bank's final answer beside it.
 
-Cost (same process, same samples, 12^5 lattice): per sample, EstimatorBank with the five
+Cost (child processes, same samples, 12^5 lattice): per sample, EstimatorBank with the five
 modes + Isolator.update, against Estimator with the healthy mode alone; memory of the
-bank's dense lookup against five single-mode estimators.  BLAS pinned to one thread.
+bank's dense lookup against five single-mode estimators; with ``--compare-install DIR``
+the same table for that install, its processes alternating with this one's.  BLAS pinned
+to one thread.
 """
 
 from __future__ import annotations
@@ -107,13 +110,19 @@ def summarise(rows) -> str:
     return "\n".join(L)
 
 
-def cost(mode_paths, samples: int = 720, bag=BAGS / "motor_trial1") -> str:
+def cost_times(mode_paths, samples: int = 720, bag=BAGS / "motor_trial1") -> dict:
+    """In this process (whatever packages it imports): ms per sample, best of 3 passes, of
+    Estimator.update with the healthy mode alone and of EstimatorBank.update with the
+    five modes + Isolator.update; memory traced at construction."""
     import tracemalloc
 
     from str_dl_estimator.estimator import Estimator, EstimatorBank
     from str_dl_estimator.weights import load_weights
     from str_driver import bagio
-    from str_fault_monitor.core import isolation
+    try:
+        from str_fault_monitor.core import isolation
+    except ImportError:                  # an install from before the core/ sub-package
+        from str_fault_monitor import isolation
     ws = [load_weights(p) for p in mode_paths]
     X = bagio.read_states(bag).X[:samples]
     iso = isolation.Isolator(MODES, np.zeros(3), np.eye(3))
@@ -145,15 +154,56 @@ def cost(mode_paths, samples: int = 720, bag=BAGS / "motor_trial1") -> str:
     bank.reset()
     t5 = per_sample(lambda k: (iso.reset() if k == 0 else None, step5(k)))
     lat = ws[0].lattice
-    return (f"cost at {lat.m}^{lat.n} = {lat.N} nodes, {len(X)} samples, best of 3, one "
-            f"process (load average {os.getloadavg()[0]:.2f}):\n"
-            f"| | ms per sample | memory (traced at construction) |\n|---|---|---|\n"
-            f"| single mode (Estimator) | {t1:.3f} | {m1 / 1e6:.1f} MB |\n"
-            f"| bank of five (EstimatorBank + Isolator) | {t5:.3f} | {m5 / 1e6:.1f} MB "
-            f"= {m5 / (5 * m1):.2f} x five single-mode estimators |\n"
-            f"TARGET <= 0.2 ms per sample with five modes ({t5:.3f}) and memory <= 1.5 x five "
-            f"separate sets ({m5 / (5 * m1):.2f}) -> "
-            f"{'PASS' if t5 <= 0.2 and m5 <= 1.5 * 5 * m1 else 'FAIL'}")
+    return {"t1": t1, "t5": t5, "m1": m1, "m5": m5, "lattice": f"{lat.m}^{lat.n} = {lat.N}",
+            "samples": len(X)}
+
+
+def cost(mode_paths, runs: int = 3, compare: str | None = None) -> str:
+    """The cost table: ``runs`` child processes per install, this install's alternating with
+    ``compare``'s (that checkout's own scripts/env.sh), medians of their best-of-3 figures."""
+    import json
+    import statistics
+    installs = {"this install": None}
+    if compare:
+        installs[compare] = compare
+    res = {k: [] for k in installs}
+    load = []
+    for _ in range(runs):                          # interleaved: both see the same load
+        for name, inst in installs.items():
+            args = [__file__, "--cost-worker", *map(str, mode_paths)]
+            if inst is None:
+                cmd = [sys.executable, *args]
+            else:
+                root = pathlib.Path(inst).resolve().parent
+                cmd = ["env", "-u", "PYTHONPATH", "-u", "AMENT_PREFIX_PATH", "bash", "-c",
+                       f'source "{root}/scripts/env.sh" >/dev/null && exec python "$0" "$@"',
+                       *args]
+            load.append(os.getloadavg()[0])
+            p = subprocess.run(cmd, capture_output=True, text=True)
+            if p.returncode != 0:
+                sys.exit(f"bench_isolate: cost with {name} failed: {p.stderr[-800:]}")
+            res[name].append(json.loads(p.stdout.strip().splitlines()[-1]))
+    first = res["this install"][0]
+    lines = [f"cost at {first['lattice']} nodes, {first['samples']} samples, best of 3 passes "
+             f"per process, median of {runs} processes per install, interleaved, one BLAS "
+             f"thread (load average {min(load):.2f}..{max(load):.2f}):",
+             "| install | single mode (Estimator) ms per sample | bank of five (EstimatorBank "
+             "+ Isolator) ms per sample | bank memory / five single-mode estimators |",
+             "|---|---|---|---|"]
+    med = {}
+    for name, rs in res.items():
+        t1 = statistics.median(r["t1"] for r in rs)
+        t5 = statistics.median(r["t5"] for r in rs)
+        mem = rs[0]["m5"] / (5 * rs[0]["m1"])
+        med[name] = (t1, t5, mem)
+        r1 = ", ".join(f"{r['t1']:.3f}" for r in rs)
+        r5 = ", ".join(f"{r['t5']:.3f}" for r in rs)
+        lines.append(f"| {name} | {t1:.3f} (runs {r1}) | {t5:.3f} (runs {r5}) | {mem:.2f} |")
+    t1, t5, mem = med["this install"]
+    lines.append(f"TARGET <= 0.15 ms per sample with five modes ({t5:.3f}) and memory <= 1.5 x "
+                 f"five separate sets ({mem:.2f}) -> "
+                 f"{'PASS' if t5 <= 0.15 and mem <= 1.5 else 'FAIL'}")
+    return "\n".join(lines)
 
 
 def main(argv=None) -> int:
@@ -161,10 +211,19 @@ def main(argv=None) -> int:
     p.add_argument("--scenarios", type=int, default=40)
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     p.add_argument("--cost-only", action="store_true")
+    p.add_argument("--cost-runs", type=int, default=3,
+                   help="processes per install for the cost table")
+    p.add_argument("--compare-install", metavar="DIR",
+                   help="the cost table also for this install (e.g. /work/baseline/install)")
+    p.add_argument("--cost-worker", nargs=len(MODES), metavar="NPZ", help=argparse.SUPPRESS)
     p.add_argument("--scale-range", default=None, metavar="LO,HI",
                    help="isolator scale_range (default: the isolator's)")
     p.add_argument("--explained-fraction", type=float, default=None)
     a = p.parse_args(argv)
+    if a.cost_worker:
+        import json
+        print(json.dumps(cost_times(a.cost_worker)))
+        return 0
     t0 = time.time()
     lib = ROOT / "install"
     train = lib / "str_dl_estimator/lib/str_dl_estimator/train"
@@ -180,7 +239,7 @@ def main(argv=None) -> int:
                             "--mode", f, "--lattice-from", w, "-o", out], check=True,
                            capture_output=True)
             paths.append(out)
-        print(cost(paths), flush=True)
+        print(cost(paths, a.cost_runs, a.compare_install), flush=True)
         if a.cost_only:
             return 0
         subprocess.run([str(cal), "--weights", w, *map(str, BD.CAL), "-o", th], check=True,

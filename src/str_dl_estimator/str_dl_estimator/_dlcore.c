@@ -16,8 +16,7 @@
  *             S_loc(x_k) . S_loc(x_p) formed from the 1-D factors in the loop
  *   excitation: max of each node's activation over the samples
  *
- * numpy does the same with one matrix product per box and a strided copy of the box; here
- * the box is walked in place, row by row (a row: the L_{n-1} nodes of the last dimension
+ * The box is walked in place, row by row (a row: the L_{n-1} nodes of the last dimension
  * with their k outputs, contiguous in W), each row loaded once per group.  Sums run in a
  * fixed order: a row's value for one sample in `read` does not depend on the other rows of
  * its group (a run and any prefix of it give the same numbers), and no result depends on
@@ -323,7 +322,7 @@ void dl_scatter(scat_t *s) {
             double c = s->coef[j];
             if (c == 0.0)
                 continue;
-            double *ru = s->ru + J * lb * k;           /* right (x) (coef U), as numpy */
+            double *ru = s->ru + J * lb * k;           /* right (x) (coef U) */
             const double *rj = s->right + j * lb, *uj = s->U + j * k;
             for (Py_ssize_t ir = 0; ir < lb; ir++)
                 for (Py_ssize_t o = 0; o < k; o++)
@@ -557,6 +556,39 @@ void dl_read(read_t *s) {
             const int64_t nbase = rr + 1 < g->rows_r ? base
                 : (gi + 1 < s->g_hi ? base_of(g, s->starts + s->order[s->lo[gi + 1]] * g->n) : -1);
             const int64_t nr = rr + 1 < g->rows_r ? g->off_r[rr + 1] : 0;
+            if (J == 1 && rowlen >= 8) {
+                /* one sample (the estimator's per-sample call): four of its blocks of 8 at
+                 * a time instead of one block for four samples, the same sums (each
+                 * element's over il in order, a partial last block taken as the 8 at the
+                 * row's end), so the same numbers as in a group */
+                const double *l0 = s->lrow[0];
+                double *T0 = s->T + rr * rowlen;
+                for (Py_ssize_t t0 = 0; t0 < rowlen; t0 += 32) {
+                    Py_ssize_t tb[4];
+                    int nb = 0;
+                    for (; nb < 4 && t0 + 8 * nb < rowlen; nb++)
+                        tb[nb] = t0 + 8 * nb + 8 > rowlen ? rowlen - 8 : t0 + 8 * nb;
+                    for (int b = nb; b < 4; b++)
+                        tb[b] = tb[nb - 1];
+                    v4 c[8] = {0};
+                    const int pf = t0 == 0 && nbase >= 0;
+                    for (Py_ssize_t il = 0; il < la; il++) {
+                        if (pf)
+                            prefetch_row(s->W + (nbase + g->off_l[il] + nr) * k, rowlen, 0);
+                        const v4 l = bc4(l0[il]);
+                        const double *w = wr[il];
+                        for (int b = 0; b < 4; b++) {
+                            c[2 * b] += l * ld4(w + tb[b]);
+                            c[2 * b + 1] += l * ld4(w + tb[b] + 4);
+                        }
+                    }
+                    for (int b = nb - 1; b >= 0; b--) {
+                        st4(T0 + tb[b], c[2 * b]);
+                        st4(T0 + tb[b] + 4, c[2 * b + 1]);
+                    }
+                }
+                continue;
+            }
             for (Py_ssize_t q0 = 0; q0 < J; q0 += 4) {
                 const Py_ssize_t nq = J - q0 < 4 ? J - q0 : 4;
                 const double *lp[4];
@@ -707,12 +739,12 @@ static PyObject *py_read_f(PyObject *self, PyObject *args) { return read_impl(ar
 
 /* ---- solve_k: the same system with the kernel computed in the loop ------------------ */
 
-/* The chunk's Eqs. 3-4 as one unit lower-triangular system (learning._chunk_blocked), by
+/* The chunk's Eqs. 3-4 as one unit lower-triangular system (learning._chunk), by
  * plain forward substitution, row by row:
  *   D[i] = q3[i] (rc[i] + G[i, 0] u0 + tl (x) sum_{p < i} G[i, p+1] bq[p+1] D[p])
  *   e[i] = 0 if reset[i] else a e[i-1] + D[i]      (e[-1] = e_before)
  * with G[i, p+1] = S_loc(x[c0+i]) . S_loc(x[c0+p]) (G[i, 0] with x[c0-1]; 0 when c0 = 0)
- * formed here from the 1-D factors (numpy computes it as kernel panels):
+ * formed here from the 1-D factors:
  * G = prod_d sum_t f_{k,d}(t) E_d[s_{k,d} + t, col], E_d (m_d, W) the factors
  * of the chunk's samples (column c: sample c0-1+c) placed at their box indices, zero
  * elsewhere.  Four columns at a time; the update terms enter as DTb[o, col] =
@@ -747,7 +779,7 @@ typedef struct {
  * (no overlap: zero entries, ~half the blocks along a trajectory) is skipped before
  * anything is loaded.  FIVE: 5 dimensions with boxes of 5 (the default lattice), the loops
  * written out; else n and the box sizes from s.  The product over the dimensions runs
- * d = 0, 1, ... (as numpy's panels). */
+ * d = 0, 1, ... */
 static inline __attribute__((always_inline)) void krow_cols(const solvek_t *s, krow_t *r,
                                                               Py_ssize_t c_lo, Py_ssize_t c_hi,
                                                               const int FIVE) {
@@ -992,7 +1024,7 @@ done:
 
 /* exc[i] = max(exc[i], s_i(x_k)) over the core of each sample's box: the nodes within rc_d of
  * the nearest node, clipped to the box.  s_i = ((f_0 f_1) f_2) ... in that order (the
- * products of Lattice.outer, bit for bit), so the result equals the numpy path exactly. */
+ * products of Lattice.outer, bit for bit), so the maxima are exact. */
 typedef struct {
     double *exc;
     const int64_t *shape, *L, *rc, *starts, *nearest;
@@ -1148,7 +1180,7 @@ static PyMethodDef methods[] = {
      "solve with the kernel formed from the packed factors F (K, sum L) in the loop."},
     {"excitation", py_excitation, METH_VARARGS,
      "excitation(exc, shape, L, rc, starts, nearest, F): exc = max(exc, s_i(x_k)) over the "
-     "core of each sample's box (see learning._excitation)."},
+     "core of each sample's box (see native.excitation)."},
     {"read_f", py_read_f, METH_VARARGS,
      "read_f(W, shape, L, starts, F, order, lo, out, threads=1): read with the left and right "
      "products formed here from the packed factors F (J, sum L)."},
@@ -1157,7 +1189,7 @@ static PyMethodDef methods[] = {
     {NULL, NULL, 0, NULL}};
 
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_dlcore",
-                                    "The box loops of the learning in C (learning.py).", -1,
+                                    "The box loops of the learning and of Eq. 6 in C (native.py).", -1,
                                     methods};
 
 PyMODINIT_FUNC PyInit__dlcore(void) { return PyModule_Create(&module); }

@@ -1,6 +1,6 @@
 """Run a pure function in a forked child process while this one goes on (the offline
-tools on 2 cores: ``train`` computes the excitation beside the learning and splits its
-check over two processes).
+tools on 2 cores: ``train`` computes the excitation beside the learning and runs its
+check beside the writing of the weights).
 
 ``fork_call(fn, *args)`` returns a handle; ``handle.result()`` gives ``fn(*args)``: from the
 child (pickled through a pipe) when forking is safe, else computed here, at the call.
