@@ -29,7 +29,7 @@ import numpy as np
 
 from . import learning
 from .lattice import Lattice
-from .weights import DLWeights, WeightsError, load_weights, sha256_path
+from .weights import WeightsError, load_weights, sha256_path
 
 BANK_FORMAT = "str_mode_bank"
 BANK_VERSION = 1
@@ -164,20 +164,6 @@ def add_mode(bank_path, name: str, weights_path) -> None:
     bank_path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write(bank_path, (json.dumps(data, indent=2) + "\n").encode())
     load_bank(bank_path)                   # never leave an index the loader rejects
-
-
-def bank_from_weights(names, weights) -> ModeBank:
-    """In-memory bank (tests, evaluation): same checks as the file loader."""
-    names = tuple(check_name(n) for n in names)
-    if len(set(names)) != len(names):
-        raise ModeBankError(f"duplicate mode names in {names}")
-    weights = tuple(weights)
-    for n, w in zip(names, weights):
-        if not isinstance(w, DLWeights):
-            raise ModeBankError(f"mode {n!r}: not a DLWeights")
-        if not w.lattice.same_as(weights[0].lattice):
-            raise ModeBankError(f"mode {n!r} is on another lattice than {names[0]!r}")
-    return ModeBank(names, weights)
 
 
 # ------------------------------------------------------------------ train --mode hook
