@@ -52,6 +52,12 @@ def read_factors(W, shape, L, starts, F, ids):
     return out
 
 
+def read_one(W, shape, L, starts, f):
+    """read_factors of one row, its factors packed (1, sum L_d)."""
+    F = np.split(f, np.cumsum(L)[:-1], axis=1)
+    return read_factors(W, shape, L, starts, F, None)
+
+
 def scatter(W5, starts, left, right, U, coef, L, touched=None, mark=None) -> None:
     """W5[box_j] += coef_j (left_j (x) right_j) (x) U_j for every row j with coef_j != 0."""
     for j in range(starts.shape[0]):

@@ -70,6 +70,11 @@ def kernel_case(kernel, shape, L, J, n_boxes):
     if kernel == "read_factors":
         W = W0.reshape(-1, n)
         return (lambda impl: (impl.read_factors(W, shape, L, starts, F, ids),)), False
+    if kernel == "read_one":
+        W = W0.reshape(-1, n)
+        f = np.concatenate([g[-1:] for g in F], 1)
+        sh, Li = np.array(shape, np.int64), np.array(L, np.int64)
+        return (lambda impl: (impl.read_one(W, sh, Li, starts[-1:], f),)), False
     if kernel == "scatter":
         coef = rng.choice([1.0, 0.0, 0.25, -0.5], J)
 
@@ -106,7 +111,8 @@ def kernel_case(kernel, shape, L, J, n_boxes):
     return run, False
 
 
-@pytest.mark.parametrize("kernel", ["read", "read_factors", "scatter", "excitation", "solve"])
+@pytest.mark.parametrize("kernel", ["read", "read_factors", "read_one", "scatter", "excitation",
+                                    "solve"])
 @pytest.mark.parametrize("shape, L", GEOMETRIES)
 @pytest.mark.parametrize("J, n_boxes", [(1, 1), (9, 2), (60, 7)])
 def test_each_c_loop_equals_its_numpy_oracle(monkeypatch, kernel, shape, L, J, n_boxes):

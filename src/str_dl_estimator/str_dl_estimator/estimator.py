@@ -139,10 +139,7 @@ class EstimatorBank:
         if not np.isfinite(x).all():
             raise ValueError(f"estimator: state contains NaN or inf: {x.tolist()}")
         n, M = self.n, self.M
-        starts, f = self.lattice.packed_factors(x)
-        y = np.empty((1, self._cols))
-        native.core.read_f(*self._read_args, starts, f, _ONE_GROUP, _ONE_GROUP_LO, y, 1)
-        y = y.reshape(M, n + 1)
+        y = native.read_one(*self._read_args, *self.lattice.packed_factors(x)).reshape(M, n + 1)
         ws, mass = y[:, :n], y[:, n]                                    # Wbar^T S (M, n), (M,)
         xbar = np.tile(x, (M, 1)) if self._xbar is None else self._xbar  # xbar[k] (M, n)
         err = xbar - x
@@ -251,35 +248,29 @@ class EstimatorBank:
 
     def wbar_s(self, X, factors=None) -> np.ndarray:
         """[Wbar_j^T S(x[k]) | trained mass_j] for every row of X: (K, M (n + 1)),
-        BATCH_CHUNK rows at a time (bounds the memory).  factors: (starts, F) of X on
-        this lattice when already computed (``lattice.local_factors_arrays(X)[:2]``, e.g.
-        kept by the learning: TrainResult.local_factors), else computed here."""
+        BATCH_CHUNK rows at a time (bounds the memory).  The box sum
+        sum_i s_i(x) L[i]  (s = g_0 (x) ... (x) g_{n-1}, L = the lookup rows of the box) is
+        walked in place by the C loop (native.read_factors), every sample's sum on its own,
+        in one order: a run gives the same numbers alone or inside a batch, and the same as
+        :meth:`update` on each of its samples.  factors: (starts, F) of X on this lattice
+        when already computed (``lattice.local_factors_arrays(X)[:2]``, e.g. kept by the
+        learning: TrainResult.local_factors), else computed here."""
         X = np.asarray(X, dtype=np.float64)
         K = X.shape[0]
         if factors is not None and (len(factors) != 2 or np.shape(factors[0]) != X.shape):
             raise ValueError(f"estimator: factors must be (starts {X.shape}, F) of X")
-        y = np.empty((K, self._lookup.shape[-1]))
+        lat = self.lattice
+        y = np.empty((K, self._cols))
         for a in range(0, K, BATCH_CHUNK):
             b = a + BATCH_CHUNK
-            part = None if factors is None else (factors[0][a:b], [g[a:b] for g in factors[1]])
-            y[a:b] = self._wbar_s(X[a:b], part)
+            starts, f = (lat.local_factors_arrays(X[a:b])[:2] if factors is None
+                         else (factors[0][a:b], [g[a:b] for g in factors[1]]))
+            y[a:b] = native.read_factors(self._read_args[0], lat.shape, lat.box, starts, f,
+                                         np.ravel_multi_index(tuple(starts.T), lat.shape))
         return y
 
-    def _wbar_s(self, X, factors=None) -> np.ndarray:
-        """[Wbar_j^T S(x[k]) | trained mass_j] for every row of X: (K, M (n + 1)): the box
-        sum  sum_i s_i(x) L[i]  (s = g_0 (x) ... (x) g_{n-1}, L = the lookup rows of the
-        box) walked in place by the C loop (native.read_factors), every sample's sum on its
-        own, in one order: a run gives the same numbers alone or inside a batch, and the
-        same as :meth:`update` on each of its samples."""
-        lat = self.lattice
-        starts, f = lat.local_factors_arrays(X)[:2] if factors is None else factors
-        base = np.ravel_multi_index(tuple(starts.T), lat.shape)           # (K,)
-        return native.read_factors(self._read_args[0], lat.shape, lat.box, starts, f, base)
 
-
-_ONE_GROUP = np.zeros(1, np.int64)          # one sample: group order and bounds of read_f
-_ONE_GROUP_LO = np.array([0, 1], np.int64)
-BATCH_CHUNK = 16384      # samples per vectorised lattice pass (~40 MB of temporaries)
+BATCH_CHUNK = 16384      # samples per vectorised lattice pass (bounds the temporaries)
 
 
 def _dense_lookup(weights) -> np.ndarray:

@@ -2,10 +2,9 @@
 setup.py, required) and the thin calls that hand it arrays.
 
 This module is the one place that binds the learning and the estimator to their loops:
-learning.py and estimator.py call only the functions below (and ``core.read_f`` on one
-sample, the per-sample face of :func:`read_factors`).  test/unit/test_native.py holds a
-plain numpy body of each function (the oracle) and one parametrised test that says they
-agree.
+learning.py and estimator.py call only the functions below.  test/unit/dl_oracle.py holds
+a plain numpy body of each (the oracle) and test/unit/test_native.py one parametrised test
+that says they agree.
 
 Each function of ``_dlcore`` checks every size and box position it is given and raises
 ValueError / TypeError instead of reading or writing out of bounds; the loops release the
@@ -82,6 +81,18 @@ def read_factors(W, shape, L, starts, F, ids):
     order, lo = box_groups(ids)
     core.read_f(flat(W, k), i64(shape), i64(L), i64(starts),
                 f64(np.concatenate(F, axis=1)), order, lo, out, threads())
+    return out
+
+
+_ONE = (np.zeros(1, np.int64), np.array([0, 1], np.int64))   # one row: its group order, lo
+
+
+def read_one(W, shape, L, starts, f):
+    """:func:`read_factors` of one row (starts (1, n) int64, f (1, sum L_d) packed factors,
+    W (prod shape, k), shape and L int64 arrays): (1, k), the same loop and numbers, with
+    no per-call preparation (the estimator's per-sample path)."""
+    out = np.empty((1, W.shape[-1]))
+    core.read_f(W, shape, L, starts, f, *_ONE, out, 1)
     return out
 
 
