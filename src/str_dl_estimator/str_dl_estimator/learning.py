@@ -236,33 +236,15 @@ def train(X, ts: float, *, lattice: Lattice | None = None, m: int = DEFAULT_M,
     X = _check_X(X)
     lat = _make_lattice(X, lattice, m, margin, width_factor, truncation)
     X = _check_X(X, lat.n)
-    if segments is None:
-        segments = [(0, X.shape[0])]
-    return _learn(X, ts, segments, lattice=lat, a=a, alpha=alpha, P=P, window=window,
-                  iota=iota, progress=progress, fork=fork)
-
-
-def _learn(X, ts: float, segments, *, lattice: Lattice, a: float = DEFAULT_A,
-           alpha: float = DEFAULT_ALPHA, P=None, window=None,
-           iota: float = DEFAULT_IOTA, progress=None, fork: bool = False) -> TrainResult:
-    """Eqs. 3-5 on X (n_samples, n) split into segments [(s0, s1), ...] (s1 exclusive,
-    contiguous, covering 0..n_samples-1 in order).  Weights carry over from segment to
-    segment; the identifier restarts at each segment's first sample (xhat = x, e = 0,
-    no Eq. 4 update at that sample).  window: (ka, kb) 0-based inclusive over the whole
-    X (default: the last 120 samples).  progress(done, total) is called now and then."""
     if not (math.isfinite(ts) and ts > 0):
         raise ValueError(f"sample period ts must be > 0, got {ts!r}")
-    X = np.asarray(X, dtype=np.float64)
-    if X.ndim != 2 or X.shape[1] != lattice.n or X.shape[0] < 1:
-        raise ValueError(f"training data must be (n_samples, {lattice.n}), got {X.shape}")
-    if not np.all(np.isfinite(X)):
-        raise ValueError("training data contains NaN or inf")
+    if segments is None:
+        segments = [(0, X.shape[0])]
     n_samples, n = X.shape
     segs = [(int(s0), int(s1)) for s0, s1 in segments]
     if not segs or segs[0][0] != 0 or segs[-1][1] != n_samples or any(
             s1 <= s0 for s0, s1 in segs) or any(a_[1] != b_[0] for a_, b_ in zip(segs, segs[1:])):
         raise ValueError(f"segments {segs} do not tile 0..{n_samples - 1}")
-    lat = lattice
     P = resolve_params(n, a, alpha, P)
     lam = float(np.linalg.eigvalsh(P).max())
     ka, kb = resolve_window(n_samples, window)
