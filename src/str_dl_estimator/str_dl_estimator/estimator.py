@@ -149,8 +149,9 @@ class EstimatorBank:
         # a diagonal B as its diagonal (the same products: the off-diagonal terms are 0)
         gain = self._bdiag * err if self._bdiag is not None else \
             np.einsum("mij,mj->mi", self.B, err)
-        self._xbar = xbar - self.ts * gain + self.ts * ws
-        self._pred = x + self.ts * ws                                   # prediction of x[k+1]
+        tws = self.ts * ws
+        self._xbar = xbar - self.ts * gain + tws
+        self._pred = x + tws                                            # prediction of x[k+1]
         self.last_mass = mass
         return EstimatorOutput(xbar, err, mass >= self.domain_threshold, r1, valid)
 

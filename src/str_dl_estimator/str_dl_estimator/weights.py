@@ -235,8 +235,8 @@ def save_weights(path, w: DLWeights, compressed: bool = True) -> None:
 
     compressed: the layout of np.savez_compressed (a zip of .npy members, deflated)
     at zlib level 1, except ``wbar_values`` (float64 weights, ~5 % smaller deflated),
-    which is stored: np.savez_compressed took ~0.1 s on a 60,000-sample model for
-    that.  Read by np.load / load_weights like any npz (CRC-checked either way)."""
+    which is stored: deflating it is most of the cost of writing for little gain.  Read
+    by np.load / load_weights like any npz (CRC-checked either way)."""
     arrays = _file_arrays(w)
     if not compressed:
         np.savez(path, **arrays)
