@@ -48,16 +48,16 @@ _CTX = {}
 
 def _init(w_path, th_path, mode_paths, iso_kw=None):
     from str_dl_estimator.weights import load_weights
-    from str_fault_monitor.cli.isolate import whitener
+    from str_fault_monitor.core.isolation import healthy_whitening
     from str_fault_monitor.core.thresholds import load_thresholds
     BD._init(w_path, th_path)
     _CTX["w"] = [load_weights(p) for p in mode_paths]
-    _CTX["white"] = whitener(load_thresholds(th_path))
+    _CTX["white"] = healthy_whitening(load_thresholds(th_path))
     _CTX["kw"] = iso_kw or {}
 
 
 def scenario_task(args):
-    from str_fault_monitor.cli.isolate import bank_residuals, isolate_run
+    from str_fault_monitor.offline.isolation import bank_residuals, isolate_run
     from str_driver.simulator import Fault
     seed, kind, mag, loc, onset, spread, drift = args
     n = onset + 2 * BD.LOOP

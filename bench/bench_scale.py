@@ -90,7 +90,8 @@ def legacy_events(bags, w, th):
 
 
 def new_events(bags, w, th):
-    from str_fault_monitor.offline.runs import evaluate_run, run_estimator
+    from str_fault_monitor.offline.evaluation import evaluate_run
+    from str_fault_monitor.offline.runs import run_estimator
     return {os.path.basename(os.path.normpath(str(b))):
             [(e.profile, e.step) for e in evaluate_run(run_estimator(b, w), th).events
              if e.kind == "DETECTED"] for b in bags}

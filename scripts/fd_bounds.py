@@ -31,7 +31,9 @@ import sys
 import numpy as np
 
 from str_driver import bagio, simulate_cli
+from str_fault_monitor.cli.common import CliParser, parse_B, run_cli
 from str_fault_monitor.offline import runs as offline
+from str_fault_monitor.offline.evaluation import norm_of_run
 from str_fault_monitor.core.calibration import PAPER_TABLE_I, all_rule_lower_bound
 
 HERE = pathlib.Path(__file__).resolve().parent
@@ -72,7 +74,7 @@ def twin_divergence(bag) -> int | None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = offline.CliParser(prog='fd_bounds', description=__doc__.split('\n\n')[0])
+    p = CliParser(prog='fd_bounds', description=__doc__.split('\n\n')[0])
     p.add_argument('--weights', required=True, metavar='W.npz', help='averaged weights file')
     p.add_argument('--B', nargs='+', default=list(DEFAULT_B), metavar='B',
                    help='Eq. 6 gains to try (numbers; default: %(default)s)')
@@ -101,14 +103,14 @@ def run(a) -> int:
                 'paper_fd_s': PAPER_TABLE_I[f][3], 'bound_s': {}, 'threshold_mm': {}}
             for f in FAULTS}
     for btxt in a.B:
-        B = offline.parse_B(btxt)
-        healthy = [(1.0 + a.margin) * offline.norm_of_run(offline.run_estimator(b, w, B))
+        B = parse_B(btxt)
+        healthy = [(1.0 + a.margin) * norm_of_run(offline.run_estimator(b, w, B))
                    for b in a.healthy]
         for f in FAULTS:
             runs = [offline.run_estimator(t, w, B) for t in trials[f]]
             if any(r.onset_index is None for r in runs):
                 raise offline.OfflineError(f'{f}: a trial without a fault onset')
-            res = all_rule_lower_bound([offline.norm_of_run(r) for r in runs],
+            res = all_rule_lower_bound([norm_of_run(r) for r in runs],
                                        [r.onset_index for r in runs], healthy, w.ts,
                                        horizon=a.horizon)
             rows[f]['bound_s'][btxt] = None if res.delay_s is None else round(res.delay_s, 6)
@@ -141,7 +143,7 @@ def run(a) -> int:
 
 
 def main(argv=None) -> int:
-    return offline.run_cli('fd_bounds', lambda av: run(build_parser().parse_args(av)), argv)
+    return run_cli('fd_bounds', lambda av: run(build_parser().parse_args(av)), argv)
 
 
 if __name__ == '__main__':

@@ -232,7 +232,8 @@ def test_live_fault_at_random_phase_detected_as_offline(fault, seed, model, ros_
                     '--loops', '6', '--fault', fault, '--onset', str(onset)], check=True,
                    capture_output=True)
     from str_dl_estimator.weights import load_weights
-    from str_fault_monitor.offline.runs import evaluate_run, run_estimator
+    from str_fault_monitor.offline.evaluation import evaluate_run
+    from str_fault_monitor.offline.runs import run_estimator
     from str_fault_monitor.core.thresholds import load_thresholds
     ev = evaluate_run(run_estimator(bag, load_weights(model[0])), load_thresholds(model[1]))
     expected, fast = ev.detection, ev.profile_detection.get('fast')

@@ -1,7 +1,7 @@
 """`isolator` over real DDS: replay a committed faulty bag into `estimator` + `monitor` +
 `isolator` (the real installed executables, use_sim_time) and listen with a real rclpy
 node on str/fault_isolation and /diagnostics.  The final FaultIsolation must equal the
-offline path (`isolate_cli.isolate_run` on the same bank and the monitor's offline first
+offline path (`offline.isolation.isolate_run` on the same bank and the monitor's offline first
 DETECTED): same detection step, decision, decided step and scores.  The bank is the
 leave-one-trial-out bank of the trial (each fault mode from the OTHER trials).
 Two trials by default (motor_trial1: the late detection; band_trial2); all twelve with
@@ -42,14 +42,14 @@ def _offline(bank, weights, thresholds, bag):
     from str_dl_estimator import modes
     from str_dl_estimator.weights import load_weights
     from str_driver import bagio
-    from str_fault_monitor.cli.isolate import (bank_residuals, first_detection, isolate_run,
-                                               whitener)
+    from str_fault_monitor.core.isolation import healthy_whitening
+    from str_fault_monitor.offline.isolation import bank_residuals, first_detection, isolate_run
     from str_fault_monitor.core.thresholds import load_thresholds
 
     b, w, th = modes.load_bank(bank), load_weights(weights), load_thresholds(thresholds)
     s = bagio.read_states(bag)
     det, _ = first_detection(bag, w, th)
-    mean, A = whitener(th)
+    mean, A = healthy_whitening(th)
     R = bank_residuals(s.X, s.step, b.weights)
     return isolate_run(list(b.names), R, s.step, det, mean, A, w.ts), b.names
 

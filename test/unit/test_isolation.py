@@ -135,7 +135,7 @@ def test_train_mode_without_onset_is_one_line_error(model, tmp_path):
 # ---------------------------------------------------- acceptance: leave-one-trial-out
 def test_leave_one_trial_out_on_the_committed_bags(model):
     from str_dl_estimator.weights import load_weights
-    from str_fault_monitor.cli.isolate import leave_one_out
+    from str_fault_monitor.offline.isolation import leave_one_out
     from str_fault_monitor.core.thresholds import load_thresholds
 
     weights, thresholds = model

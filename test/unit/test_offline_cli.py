@@ -19,6 +19,7 @@ from str_driver import bagio
 from str_fault_monitor.cli import calibrate as calibrate_cli
 from str_fault_monitor.cli import evaluate as evaluate_cli
 from str_fault_monitor.cli import report as report_cli
+from str_fault_monitor.offline import evaluation
 from str_fault_monitor.offline import runs as offline
 from str_fault_monitor.core.calibration import detection_time
 from str_fault_monitor.core.thresholds import Profile, Thresholds, load_thresholds, save_thresholds
@@ -174,17 +175,17 @@ def test_false_alarm_logic_hand_made():
                               np.zeros((n, 5)), e, np.ones(n, bool), np.ones(n), [2, 3, 4],
                               onset, 4 if onset is not None else 0, "")
     th = Thresholds({"default": Profile("default", [0.5] * 3, rule="all")}, window=10)
-    ev = offline.evaluate_run(run(err, 200), th)
+    ev = evaluation.evaluate_run(run(err, 200), th)
     assert ev.false_alarm and ev.false_alarms[0].step == 55     # 6/10 > 0.5 (strict)
     assert ev.detected and ev.first_detection_step == 215 and ev.profile == "default"
     assert ev.fd_time_all_s == pytest.approx(15 * 0.12) and ev.fault == "motor"
     clean = err.copy()
     clean[50:60] = 0.0
-    ev = offline.evaluate_run(run(clean, 200), th)
+    ev = evaluation.evaluate_run(run(clean, 200), th)
     assert not ev.false_alarm and ev.detected
-    ev = offline.evaluate_run(run(clean, None), th)            # no fault: any detection = FA
+    ev = evaluation.evaluate_run(run(clean, None), th)            # no fault: any detection = FA
     assert ev.false_alarm and ev.detected and ev.fd_time_all_s is None
-    ev = offline.evaluate_run(run(np.zeros((n, 5)), None), th)
+    ev = evaluation.evaluate_run(run(np.zeros((n, 5)), None), th)
     assert not ev.false_alarm and not ev.detected
 
 
@@ -383,8 +384,8 @@ def test_gap_bag_equals_its_pieces(wfile, tmp_path, capsys):
     out = capsys.readouterr()
     rec = [json.loads(line) for line in out.out.splitlines()]
     assert "2 run segments" in out.err
-    eg = offline.evaluate_run(offline.run_estimator(fgap, weights.load_weights(wfile)), g)
-    eb = offline.evaluate_run(offline.run_estimator(fb, weights.load_weights(wfile)), g)
+    eg = evaluation.evaluate_run(offline.run_estimator(fgap, weights.load_weights(wfile)), g)
+    eb = evaluation.evaluate_run(offline.run_estimator(fb, weights.load_weights(wfile)), g)
     after = [(e.kind, e.profile, e.step) for e in eg.events if e.step >= 350]
     assert after == [(e.kind, e.profile, e.step) for e in eb.events]
     assert rec[0]["profiles"]["fast"] == rec[1]["profiles"]["fast"]

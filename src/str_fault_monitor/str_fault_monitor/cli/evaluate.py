@@ -3,7 +3,7 @@
     evaluate --weights W.npz --thresholds T.yaml BAG... [--json] [--B 0.5]
              [--clear-samples 10] [--latch] [--jobs N] [--progress]
 
-Per bag (definitions in :mod:`.offline`): the fault onset from ``str/fault_injection``
+Per bag (definitions in :mod:`..offline.evaluation`): the fault onset from ``str/fault_injection``
 (ground truth), the monitor's events, detection (first DETECTED event of any profile at
 or after the onset), false alarm (a DETECTED event before the onset, or any in a run
 without a fault) and the FD times of the default profile (``any`` / ``all`` rule).
@@ -14,7 +14,7 @@ detected, first_detection_step, fd_time_any_s, fd_time_all_s, profile, false_ala
 paper's order) beside the paper's values, and a line for the healthy runs.
 
 ``--jobs N`` evaluates the bags in N worker processes (default: the cores), results in
-the order of the bags and identical to ``--jobs 1`` (:mod:`.parallel`); a progress line
+the order of the bags and identical to ``--jobs 1`` (:mod:`..offline.parallel`); a progress line
 on stderr for runs longer than a second when stderr is a terminal (``--progress``: always).
 
 Exit status 0 when it ran (a missed fault is a result, not an error); 2 on bad input.
@@ -29,11 +29,12 @@ import sys
 from str_driver.segments import segments
 
 from ..core.calibration import PAPER_TABLE_I
-from ..offline import parallel
-from ..offline.runs import (BagEvaluation, CliParser, FAULT_LABELS, TABLE_I_ORDER,
-                            add_model_arguments, expand_bags, fault_name, fault_profile,
-                            load_checked_weights, parse_B, run_cli, warn_if_other_weights)
 from ..core.thresholds import load_thresholds
+from ..offline import parallel
+from ..offline.evaluation import BagEvaluation, fault_profile
+from ..offline.runs import FAULT_LABELS, TABLE_I_ORDER, fault_name, load_checked_weights
+from .common import (CliParser, add_model_arguments, expand_bags, parse_B, run_cli,
+                     warn_if_other_weights)
 
 PROG = "evaluate"
 LOOP_HINT = 120          # samples: one loop of the reference trajectory
@@ -267,8 +268,8 @@ def _body(argv) -> int:
             fast = "fast" if "fast" in seq else (seq[0] if seq else None)
             print()
             print(format_table_i(evals, th, paper_evals, fast))
-    if args.modes:                              # fault isolation (isolate_cli, issue 12)
-        from .isolate import bank_report
+    if args.modes:                              # fault isolation (docs/isolation.md)
+        from ..offline.isolation import bank_report
         print(("" if args.json else "\n") + bank_report(args.modes, bags, w, th, args.json))
     return 0
 

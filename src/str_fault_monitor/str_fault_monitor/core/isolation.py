@@ -59,6 +59,9 @@ DEFAULT_FINAL_SAMPLES = 16       # 1.92 s at Ts = 0.12 s: final within 2 s of de
 DEFAULT_REFERENCE_DELAY = 10
 DEFAULT_SCALE_RANGE = (1.0, 1.0)  # the mode's deviation as learned (no magnitude fit)
 DEFAULT_REPLAY_SAMPLES = 100    # live: a str/fault up to 12 s late still gives the offline result
+# The sequential profile whose healthy whitening (μ, A) normalises the evidence: the
+# healthy loop(one_step) residual, so the isolator and the monitor share one noise model.
+WHITENING_PROFILE = "fast"
 
 
 @dataclass
@@ -88,6 +91,17 @@ def fit_whitening(D) -> tuple[np.ndarray, np.ndarray]:
     return mu, np.linalg.inv(L)
 
 
+def healthy_whitening(thresholds, profile: str = WHITENING_PROFILE) -> tuple[np.ndarray,
+                                                                            np.ndarray]:
+    """The healthy whitening (μ (3,), A (3, 3)) of a sequential profile of a thresholds
+    file (:class:`~.thresholds.Thresholds`): the isolator's noise model."""
+    if profile not in thresholds.profiles or thresholds.profiles[profile].statistic is None:
+        raise ValueError(f"thresholds: no sequential profile {profile!r} (its healthy "
+                         f"whitening is the isolator's); calibrate with --sequential {profile}")
+    st = thresholds.profiles[profile].statistic
+    return np.array(st.mean), np.array(st.whitening)
+
+
 def chi2_mean_bound(dof: int, alpha: float) -> float:
     """Upper (1 - alpha) quantile of chi2(dof) / dof (Wilson-Hilferty; within 1 % of the
     exact quantile for dof >= 9 and alpha >= 1e-4)."""
@@ -114,7 +128,7 @@ class Isolator:
     """Per-sample isolator over M modes; feed it every sample (before and after detection).
 
     names: (M,) mode names, healthy_index: which mode is the healthy reference;
-    mean (3,), whitening (3, 3): the healthy loop-residual whitener.
+    mean (3,), whitening (3, 3): the healthy whitening of the loop residual.
     """
 
     names: tuple

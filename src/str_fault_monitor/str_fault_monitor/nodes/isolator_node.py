@@ -26,7 +26,7 @@ from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_FAULT, QOS_STREAM, TOPIC_DI
 from str_msgs.msg import FaultEvent, FaultIsolation, TrunkState
 
 from ..core import isolation
-from ..cli.isolate import WHITENING_PROFILE, whitener
+from ..core.isolation import WHITENING_PROFILE, healthy_whitening
 from ..core.thresholds import load_thresholds
 
 TOPIC_STATE = 'str/state'
@@ -89,7 +89,7 @@ class IsolatorNode(Node):
         self.bank = modes.load_bank(bank_path)      # ModeBankError (ValueError) names it
         if modes.HEALTHY not in self.bank.names:
             raise ParameterError(f'{bank_path}: no mode {modes.HEALTHY!r} (the reference)')
-        mean, A = whitener(load_thresholds(th_path), prof)
+        mean, A = healthy_whitening(load_thresholds(th_path), prof)
         try:
             self.iso = isolation.Isolator(self.bank.names, mean, A,
                                           healthy_index=self.bank.index(modes.HEALTHY), **kw)

@@ -2,7 +2,7 @@
 order, a progress line on stderr for long runs.
 
 Each bag is independent (estimator + monitor from a fresh start), so N processes give the
-same :class:`~.offline.BagEvaluation` objects as one, in the order of the bags.  Workers
+same :class:`~.evaluation.BagEvaluation` objects as one, in the order of the bags.  Workers
 are forked with the weights and thresholds already loaded (no reload per bag or per
 worker) when this process has a single thread (the ``evaluate`` command); from a process
 with other threads (rclpy / DDS threads, e.g. in a test session) forking could copy a
@@ -22,7 +22,8 @@ import time
 from str_dl_estimator import native
 from str_dl_estimator.forking import single_threaded
 
-from .runs import evaluate_run, run_estimators
+from .evaluation import evaluate_run
+from .runs import run_estimators
 
 _CTX: dict = {}          # the job of the forked workers (set before the pool is made)
 # bags per task: their estimator runs share one vectorised pass (run_estimators); the

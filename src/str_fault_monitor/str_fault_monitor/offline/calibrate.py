@@ -1,0 +1,328 @@
+"""Calibration from bags: the thresholds file that ``calibrate`` writes, as functions
+that return it (the CLI parses the arguments, calls these and prints the summary).
+
+Two protocols, kept apart (README "Detection"):
+
+* held out (:func:`calibrate_held_out`): everything from HEALTHY runs only, so the
+  thresholds are judged on runs they never saw -- the ``default`` profile
+  ((1 + margin) x the max healthy norm error per axis,
+  :func:`~..core.calibration.calibrate_default`), the sequential presets (threshold from
+  a false-alarm budget, :func:`~..core.calibration.calibrate_sequential_threshold`) and
+  the out-of-domain level; optionally one profile per fault kind from fault trials
+  (:func:`~..core.calibration.analyze_fault_trials`, never below ``default`` per axis);
+* the paper's (:func:`calibrate_paper_protocol`, Sec. VI-C): thresholds per fault from
+  that fault's own trials (hindsight), ``default`` = the lowest fault threshold per axis.
+
+A run with breaks in its steps is calibrated segment by segment: the estimator and the
+monitor restart at every break, so each segment is a piece of its own
+(:mod:`str_driver.segments`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from typing import Callable
+
+import numpy as np
+
+from ..core.calibration import (DEFAULT_RISE_FRACTION, analyze_fault_trials,
+                                calibrate_default, calibrate_sequential_threshold, ood_level,
+                                whitening)
+from ..core.detector import DETECTED
+from ..core.fastdetect import run_detector_fast
+from ..core.norm_error import norm_error_series
+from ..core.sequential import (DEFAULT_GLR_WINDOW, ResidualSpec, StatisticSpec,
+                               residual_series, samples_of)
+from ..core.thresholds import DEFAULT_PROFILE, Profile, Thresholds
+from . import provenance
+from .evaluation import norm_of_run
+from .runs import (FAULT_LABELS, MAX_OUT_OF_DOMAIN_FRACTION, BagRun, OfflineError, fault_name,
+                   run_estimator, run_segments)
+
+PAPER_RISE_FRACTION = 0.05     # "at the beginning of the constant growth"
+DEFAULT_FALSE_ALARM_RATE = "1/100h"
+DEFAULT_OOD_FACTOR = 0.5
+GLR_MIN_WINDOW = 2   # a shift must last 2 samples (sequential.py: single-sample glitches)
+TOOL = "calibrate"
+# name -> (residual kind, loop base, statistic kind, description)
+SEQUENTIAL_PRESETS = {
+    "fast": ("loop", "one_step", "glr", "DL one-step residual minus the same residual one "
+             "loop earlier, windowed GLR"),
+    "fast_cusum": ("loop", "one_step", "cusum", "DL one-step residual minus one loop "
+                   "earlier, two-sided CUSUM"),
+    "one_step": ("one_step", None, "glr", "DL one-step residual, windowed GLR"),
+    "baseline": ("loop", "tip", "glr", "model-free baseline: tip position minus the tip "
+                 "one loop earlier, windowed GLR"),
+}
+
+
+def _to_stderr(text: str) -> None:
+    print(text, file=sys.stderr)
+
+
+def parse_sequential(text: str) -> list[str]:
+    """--sequential: comma-separated preset names, or none."""
+    names = [] if text.strip().lower() == "none" else [t.strip() for t in text.split(",")
+                                                        if t.strip()]
+    for n in names:
+        if n not in SEQUENTIAL_PRESETS:
+            raise OfflineError(f"--sequential: unknown profile {n!r} (known: "
+                               f"{', '.join(SEQUENTIAL_PRESETS)}, or none)")
+    return names
+
+
+def run_samples(run):
+    """The run's samples as the sequential residuals take them."""
+    return samples_of(run.steps, run.tip_error, run.tip_one_step, run.one_step_valid,
+                      run.u, run.tip)
+
+
+def sequential_profile(name: str, runs, ts: float, rate: float, loop_length: int,
+                       glr_window: int = DEFAULT_GLR_WINDOW) -> Profile:
+    """A preset's profile calibrated on healthy BagRuns: the residual whitened with its
+    healthy mean and covariance, the threshold from the false-alarm budget ``rate`` (per
+    hour); the rate it was designed for goes into the profile's ``false_alarm``."""
+    rkind, base, skind, text = SEQUENTIAL_PRESETS[name]
+    rspec = ResidualSpec(rkind, base, loop_length) if rkind == "loop" else ResidualSpec(rkind)
+    res = [residual_series(rspec, run_samples(r)) for r in runs]
+    mu, A, used = whitening(res)
+    m0 = GLR_MIN_WINDOW if skind == "glr" else 1
+    sspec = StatisticSpec(skind, window=glr_window, min_window=m0, mean=tuple(mu),
+                          whitening=tuple(map(tuple, A)))
+    stat = sspec.make()
+    series = [stat.batch(R) for R in res]
+    active = [s[np.all(np.isfinite(R), axis=1)] for s, R in zip(series, res)]
+    cal = calibrate_sequential_threshold(active, skind, sspec.window, ts, rate,
+                                         min_window=m0)
+    fa = cal.as_dict()
+    fa["residual_samples_used"] = used
+    return Profile(name, cal.threshold, residual=rspec, statistic=sspec,
+                   clear_samples=loop_length if rkind == "loop" else None,
+                   description=f"{text}; threshold for {rate:g} false alarms per hour "
+                               f"from {len(runs)} healthy run(s)",
+                   false_alarm=fa)
+
+
+# ------------------------------------------------------------------ held out
+def healthy_run(bag, w, B, window: int, weights_path) -> BagRun:
+    """A calibration run: no fault onset, mostly in the trained domain, one window long."""
+    run = run_estimator(bag, w, B)
+    if run.onset_step is not None:
+        raise OfflineError(f"{bag}: has a fault onset ({fault_name(run.fault_kind)} from "
+                           f"step {run.onset_step}); not a healthy bag (give it with "
+                           f"--fault-trials)")
+    ood = 1.0 - float(run.in_domain.mean())
+    if ood > MAX_OUT_OF_DOMAIN_FRACTION:
+        raise OfflineError(f"{bag}: {ood:.0%} of the samples lie outside the trained "
+                           f"domain of {weights_path} (weights of another lattice or "
+                           f"another trajectory?)")
+    if len(run.steps) < window:
+        raise OfflineError(f"{bag}: {len(run.steps)} samples, fewer than the window "
+                           f"({window})")
+    return run
+
+
+def segment_norms(run: BagRun, window: int, note: Callable[[str], None]) -> list:
+    """[(first row, norm error series)] of every segment of the run at least one window
+    long; ``note`` says which segments are left out and that a run has several."""
+    out = []
+    segs = run_segments(run)
+    for a, b in segs:
+        if b - a < window:
+            note(f"  note: {run.bag}: segment of steps {int(run.steps[a])}..."
+                 f"{int(run.steps[b - 1])} ({b - a} samples) is shorter than the window; "
+                 f"not used")
+            continue
+        out.append((a, norm_error_series(run.tip_error[a:b], window)))
+    if len(segs) > 1:
+        note(f"  note: {run.bag}: {len(segs)} run segments (breaks in the steps at "
+             f"{', '.join(str(int(run.steps[a])) for a, _ in segs[1:])}); each is "
+             f"calibrated as a run of its own, as the nodes treat it")
+    return out
+
+
+@dataclasses.dataclass
+class DefaultCalibration:
+    """The ``default`` profile and what it was computed from: the healthy runs, and for
+    each norm-error series (one per segment) its (run index, first row)."""
+
+    runs: list
+    owners: list
+    threshold: np.ndarray          # (3,)
+    report: object                 # core.calibration.DefaultReport
+    profile: Profile
+
+
+def default_from_healthy(bags, w, B, *, window: int, margin: float, skip, rule: str,
+                         weights_path, note: Callable[[str], None] = _to_stderr
+                         ) -> DefaultCalibration:
+    """The ``default`` profile from healthy bags (each checked by :func:`healthy_run`)."""
+    runs, norms, owners = [], [], []          # owners[i] = (run index, first row) of norms[i]
+    for bag in bags:
+        runs.append(healthy_run(bag, w, B, window, weights_path))
+        for a, nm in segment_norms(runs[-1], window, note):
+            norms.append(nm)
+            owners.append((len(runs) - 1, a))
+    if not norms:
+        raise OfflineError("no healthy segment is as long as the window")
+    thr, rep = calibrate_default(norms, window=window, margin=margin, skip=skip)
+    prof = Profile(DEFAULT_PROFILE, thr, rule=rule,
+                   description=f"(1 + {margin:g}) x max healthy norm error over {len(runs)} "
+                               f"healthy run(s), samples k >= {rep.skip}")
+    return DefaultCalibration(runs, owners, thr, rep, prof)
+
+
+def fault_trial_groups(bags, w, B) -> dict[int, list]:
+    """Fault trials grouped by fault kind; each must have its onset within the run."""
+    groups: dict[int, list] = {}
+    for bag in bags:
+        run = run_estimator(bag, w, B)
+        if run.onset_step is None:
+            raise OfflineError(f"{bag}: no fault onset on str/fault_injection; not a fault "
+                               f"trial")
+        if run.onset_index is None:
+            raise OfflineError(f"{bag}: fault onset step {run.onset_step} is after the last "
+                               f"sample (step {int(run.steps[-1])})")
+        groups.setdefault(run.fault_kind, []).append(run)
+    return groups
+
+
+def fault_profiles(groups, floor, *, window: int, rise_fraction, rule: str) -> dict:
+    """{fault name: (its trials, FaultReport)}: one profile per fault kind, never below
+    ``floor`` (the default thresholds) per axis."""
+    out = {}
+    for kind in sorted(groups):
+        group = groups[kind]
+        name = fault_name(kind)
+        frep = analyze_fault_trials(
+            [norm_of_run(r, window) for r in group], [r.onset_index for r in group], floor,
+            group[0].ts, name=name, fraction=rise_fraction or DEFAULT_RISE_FRACTION,
+            window=window,
+            rule=rule, description=f"{FAULT_LABELS.get(kind, name)}: calibrated from "
+                                   f"{len(group)} trial(s)")
+        out[name] = (group, frep)
+    return out
+
+
+def measure_false_alarms(th: Thresholds, runs, seq_names) -> tuple[list, float]:
+    """The monitor with the new thresholds over their own healthy runs: [(bag, first
+    DETECTED event)] of the runs it fires on, and the hours of data; each sequential
+    profile's ``false_alarm`` gets the measured count and rate."""
+    alarms = []
+    hours = sum(r.samples * r.ts for r in runs) / 3600.0
+    counts = {n: 0 for n in th.names()}
+    for run in runs:
+        _, events = run_detector_fast(th, run.tip_error, **run.detector_inputs())
+        hit = [e for e in events if e.code == DETECTED]
+        for e in hit:
+            counts[e.profile] = counts.get(e.profile, 0) + 1
+        if hit:
+            alarms.append((run.bag, hit[0]))
+    for name in seq_names:
+        fa = th.profiles[name].false_alarm
+        fa["measured_false_alarms"] = counts.get(name, 0)
+        fa["measured_hours"] = round(hours, 6)
+        fa["measured_rate_per_hour"] = counts.get(name, 0) / hours
+    return alarms, hours
+
+
+def fault_bag_records(groups) -> list:
+    return [{**provenance.bag_record(r.bag), "fault": fault_name(r.fault_kind),
+             "onset_step": int(r.onset_step)} for g in groups.values() for r in g]
+
+
+@dataclasses.dataclass
+class HeldOutCalibration:
+    """What :func:`calibrate_held_out` returns: the thresholds (with provenance) and what
+    the summary reports."""
+
+    thresholds: Thresholds
+    default: DefaultCalibration
+    faults: dict                   # fault name -> (trials, FaultReport)
+    alarms: list                   # [(bag, first DETECTED)] on the healthy runs
+    hours: float                   # hours of healthy data
+    ood_level: float               # the out-of-domain level of the thresholds
+    ood_lowest: float              # lowest persistent healthy activation mass
+
+
+def calibrate_held_out(healthy_bags, fault_bags, w, B, *, weights_path, window: int,
+                       margin: float, skip, default_rule: str, rule: str, rise_fraction,
+                       sequential, rate: float, loop_length: int, ood_samples: int,
+                       ood_factor: float, ood_events: str,
+                       note: Callable[[str], None] = _to_stderr) -> HeldOutCalibration:
+    """The held-out protocol: every threshold from the healthy bags, plus one profile per
+    fault kind of ``fault_bags``; B is the (n, n) Eq. 6 gain."""
+    dc = default_from_healthy(healthy_bags, w, B, window=window, margin=margin, skip=skip,
+                              rule=default_rule, weights_path=weights_path, note=note)
+    runs = dc.runs
+    groups = fault_trial_groups(fault_bags, w, B)
+    faults = fault_profiles(groups, dc.threshold, window=window, rise_fraction=rise_fraction,
+                            rule=rule)
+    profiles = {DEFAULT_PROFILE: dc.profile, **{n: fr.profile for n, (_, fr) in faults.items()}}
+    for name in sequential:
+        profiles[name] = sequential_profile(name, runs, runs[0].ts, rate, loop_length)
+    level, lowest = ood_level([r.domain_mass for r in runs], ood_samples, ood_factor)
+    th = Thresholds(profiles=profiles, window=window, out_of_domain_samples=ood_samples,
+                    out_of_domain_clear_samples=loop_length, out_of_domain_level=level,
+                    out_of_domain_events=ood_events)
+    alarms, hours = measure_false_alarms(th, runs, sequential)
+    th.provenance = {
+        "tool": TOOL,
+        "created_utc": provenance.now_utc(),
+        **provenance.weights_record(weights_path, w),
+        "healthy_bags": [provenance.bag_record(r.bag) for r in runs],
+        "fault_bags": fault_bag_records(groups),
+        "margin": float(margin),
+        "window": window,
+        "skip": int(dc.report.skip),
+        "B": provenance.B_for_yaml(B),
+        "protocol": "held_out (healthy runs only)",
+        "false_alarm_rate_per_hour": rate,
+        "out_of_domain_calibration": {"factor": ood_factor, "lowest_persistent_mass":
+                                      lowest, "level": level},
+        "default_calibration": dc.report.as_dict(),
+        "fault_calibration": {n: fr.as_dict() for n, (_, fr) in faults.items()},
+    }
+    return HeldOutCalibration(th, dc, faults, alarms, hours, level, lowest)
+
+
+# ------------------------------------------------------------------ paper protocol
+def calibrate_paper_protocol(trial_bags, w, B, *, weights_path, window: int, rise_fraction,
+                             rule: str, ood_samples: int) -> tuple[Thresholds, dict]:
+    """The paper's hindsight protocol (Sec. VI-C): (thresholds, {fault name: FaultReport})
+    with per-fault thresholds from the trials themselves and no healthy run."""
+    groups: dict[int, list] = {}
+    for bag in trial_bags:
+        run = run_estimator(bag, w, B)
+        if run.onset_step is None or run.onset_index is None:
+            raise OfflineError(f"{bag}: no fault onset within the run on "
+                               f"str/fault_injection; not a fault trial")
+        groups.setdefault(run.fault_kind, []).append(run)
+    profiles, reports = {}, {}
+    fraction = PAPER_RISE_FRACTION if rise_fraction is None else rise_fraction
+    for kind in sorted(groups):
+        group, name = groups[kind], fault_name(kind)
+        norms = [norm_of_run(r, window) for r in group]
+        # no healthy floor (the paper's protocol); the floor is the highest level at the
+        # onset among the trials, so the threshold starts "where the growth begins"
+        floor = np.max([nm[r.onset_index] for nm, r in zip(norms, group)], axis=0)
+        fr = analyze_fault_trials(
+            norms, [r.onset_index for r in group], np.maximum(floor, 1e-12),
+            group[0].ts, name=name, fraction=fraction, window=window,
+            rule=rule, description=f"{FAULT_LABELS.get(kind, name)}: paper protocol, "
+                                   f"from its own {len(group)} trial(s) (hindsight)")
+        profiles[name], reports[name] = fr.profile, fr
+    low = np.min([p.threshold for p in profiles.values()], axis=0)
+    profiles = {DEFAULT_PROFILE: Profile(DEFAULT_PROFILE, low, rule="any",
+                                         description="paper protocol: lowest fault "
+                                                     "threshold per axis"), **profiles}
+    th = Thresholds(profiles=profiles, window=window, out_of_domain_samples=ood_samples)
+    th.provenance = {
+        "tool": TOOL, "protocol": "paper (hindsight: thresholds from the faulty trials)",
+        "created_utc": provenance.now_utc(),
+        **provenance.weights_record(weights_path, w), "window": window,
+        "rise_fraction": float(fraction), "B": provenance.B_for_yaml(B),
+        "fault_bags": fault_bag_records(groups),
+        "fault_calibration": {n: fr.as_dict() for n, fr in reports.items()}}
+    return th, reports

@@ -1,0 +1,235 @@
+"""Fault isolation over bags: the monitor's first detection of a bag, the bank's residuals,
+the isolator and the plain smallest-residual bank over a run, fault modes learned from
+trials, the leave-one-trial-out protocol and the bank report (docs/isolation.md).
+
+The per-sample decision logic is :class:`~..core.isolation.Isolator`, the object the
+isolator node runs live; the healthy whitening (μ, A) is the ``fast`` profile's
+(:func:`~..core.isolation.healthy_whitening`), so the isolator and the monitor normalise
+by the same healthy noise.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+from str_dl_estimator import modes
+from str_dl_estimator.estimator import EstimatorBank
+from str_dl_estimator.weights import DLWeights, weights_from_result
+from str_driver import bagio
+from str_driver.segments import segments
+
+from ..core import isolation
+from ..core.detector import run_detector
+from ..core.isolation import healthy_whitening
+from . import plots
+from .runs import fault_name, run_estimator
+
+FAULTS = ("weight", "band", "tie", "motor")
+TIP = slice(2, 5)
+
+
+def bank_residuals(X, steps, weights) -> np.ndarray:
+    """One-step prediction errors of every mode, tip axes: (K, M, 3); NaN rows where the
+    estimator (re)starts (first sample of each gap-free segment).  One S(x) per sample."""
+    K = X.shape[0]
+    R = np.full((K, len(weights), 3), np.nan)
+    for a, b in segments(steps) or [(0, K)]:
+        bank = EstimatorBank(list(weights))
+        for k in range(a, b):
+            out = bank.update(X[k])
+            if out.one_step_valid:
+                R[k] = out.one_step_error[:, TIP]
+    return R
+
+
+def first_detection(bag, w: DLWeights, thresholds):
+    """(step, profile) of the monitor's first DETECTED on the bag, or (None, None)."""
+    run = run_estimator(bag, w)
+    _, events = run_detector(thresholds, run.tip_error, **run.detector_inputs())
+    det = [e for e in events if e.kind == "DETECTED"]
+    return (int(det[0].step), det[0].profile) if det else (None, None)
+
+
+def isolate_run(names, R, steps, detection_step, mean, A, ts, onset_step=None, **iso_kw):
+    """Isolator + plain bank over one run; a JSON-able dict."""
+    iso = isolation.Isolator(tuple(names), mean, A, healthy_index=names.index(modes.HEALTHY)
+                             if modes.HEALTHY in names else 0, **iso_kw)
+    plain = isolation.PlainBank(names)
+    states = isolation.isolate_series(iso, steps, R, detection_step)
+    res = {"detection_step": detection_step, "onset_step": onset_step, "decision": "",
+           "decided_step": None, "confidence": 0.0, "final": False, "plain_early": "",
+           "plain_final": ""}
+    if detection_step is None:
+        return res
+    final = next((s for s in states if s is not None and s.final), None)
+    last = next(s for s in reversed(states) if s is not None)
+    s = final or last
+    res.update(decision=s.decision, decided_step=s.decided_step if s.decided_step >= 0 else None,
+               confidence=round(float(s.confidence), 4), final=bool(s.final),
+               scores=dict(zip(names, np.round(s.scores, 2).tolist())),
+               normalised=dict(zip(names, np.round(s.normalised, 3).tolist())))
+    if res["decided_step"] is not None:
+        res["from_detection_s"] = round((res["decided_step"] - detection_step) * ts, 3)
+        if onset_step is not None:
+            res["from_onset_s"] = round((res["decided_step"] - onset_step) * ts, 3)
+    # the plain bank's answer at the isolator's decision step and at its final step
+    n_first = iso.min_samples
+    n_final = iso.final_samples
+    seen = 0
+    for k, step in enumerate(np.asarray(steps).tolist()):
+        if step == detection_step:
+            plain.detect(step)
+        p = plain.update(step, R[k])
+        if step > detection_step and np.all(np.isfinite(R[k])):
+            seen += 1
+            if seen == n_first:
+                res["plain_early"] = p
+            if seen == n_final:
+                res["plain_final"] = p
+    return res
+
+
+# ------------------------------------------------------------------ leave-one-trial-out
+def _post_onset(bag):
+    s = bagio.read_states(bag)
+    onset, _ = bagio.fault_onset(bagio.read_fault_injections(bag))
+    i = modes.post_onset_start(s.step, onset, None, bag)
+    return s.X[i:]
+
+
+def learn_mode(bags, healthy: DLWeights) -> DLWeights:
+    """A fault mode from the post-onset parts of bags, on the healthy lattice."""
+    Xs = [_post_onset(b) for b in bags]
+    segs, start = [], 0
+    for x in Xs:
+        segs.append((start, start + len(x)))
+        start += len(x)
+    r = modes.train_mode(np.concatenate(Xs), healthy.ts, healthy.lattice, segs)
+    return weights_from_result(r, bag_paths=bags, B=healthy.B)
+
+
+def leave_one_out(dataset, w: DLWeights, thresholds, faults=FAULTS, trials=(1, 2, 3),
+                  healthy_runs=tuple(f"healthy_val_{i}" for i in range(11, 21)), **iso_kw):
+    """The committed protocol (docs/isolation.md): each faulty trial isolated with every
+    fault mode learned from the OTHER trials of that fault, then with its fault type
+    left out of the bank; the held-out healthy runs, also with the isolator forced to
+    start at the median onset step of the trials.  A JSON-able dict."""
+    mean, A = healthy_whitening(thresholds)
+    cache = {}
+
+    def mode(bags):
+        key = tuple(bags)
+        if key not in cache:
+            cache[key] = learn_mode([os.path.join(dataset, b) for b in bags], w)
+        return cache[key]
+
+    def trial(f, t):
+        return f"{f}_trial{t}"
+
+    out = {"in_bank": [], "left_out": [], "healthy": []}
+    onsets = []
+    for f in faults:
+        for t in trials:
+            bag = os.path.join(dataset, trial(f, t))
+            s = bagio.read_states(bag)
+            onset, _ = bagio.fault_onset(bagio.read_fault_injections(bag))
+            onsets.append(onset)
+            det, prof = first_detection(bag, w, thresholds)
+            names = [modes.HEALTHY] + list(faults)
+            ws = [w] + [mode([trial(g, u) for u in trials if not (g == f and u == t)])
+                        for g in faults]
+            R = bank_residuals(s.X, s.step, ws)
+            r = isolate_run(names, R, s.step, det, mean, A, w.ts, onset, **iso_kw)
+            r.update(bag=trial(f, t), truth=f, detected_by=prof)
+            out["in_bank"].append(r)
+            names2 = [modes.HEALTHY] + [g for g in faults if g != f]
+            ws2 = [w] + [mode([trial(g, u) for u in trials]) for g in faults if g != f]
+            R2 = bank_residuals(s.X, s.step, ws2)
+            r2 = isolate_run(names2, R2, s.step, det, mean, A, w.ts, onset, **iso_kw)
+            r2.update(bag=trial(f, t), truth=f, left_out=f, detected_by=prof)
+            out["left_out"].append(r2)
+    names = [modes.HEALTHY] + list(faults)
+    ws = [w] + [mode([trial(g, u) for u in trials]) for g in faults]
+    forced = int(np.median(onsets))
+    for h in healthy_runs:
+        bag = os.path.join(dataset, h)
+        s = bagio.read_states(bag)
+        det, prof = first_detection(bag, w, thresholds)
+        R = bank_residuals(s.X, s.step, ws)
+        r = isolate_run(names, R, s.step, det, mean, A, w.ts, None, **iso_kw)
+        rf = isolate_run(names, R, s.step, forced, mean, A, w.ts, None, **iso_kw)
+        out["healthy"].append({"bag": h, "detected_by": prof, "decision": r["decision"],
+                               "forced_step": forced, "forced_decision": rf["decision"],
+                               "forced_plain": rf["plain_final"]})
+    return out
+
+
+def fmt_seconds(v) -> str:
+    """Seconds with two decimals, '-' for None (the isolation tables)."""
+    return "-" if v is None else f"{v:.2f}"
+
+
+
+def bank_report(bank_path, bags, w: DLWeights, thresholds, as_json: bool = False) -> str:
+    """`evaluate --modes BANK`: isolation per bag (decision, time from onset and from
+    detection, correct or not: truth = the bag's str/fault_injection kind named as in the
+    dataset) and the confusion matrix."""
+    bank = modes.load_bank(bank_path)
+    if not bank.lattice.same_as(w.lattice):
+        raise ValueError(f"{bank_path}: its modes are on another lattice than the weights")
+    rows = isolate_bags(bank, bags, w, thresholds, with_truth=True)
+    if as_json:
+        return "\n".join(json.dumps({"isolation": r}) for r in rows)
+    L = ["Isolation (mode bank " + str(bank_path) + ": " + ", ".join(bank.names) + ")", "",
+         "| bag | truth | detected at | decision | s from onset | s from detection | "
+         "confidence | correct | plain bank |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        ok = "-" if r["correct"] is None else ("yes" if r["correct"] else "NO")
+        L.append(f"| {os.path.basename(r['bag'].rstrip('/'))} | {r['truth']} | "
+                 f"{r['detection_step'] if r['detection_step'] is not None else '-'} | "
+                 f"{r['decision'] or '-'} | {fmt_seconds(r.get('from_onset_s'))} | "
+                 f"{fmt_seconds(r.get('from_detection_s'))} | {r['confidence']:.3f} | {ok} | "
+                 f"{r['plain_final'] or '-'} |")
+    truths = sorted({r["truth"] for r in rows})
+    cols = list(bank.names) + [modes.UNKNOWN, "none"]
+    L += ["", "Confusion matrix (rows = truth, columns = decision; none = not detected):", "",
+          "| truth \\ decision | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    for t in truths:
+        L.append(f"| {t} | " + " | ".join(
+            str(sum(1 for r in rows if r["truth"] == t and (r["decision"] or "none") == c))
+            for c in cols) + " |")
+    return "\n".join(L)
+
+
+
+def isolate_bags(bank, bags, w: DLWeights, thresholds, plot_dir=None,
+                 with_truth: bool = False) -> list[dict]:
+    """Isolation of each bag with the bank (one row per bag); with ``plot_dir`` the modes'
+    residuals around the decision as ``<bag>_isolation.png`` (row key ``plot``); with
+    ``with_truth`` the bag's str/fault_injection kind as ``truth`` and ``correct``."""
+    mean, A = healthy_whitening(thresholds)
+    rows = []
+    for bag in bags:
+        s = bagio.read_states(bag)
+        onset, kind = bagio.fault_onset(bagio.read_fault_injections(bag))
+        det, prof = first_detection(bag, w, thresholds)
+        R = bank_residuals(s.X, s.step, bank.weights)
+        r = isolate_run(list(bank.names), R, s.step, det, mean, A, w.ts, onset)
+        r.update(bag=str(bag) if with_truth else bag, detected_by=prof)
+        if with_truth:
+            truth = fault_name(kind).lower() if onset is not None else modes.HEALTHY
+            r.update(truth=truth, correct=(r["decision"] == truth) if r["decision"] else None)
+        rows.append(r)
+        if plot_dir and det is not None:
+            os.makedirs(plot_dir, exist_ok=True)
+            name = os.path.basename(os.path.normpath(bag))
+            out = os.path.join(plot_dir, f"{name}_isolation.png")
+            plots.plot_isolation(list(bank.names), R, s.step, det, mean, A, w.ts, out,
+                           title=f"{name}: {r['decision'] or '-'}",
+                           healthy_index=bank.index(modes.HEALTHY)
+                           if modes.HEALTHY in bank.names else 0)
+            r["plot"] = out
+    return rows
+
