@@ -95,14 +95,16 @@ def _drift(n, seed, ts):
 def _detect(run_u, tip, steps):
     """Estimator + detector over one run -> list of (kind, profile, step)."""
     from str_dl_estimator.estimator import estimate_series
-    from str_fault_monitor.core.detector import run_detector
+    from str_fault_monitor.core.detector import FaultDetector
     X = np.hstack([run_u, tip])
     r = estimate_series(_W, X)
     valid = np.ones(len(X), bool)
     valid[0] = False
-    _, events = run_detector(_TH, r.error[:, 2:5], r.in_domain, steps.astype(np.int64),
-                             one_step=r.one_step_error[:, 2:5], one_step_valid=valid,
-                             u=run_u, tip=tip, domain_mass=r.mass / _W.domain_reference)
+    events = FaultDetector(_TH).run(r.error[:, 2:5], in_domain=r.in_domain,
+                                    steps=steps.astype(np.int64),
+                                    one_step=r.one_step_error[:, 2:5], one_step_valid=valid,
+                                    u=run_u, tip=tip,
+                                    domain_mass=r.mass / _W.domain_reference).events
     return [(e.kind, e.profile, int(e.step)) for e in events]
 
 

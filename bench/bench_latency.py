@@ -224,11 +224,11 @@ class Bench:
     def predicted_events(self, first_step: int, th=None, clear_samples=1) -> set:
         """(step, kind code, profile) the monitor must publish, if its first estimate is
         first_step (the offline pure pipeline: same estimator and detector code)."""
-        from str_fault_monitor.core.detector import run_detector
+        from str_fault_monitor.core.detector import FaultDetector
         steps = np.arange(first_step, self.total)
-        _, events = run_detector(th or self.bench_th, self.offline_err[first_step:],
-                                 self.offline_dom[first_step:], steps=steps,
-                                 clear_samples=clear_samples)
+        events = FaultDetector(th or self.bench_th, clear_samples=clear_samples).run(
+            self.offline_err[first_step:], in_domain=self.offline_dom[first_step:],
+            steps=steps).events
         return {(int(e.step), int(e.code), e.profile) for e in events}
 
     def init_ros(self):

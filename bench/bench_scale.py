@@ -7,9 +7,9 @@ beside today's per-sample path in the same run.  Prints figures; asserts nothing
   212,760 samples) through the installed `evaluate --json`, with ``--jobs 1`` and with
   the default (the cores); whole command wall time, so process start-up is included.
   Beside it, in this process, today's per-sample path on one copy of the corpus
-  (read_states + read_fault_injections per bag, ``estimate_series(batch=False)``, the
-  per-sample ``run_detector``), and a check that the detections (every DETECTED event:
-  profile and step, per bag) are identical.
+  (read_states + read_fault_injections per bag, ``estimate_series(batch=False)``,
+  ``FaultDetector.update`` sample by sample), and a check that the detections (every
+  DETECTED event: profile and step, per bag) are identical.
 * train: a simulated healthy run of 60,000 samples (500 loops) through the installed
   `train` (whole command), beside today's figure assembled in this process from its
   parts: read_states, the learning (``learning.train``) and the per-sample check
@@ -63,7 +63,7 @@ def legacy_events(bags, w, th):
     from str_dl_estimator.estimator import estimate_series
     from str_driver import bagio
     from str_driver.segments import segments
-    from str_fault_monitor.core.detector import run_detector
+    from str_fault_monitor.core.detector import FaultDetector
     from str_fault_monitor.offline.runs import tip_columns
 
     out, n = {}, 0
@@ -80,9 +80,13 @@ def legacy_events(bags, w, th):
         for a, _ in segments(s.step):
             valid[a] = False
         tc = tip_columns(w)
-        _, ev = run_detector(th, err[:, tc], in_domain=dom, steps=s.step, one_step=r1[:, tc],
-                             one_step_valid=valid, u=s.X[:, :2], tip=s.X[:, tc],
-                             domain_mass=mass / float(w.domain_reference))
+        det, ev = FaultDetector(th), []
+        dm = mass / float(w.domain_reference)
+        E, R1, U, T = err[:, tc], r1[:, tc], s.X[:, :2], s.X[:, tc]
+        for k in range(s.n):                       # what the monitor node does per sample
+            ev += det.update(int(s.step[k]), E[k], bool(dom[k]), one_step=R1[k],
+                             one_step_valid=bool(valid[k]), u=U[k], tip=T[k],
+                             domain_mass=float(dm[k])).events
         out[os.path.basename(os.path.normpath(str(b)))] = [(e.profile, e.step) for e in ev
                                                           if e.kind == "DETECTED"]
         n += s.n

@@ -166,13 +166,13 @@ def model(tmp_path_factory):
 def offline_detection(weights, thresholds, bag):
     """First DETECTED event (any profile) of the pure pipeline on a bag, or None."""
     from str_dl_estimator.weights import load_weights
-    from str_fault_monitor.core.detector import run_detector
+    from str_fault_monitor.core.detector import FaultDetector
     from str_fault_monitor.offline.runs import run_estimator
     from str_fault_monitor.core.thresholds import load_thresholds
 
     run = run_estimator(bag, load_weights(weights))
-    _, events = run_detector(load_thresholds(thresholds), run.tip_error,
-                             **run.detector_inputs())
+    events = FaultDetector(load_thresholds(thresholds)).run(run.tip_error,
+                                                             **run.detector_inputs()).events
     det = [e for e in events if e.kind == 'DETECTED']
     return det[0] if det else None
 

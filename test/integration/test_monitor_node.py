@@ -7,7 +7,7 @@ latched monitor has passed every step at which the unlatched one clears somethin
 /L/str/reset. The tests then check, against the pure offline pipeline on the same bag:
   - the first DETECTED FaultEvent on str/fault has the step and profile of offline_detection;
     the whole event sequence (DETECTED and CLEARED, first_exceeded_step, norm error,
-    threshold) equals run_detector with the same clear_samples;
+    threshold) equals FaultDetector.run with the same clear_samples;
   - a subscriber created only after the event was published still receives it
     (RELIABLE + TRANSIENT_LOCAL);
   - str/norm_error carries one NormError per sample (0..719, in order), equal to offline;
@@ -52,14 +52,14 @@ def _ns(stamp) -> int:
 
 def _offline(weights, thresholds, **kw):
     from str_dl_estimator.weights import load_weights
-    from str_fault_monitor.core.detector import run_detector
+    from str_fault_monitor.core.detector import FaultDetector
     from str_fault_monitor.offline.runs import run_estimator
     from str_fault_monitor.core.thresholds import load_thresholds
 
     run = run_estimator(BAG, load_weights(weights))
-    norm, events = run_detector(load_thresholds(thresholds), run.tip_error,
-                                **run.detector_inputs(), **kw)
-    return run, norm, events
+    out = FaultDetector(load_thresholds(thresholds), **kw).run(run.tip_error,
+                                                                **run.detector_inputs())
+    return run, out.norm_error, out.events
 
 
 class Run:

@@ -10,7 +10,7 @@ from str_fault_monitor.core.calibration import (PAPER_TABLE_I, all_rule_lower_bo
                                            calibrate_fault_profile, detection_time,
                                            first_detection_step, format_table_i,
                                            margin_achieved, pareto_max, table_i_rows)
-from str_fault_monitor.core.detector import run_detector
+from str_fault_monitor.core.detector import FaultDetector
 from str_fault_monitor.core.norm_error import norm_error_series
 from str_fault_monitor.core.thresholds import Profile, Thresholds
 
@@ -65,7 +65,7 @@ def test_default_threshold_does_not_alarm_on_its_own_data():
     thr, _ = calibrate_default([norm_error_series(e, W) for e in errs], window=W)
     th = Thresholds({"default": Profile("default", thr)}, window=W)
     for e in errs:
-        assert run_detector(th, e)[1] == []
+        assert FaultDetector(th).run(e).events == []
 
 
 def test_margin_achieved_for_rounded_threshold():

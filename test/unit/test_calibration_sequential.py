@@ -13,7 +13,7 @@ import pytest
 from str_fault_monitor.core.calibration import (calibrate_sequential_threshold,
                                            glr_gaussian_threshold, ood_level, parse_rate,
                                            tail_fit_threshold, whitening)
-from str_fault_monitor.core.sequential import chi2_3_sf
+from str_fault_monitor.core.statistics import chi2_3_sf
 
 
 # ----------------------------------------------------------------------------- parse_rate

@@ -33,9 +33,7 @@ PUBLIC_UNDERSCORE = {'_replace', '_asdict', '_fields', '_make', '_field_defaults
 ROLES = tuple(LAYERS)
 # Modules that still read another object's private state; each entry is a breach to
 # remove, and test_known_offenders_still_offend fails once it is gone, so the list shrinks.
-# fastdetect re-derives the detector's and the statistics' private state (_pipes,
-# _machines, _detail, _event, _mu, _A, _inv2m) instead of using a public batch face.
-KNOWN_PRIVATE_READERS = {f'{PKG}.core.fastdetect'}
+KNOWN_PRIVATE_READERS: set = set()
 
 
 def module_name(path: pathlib.Path) -> str:

@@ -52,7 +52,7 @@ import numpy as np
 
 from ..core.calibration import DEFAULT_MARGIN, DEFAULT_RISE_FRACTION, parse_rate
 from ..core.norm_error import DEFAULT_WINDOW, validate_window
-from ..core.sequential import DEFAULT_LOOP_LENGTH
+from ..core.residuals import DEFAULT_LOOP_LENGTH
 from ..core.thresholds import DEFAULT_OUT_OF_DOMAIN_SAMPLES, RULES, save_thresholds
 from ..offline.calibrate import (DEFAULT_FALSE_ALARM_RATE, DEFAULT_OOD_FACTOR,
                                  PAPER_RISE_FRACTION, SEQUENTIAL_PRESETS,

@@ -62,6 +62,7 @@ import numpy as np
 
 from .norm_error import DEFAULT_WINDOW, validate_window
 from .thresholds import RULES, Profile
+from .thresholds import rule_holds as _rule
 
 PAPER_TABLE_I: dict[str, tuple[float, float, float, float]] = {
     # fault: (threshold x, y, z in mm, FD time in s) -- Table I of the paper.
@@ -124,8 +125,8 @@ def _check_rule(rule) -> str:
 
 def rule_holds(norm, threshold, rule: str = "any") -> np.ndarray:
     """Per-sample rule: (n, 3) norm vs (3,) threshold -> (n,) bool (strict >)."""
-    exc = np.asarray(norm, dtype=float) > np.asarray(threshold, dtype=float)
-    return exc.any(axis=-1) if _check_rule(rule) == "any" else exc.all(axis=-1)
+    return _rule(np.asarray(norm, dtype=float) > np.asarray(threshold, dtype=float),
+                 _check_rule(rule))
 
 
 # ----------------------------------------------------------------------------- default
@@ -576,7 +577,7 @@ def whitening(residuals) -> tuple[np.ndarray, np.ndarray, int]:
 
 def glr_gaussian_threshold(window: int, rate_per_sample: float) -> float:
     """h with window * P(chi^2_3 > 2 h) = rate_per_sample (bisection)."""
-    from .sequential import chi2_3_sf
+    from .statistics import chi2_3_sf
     target = rate_per_sample / validate_window(window)
     lo, hi = 0.0, 1.0
     while chi2_3_sf(2 * hi) > target:

@@ -1,111 +1,80 @@
-"""Fault detector: norm error + per-profile threshold state machines.
+"""Fault detector: every detection profile of a thresholds file, plus out of domain.
 
-Per sample k the detector receives the estimation error e[k] (3,) (metres) and
-whether the state x[k] lies inside the estimator's trained domain.  It
+A profile is residual -> statistic -> rule -> state machine (:class:`ProfileDetector`):
+the residual source (:mod:`.residuals`) and the statistic (:mod:`.statistics`) form its
+*chain*; the rule compares the statistic with the profile's threshold (strict >; per
+axis with ``any`` / ``all``, or one number); the :class:`~.machine.StateMachine` turns
+rule and clearing condition into DETECTED / CLEARED events.  Each part has a streaming
+face and a vectorised face that give the same numbers, so :class:`FaultDetector` has two
+faces too: :meth:`FaultDetector.update` (one sample, what the monitor node calls) and
+:meth:`FaultDetector.run` (a whole run of arrays, offline), with the same events, norm
+error and statistics bit for bit.
 
-1. updates the norm error n[k] (see :mod:`.norm_error`; window from the
-   thresholds file);
-2. for every threshold profile p: exceeded_p[k] = n[k] > t_p (per axis, strict)
-   and rule_p[k] = any(exceeded_p[k]) or all(exceeded_p[k]) (profile's rule);
-3. runs one state machine per profile plus one for ``out_of_domain``.
+Norm-error profiles (the paper's: residual ``estimate``, statistic ``norm_error`` of the
+file's window, per-axis threshold) share one chain, computed once per sample.  For them
+``exceeded`` = norm > threshold per axis, the streak that sets ``first_exceeded_step``
+is "any axis exceeded" (for rule ``any`` that is the detection step itself; for ``all``
+it can be earlier), and their events carry their own threshold and exceeded.
 
-Profile state machine (``clear_samples`` = C)::
+Sequential profiles (any other residual + statistic): the rule holds only while the
+chain is active (a loop residual in its first loop, or paused because the input differs
+from the loop before, is inactive and never counts towards clearing); their streak is
+"rule holds"; their events carry the default profile's norm error / threshold /
+exceeded plus ``statistic`` and ``statistic_threshold`` of their own.  A loop residual
+is frozen while its own profile is in FAULT (the stored healthy loop stays the
+reference).  ``clear_samples`` of the profile overrides the detector's.
 
-    HEALTHY --rule holds at k--------------------------------> FAULT   (DETECTED at k)
-    FAULT   --rule has not held for C consecutive in-domain
-              samples (ending at k)--------------------------> HEALTHY (CLEARED at k)
+Clearing: a sample counts towards clearing only if it is in domain and the rule does not
+hold (and, for sequential profiles, the chain is active).  An out-of-domain sample still
+feeds the norm-error window (a large error outside the domain still raises it) and is
+still evaluated (it can be DETECTED), but resets every clear counter.
 
-Detection is immediate (first sample where the rule holds); the hysteresis is
-on clearing only: a dip shorter than C samples does not clear.  With
-``latch=True`` nothing clears by itself; only :meth:`FaultDetector.reset` does.
+Out of domain: ``out_of_domain_samples`` (N) consecutive out-of-domain samples ->
+DETECTED for profile ``out_of_domain`` (first_exceeded_step: the first step of that
+streak; threshold / norm / exceeded: the default profile's); it clears after
+``out_of_domain.clear_samples`` consecutive in-domain samples (default: the detector's
+``clear_samples``).  With a calibrated ``out_of_domain.level`` a sample is out of domain
+when ``domain_mass`` (the trained-node activation mass relative to its training median)
+is below it; otherwise the estimator's ``in_domain`` flag decides.  With
+``out_of_domain.events: warning`` its DETECTED / CLEARED are not events: the episode
+shows in ``DetectorOutput.warnings`` and the status only.
 
-``first_exceeded_step`` of a DETECTED event is the first step of the current
-uninterrupted run of samples in which *any* axis of that profile exceeded its
-threshold (for rule ``any`` this is the detection step itself; for ``all`` it
-can be earlier).  A CLEARED event repeats the ``first_exceeded_step`` of the
-fault it clears.
+Segments (:mod:`str_driver.segments`): at a sample whose step is not the previous + 1
+every chain and the out-of-domain counter start over and the streaks are cut; the state
+machines keep their state (an active fault is not forgotten because samples were lost).
+Until the norm-error window has filled again in a later segment, the norm-error
+profiles' samples do not count towards clearing.
 
-Out of domain: ``out_of_domain_samples`` (N, from the thresholds file)
-consecutive samples with ``in_domain == False`` -> DETECTED for profile
-``out_of_domain``; ``first_exceeded_step`` is the first step of that
-out-of-domain run, and threshold / norm / exceeded are those of the default
-profile.  It clears after C consecutive in-domain samples (unless latched).
-
-Choice for out-of-domain samples (they must not be treated as healthy):
-
-* the norm-error window still takes their error (no gap, no reset), so a large
-  error outside the domain still raises the norm error, and the window content
-  stays a faithful record of the last W samples;
-* threshold profiles are still evaluated on them and can be DETECTED;
-* but they never count towards clearing: an out-of-domain sample resets every
-  profile's clear counter to 0, so a fault clears only after C consecutive
-  samples that are both in domain and below the rule.
-
-Sequential profiles (a residual + statistic of their own, :mod:`.sequential`) run
-beside the paper's: each has its pipeline (``Pipeline``), its rule (statistic >
-threshold) and the same state machine, with its own ``clear_samples`` when the file
-gives one.  A sample where the pipeline is inactive (loop residual in its first loop
-or paused because the input differs from the previous loop) never counts towards
-clearing.  While a profile is in FAULT its loop residual is frozen (the stored
-healthy loop is kept as the reference).  Their events carry the default profile's
-norm error / threshold / exceeded (like ``out_of_domain``) plus ``statistic`` and
-``statistic_threshold`` of their own.
-
-Out of domain with a calibrated level (``out_of_domain.level`` in the file): a sample
-is out of domain when ``domain_mass`` (the trained-node activation mass relative to
-its training median, from the estimator) is below the level; without a level (or
-without ``domain_mass``) the estimator's ``in_domain`` flag is used.  It clears after
-``out_of_domain.clear_samples`` consecutive in-domain samples (default: the monitor's
-``clear_samples``; calibrate writes one loop), so one excursion is one episode with one
-DETECTED.
-
-Run segments (:func:`str_driver.bagio.segments`, the estimator's restart rule): a sample
-whose step is not the previous step + 1 (samples lost, or a new run) starts a new
-segment.  The estimator restarts there, so the detector does too: the norm-error window,
-every sequential pipeline and the out-of-domain counter start over, and the exceeded-run
-tracking is cut; the fault state machines keep their state (an active fault is not
-forgotten because samples were lost).  Until the paper's window has filled again its
-profiles' samples do not count towards clearing.  Offline (``run_detector``) and live
-(the monitor node) this is the same code, so a bag with a gap gives the events of its
-gap-free pieces, each evaluated as a run of its own.
-
-``out_of_domain.events: warning`` (what calibrate writes by default): the out-of-domain
-machine runs as above but its DETECTED / CLEARED are not events (nothing on str/fault);
-the episode shows as WARN in the status and in ``DetectorOutput.warnings``.  ``fault``
-(the default of files without the key): they are events like any profile's.
-
-Status levels for diagnostics (values match diagnostic_msgs/DiagnosticStatus):
-OK=0; WARN=1 when some default-profile axis is above ``warn_fraction`` times its
-threshold, or the current sample is out of domain (before that becomes a fault);
-ERROR=2 when any detection profile is in FAULT.  ``out_of_domain`` alone in FAULT is
-WARN, not ERROR: it says the model no longer applies (the arm is where it was never
-trained), not that the arm is faulty -- its DETECTED event is still published once per
-episode, for a user who wants to treat it as a fault.
+With ``latch=True`` nothing clears by itself; only :meth:`FaultDetector.reset` does.
+The status wording (diagnostics level and message) is in :mod:`.status`.
 
 Pure numpy; no ROS imports.
 """
 
 from __future__ import annotations
 
-import numbers
+import copy
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from .norm_error import NormErrorWindow
-from .sequential import Pipeline, Sample
-from .thresholds import DEFAULT_PROFILE, OUT_OF_DOMAIN, Thresholds
+from str_driver.segments import breaks, segment_starts, segments
+
+from .checks import check_int
+from .machine import CLEAR, DETECT, StateMachine, streak_start
+from .residuals import LoopResidual, ResidualSpec, RunInputs, Sample
+from .statistics import StatisticSpec
+from .status import ERROR, OK, STATUS_NAMES, WARN, detector_status
+from .thresholds import DEFAULT_PROFILE, OUT_OF_DOMAIN, Profile, Thresholds, rule_holds
+
+__all__ = ["CLEARED", "DETECTED", "ERROR", "OK", "WARN", "STATUS_NAMES", "KIND_CODES",
+           "DetectionEvent", "DetectorOutput", "DetectorRun", "FaultDetector",
+           "ProfileDetector", "Chain"]
 
 # Event kinds; the integer codes match the ROS message constants.
 DETECTED = 1
 CLEARED = 2
-KIND_CODES = {"DETECTED": DETECTED, "CLEARED": CLEARED}
-
-# Status levels (diagnostic_msgs/DiagnosticStatus OK/WARN/ERROR).
-OK = 0
-WARN = 1
-ERROR = 2
-STATUS_NAMES = {OK: "OK", WARN: "WARN", ERROR: "ERROR"}
+KIND_CODES = {DETECT: DETECTED, CLEAR: CLEARED}
 
 HEALTHY_STATE = "HEALTHY"
 FAULT_STATE = "FAULT"
@@ -117,7 +86,7 @@ class DetectionEvent:
 
     kind: ``'DETECTED'`` or ``'CLEARED'`` (``code`` gives 1 / 2).
     norm_error, threshold (metres) and exceeded are the values at ``step``;
-    for ``out_of_domain`` they are those of the default profile.
+    for sequential profiles and ``out_of_domain`` they are those of the default profile.
     """
 
     kind: str
@@ -142,7 +111,7 @@ class DetectorOutput:
 
     step: int
     norm_error: np.ndarray                  # (3,) metres
-    exceeded: dict[str, np.ndarray]         # profile -> (3,) bool, n > threshold
+    exceeded: dict[str, np.ndarray]         # profile -> (3,) bool
     events: list[DetectionEvent]
     in_domain: bool
     window_full: bool                       # False during the initial rise
@@ -159,36 +128,210 @@ class DetectorOutput:
 
 
 @dataclass
-class _Machine:
-    """State of one profile's state machine."""
+class DetectorRun:
+    """Result of :meth:`FaultDetector.run` over n samples.
 
-    fault: bool = False
-    run_start: int | None = None     # first step of current run of "any axis exceeded"
-    fault_first_step: int = -1       # first_exceeded_step of the active fault
-    clear_count: int = 0             # consecutive samples counting towards clearing
-    clear_samples: int = 10          # C of this machine
+    norm_error (n, 3): the norm error (metres); events: every event in the order
+    :meth:`FaultDetector.update` emits them; statistics: per sequential profile the (n,)
+    statistic (the largest axis for per-axis statistics; 0 where the chain is inactive).
+    """
 
-
-@dataclass
-class _Last:
-    step: int = -1
-    norm: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    exceeded: dict = field(default_factory=dict)
+    norm_error: np.ndarray
+    events: list[DetectionEvent]
+    statistics: dict
 
 
-def _check_int(v, name: str, minimum: int) -> int:
-    if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {v!r}")
-    return int(v)
+def _event(kind, name, step, norm, threshold, exceeded, first, detail) -> DetectionEvent:
+    return DetectionEvent(kind=kind, profile=name, step=int(step),
+                          norm_error=np.array(norm, dtype=float),
+                          threshold=np.array(threshold, dtype=float),
+                          exceeded=np.array(exceeded, dtype=bool),
+                          first_exceeded_step=int(first), statistic=float(detail[0]),
+                          statistic_threshold=float(detail[1]), detail=str(detail[2]))
+
+
+def _cleared_detail(detail, clear_samples: int) -> tuple:
+    return detail[0], detail[1], f"back to normal for {clear_samples} samples"
+
+
+class Chain:
+    """A residual source and the statistic of its residuals, with both faces."""
+
+    def __init__(self, residual, statistic):
+        self.residual = residual
+        self.statistic = statistic
+        self.reason = ""                    # why the last sample was inactive ("" active)
+        self.value = None
+
+    @classmethod
+    def of(cls, rspec: ResidualSpec, sspec: StatisticSpec) -> "Chain":
+        return cls(rspec.make(), sspec.make())
+
+    @property
+    def follows_fault(self) -> bool:
+        """True when the residual depends on its profile's state (frozen in FAULT)."""
+        return isinstance(self.residual, LoopResidual)
+
+    @property
+    def active(self) -> bool:
+        return not self.reason
+
+    def update(self, s: Sample):
+        r, why = self.residual.update(s)
+        self.reason = why if r is None else ""
+        self.value = self.statistic.update(r)
+        return self.value
+
+    def series(self, inp: RunInputs) -> tuple[np.ndarray, np.ndarray]:
+        """(values, active (n,)) of :meth:`update` over the rows of ``inp``."""
+        R, act = self.residual.series(inp)
+        return self.statistic.series(R, act), act
+
+    def reset(self) -> None:
+        self.residual.reset()
+        self.statistic.reset()
+        self.reason = ""
+        self.value = None
+
+
+class ProfileDetector:
+    """One profile: its chain (shared by the norm-error profiles), rule and machine."""
+
+    def __init__(self, prof: Profile, chain: Chain, machine: StateMachine,
+                 default: Profile):
+        self.name = prof.name
+        self.profile = prof
+        self.chain = chain
+        self.machine = machine
+        self.norm_error_profile = prof.norm_error_profile
+        self._default_threshold = default.threshold
+
+    # ------------------------------------------------------------------ rule
+    def exceeded(self, value, active):
+        """(holds, exceeded (..., 3), streak) of the rule for values (3,) or (n, 3) / (n,)."""
+        prof = self.profile
+        if self.norm_error_profile:
+            exc = value > prof.threshold
+            return rule_holds(exc, prof.rule), exc, exc.any(axis=-1)
+        if prof.scalar:
+            holds = active & (value > prof.threshold)
+            exc = np.full(3, bool(holds)) if np.ndim(holds) == 0 else \
+                np.repeat(holds[:, None], 3, axis=1)
+            return holds, exc, holds
+        exc = value > prof.threshold
+        holds = active & rule_holds(exc, prof.rule)
+        return holds, exc, holds
+
+    def detail(self, value, first: int) -> tuple[float, float, str]:
+        """(statistic, statistic_threshold, text) of an event at a sample with
+        statistic ``value``."""
+        prof = self.profile
+        if prof.scalar:
+            return (float(value), float(prof.threshold),
+                    f"{prof.kind} {float(value):.2f} > {prof.threshold:.2f}")
+        ratio = np.asarray(value) / prof.threshold
+        axes = ",".join(a for a, r in zip("xyz", ratio) if r > 1) or "-"
+        return (float(ratio.max()), 1.0,
+                f"{prof.kind} over threshold on {axes} (max ratio {ratio.max():.2f})")
+
+    def event_values(self, exc, dflt_exc):
+        """(threshold, exceeded) an event of this profile carries."""
+        if self.norm_error_profile:
+            return self.profile.threshold, exc
+        return self._default_threshold, dflt_exc
+
+    # ------------------------------------------------------------------ streaming face
+    def update(self, step: int, norm, in_domain: bool, settled: bool, dflt_exc,
+               events: list):
+        """One sample (the chain already updated); returns (statistic, exceeded (3,))."""
+        chain = self.chain
+        value, active = chain.value, chain.active
+        holds, exc, streak = self.exceeded(value, active)
+        holds, streak = bool(holds), bool(streak)
+        counts = in_domain and active and settled and not holds
+        kind = self.machine.update(step, streak=streak, holds=holds, counts=counts)
+        if kind is not None:
+            m = self.machine
+            thr, ev_exc = self.event_values(exc, dflt_exc)
+            detail = self.detail(value, m.fault_first_step)
+            if kind == CLEAR:
+                detail = _cleared_detail(detail, m.clear_samples)
+            events.append(_event(kind, self.name, step, norm, thr, ev_exc,
+                                 m.fault_first_step, detail))
+        return value, exc
+
+    # ------------------------------------------------------------------ series face
+    def series(self, inp: RunInputs, segs, dom, settled, values=None):
+        """This profile over a whole run (fresh chain and machine): (values, active,
+        holds, streak, exceeded, transitions [(kind, row)]).  ``values`` / ``settled``:
+        the shared norm-error chain's values and the rows where its window is settled."""
+        n = len(inp)
+        if values is not None:
+            active = np.ones(n, dtype=bool)
+        elif not self.chain.follows_fault:
+            values, active = self._chain_by_segment(inp, segs)
+        else:
+            return self._series_following_fault(inp, segs, dom)
+        holds, exc, streak = self.exceeded(values, active)
+        trans = self.machine.transitions(holds, dom & active & settled & ~holds)
+        return values, active, holds, streak, exc, trans
+
+    def _chain_by_segment(self, inp, segs):
+        parts = []
+        for a, b in segs:
+            self.chain.reset()
+            parts.append(self.chain.series(inp.rows(a, b)))
+        return (np.concatenate([p[0] for p in parts]),
+                np.concatenate([p[1] for p in parts]))
+
+    def _series_following_fault(self, inp, segs, dom):
+        """The chain depends on the machine (the residual is frozen in FAULT): block by
+        block, each block with the machine's state at its start; a block ends at a
+        transition (then the chain is brought to the state after that row) or after a
+        horizon that starts with the whole segment in HEALTHY (256 rows in FAULT) and
+        doubles while nothing happens, so every row is computed about once."""
+        n, m, chain = len(inp), self.machine, self.chain
+        values, active = None, np.zeros(n, dtype=bool)
+        trans = []
+        for a, b in segs:
+            chain.reset()
+            pos = a
+            H = b - a if not m.fault else 256
+            while pos < b:
+                e = min(b, pos + H)
+                before = copy.deepcopy(chain)
+                chain.residual.frozen = m.fault
+                v, act = chain.series(inp.rows(pos, e))
+                if values is None:
+                    values = np.zeros((n,) + v.shape[1:])
+                holds, _, _ = self.exceeded(v, act)
+                k, clear = m.next_transition(holds, dom[pos:e] & act & ~holds)
+                stop = e if k is None else pos + k + 1
+                values[pos:stop], active[pos:stop] = v[:stop - pos], act[:stop - pos]
+                if k is not None and stop < e:
+                    chain = self.chain = before
+                    chain.residual.frozen = m.fault
+                    chain.series(inp.rows(pos, stop))
+                kind = m.take(k, clear)
+                if kind is None:
+                    pos, H = e, 2 * H
+                else:
+                    trans.append((kind, stop - 1))
+                    pos, H = stop, 256
+        if values is None:
+            values = np.zeros((n,) + ((3,) if not self.profile.scalar else ()))
+        holds, exc, streak = self.exceeded(values, active)
+        return values, active, holds, streak, exc, trans
 
 
 class FaultDetector:
-    """Streaming fault detector (see module docstring for the exact semantics).
+    """The detector (module docstring): :meth:`update` per sample, :meth:`run` per run.
 
-    thresholds: :class:`Thresholds` (profiles, window, out_of_domain_samples).
-    clear_samples: C, consecutive non-fault in-domain samples needed to clear.
-    latch: if True, faults stay active until :meth:`reset`.
-    warn_fraction: WARN when a default-profile axis norm > warn_fraction * threshold.
+    thresholds: :class:`Thresholds` (profiles, window, out-of-domain settings).
+    clear_samples: C, consecutive clearing samples needed to clear (a profile's own
+    ``clear_samples`` overrides it).  latch: if True, faults stay active until
+    :meth:`reset`.  warn_fraction: WARN when a default-profile axis norm error is above
+    warn_fraction * threshold (:mod:`.status`).
     """
 
     def __init__(self, thresholds: Thresholds, clear_samples: int = 10, latch: bool = False,
@@ -196,25 +339,38 @@ class FaultDetector:
         if not isinstance(thresholds, Thresholds):
             raise TypeError(f"thresholds must be a Thresholds, got {type(thresholds).__name__}")
         self.thresholds = thresholds
-        self.clear_samples = _check_int(clear_samples, "clear_samples", 1)
+        self.clear_samples = check_int(clear_samples, "clear_samples", 1)
         self.latch = bool(latch)
         wf = float(warn_fraction)
         if not (0.0 < wf <= 1.0):
             raise ValueError(f"warn_fraction must be in (0, 1], got {warn_fraction!r}")
         self.warn_fraction = wf
         self._names = thresholds.names()
-        self._window = NormErrorWindow(thresholds.window, axes=3)
-        profs = thresholds.profiles
-        self._machines = {n: _Machine(clear_samples=profs[n].clear_samples or
-                                      self.clear_samples) for n in self._names}
-        self._machines[OUT_OF_DOMAIN] = _Machine(
-            clear_samples=thresholds.out_of_domain_clear_samples or self.clear_samples)
-        self._pipes = {n: Pipeline.of(profs[n].residual, profs[n].statistic)
-                       for n in thresholds.sequential_names()}
-        self._ood_run = 0                 # consecutive out-of-domain samples
-        self._last = _Last()
-        self._refill_until = None         # paper windows filling again after a new segment
-        self.segments = 0                 # run segments seen (1 = no break yet)
+        self._norm_chain, self._profiles, self._ood = self._build()
+        self._chains = [self._norm_chain] + [p.chain for p in self._profiles.values()
+                                             if not p.norm_error_profile]
+        self._following = [p for p in self._profiles.values() if p.chain.follows_fault]
+        self.out_of_domain_run = 0        # consecutive out-of-domain samples
+        self._last_step = None
+        self._last_norm = np.zeros(3)
+        self._last_exceeded: dict = {}
+        self._refill_until = None         # norm-error window filling again after a break
+        self.segments = 0                 # segments seen (1 = no break yet)
+
+    def _build(self):
+        """Fresh chains, profiles and out-of-domain machine of these thresholds."""
+        th = self.thresholds
+        norm_chain = Chain.of(ResidualSpec("estimate"), StatisticSpec("norm_error",
+                                                                      window=th.window))
+        profiles = {}
+        for name in self._names:
+            prof = th.profiles[name]
+            chain = norm_chain if prof.norm_error_profile else \
+                Chain.of(prof.residual, prof.statistic)
+            machine = StateMachine(prof.clear_samples or self.clear_samples, self.latch)
+            profiles[name] = ProfileDetector(prof, chain, machine, th.default)
+        ood = StateMachine(th.out_of_domain_clear_samples or self.clear_samples, self.latch)
+        return norm_chain, profiles, ood
 
     # ------------------------------------------------------------------ queries
     @property
@@ -224,30 +380,46 @@ class FaultDetector:
 
     @property
     def norm_error(self) -> np.ndarray:
-        return self._window.value
+        return self._norm_chain.statistic.value
 
     @property
     def samples(self) -> int:
         """Samples taken by the norm-error window since it was last reset."""
-        return self._window.count
+        return self._norm_chain.statistic.count
+
+    @property
+    def window_full(self) -> bool:
+        """False while the norm-error window rises (fewer than W samples taken)."""
+        return self._norm_chain.statistic.full
+
+    @property
+    def out_of_domain_since(self) -> int:
+        """First step of the current out-of-domain episode (-1: none yet)."""
+        return self._ood.fault_first_step
 
     def in_fault(self, profile: str) -> bool:
-        return self._machines[profile].fault
+        return self._machine(profile).fault
+
+    def _machine(self, profile: str) -> StateMachine:
+        return self._ood if profile == OUT_OF_DOMAIN else self._profiles[profile].machine
+
+    def _machines(self):
+        return [(n, p.machine) for n, p in self._profiles.items()] + [(OUT_OF_DOMAIN,
+                                                                        self._ood)]
 
     def active_faults(self) -> list[str]:
         """Profiles in FAULT (out_of_domain only when its episodes are fault events)."""
         warn_only = self.thresholds.out_of_domain_events != "fault"
-        return [n for n, m in self._machines.items()
+        return [n for n, m in self._machines()
                 if m.fault and not (warn_only and n == OUT_OF_DOMAIN)]
 
     def warnings(self) -> list[str]:
         """['out_of_domain'] during an episode whose events are warnings only."""
-        m = self._machines[OUT_OF_DOMAIN]
-        return [OUT_OF_DOMAIN] if m.fault and self.thresholds.out_of_domain_events != \
-            "fault" else []
+        return [OUT_OF_DOMAIN] if self._ood.fault and \
+            self.thresholds.out_of_domain_events != "fault" else []
 
     def state(self, profile: str) -> str:
-        return FAULT_STATE if self._machines[profile].fault else HEALTHY_STATE
+        return FAULT_STATE if self.in_fault(profile) else HEALTHY_STATE
 
     # ------------------------------------------------------------------ update
     def update(self, step: int, error_xyz, in_domain: bool = True, *, one_step=None,
@@ -257,180 +429,80 @@ class FaultDetector:
         ``in_domain``; for sequential profiles also the one-step error (3,) and whether it
         is valid, the commanded inputs ``u`` (2,) and the measured ``tip`` (3,); for a
         calibrated out-of-domain level the relative ``domain_mass``."""
-        step = _check_int(step, "step", -(2**63))
+        step = check_int(step, "step", -(2**63))
         if not isinstance(in_domain, (bool, np.bool_)):
             raise ValueError(f"in_domain must be a bool, got {in_domain!r}")
         in_domain = bool(in_domain)
-        if self.segments == 0 or step != self._last.step + 1:
+        if breaks(self._last_step, step):
             self._new_segment(step)
-        filling = self._refill_until is not None and step < self._refill_until
+        settled = self._refill_until is None or step >= self._refill_until
         level = self.thresholds.out_of_domain_level
         if level is not None and domain_mass is not None:
             dm = float(domain_mass)
             if not np.isfinite(dm):
                 raise ValueError(f"domain_mass must be finite, got {domain_mass!r}")
             in_domain = dm >= level
-        norm = self._window.push(error_xyz)      # validates shape / finiteness
+        sample = Sample(step, np.asarray(error_xyz, dtype=float), one_step,
+                        bool(one_step_valid), u, tip)
+        for p in self._following:
+            p.chain.residual.frozen = p.machine.fault
+        for chain in self._chains:
+            chain.update(sample)                 # the norm chain validates the error
+        norm = self._norm_chain.value
         events: list[DetectionEvent] = []
         exceeded: dict[str, np.ndarray] = {}
         stats: dict = {}
         inactive: dict = {}
-        default = self.thresholds.default
-        dflt_exc = norm > default.threshold
-        sample = None
-        if self._pipes:
-            sample = Sample(step, np.asarray(error_xyz, dtype=float), one_step,
-                            bool(one_step_valid), u, tip)
-
-        for name in self._names:
-            prof = self.thresholds.profiles[name]
-            m = self._machines[name]
-            if prof.paper:
-                exc = norm > prof.threshold
-                exceeded[name] = exc
-                stats[name] = norm
-                holds = bool(exc.any() if prof.rule == "any" else exc.all())
-                self._step_machine(m, step, any_exceeded=bool(exc.any()), holds=holds,
-                                   counts_for_clear=in_domain and not holds and not filling,
-                                   name=name,
-                                   norm=norm, threshold=prof.threshold, exceeded=exc,
-                                   events=events, prof=prof, value=norm)
-                continue
-            pipe = self._pipes[name]
-            pipe.residual.frozen = m.fault
-            value = pipe.update(sample)
-            stats[name] = value
-            if not pipe.active:
-                inactive[name] = pipe.inactive_reason
-            holds = pipe.active and prof.holds(value)
-            exceeded[name] = np.full(3, holds) if prof.scalar else value > prof.threshold
-            self._step_machine(m, step, any_exceeded=holds, holds=holds,
-                               counts_for_clear=in_domain and pipe.active and not holds,
-                               name=name, norm=norm, threshold=default.threshold,
-                               exceeded=dflt_exc, events=events, prof=prof, value=value)
-
-        # Out-of-domain machine: "exceeded" means out of domain.
-        self._ood_run = 0 if in_domain else self._ood_run + 1
-        ood_events = events if self.thresholds.out_of_domain_events == "fault" else []
-        self._step_machine(self._machines[OUT_OF_DOMAIN], step, any_exceeded=not in_domain,
-                           holds=self._ood_run >= self.thresholds.out_of_domain_samples,
-                           counts_for_clear=in_domain, name=OUT_OF_DOMAIN, norm=norm,
-                           threshold=default.threshold, exceeded=dflt_exc,
-                           events=ood_events, prof=None, value=domain_mass)
-
-        self._last = _Last(step=step, norm=norm.copy(), exceeded=exceeded)
-        level_, message = self._status(norm, in_domain, stats, inactive)
+        dflt_exc = norm > self.thresholds.default.threshold
+        for name, p in self._profiles.items():
+            stats[name], exceeded[name] = p.update(step, norm, in_domain,
+                                                   settled or not p.norm_error_profile,
+                                                   dflt_exc, events)
+            if not p.chain.active:
+                inactive[name] = p.chain.reason
+        self._update_out_of_domain(step, in_domain, norm, dflt_exc, domain_mass, events)
+        self._last_step = step
+        self._last_norm = norm.copy()
+        self._last_exceeded = exceeded
+        level_, message = detector_status(self, norm, in_domain, stats, inactive)
         return DetectorOutput(step=step, norm_error=norm, exceeded=exceeded, events=events,
-                              in_domain=in_domain, window_full=self._window.full,
+                              in_domain=in_domain, window_full=self.window_full,
                               active_faults=self.active_faults(), level=level_,
                               message=message, statistics=stats, inactive=inactive,
                               warnings=self.warnings())
+
+    def _update_out_of_domain(self, step, in_domain, norm, dflt_exc, domain_mass, events):
+        th = self.thresholds
+        self.out_of_domain_run = 0 if in_domain else self.out_of_domain_run + 1
+        m = self._ood
+        kind = m.update(step, streak=not in_domain,
+                        holds=self.out_of_domain_run >= th.out_of_domain_samples,
+                        counts=in_domain)
+        if kind is not None and th.out_of_domain_events == "fault":
+            detail = self._ood_detail(domain_mass, m.fault_first_step)
+            if kind == CLEAR:
+                detail = _cleared_detail(detail, m.clear_samples)
+            events.append(_event(kind, OUT_OF_DOMAIN, step, norm, th.default.threshold,
+                                 dflt_exc, m.fault_first_step, detail))
+
+    def _ood_detail(self, value, first) -> tuple[float, float, str]:
+        lvl = self.thresholds.out_of_domain_level
+        how = (f"activation mass below {lvl:g} of its training median" if lvl is not None
+               else "estimator in_domain false")
+        return ((0.0 if value is None else float(value)), (lvl or 0.0),
+                f"state outside the trained domain since step {first} ({how})")
 
     def _new_segment(self, step: int) -> None:
         """A break in the steps (or the first sample): observations start over."""
         self.segments += 1
         if self.segments == 1:
             return
-        self._window.reset()
-        for pipe in self._pipes.values():
-            pipe.reset()
-        self._ood_run = 0
-        for m in self._machines.values():
-            m.run_start = None
+        for chain in self._chains:
+            chain.reset()
+        self.out_of_domain_run = 0
+        for _, m in self._machines():
+            m.streak_start = None
         self._refill_until = step + self.thresholds.window - 1
-
-    def _detail(self, name, prof, value, step, first) -> tuple[float, float, str]:
-        if name == OUT_OF_DOMAIN:
-            lvl = self.thresholds.out_of_domain_level
-            how = (f"activation mass below {lvl:g} of its training median" if lvl is not None
-                   else "estimator in_domain false")
-            return ((0.0 if value is None else float(value)), (lvl or 0.0),
-                    f"state outside the trained domain since step {first} ({how})")
-        if prof.scalar:
-            return (float(value), float(prof.threshold),
-                    f"{prof.kind} {float(value):.2f} > {prof.threshold:.2f}")
-        ratio = np.asarray(value) / prof.threshold
-        axes = ",".join(a for a, r in zip("xyz", ratio) if r > 1) or "-"
-        return (float(ratio.max()), 1.0,
-                f"{prof.kind} over threshold on {axes} (max ratio {ratio.max():.2f})")
-
-    def _step_machine(self, m: _Machine, step: int, *, any_exceeded: bool, holds: bool,
-                      counts_for_clear: bool, name: str, norm, threshold, exceeded,
-                      events: list, prof=None, value=None) -> None:
-        # Track the uninterrupted run of samples where any axis exceeded.
-        if any_exceeded:
-            if m.run_start is None:
-                m.run_start = step
-        else:
-            m.run_start = None
-
-        if not m.fault:
-            if holds:
-                m.fault = True
-                m.clear_count = 0
-                m.fault_first_step = m.run_start if m.run_start is not None else step
-                events.append(self._event("DETECTED", name, step, norm, threshold, exceeded,
-                                          m.fault_first_step,
-                                          self._detail(name, prof, value, step,
-                                                       m.fault_first_step)))
-            return
-        # In FAULT: hysteresis on clearing.
-        m.clear_count = m.clear_count + 1 if counts_for_clear else 0
-        if not self.latch and m.clear_count >= m.clear_samples:
-            m.fault = False
-            m.clear_count = 0
-            st, th, _ = self._detail(name, prof, value, step, m.fault_first_step)
-            events.append(self._event("CLEARED", name, step, norm, threshold, exceeded,
-                                      m.fault_first_step,
-                                      (st, th, f"back to normal for {m.clear_samples} "
-                                               f"samples")))
-
-    @staticmethod
-    def _event(kind, name, step, norm, threshold, exceeded, first,
-               detail=(0.0, 0.0, "")) -> DetectionEvent:
-        return DetectionEvent(kind=kind, profile=name, step=int(step),
-                              norm_error=np.array(norm, dtype=float),
-                              threshold=np.array(threshold, dtype=float),
-                              exceeded=np.array(exceeded, dtype=bool),
-                              first_exceeded_step=int(first), statistic=float(detail[0]),
-                              statistic_threshold=float(detail[1]), detail=str(detail[2]))
-
-    def _status(self, norm: np.ndarray, in_domain: bool, stats=None,
-                inactive=None) -> tuple[int, str]:
-        active = self.active_faults()
-        if [a for a in active if a != OUT_OF_DOMAIN]:
-            return ERROR, "fault: " + ", ".join(active)
-        if active or self.warnings():
-            return WARN, (f"out of the trained domain (episode since step "
-                          f"{self._machines[OUT_OF_DOMAIN].fault_first_step}): the model "
-                          f"does not apply here")
-        default_t = self.thresholds.default.threshold
-        near = [a for a, (n, t) in zip("xyz", zip(norm, default_t))
-                if n > self.warn_fraction * t]
-        parts = []
-        warn = False
-        if near:
-            warn = True
-            parts.append(f"norm error above {self.warn_fraction:g} of default threshold "
-                         f"on {','.join(near)}")
-        for name, value in (stats or {}).items():
-            prof = self.thresholds.profiles[name]
-            if not prof.paper and prof.scalar and value is not None \
-                    and value > self.warn_fraction * prof.threshold:
-                warn = True
-                parts.append(f"{name} statistic above {self.warn_fraction:g} of its "
-                             f"threshold")
-        for name, why in (inactive or {}).items():
-            # the first loop of a run is normal start-up; any other pause is a warning
-            warn = warn or not why.startswith("waiting for one full loop")
-            parts.append(f"{name} paused: {why}")
-        if not in_domain:
-            warn = True
-            parts.append(f"out of domain ({self._ood_run}/"
-                         f"{self.thresholds.out_of_domain_samples} samples)")
-        if parts:
-            return (WARN if warn else OK), "; ".join(parts)
-        return OK, "ok" if self._window.full else "ok (norm-error window filling)"
 
     # ------------------------------------------------------------------ reset
     def reset(self, step: int | None = None, reset_window: bool = False) -> list[DetectionEvent]:
@@ -441,100 +513,114 @@ class FaultDetector:
         updated step) with the last norm error.  Clear counters are zeroed.
 
         Nothing else is reset unless asked: the norm-error window, the
-        out-of-domain run counter and the exceeded-run tracking are
-        observations of the data and are kept, so a fault whose rule still
-        holds is DETECTED again on the next update (with its true
-        first_exceeded_step).  ``reset_window=True`` also empties the norm-error
-        window and the run counters (a fresh start, e.g. after re-homing).
+        out-of-domain counter and the streaks are observations of the data and
+        are kept, so a fault whose rule still holds is DETECTED again on the next
+        update (with its true first_exceeded_step).  ``reset_window=True`` also
+        empties every chain and the counters (a fresh start, e.g. after re-homing).
         """
-        at = self._last.step if step is None else _check_int(step, "step", -(2**63))
+        at = (-1 if self._last_step is None else self._last_step) if step is None \
+            else check_int(step, "step", -(2**63))
         events = []
-        default = self.thresholds.default
         warn_only = self.thresholds.out_of_domain_events != "fault"
-        for name, m in self._machines.items():
+        dflt = self._last_exceeded.get(DEFAULT_PROFILE, np.zeros(3, bool))
+        for name, m in self._machines():
             if m.fault and not (warn_only and name == OUT_OF_DOMAIN):
-                if name == OUT_OF_DOMAIN or not self.thresholds.profiles[name].paper:
-                    thr = default.threshold
-                    exc = self._last.exceeded.get(DEFAULT_PROFILE, np.zeros(3, bool))
+                p = self._profiles.get(name)
+                if p is not None and p.norm_error_profile:
+                    thr, exc = p.event_values(
+                        self._last_exceeded.get(name, np.zeros(3, bool)), dflt)
                 else:
-                    thr = self.thresholds.profiles[name].threshold
-                    exc = self._last.exceeded.get(name, np.zeros(3, bool))
-                events.append(self._event("CLEARED", name, at, self._last.norm, thr, exc,
-                                          m.fault_first_step))
-            m.fault = False
-            m.clear_count = 0
+                    thr, exc = self.thresholds.default.threshold, dflt
+                events.append(_event(CLEAR, name, at, self._last_norm, thr, exc,
+                                     m.fault_first_step, (0.0, 0.0, "")))
+            m.acknowledge()
             if reset_window:
-                m.run_start = None
+                m.streak_start = None
         if reset_window:
-            self._window.reset()
-            self._ood_run = 0
-            for pipe in self._pipes.values():
-                pipe.reset()
+            for chain in self._chains:
+                chain.reset()
+            self.out_of_domain_run = 0
         return events
 
+    # ------------------------------------------------------------------ run
+    def run(self, error, *, steps=None, in_domain=None, one_step=None, one_step_valid=None,
+            u=None, tip=None, domain_mass=None) -> DetectorRun:
+        """A whole run offline: the events, norm error and statistics that :meth:`update`
+        over its rows would give a detector fresh from construction (this detector's
+        own state is not used or changed).
 
-def run_detector(thresholds: Thresholds, errors, in_domain=None, steps=None, *,
-                 clear_samples: int = 10, latch: bool = False,
-                 warn_fraction: float = 0.8, one_step=None, one_step_valid=None, u=None,
-                 tip=None, domain_mass=None,
-                 statistics: dict | None = None) -> tuple[np.ndarray, list[DetectionEvent]]:
-    """Run :class:`FaultDetector` over a whole run offline, sample by sample (the same
-    code path as the monitor node).
+        error: (n, 3) Eq. 6 errors (metres); steps: (n,) ints (None: 0..n-1); in_domain:
+        (n,) bools (None: all in domain); one_step (n, 3), one_step_valid (n,), u (n, 2),
+        tip (n, 3), domain_mass (n,): None when not available.
+        """
+        inp = RunInputs.of(error, steps=steps, in_domain=in_domain, one_step=one_step,
+                           one_step_valid=one_step_valid, u=u, tip=tip,
+                           domain_mass=domain_mass)
+        th, n = self.thresholds, len(inp)
+        level = th.out_of_domain_level
+        if level is not None and inp.domain_mass is not None and \
+                not np.all(np.isfinite(inp.domain_mass)):
+            k = int(np.flatnonzero(~np.isfinite(inp.domain_mass))[0])
+            raise ValueError(f"domain_mass must be finite, got {inp.domain_mass[k]!r} "
+                             f"at row {k}")
+        norm_chain, profiles, ood = self._build()
+        seq_names = th.sequential_names()
+        if n == 0:
+            return DetectorRun(np.empty((0, 3)), [],
+                               {name: np.zeros(0) for name in seq_names})
+        st = inp.steps
+        segs = segments(st)
+        seg0 = segment_starts(st)
+        dom = inp.in_domain
+        if level is not None and inp.domain_mass is not None:
+            dom = inp.domain_mass >= level
+        parts = []
+        for a, b in segs:
+            norm_chain.reset()
+            parts.append(norm_chain.series(inp.rows(a, b))[0])
+        norm = np.concatenate(parts)
+        settled = np.ones(n, dtype=bool)
+        for a, b in segs[1:]:
+            settled[a:b] = st[a:b] >= st[a] + th.window - 1
+        dflt_exc = norm > th.default.threshold
+        st_list = st.tolist()
+        order = {name: i for i, name in enumerate(self._names)}
+        tagged: list = []
+        stats: dict = {}
 
-    errors: (n, 3) estimation errors (metres); in_domain: (n,) bools or None
-    (= all in domain); steps: (n,) ints or None (= 0..n-1); one_step (n, 3),
-    one_step_valid (n,), u (n, 2), tip (n, 3), domain_mass (n,): for sequential
-    profiles and a calibrated out-of-domain level (None: not available).
-    statistics: a dict to fill with each sequential profile's statistic series
-    (n,) (0 where inactive).
-    Returns (norm error (n, 3), all events in order).
-    """
-    E = np.asarray(errors, dtype=float)
-    if E.ndim != 2 or E.shape[1] != 3:
-        raise ValueError(f"errors must have shape (n, 3), got {E.shape}")
-    n = E.shape[0]
-    if in_domain is None:
-        dom = np.ones(n, dtype=bool)
-    else:
-        dom = np.asarray(in_domain)
-        if dom.shape != (n,) or dom.dtype != bool:
-            raise ValueError(f"in_domain must be a bool array of shape ({n},), "
-                             f"got {dom.dtype} {dom.shape}")
-    if steps is None:
-        st = np.arange(n)
-    else:
-        st = np.asarray(steps)
-        if st.shape != (n,) or not np.issubdtype(st.dtype, np.integer):
-            raise ValueError(f"steps must be an integer array of shape ({n},), "
-                             f"got {st.dtype} {st.shape}")
-    det = FaultDetector(thresholds, clear_samples=clear_samples, latch=latch,
-                        warn_fraction=warn_fraction)
-    seq = thresholds.sequential_names()
-    if statistics is not None:
-        for name in seq:
-            statistics[name] = np.zeros(n)
-    norm = np.empty((n, 3))
-    events: list[DetectionEvent] = []
-    stream(det, range(n), st, E, dom, one_step, one_step_valid, u, tip, domain_mass, norm,
-           events, statistics, seq)
-    return norm, events
+        def emit(name, machine, trans, streak, thr, exc, detail_at):
+            first = -1
+            for kind, k in trans:
+                if kind == DETECT:
+                    r = streak_start(streak, k, int(seg0[k]))
+                    first = st_list[k] if r is None else st_list[r]
+                    detail = detail_at(k, first)
+                else:
+                    detail = _cleared_detail(detail_at(k, first), machine.clear_samples)
+                tagged.append((k, order.get(name, len(order)),
+                               _event(kind, name, st_list[k], norm[k], thr, exc[k], first,
+                                      detail)))
 
-
-def stream(det: FaultDetector, rows, st, E, dom, one_step, one_step_valid, u, tip,
-           domain_mass, norm, events: list, statistics, seq) -> None:
-    """det.update over the given rows of run arrays (None = input not available), writing
-    norm[k], appending the events and filling statistics[name][k] for the sequential
-    profiles ``seq`` (0 where inactive); shared by run_detector and the fast pass."""
-    for k in rows:
-        out = det.update(int(st[k]), E[k], bool(dom[k]),
-                         one_step=None if one_step is None else one_step[k],
-                         one_step_valid=False if one_step_valid is None
-                         else bool(one_step_valid[k]),
-                         u=None if u is None else u[k], tip=None if tip is None else tip[k],
-                         domain_mass=None if domain_mass is None else domain_mass[k])
-        norm[k] = out.norm_error
-        events.extend(out.events)
-        if statistics is not None:
-            for name in seq:
-                v = out.statistics[name]
-                statistics[name][k] = 0.0 if name in out.inactive else float(np.max(v))
+        for name, p in profiles.items():
+            if p.norm_error_profile:
+                values, active, holds, streak, exc, trans = p.series(
+                    inp, segs, dom, settled, values=norm)
+            else:
+                values, active, holds, streak, exc, trans = p.series(
+                    inp, segs, dom, np.ones(n, dtype=bool))
+                v = values if values.ndim == 1 else values.max(axis=1)
+                stats[name] = np.where(active, v, 0.0)
+            thr, ev_exc = p.event_values(exc, dflt_exc)
+            emit(name, p.machine, trans, streak, thr, ev_exc,
+                 lambda k, first, p=p, values=values: p.detail(values[k], first))
+        if th.out_of_domain_events == "fault":
+            out = ~dom
+            idx = np.arange(n)
+            last_in = np.maximum.accumulate(np.where(dom, idx, -1))
+            run_len = idx - np.maximum(last_in, seg0 - 1)
+            trans = ood.transitions(run_len >= th.out_of_domain_samples, dom)
+            dm = inp.domain_mass
+            emit(OUT_OF_DOMAIN, ood, trans, out, th.default.threshold, dflt_exc,
+                 lambda k, first: self._ood_detail(None if dm is None else dm[k], first))
+        tagged.sort(key=lambda t: (t[0], t[1]))
+        return DetectorRun(norm, [t[2] for t in tagged], stats)

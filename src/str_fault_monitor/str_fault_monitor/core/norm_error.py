@@ -13,12 +13,12 @@ norm[k] <= norm[W-1], since the partial sum only grows by non-negative terms.
 
 Units are those of the error (metres for the tip position).
 
-Two implementations of the same definition:
-
-* :class:`NormErrorWindow` -- streaming, O(1) per sample (ring buffer of |e|
-  plus a running sum, recomputed exactly every W samples so floating-point
-  drift cannot accumulate over long runs);
-* :func:`norm_error_series` -- offline, whole (n, axes) array at once.
+:class:`NormErrorWindow` computes it with two faces that give the same numbers bit for
+bit: :meth:`~NormErrorWindow.update` (one sample, O(1)) and
+:meth:`~NormErrorWindow.series` (a block of samples, vectorised).  Both keep a ring
+buffer of the last W values of |e| and their running sum (add the new value, subtract
+the one that leaves, clamp at 0), recomputed exactly from the buffer every W samples so
+that rounding cannot accumulate over long runs.
 
 Pure numpy; no ROS imports.
 """
@@ -28,6 +28,8 @@ from __future__ import annotations
 import numbers
 
 import numpy as np
+
+from str_driver.segments import segments
 
 DEFAULT_WINDOW = 120
 """Window length W in samples (the paper's "maximum of 120 steps")."""
@@ -42,16 +44,27 @@ def validate_window(window) -> int:
     return int(window)
 
 
+def check_errors(errors, axes: int | None = None) -> np.ndarray:
+    """``errors`` as a finite (n, axes) float array, or ValueError naming the first bad
+    value."""
+    E = np.asarray(errors, dtype=float)
+    if E.ndim != 2:
+        raise ValueError(f"errors must be a 2-D array (n, axes), got shape {E.shape}")
+    if axes is not None and E.shape[1] != axes:
+        raise ValueError(f"errors must have shape (n, {axes}), got {E.shape}")
+    if not np.all(np.isfinite(E)):
+        bad = np.argwhere(~np.isfinite(E))[0]
+        raise ValueError(f"errors must be finite; first bad value at row {bad[0]}, "
+                         f"column {bad[1]}")
+    return E
+
+
 class NormErrorWindow:
-    """Streaming norm error, one sample at a time.
+    """The norm error of a stream (module docstring), one sample or one block at a time.
 
-    ``push(e[k])`` returns ``norm[k]`` as defined in the module docstring.
-
-    Implementation: ``_buf`` is a ring buffer holding the last W values of |e|
-    (zeros before they are filled, which is exactly what makes the first-window
-    rise come out of the same formula); ``_sum`` is their running sum.  Every W
-    pushes the sum is recomputed from the buffer (O(W) once per W samples, so
-    still O(1) amortised) to remove rounding drift of the add/subtract updates.
+    Invariant between calls: ``_buf[c % W]`` holds |e| of the sample counted c for the
+    last W counts (zeros where nothing was pushed yet, which is what makes the
+    first-window rise come out of the same formula) and ``_sum`` is their running sum.
     """
 
     def __init__(self, window: int = DEFAULT_WINDOW, axes: int = 3):
@@ -74,27 +87,27 @@ class NormErrorWindow:
 
     @property
     def count(self) -> int:
-        """Number of samples pushed since construction or the last :meth:`reset`."""
+        """Number of samples taken since construction or the last :meth:`reset`."""
         return self._count
 
     @property
     def full(self) -> bool:
-        """True once W samples have been pushed (the initial rise is over)."""
+        """True once W samples have been taken (the initial rise is over)."""
         return self._count >= self._window
 
     @property
     def value(self) -> np.ndarray:
-        """Current norm error (copy); zeros before the first push."""
+        """Current norm error (copy); zeros before the first sample."""
         return self._sum / self._window
 
     def reset(self) -> None:
-        """Forget all samples; the next push starts a new initial rise."""
+        """Forget all samples; the next one starts a new initial rise."""
         self._buf.fill(0.0)
         self._sum.fill(0.0)
         self._count = 0
 
-    def push(self, err) -> np.ndarray:
-        """Add error sample e[k] (shape (axes,), finite) and return norm[k] (axes,)."""
+    def update(self, err) -> np.ndarray:
+        """Take error sample e[k] (shape (axes,), finite) and return norm[k] (axes,)."""
         e = np.asarray(err, dtype=float)
         if e.shape != (self._axes,):
             raise ValueError(
@@ -114,30 +127,48 @@ class NormErrorWindow:
             np.maximum(self._sum, 0.0, out=self._sum)
         return self._sum / self._window
 
+    def series(self, errors) -> np.ndarray:
+        """:meth:`update` over every row of ``errors`` (n, axes), vectorised: returns the
+        (n, axes) norm errors and leaves the window as the last update would."""
+        E = check_errors(errors, self._axes)
+        n, W, c0 = E.shape[0], self._window, self._count
+        if n == 0:
+            return np.empty((0, self._axes))
+        # ext[j] = |e| of count c0 - W + j: the buffer in count order, then the block
+        prev = self._buf[(c0 - W + np.arange(W)) % W]
+        ext = np.ascontiguousarray(np.vstack([prev, np.abs(E)]))
+        sums = np.empty((n, self._axes))
+        s = self._sum.copy()
+        lo = 0
+        while lo < n:
+            hi = min(n, lo + W - (c0 + lo) % W)            # up to the next multiple of W
+            d = ext[W + lo:W + hi] - ext[lo:hi]             # a - buf[i]
+            cs = np.cumsum(np.vstack([s, d]), axis=0)[1:]   # s += d, in order
+            if (cs < 0).any():                              # the clamp acts: row by row
+                cur = s.copy()
+                for i in range(d.shape[0]):
+                    cur += d[i]
+                    np.maximum(cur, 0.0, out=cur)
+                    cs[i] = cur
+            if (c0 + hi) % W == 0:                          # exact resum of the buffer
+                cs[-1] = ext[hi:W + hi].sum(axis=0)
+            sums[lo:hi] = cs
+            s = cs[-1].copy()
+            lo = hi
+        idx = (c0 + np.arange(max(0, n - W), n)) % W
+        self._buf[idx] = ext[W + max(0, n - W):]
+        self._sum = s
+        self._count = c0 + n
+        return sums / W
 
-def norm_error_series(errors, window: int = DEFAULT_WINDOW) -> np.ndarray:
-    """Offline norm error of a whole run.
 
-    ``errors``: (n, axes) finite array, row k = e[k].  Returns (n, axes) with
-    row k = norm[k] (definition in the module docstring).  n = 0 is allowed.
-    Computed as a direct (exact, O(n*W)) convolution of |e| with a box of
-    length W, truncated to the first n outputs (the zero-padded start gives the
-    first-window rise).
-    """
+def norm_error_series(errors, window: int = DEFAULT_WINDOW, steps=None) -> np.ndarray:
+    """Norm error (n, axes) of a whole run of errors (n, axes), the window starting over
+    at every break of ``steps`` (:func:`str_driver.segments.segments`; None: no break).
+    The same numbers as a :class:`NormErrorWindow` taking the samples one by one."""
     w = validate_window(window)
-    E = np.asarray(errors, dtype=float)
-    if E.ndim != 2:
-        raise ValueError(f"errors must be a 2-D array (n, axes), got shape {E.shape}")
-    if not np.all(np.isfinite(E)):
-        bad = np.argwhere(~np.isfinite(E))[0]
-        raise ValueError(f"errors must be finite; first bad value at row {bad[0]}, "
-                         f"column {bad[1]}")
-    n, axes = E.shape
-    out = np.empty((n, axes))
-    if n == 0:
-        return out
-    box = np.ones(w)
-    A = np.abs(E)
-    for a in range(axes):
-        out[:, a] = np.convolve(A[:, a], box)[:n]
-    return out / w
+    E = check_errors(errors)
+    if steps is None or E.shape[0] == 0:
+        return NormErrorWindow(w, E.shape[1]).series(E)
+    return np.concatenate([NormErrorWindow(w, E.shape[1]).series(E[a:b])
+                           for a, b in segments(steps)])

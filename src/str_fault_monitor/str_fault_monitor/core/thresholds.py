@@ -17,7 +17,7 @@ File format (lengths in metres, like the residuals; format_version 1 or 2)::
         rule: any               # any | all   (optional, default any)
         description: ...        # optional free text
         detection_time_s: null  # optional, >= 0 (seconds), e.g. from calibration
-      fast:                     # a sequential profile (sequential.py)
+      fast:                     # a sequential profile (residuals.py, statistics.py)
         residual: {kind: loop, base: one_step, loop_length: 120, input_tolerance: 0.5,
                    warmup: 20}
         statistic: {kind: glr, window: 10, mean: [..3], whitening: [[..3], [..3], [..3]]}
@@ -27,8 +27,9 @@ File format (lengths in metres, like the residuals; format_version 1 or 2)::
       weight: {...}             # optional named profiles, one per fault (Table I)
     provenance: {...}           # optional free-form mapping (weights file, bags, ...)
 
-A profile without ``residual`` / ``statistic`` is the paper's: residual ``estimate``,
-statistic ``norm_error`` with the file's ``window``; its ``threshold`` is per axis.
+A profile without ``residual`` / ``statistic`` is a norm-error profile (the paper's):
+residual ``estimate``, statistic ``norm_error`` with the file's ``window``; its
+``threshold`` is per axis.
 
 Rules (statistic s against threshold t, strict >):
 
@@ -59,7 +60,8 @@ import yaml
 from str_driver.fsutil import atomic_write
 
 from .norm_error import DEFAULT_WINDOW
-from .sequential import MAX_STAT_WINDOW, ResidualSpec, StatisticSpec
+from .residuals import ResidualSpec
+from .statistics import MAX_STAT_WINDOW, StatisticSpec
 
 FORMAT_VERSION = 2
 FORMAT_VERSIONS = (1, 2)
@@ -128,6 +130,13 @@ def _check_scalar_threshold(value, where: str) -> float:
     return float(value)
 
 
+def rule_holds(exceeded, rule: str = "any"):
+    """The any / all rule over the last axis of ``exceeded`` (bool (..., 3)): True where
+    at least one axis (``any``) or every axis (``all``) exceeded its threshold."""
+    exc = np.asarray(exceeded, dtype=bool)
+    return exc.any(axis=-1) if rule == "any" else exc.all(axis=-1)
+
+
 # ----------------------------------------------------------------------------- data model
 @dataclass
 class Profile:
@@ -181,8 +190,9 @@ class Profile:
             self.detection_time_s = float(t)
 
     @property
-    def paper(self) -> bool:
-        """True for the paper's profile (estimate residual, norm error of the file window)."""
+    def norm_error_profile(self) -> bool:
+        """True for a norm-error profile, the paper's (estimate residual, norm error of the
+        file window, per-axis threshold)."""
         return self.residual is None and self.statistic is None
 
     @property
@@ -200,8 +210,7 @@ class Profile:
         """True when the rule holds for the statistic ``value`` (strict >)."""
         if self.scalar:
             return bool(float(value) > self.threshold)
-        exceeded = np.asarray(value) > self.threshold
-        return bool(exceeded.any() if self.rule == "any" else exceeded.all())
+        return bool(rule_holds(np.asarray(value) > self.threshold, self.rule))
 
     def score(self, value) -> float:
         """statistic / threshold (largest axis ratio for per-axis statistics)."""
@@ -239,7 +248,7 @@ class Thresholds:
                                       f"for its own events), cannot be defined")
         if DEFAULT_PROFILE not in self.profiles:
             raise ThresholdsError(f"profiles.{DEFAULT_PROFILE}: required profile is missing")
-        if not self.profiles[DEFAULT_PROFILE].paper:
+        if not self.profiles[DEFAULT_PROFILE].norm_error_profile:
             raise ThresholdsError(f"profiles.{DEFAULT_PROFILE}: must be the paper's profile "
                                   f"(no residual/statistic keys)")
         if len(self.profiles) > MAX_PROFILES:
@@ -275,8 +284,8 @@ class Thresholds:
         return [DEFAULT_PROFILE] + [n for n in self.profiles if n != DEFAULT_PROFILE]
 
     def sequential_names(self) -> list[str]:
-        """Profiles that are not the paper's (their own residual or statistic)."""
-        return [n for n in self.names() if not self.profiles[n].paper]
+        """Profiles that are not norm-error profiles (their own residual or statistic)."""
+        return [n for n in self.names() if not self.profiles[n].norm_error_profile]
 
 
 # ----------------------------------------------------------------------------- loading
@@ -380,7 +389,7 @@ def _from_dict(data) -> Thresholds:
     if DEFAULT_PROFILE not in raw:
         raise ThresholdsError(f"profiles.{DEFAULT_PROFILE}: required profile is missing")
     profiles = {name: _profile(name, body) for name, body in raw.items()}
-    if not profiles[DEFAULT_PROFILE].paper:
+    if not profiles[DEFAULT_PROFILE].norm_error_profile:
         raise ThresholdsError(f"profiles.{DEFAULT_PROFILE}: must be the paper's profile "
                               f"(no residual/statistic keys)")
     prov = data.get("provenance", {})
@@ -492,7 +501,7 @@ def thresholds_to_dict(th: Thresholds) -> dict:
     for name in th.names():
         p = th.profiles[name]
         body: dict[str, Any] = {}
-        if not p.paper:
+        if not p.norm_error_profile:
             body["residual"] = _flow_all(p.residual.as_dict())
             body["statistic"] = _flow_all(p.statistic.as_dict())
         body["threshold"] = float(p.threshold) if p.scalar else \

@@ -29,11 +29,10 @@ import numpy as np
 from ..core.calibration import (DEFAULT_RISE_FRACTION, analyze_fault_trials,
                                 calibrate_default, calibrate_sequential_threshold, ood_level,
                                 whitening)
-from ..core.detector import DETECTED
-from ..core.fastdetect import run_detector_fast
+from ..core.detector import DETECTED, FaultDetector
 from ..core.norm_error import norm_error_series
-from ..core.sequential import (DEFAULT_GLR_WINDOW, ResidualSpec, StatisticSpec,
-                               residual_series, samples_of)
+from ..core.residuals import ResidualSpec, RunInputs, residual_series
+from ..core.statistics import DEFAULT_GLR_WINDOW, StatisticSpec, statistic_series
 from ..core.thresholds import DEFAULT_PROFILE, Profile, Thresholds
 from . import provenance
 from .evaluation import norm_of_run
@@ -43,7 +42,7 @@ from .runs import (FAULT_LABELS, MAX_OUT_OF_DOMAIN_FRACTION, BagRun, OfflineErro
 PAPER_RISE_FRACTION = 0.05     # "at the beginning of the constant growth"
 DEFAULT_FALSE_ALARM_RATE = "1/100h"
 DEFAULT_OOD_FACTOR = 0.5
-GLR_MIN_WINDOW = 2   # a shift must last 2 samples (sequential.py: single-sample glitches)
+GLR_MIN_WINDOW = 2   # a shift must last 2 samples (statistics.py: single-sample glitches)
 TOOL = "calibrate"
 # name -> (residual kind, loop base, statistic kind, description)
 SEQUENTIAL_PRESETS = {
@@ -72,10 +71,9 @@ def parse_sequential(text: str) -> list[str]:
     return names
 
 
-def run_samples(run):
-    """The run's samples as the sequential residuals take them."""
-    return samples_of(run.steps, run.tip_error, run.tip_one_step, run.one_step_valid,
-                      run.u, run.tip)
+def run_inputs(run) -> RunInputs:
+    """The run's arrays as the residuals and the detector take them."""
+    return RunInputs.of(run.tip_error, **run.detector_inputs())
 
 
 def sequential_profile(name: str, runs, ts: float, rate: float, loop_length: int,
@@ -85,14 +83,14 @@ def sequential_profile(name: str, runs, ts: float, rate: float, loop_length: int
     hour); the rate it was designed for goes into the profile's ``false_alarm``."""
     rkind, base, skind, text = SEQUENTIAL_PRESETS[name]
     rspec = ResidualSpec(rkind, base, loop_length) if rkind == "loop" else ResidualSpec(rkind)
-    res = [residual_series(rspec, run_samples(r)) for r in runs]
-    mu, A, used = whitening(res)
+    inputs = [run_inputs(r) for r in runs]
+    res = [residual_series(rspec, inp) for inp in inputs]
+    mu, A, used = whitening([np.where(act[:, None], R, np.nan) for R, act in res])
     m0 = GLR_MIN_WINDOW if skind == "glr" else 1
     sspec = StatisticSpec(skind, window=glr_window, min_window=m0, mean=tuple(mu),
                           whitening=tuple(map(tuple, A)))
-    stat = sspec.make()
-    series = [stat.batch(R) for R in res]
-    active = [s[np.all(np.isfinite(R), axis=1)] for s, R in zip(series, res)]
+    active = [statistic_series(sspec, R, act, inp.steps)[act]
+              for (R, act), inp in zip(res, inputs)]
     cal = calibrate_sequential_threshold(active, skind, sspec.window, ts, rate,
                                          min_window=m0)
     fa = cal.as_dict()
@@ -213,7 +211,7 @@ def measure_false_alarms(th: Thresholds, runs, seq_names) -> tuple[list, float]:
     hours = sum(r.samples * r.ts for r in runs) / 3600.0
     counts = {n: 0 for n in th.names()}
     for run in runs:
-        _, events = run_detector_fast(th, run.tip_error, **run.detector_inputs())
+        events = FaultDetector(th).run(run.tip_error, **run.detector_inputs()).events
         hit = [e for e in events if e.code == DETECTED]
         for e in hit:
             counts[e.profile] = counts.get(e.profile, 0) + 1

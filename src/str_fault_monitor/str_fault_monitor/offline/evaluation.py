@@ -5,8 +5,8 @@ Definitions (row k of a run = TrunkState step ``steps[k]``; onset as in :mod:`.r
 
 * events: every :class:`~..core.detector.DetectionEvent` of the monitor (all profiles of
   the thresholds file plus ``out_of_domain``), computed by
-  :func:`~..core.fastdetect.run_detector_fast` (the same events as the per-sample
-  detector, tested on every committed bag).
+  :meth:`~..core.detector.FaultDetector.run` (the same events as the per-sample
+  detector).
 * false alarm: a DETECTED event (any profile, including ``out_of_domain``) at a step
   before the onset, or any DETECTED event in a run without a fault.
 * detection: the first DETECTED event (any profile) at a step >= onset.  In a run
@@ -33,8 +33,7 @@ import numpy as np
 from str_dl_estimator.weights import DLWeights
 
 from ..core.calibration import first_detection_step, paper_key
-from ..core.detector import DETECTED, DetectionEvent
-from ..core.fastdetect import run_detector_fast
+from ..core.detector import DETECTED, DetectionEvent, FaultDetector
 from ..core.norm_error import DEFAULT_WINDOW, norm_error_series, validate_window
 from ..core.thresholds import DEFAULT_PROFILE, OUT_OF_DOMAIN, Thresholds
 from .runs import FAULT_NAMES, BagRun, fault_name, run_estimator, run_segments
@@ -170,7 +169,7 @@ def _fd(norm, steps, threshold, onset_index, onset_step, ts, rule):
 
 def evaluate_run(run: BagRun, thresholds: Thresholds | None, clear_samples: int = 10,
                  latch: bool = False, window: int = DEFAULT_WINDOW) -> BagEvaluation:
-    """Monitor (run_detector) + detection / false-alarm bookkeeping for one BagRun.
+    """Monitor (FaultDetector.run) + detection / false-alarm bookkeeping for one BagRun.
 
     thresholds None: only the norm error (``window``), no events, nothing detected.
     With thresholds, their window is used.
@@ -179,12 +178,9 @@ def evaluate_run(run: BagRun, thresholds: Thresholds | None, clear_samples: int 
         norm, events = norm_of_run(run, window), []
         window = validate_window(window)
     else:
-        stats: dict = {}
-        # run_detector_fast: the same events / norm / statistics as run_detector (the
-        # monitor's per-sample code), vectorised up to the first sample a rule holds
-        norm, events = run_detector_fast(thresholds, run.tip_error,
-                                         clear_samples=clear_samples, latch=latch,
-                                         statistics=stats, **run.detector_inputs())
+        result = FaultDetector(thresholds, clear_samples=clear_samples, latch=latch).run(
+            run.tip_error, **run.detector_inputs())
+        norm, events, stats = result.norm_error, result.events, result.statistics
         window = thresholds.window
     ev = BagEvaluation(**{f.name: getattr(run, f.name) for f in dataclasses.fields(run)},
                        norm=norm, window=window, events=events, thresholds=thresholds)

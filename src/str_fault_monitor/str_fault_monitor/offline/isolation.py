@@ -21,7 +21,7 @@ from str_driver import bagio
 from str_driver.segments import segments
 
 from ..core import isolation
-from ..core.detector import run_detector
+from ..core.detector import FaultDetector
 from ..core.isolation import healthy_whitening
 from . import plots
 from .runs import fault_name, run_estimator
@@ -47,7 +47,7 @@ def bank_residuals(X, steps, weights) -> np.ndarray:
 def first_detection(bag, w: DLWeights, thresholds):
     """(step, profile) of the monitor's first DETECTED on the bag, or (None, None)."""
     run = run_estimator(bag, w)
-    _, events = run_detector(thresholds, run.tip_error, **run.detector_inputs())
+    events = FaultDetector(thresholds).run(run.tip_error, **run.detector_inputs()).events
     det = [e for e in events if e.kind == "DETECTED"]
     return (int(det[0].step), det[0].profile) if det else (None, None)
 
