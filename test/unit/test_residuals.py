@@ -202,8 +202,8 @@ def test_warmup_samples_are_never_a_reference():
 
 def test_reference_delay_and_freezing_drop_the_samples_around_a_detection():
     """A value becomes the reference only `reference_delay` samples after it arrived; if the
-    residual is frozen meanwhile it never does (bug B of the first review: the detection
-    sample used to become the healthy reference)."""
+    residual is frozen meanwhile it never does: the detection sample never becomes the
+    healthy reference."""
     L, D = 8, 3
     lr = loop_res("tip", L, warmup=0, reference_delay=D)
     base = np.zeros(3)

@@ -53,7 +53,7 @@ Pure numpy; no ROS imports.
 
 from __future__ import annotations
 
-import copy
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -154,6 +154,12 @@ def _cleared_detail(detail, clear_samples: int) -> tuple:
     return detail[0], detail[1], f"back to normal for {clear_samples} samples"
 
 
+@functools.lru_cache(maxsize=16)
+def _norm_error_specs(window: int) -> tuple[ResidualSpec, StatisticSpec]:
+    """The chain of the norm-error profiles: the Eq. 6 error, its norm error over W."""
+    return ResidualSpec("estimate"), StatisticSpec("norm_error", window=window)
+
+
 class Chain:
     """A residual source and the statistic of its residuals, with both faces."""
 
@@ -193,6 +199,12 @@ class Chain:
         self.reason = ""
         self.value = None
 
+    def copy(self) -> "Chain":
+        """An independent chain in the same state."""
+        c = Chain(self.residual.copy(), self.statistic.copy())
+        c.reason, c.value = self.reason, self.value
+        return c
+
 
 class ProfileDetector:
     """One profile: its chain (shared by the norm-error profiles), rule and machine."""
@@ -212,7 +224,8 @@ class ProfileDetector:
         prof = self.profile
         if self.norm_error_profile:
             exc = value > prof.threshold
-            return rule_holds(exc, prof.rule), exc, exc.any(axis=-1)
+            holds = rule_holds(exc, prof.rule)
+            return holds, exc, holds if prof.rule == "any" else exc.any(axis=-1)
         if prof.scalar:
             holds = active & (value > prof.threshold)
             exc = np.full(3, bool(holds)) if np.ndim(holds) == 0 else \
@@ -299,7 +312,7 @@ class ProfileDetector:
             H = b - a if not m.fault else 256
             while pos < b:
                 e = min(b, pos + H)
-                before = copy.deepcopy(chain)
+                before = None if pos == a else chain.copy()     # None: fresh (reset)
                 chain.residual.frozen = m.fault
                 v, act = chain.series(inp.rows(pos, e))
                 if values is None:
@@ -309,7 +322,10 @@ class ProfileDetector:
                 stop = e if k is None else pos + k + 1
                 values[pos:stop], active[pos:stop] = v[:stop - pos], act[:stop - pos]
                 if k is not None and stop < e:
-                    chain = self.chain = before
+                    if before is None:
+                        chain.reset()
+                    else:
+                        chain = self.chain = before
                     chain.residual.frozen = m.fault
                     chain.series(inp.rows(pos, stop))
                 kind = m.take(k, clear)
@@ -346,10 +362,13 @@ class FaultDetector:
             raise ValueError(f"warn_fraction must be in (0, 1], got {warn_fraction!r}")
         self.warn_fraction = wf
         self._names = thresholds.names()
+        self._norm_specs = _norm_error_specs(thresholds.window)
         self._norm_chain, self._profiles, self._ood = self._build()
         self._chains = [self._norm_chain] + [p.chain for p in self._profiles.values()
                                              if not p.norm_error_profile]
         self._following = [p for p in self._profiles.values() if p.chain.follows_fault]
+        self._machine_list = [(n, p.machine) for n, p in self._profiles.items()] + \
+            [(OUT_OF_DOMAIN, self._ood)]
         self.out_of_domain_run = 0        # consecutive out-of-domain samples
         self._last_step = None
         self._last_norm = np.zeros(3)
@@ -360,8 +379,7 @@ class FaultDetector:
     def _build(self):
         """Fresh chains, profiles and out-of-domain machine of these thresholds."""
         th = self.thresholds
-        norm_chain = Chain.of(ResidualSpec("estimate"), StatisticSpec("norm_error",
-                                                                      window=th.window))
+        norm_chain = Chain.of(self._norm_specs[0], self._norm_specs[1])
         profiles = {}
         for name in self._names:
             prof = th.profiles[name]
@@ -404,8 +422,7 @@ class FaultDetector:
         return self._ood if profile == OUT_OF_DOMAIN else self._profiles[profile].machine
 
     def _machines(self):
-        return [(n, p.machine) for n, p in self._profiles.items()] + [(OUT_OF_DOMAIN,
-                                                                        self._ood)]
+        return self._machine_list
 
     def active_faults(self) -> list[str]:
         """Profiles in FAULT (out_of_domain only when its episodes are fault events)."""
@@ -458,7 +475,7 @@ class FaultDetector:
             stats[name], exceeded[name] = p.update(step, norm, in_domain,
                                                    settled or not p.norm_error_profile,
                                                    dflt_exc, events)
-            if not p.chain.active:
+            if p.chain.reason:
                 inactive[name] = p.chain.reason
         self._update_out_of_domain(step, in_domain, norm, dflt_exc, domain_mass, events)
         self._last_step = step

@@ -100,6 +100,13 @@ class NormErrorWindow:
         """Current norm error (copy); zeros before the first sample."""
         return self._sum / self._window
 
+    def copy(self) -> "NormErrorWindow":
+        """An independent window in the same state."""
+        c = NormErrorWindow.__new__(NormErrorWindow)
+        c._window, c._axes, c._count = self._window, self._axes, self._count
+        c._buf, c._sum = self._buf.copy(), self._sum.copy()
+        return c
+
     def reset(self) -> None:
         """Forget all samples; the next one starts a new initial rise."""
         self._buf.fill(0.0)

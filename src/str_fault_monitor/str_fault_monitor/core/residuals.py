@@ -43,6 +43,7 @@ Pure numpy; no ROS imports.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -252,7 +253,12 @@ class DirectResidual:
     def reset(self) -> None:
         pass
 
+    def copy(self) -> "DirectResidual":
+        return copy.copy(self)
+
     def update(self, s: Sample):
+        if self.kind == "estimate":
+            return np.asarray(s.error, dtype=float), ""
         return _base_value(self.kind, s)
 
     def series(self, inp: RunInputs) -> tuple[np.ndarray, np.ndarray]:
@@ -292,6 +298,13 @@ class LoopResidual:
         self._first = None
         self._pending = []
         self.frozen = False
+
+    def copy(self) -> "LoopResidual":
+        """An independent residual in the same state."""
+        c = copy.copy(self)
+        c._r, c._u, c._step = self._r.copy(), self._u.copy(), self._step.copy()
+        c._pending = list(self._pending)
+        return c
 
     def reference_steps(self) -> np.ndarray:
         """(L,) the step each phase's stored reference came from (-1: none); a copy."""
@@ -347,8 +360,8 @@ class LoopResidual:
         st = np.asarray(inp.steps, dtype=np.int64)
         B, valid = _base_values(self.base, inp)
         U = np.zeros((n, 2)) if inp.u is None else np.asarray(inp.u, dtype=float)
-        restart = np.r_[self._last is not None and st[0] <= self._last,
-                        st[1:] <= st[:-1]]
+        restart = np.concatenate([[self._last is not None and st[0] <= self._last],
+                                  st[1:] <= st[:-1]])
         cuts = [0, *(np.flatnonzero(restart[1:]) + 1).tolist(), n]
         for a, b in zip(cuts[:-1], cuts[1:]):
             if restart[a]:
@@ -364,8 +377,8 @@ class LoopResidual:
         off = L + P
         ext_b = np.vstack([self._r, np.array([q[1] for q in self._pending]).reshape(P, 3), B])
         ext_u = np.vstack([self._u, np.array([q[2] for q in self._pending]).reshape(P, 2), U])
-        ext_step = np.r_[self._step, np.array([q[3] for q in self._pending], dtype=np.int64),
-                         st]
+        ext_step = np.concatenate([self._step, np.array([q[3] for q in self._pending],
+                                                        dtype=np.int64), st])
         phase_ext = ext_step % L
         stored = np.where(self._step >= 0, np.arange(L), -1)        # ext row per phase
         if self._first is None:
@@ -397,7 +410,7 @@ class LoopResidual:
         is a row before k}, else the reference stored before the piece.  Updates
         ``stored`` in place; returns (reference per row, ext rows still pending)."""
         n, L, delay = st.shape[0], self.L, self.delay
-        E = np.r_[np.arange(self.L, off), off + np.flatnonzero(elig)]
+        E = np.concatenate([np.arange(self.L, off), off + np.flatnonzero(elig)])
         m = E.size
         avail = np.full(m, n + 1, dtype=np.int64)        # the row at which E[i] is stored
         if m > delay:
@@ -415,11 +428,12 @@ class LoopResidual:
             hit = (pos >= 0) & (sk[pc] // (m + 1) == phase)
             ref = np.where(hit, E[o[pc]], ref)
             done = max(0, m - delay)                      # E[:done] stored by the end
-            if done:
-                last = np.full(L, -1, dtype=np.int64)
-                np.maximum.at(last, pe[:done], np.arange(done))   # the newest per phase
-                got = last >= 0
-                stored[got] = E[last[got]]
+            if done:                                      # the newest E[i < done] per phase
+                phases = np.arange(L)
+                pos = np.searchsorted(sk, phases * (m + 1) + done, side="left") - 1
+                pc = np.maximum(pos, 0)
+                got = (pos >= 0) & (sk[pc] // (m + 1) == phases)
+                stored[got] = E[o[pc[got]]]
             pending = E[done:].tolist()
         else:
             pending = []

@@ -39,6 +39,7 @@ Pure numpy; no ROS imports.
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 
@@ -59,7 +60,7 @@ MAX_GLR_WINDOW = 1_000             # samples; glr costs O(M) per sample
 def spans(flag) -> list[tuple[int, int]]:
     """[start, stop) row ranges of the consecutive True values of ``flag`` (n,)."""
     f = np.asarray(flag, dtype=bool).reshape(-1)
-    edges = np.flatnonzero(np.diff(np.r_[0, f.astype(np.int8), 0]))
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], f.astype(np.int8), [0]])))
     return list(zip(edges[::2].tolist(), edges[1::2].tolist()))
 
 
@@ -161,6 +162,12 @@ class NormErrorStatistic:
     def full(self) -> bool:
         return self._w.full
 
+    def copy(self) -> "NormErrorStatistic":
+        """An independent statistic in the same state."""
+        c = copy.copy(self)
+        c._w = self._w.copy()
+        return c
+
     def reset(self) -> None:
         self._w.reset()
 
@@ -205,6 +212,12 @@ class GLRStatistic:
 
     def reset(self) -> None:
         self._z = []
+
+    def copy(self) -> "GLRStatistic":
+        """An independent statistic in the same state."""
+        c = copy.copy(self)
+        c._z = list(self._z)
+        return c
 
     def update(self, r) -> float:
         if r is None:
@@ -280,6 +293,12 @@ class CUSUMStatistic:
 
     def reset(self) -> None:
         self._S.fill(0.0)
+
+    def copy(self) -> "CUSUMStatistic":
+        """An independent statistic in the same state."""
+        c = copy.copy(self)
+        c._S = self._S.copy()
+        return c
 
     def update(self, r) -> float:
         if r is None:

@@ -130,11 +130,10 @@ def _check_scalar_threshold(value, where: str) -> float:
     return float(value)
 
 
-def rule_holds(exceeded, rule: str = "any"):
-    """The any / all rule over the last axis of ``exceeded`` (bool (..., 3)): True where
+def rule_holds(exceeded: np.ndarray, rule: str = "any"):
+    """The any / all rule over the last axis of ``exceeded`` (bool array (..., 3)): True where
     at least one axis (``any``) or every axis (``all``) exceeded its threshold."""
-    exc = np.asarray(exceeded, dtype=bool)
-    return exc.any(axis=-1) if rule == "any" else exc.all(axis=-1)
+    return exceeded.any(axis=-1) if rule == "any" else exceeded.all(axis=-1)
 
 
 # ----------------------------------------------------------------------------- data model
