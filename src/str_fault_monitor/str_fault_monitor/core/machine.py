@@ -24,7 +24,7 @@ import numpy as np
 
 DETECT = "DETECTED"      # the kinds of the transitions (event kind strings)
 CLEAR = "CLEARED"
-_HORIZON = 256     # rows looked at first for the next transition (doubled while none)
+_HORIZON = 256     # rows looked at first for the next clear (doubled while none)
 
 
 class StateMachine:
@@ -101,7 +101,8 @@ class StateMachine:
         counts = np.asarray(counts, dtype=bool)
         out, pos, n, H = [], 0, holds.size, _HORIZON
         while pos < n:
-            e = n if self.fault and self.latch else min(n, pos + H)   # latched: no more
+            # HEALTHY: the next row where the rule holds, one search; latched: no more
+            e = n if not self.fault or self.latch else min(n, pos + H)
             k, clear = self.next_transition(holds[pos:e], counts[pos:e])
             kind = self.take(k, clear)
             if kind is None:

@@ -142,8 +142,9 @@ class NormErrorWindow:
         if n == 0:
             return np.empty((0, self._axes))
         # ext[j] = |e| of count c0 - W + j: the buffer in count order, then the block
-        prev = self._buf[(c0 - W + np.arange(W)) % W]
-        ext = np.ascontiguousarray(np.vstack([prev, np.abs(E)]))
+        ext = np.empty((W + n, self._axes))
+        ext[:W] = 0.0 if c0 == 0 else self._buf[(c0 - W + np.arange(W)) % W]
+        np.abs(E, out=ext[W:])
         sums = np.empty((n, self._axes))
         s = self._sum.copy()
         lo = 0

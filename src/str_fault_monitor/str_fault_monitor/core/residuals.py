@@ -263,7 +263,7 @@ class DirectResidual:
 
     def series(self, inp: RunInputs) -> tuple[np.ndarray, np.ndarray]:
         B, valid = _base_values(self.kind, inp)
-        return np.where(valid[:, None], B, 0.0), valid
+        return (B if valid.all() else np.where(valid[:, None], B, 0.0)), valid
 
 
 class LoopResidual:
@@ -398,8 +398,8 @@ class LoopResidual:
         self._r[has] = ext_b[stored[has]]
         self._u[has] = ext_u[stored[has]]
         self._step[has] = ext_step[stored[has]]
-        self._pending = [(int(phase_ext[e]), ext_b[e].copy(), ext_u[e].copy(),
-                          int(ext_step[e])) for e in pending]
+        self._pending = [(int(phase_ext[e]), ext_b[e], ext_u[e], int(ext_step[e]))
+                         for e in pending]                # rows of this call's ext: views
         self._last = int(st[-1])
         return R, act
 
