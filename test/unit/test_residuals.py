@@ -250,7 +250,8 @@ def _random_inputs(rng, n, L):
 @pytest.mark.parametrize("seed", range(4))
 def test_loop_series_equals_update_frozen_or_not_in_any_blocks(base, seed):
     """Blocks of constant ``frozen`` (a profile's FAULT episodes), cut anywhere, some fed
-    sample by sample: the vectorised face reads, stores and queues exactly as update."""
+    sample by sample, some only advanced: the vectorised face reads, stores and queues
+    exactly as update."""
     rng = np.random.default_rng(400 + seed)
     L = int(rng.integers(2, 30))
     spec = ResidualSpec("loop", base=base, loop_length=L, warmup=int(rng.integers(0, 3 * L)),
@@ -269,11 +270,15 @@ def test_loop_series_equals_update_frozen_or_not_in_any_blocks(base, seed):
             want_a[k] = r is not None
             if r is not None:
                 want_R[k] = r
-        if rng.random() < 0.25:
+        mode = rng.random()
+        if mode < 0.25:
             for k in range(a, b):
                 r, _ = got.update(inp.sample(k))
                 got_a[k] = r is not None
                 got_R[k] = 0.0 if r is None else r
+        elif mode < 0.4:                                 # the state only
+            got.advance(inp.rows(a, b))
+            got_R[a:b], got_a[a:b] = want_R[a:b], want_a[a:b]
         else:
             got_R[a:b], got_a[a:b] = got.series(inp.rows(a, b))
         np.testing.assert_array_equal(got.reference_steps(), ref.reference_steps())

@@ -208,6 +208,19 @@ def test_series_equals_update_bit_for_bit_from_any_state(kind, seed):
     assert np.count_nonzero(want) > 100
 
 
+@pytest.mark.parametrize("M", [1, 4, 10])
+def test_glr_state_is_its_last_memory_samples(M):
+    """``memory``: after a streak of at least M samples, M of them give the same state."""
+    rng = np.random.default_rng(60 + M)
+    R = rng.normal(size=(40, 3))
+    a, b = glr(M), glr(M)
+    a.series(R)
+    b.series(R[-M:])
+    assert a.memory == M
+    np.testing.assert_array_equal([a.update(r) for r in R[:5]], [b.update(r) for r in R[:5]])
+    assert norm_stat(5).memory is None and cusum(0.5).memory is None
+
+
 def test_statistic_series_starts_over_at_every_segment():
     rng = np.random.default_rng(9)
     R = rng.normal(size=(60, 3))

@@ -206,6 +206,17 @@ class Chain:
         return c
 
 
+def _feed(stat, R, act) -> None:
+    """Bring ``stat`` to its state after residuals R (rows, 3) with ``act`` (rows,): only
+    the last ``stat.memory`` rows when the streak ending at the last row is that long."""
+    M, rows = stat.memory, act.shape[0]
+    if M is not None and rows >= M and act[rows - M:].all():
+        stat.reset()
+        stat.series(R[rows - M:], act[rows - M:])
+    else:
+        stat.series(R, act)
+
+
 class ProfileDetector:
     """One profile: its chain (shared by the norm-error profiles), rule and machine."""
 
@@ -228,8 +239,8 @@ class ProfileDetector:
             return holds, exc, holds if prof.rule == "any" else exc.any(axis=-1)
         if prof.scalar:
             holds = active & (value > prof.threshold)
-            exc = np.full(3, bool(holds)) if np.ndim(holds) == 0 else \
-                np.repeat(holds[:, None], 3, axis=1)
+            exc = np.repeat(holds[:, None], 3, axis=1) if isinstance(holds, np.ndarray) \
+                else np.full(3, bool(holds))
             return holds, exc, holds
         exc = value > prof.threshold
         holds = active & rule_holds(exc, prof.rule)
@@ -314,20 +325,23 @@ class ProfileDetector:
                 e = min(b, pos + H)
                 before = None if pos == a else chain.copy()     # None: fresh (reset)
                 chain.residual.frozen = m.fault
-                v, act = chain.series(inp.rows(pos, e))
+                block = inp.rows(pos, e)
+                R, act = chain.residual.series(block)
+                v = chain.statistic.series(R, act)
                 if values is None:
                     values = np.zeros((n,) + v.shape[1:])
                 holds, _, _ = self.exceeded(v, act)
                 k, clear = m.next_transition(holds, dom[pos:e] & act & ~holds)
                 stop = e if k is None else pos + k + 1
                 values[pos:stop], active[pos:stop] = v[:stop - pos], act[:stop - pos]
-                if k is not None and stop < e:
+                if k is not None and stop < e:        # back to the state after row k
                     if before is None:
                         chain.reset()
                     else:
                         chain = self.chain = before
                     chain.residual.frozen = m.fault
-                    chain.series(inp.rows(pos, stop))
+                    chain.residual.advance(block.rows(0, stop - pos))
+                    _feed(chain.statistic, R[:stop - pos], act[:stop - pos])
                 kind = m.take(k, clear)
                 if kind is None:
                     pos, H = e, 2 * H

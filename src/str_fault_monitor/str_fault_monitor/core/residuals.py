@@ -353,6 +353,14 @@ class LoopResidual:
     # ------------------------------------------------------------------ series face
     def series(self, inp: RunInputs) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`update` over the rows of ``inp`` with ``frozen`` as it is now."""
+        return self._pieces(inp, True)
+
+    def advance(self, inp: RunInputs) -> None:
+        """The state :meth:`update` over the rows of ``inp`` would leave, without the
+        residuals (cheaper when not frozen)."""
+        self._pieces(inp, self.frozen)
+
+    def _pieces(self, inp: RunInputs, values: bool):
         n = len(inp)
         R, act = np.zeros((n, 3)), np.zeros(n, dtype=bool)
         if n == 0:
@@ -366,13 +374,14 @@ class LoopResidual:
         for a, b in zip(cuts[:-1], cuts[1:]):
             if restart[a]:
                 self.reset()
-            R[a:b], act[a:b] = self._piece(st[a:b], B[a:b], valid[a:b], U[a:b])
+            R[a:b], act[a:b] = self._piece(st[a:b], B[a:b], valid[a:b], U[a:b], values)
         return R, act
 
-    def _piece(self, st, B, valid, U):
+    def _piece(self, st, B, valid, U, values: bool = True):
         """Rows with advancing steps.  References are indices into ext = the stored
         references (rows 0..L-1, one per phase), the pending queue (next P rows) and
-        the piece's own rows (after them)."""
+        the piece's own rows (after them).  ``values`` False: the state only (R, active
+        all zero)."""
         L, n, P = self.L, st.shape[0], len(self._pending)
         off = L + P
         ext_b = np.vstack([self._r, np.array([q[1] for q in self._pending]).reshape(P, 3), B])
@@ -387,13 +396,14 @@ class LoopResidual:
         if self.frozen:
             ref, pending = self._frozen_refs(st, valid, elig, stored, phase_ext, off)
         else:
-            ref, pending = self._refs(st, elig, stored, phase_ext, off, P)
-        ok = valid & (ref >= 0)
-        j = np.where(ok, ref, 0)
-        du = np.max(np.abs(U - ext_u[j]), axis=1)
-        act = ok & ~(du > self.tol)
-        R = np.zeros((n, 3))
-        R[act] = B[act] - ext_b[j[act]]
+            ref, pending = self._refs(st, elig, stored, phase_ext, off, P, values)
+        R, act = np.zeros((n, 3)), np.zeros(n, dtype=bool)
+        if values:
+            ok = valid & (ref >= 0)
+            j = np.where(ok, ref, 0)
+            du = np.max(np.abs(U - ext_u[j]), axis=1)
+            act = ok & ~(du > self.tol)
+            R[act] = B[act] - ext_b[j[act]]
         has = stored >= 0
         self._r[has] = ext_b[stored[has]]
         self._u[has] = ext_u[stored[has]]
@@ -403,30 +413,34 @@ class LoopResidual:
         self._last = int(st[-1])
         return R, act
 
-    def _refs(self, st, elig, stored, phase_ext, off, P):
+    def _refs(self, st, elig, stored, phase_ext, off, P, values=True):
         """Not frozen, vectorised.  The queue E = pending + the eligible rows, in order;
         E[i] is stored while E[i + delay] is taken (after that row read its reference),
         so row k reads the newest E[i] of its phase with i < cnt(k) = #{i: E[i + delay]
         is a row before k}, else the reference stored before the piece.  Updates
-        ``stored`` in place; returns (reference per row, ext rows still pending)."""
+        ``stored`` in place; returns (reference per row or None without ``values``, ext
+        rows still pending)."""
         n, L, delay = st.shape[0], self.L, self.delay
         E = np.concatenate([np.arange(self.L, off), off + np.flatnonzero(elig)])
         m = E.size
-        avail = np.full(m, n + 1, dtype=np.int64)        # the row at which E[i] is stored
-        if m > delay:
-            avail[:m - delay] = E[delay:] - off
-        cnt = np.searchsorted(avail, np.arange(n), side="left")
-        phase = st % L
-        ref = stored[phase].copy()
+        ref = None
+        if values:
+            phase = st % L
+            ref = stored[phase].copy()
         if m:
             pe = phase_ext[E]
             key = pe * (m + 1) + np.arange(m)             # sorted by phase, then i
             o = np.argsort(key, kind="stable")
             sk = key[o]
-            pos = np.searchsorted(sk, phase * (m + 1) + cnt, side="left") - 1
-            pc = np.maximum(pos, 0)
-            hit = (pos >= 0) & (sk[pc] // (m + 1) == phase)
-            ref = np.where(hit, E[o[pc]], ref)
+            if values:
+                avail = np.full(m, n + 1, dtype=np.int64)     # the row storing E[i]
+                if m > delay:
+                    avail[:m - delay] = E[delay:] - off
+                cnt = np.searchsorted(avail, np.arange(n), side="left")
+                pos = np.searchsorted(sk, phase * (m + 1) + cnt, side="left") - 1
+                pc = np.maximum(pos, 0)
+                hit = (pos >= 0) & (sk[pc] // (m + 1) == phase)
+                ref = np.where(hit, E[o[pc]], ref)
             done = max(0, m - delay)                      # E[:done] stored by the end
             if done:                                      # the newest E[i < done] per phase
                 phases = np.arange(L)

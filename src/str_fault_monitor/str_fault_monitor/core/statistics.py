@@ -142,6 +142,7 @@ class NormErrorStatistic:
     """The paper's norm error of any residual, per axis (3,)."""
 
     scalar = False
+    memory = None          # the running sum carries the rounding of the whole streak
 
     def __init__(self, spec: StatisticSpec):
         self.spec = spec
@@ -195,13 +196,16 @@ class GLRStatistic:
 
     ``update`` works on plain Python floats (3 axes, M <= a few tens): for arrays this
     small that is several times faster than numpy calls.  ``series`` does the same
-    floating-point operations per row, one window length m at a time over the block."""
+    floating-point operations per row, one window length m at a time over the block.
+    ``memory`` = M: the state after a sample is the last M whitened samples of its
+    streak, whatever came before them."""
 
     scalar = True
 
     def __init__(self, spec: StatisticSpec):
         self.spec = spec
         self.M = spec.window
+        self.memory = spec.window
         self.m0 = spec.min_window
         self.mu = np.asarray(spec.mean, dtype=float)
         self.A = np.asarray(spec.whitening, dtype=float)
@@ -283,6 +287,7 @@ class CUSUMStatistic:
     by nature: ``series`` runs ``update`` row by row."""
 
     scalar = True
+    memory = None
 
     def __init__(self, spec: StatisticSpec):
         self.spec = spec
