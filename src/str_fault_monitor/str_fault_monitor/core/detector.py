@@ -230,8 +230,10 @@ class ProfileDetector:
         self._default_threshold = default.threshold
 
     # ------------------------------------------------------------------ rule
-    def exceeded(self, value, active):
-        """(holds, exceeded (..., 3), streak) of the rule for values (3,) or (n, 3) / (n,)."""
+    def exceeded(self, value, active, axes: bool = True):
+        """(holds, exceeded (..., 3), streak) of the rule for values (3,) or (n, 3) / (n,);
+        ``axes`` False: exceeded is None for a scalar statistic (its events carry the
+        default profile's)."""
         prof = self.profile
         if self.norm_error_profile:
             exc = value > prof.threshold
@@ -239,6 +241,8 @@ class ProfileDetector:
             return holds, exc, holds if prof.rule == "any" else exc.any(axis=-1)
         if prof.scalar:
             holds = active & (value > prof.threshold)
+            if not axes:
+                return holds, None, holds
             exc = np.repeat(holds[:, None], 3, axis=1) if isinstance(holds, np.ndarray) \
                 else np.full(3, bool(holds))
             return holds, exc, holds
@@ -296,7 +300,7 @@ class ProfileDetector:
             values, active = self._chain_by_segment(inp, segs)
         else:
             return self._series_following_fault(inp, segs, dom)
-        holds, exc, streak = self.exceeded(values, active)
+        holds, exc, streak = self.exceeded(values, active, axes=False)
         trans = self.machine.transitions(holds, dom & active & settled & ~holds)
         return values, active, holds, streak, exc, trans
 
@@ -330,7 +334,7 @@ class ProfileDetector:
                 v = chain.statistic.series(R, act)
                 if values is None:
                     values = np.zeros((n,) + v.shape[1:])
-                holds, _, _ = self.exceeded(v, act)
+                holds = self.exceeded(v, act, axes=False)[0]
                 k, clear = m.next_transition(holds, dom[pos:e] & act & ~holds)
                 stop = e if k is None else pos + k + 1
                 values[pos:stop], active[pos:stop] = v[:stop - pos], act[:stop - pos]
@@ -350,7 +354,7 @@ class ProfileDetector:
                     pos, H = stop, 256
         if values is None:
             values = np.zeros((n,) + ((3,) if not self.profile.scalar else ()))
-        holds, exc, streak = self.exceeded(values, active)
+        holds, exc, streak = self.exceeded(values, active, axes=False)
         return values, active, holds, streak, exc, trans
 
 
