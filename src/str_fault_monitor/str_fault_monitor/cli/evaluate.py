@@ -150,6 +150,35 @@ def _max_time(times):
     return f"{max(times):.2f}"
 
 
+def _run_summary(healthy, faulty) -> list[str]:
+    """The lines under Table I: false alarms of the healthy and the faulty runs, missed
+    faults and which profile fired first."""
+    lines = []
+    fa_h = [e for e in healthy if e.false_alarm]
+    msg = (f"Healthy runs: {len(healthy)} runs, false alarms: {len(fa_h)}")
+    if fa_h:
+        msg += " (" + ", ".join(f"{e.name}: {e.false_alarms[0].profile} at step "
+                                f"{e.false_alarms[0].step}" for e in fa_h) + ")"
+    lines.append(msg)
+    if faulty:
+        fa_f = [e for e in faulty if e.false_alarm]
+        missed = [e for e in faulty if not e.detected]
+        msg = (f"Faulty runs: {len(faulty)} runs, detected {len(faulty) - len(missed)}, "
+               f"false alarms before the onset: {len(fa_f)}")
+        if fa_f:
+            msg += " (" + ", ".join(f"{e.name}: {e.false_alarms[0].profile} at step "
+                                    f"{e.false_alarms[0].step}" for e in fa_f) + ")"
+        lines.append(msg)
+        first = {}
+        for e in faulty:
+            if e.detected:
+                first[e.profile] = first.get(e.profile, 0) + 1
+        if first:
+            lines.append("First profile to fire after the onset: " + ", ".join(
+                f"{k} {v}x" for k, v in sorted(first.items(), key=lambda kv: -kv[1])))
+    return lines
+
+
 def format_table(evals: list[BagEvaluation], thresholds, source: str = "") -> str:
     faulty = [e for e in evals if e.faulty]
     healthy = [e for e in evals if not e.faulty]
@@ -189,28 +218,7 @@ def format_table(evals: list[BagEvaluation], thresholds, source: str = "") -> st
                 f"{tp[1]:5.2f} {tp[2]:5.2f} | {fd_all:>6} {fd_any:>6} {'':>6} | {'':>4} "
                 f"{'':>2} |")
     lines.append("-" * len(head))
-    fa_h = [e for e in healthy if e.false_alarm]
-    msg = (f"Healthy runs: {len(healthy)} runs, false alarms: {len(fa_h)}")
-    if fa_h:
-        msg += " (" + ", ".join(f"{e.name}: {e.false_alarms[0].profile} at step "
-                                f"{e.false_alarms[0].step}" for e in fa_h) + ")"
-    lines.append(msg)
-    if faulty:
-        fa_f = [e for e in faulty if e.false_alarm]
-        missed = [e for e in faulty if not e.detected]
-        msg = (f"Faulty runs: {len(faulty)} runs, detected {len(faulty) - len(missed)}, "
-               f"false alarms before the onset: {len(fa_f)}")
-        if fa_f:
-            msg += " (" + ", ".join(f"{e.name}: {e.false_alarms[0].profile} at step "
-                                    f"{e.false_alarms[0].step}" for e in fa_f) + ")"
-        lines.append(msg)
-        first = {}
-        for e in faulty:
-            if e.detected:
-                first[e.profile] = first.get(e.profile, 0) + 1
-        if first:
-            lines.append("First profile to fire after the onset: " + ", ".join(
-                f"{k} {v}x" for k, v in sorted(first.items(), key=lambda kv: -kv[1])))
+    lines += _run_summary(healthy, faulty)
     lines.append("FD all / any: default profile (per-fault profile rows: that profile, its "
                  "rule); alarm = onset -> first fault event of any profile (incl. "
                  "out_of_domain); det = trials detected at/after the onset; FA = trials with "
@@ -242,9 +250,9 @@ def _body(argv) -> int:
     results = parallel.evaluate_bags(bags, w, B, th, paper_th,
                                      clear_samples=args.clear_samples, latch=args.latch,
                                      jobs=jobs, progress=progress)
-    runs = [e for e, _ in results]
+    evals = [e for e, _ in results]
     short = max(th.window, LOOP_HINT)
-    for r in runs:
+    for r in evals:
         segs = segments(r.steps)
         if r.samples < short:
             sys.stderr.write(f"{PROG}: warning: {r.bag}: {r.samples} samples, fewer than "
@@ -254,7 +262,6 @@ def _body(argv) -> int:
             sys.stderr.write(f"{PROG}: note: {r.bag}: {len(segs)} run segments (breaks in the "
                              f"steps at {', '.join(str(int(r.steps[a])) for a, _ in segs[1:])});"
                              f" estimator and monitor restart at each, as the nodes do\n")
-    evals = runs
     paper_evals = None if paper_th is None else [p for _, p in results if p is not None]
     if args.json:
         for e in evals:

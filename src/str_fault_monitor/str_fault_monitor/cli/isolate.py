@@ -23,7 +23,7 @@ import sys
 from str_dl_estimator import modes
 
 from ..core.thresholds import load_thresholds
-from ..offline.isolation import FAULTS, fmt_seconds, isolate_bags, leave_one_out
+from ..offline.isolation import FAULTS, fmt_seconds, isolate_bags, leave_one_out, load_bank_on
 from ..offline.runs import load_checked_weights
 from .common import CliParser, run_cli
 
@@ -112,9 +112,7 @@ def _body(argv) -> int:
         return 0
     if not args.bags:
         raise ValueError("--bank needs at least one BAG to isolate")
-    bank = modes.load_bank(args.bank)
-    if not bank.lattice.same_as(w.lattice):
-        raise ValueError(f"{args.bank}: its modes are on another lattice than {args.weights}")
+    bank = load_bank_on(args.bank, w, args.weights)
     rows = isolate_bags(bank, args.bags, w, th, args.plot)
     if args.json:
         print(json.dumps(rows, indent=2))

@@ -117,34 +117,45 @@ def _body(argv) -> int:
     plot_norm_errors(evals, th, window, path, args.dpi)
     written.append(path)
     if th is not None:
-        paper_th = load_thresholds(args.paper_thresholds) if args.paper_thresholds else None
-        paper_evals = evals if paper_th is None else [
-            evaluate_run(run_estimator(b, w, B), paper_th, window=paper_th.window)
-            for b in bags]
-        for kind in sorted({e.fault_kind for e in evals if e.faulty}):
-            path = os.path.join(args.outdir, f"fig89_{_safe(fault_name(kind))}.png")
-            # the norm errors of the paper protocol's window, the statistic of ours
-            merged = []
-            for e, pe in zip(evals, paper_evals):
-                pe.statistics, pe.profile_detection = e.statistics, e.profile_detection
-                merged.append(pe)
-            plot_fault_figure(kind, merged, th, paper_th, args.fast, path, args.dpi)
-            written.append(path)
+        written += _fault_figures(args, bags, evals, th, w, B)
     if args.modes:
-        if th is None:
-            raise OfflineError("--modes needs --thresholds (the isolator starts at the "
-                               "detection and whitens with the fast profile)")
-        from str_dl_estimator.modes import load_bank
-
-        from ..offline.isolation import isolate_bags
-        bank = load_bank(args.modes)
-        faulty = [e.bag for e in evals if e.faulty]
-        for r in isolate_bags(bank, faulty, w, th, args.outdir):
-            if r.get("plot"):
-                written.append(r["plot"])
+        written += _isolation_figures(args, evals, th, w)
     for p in written:
         print(p)
     return 0
+
+
+def _fault_figures(args, bags, evals, th, w, B) -> list[str]:
+    """fig89_<fault>.png per fault kind present: the norm errors of the paper protocol's
+    window (its thresholds when given), the sequential statistic of ours."""
+    written = []
+    paper_th = load_thresholds(args.paper_thresholds) if args.paper_thresholds else None
+    paper_evals = evals if paper_th is None else [
+        evaluate_run(run_estimator(b, w, B), paper_th, window=paper_th.window)
+        for b in bags]
+    for kind in sorted({e.fault_kind for e in evals if e.faulty}):
+        path = os.path.join(args.outdir, f"fig89_{_safe(fault_name(kind))}.png")
+        merged = []
+        for e, pe in zip(evals, paper_evals):
+            pe.statistics, pe.profile_detection = e.statistics, e.profile_detection
+            merged.append(pe)
+        plot_fault_figure(kind, merged, th, paper_th, args.fast, path, args.dpi)
+        written.append(path)
+    return written
+
+
+def _isolation_figures(args, evals, th, w) -> list[str]:
+    """<bag>_isolation.png per detected faulty bag with the mode bank of --modes."""
+    if th is None:
+        raise OfflineError("--modes needs --thresholds (the isolator starts at the "
+                           "detection and whitens with the fast profile)")
+    from str_dl_estimator.modes import load_bank
+
+    from ..offline.isolation import isolate_bags
+    bank = load_bank(args.modes)
+    faulty = [e.bag for e in evals if e.faulty]
+    return [r["plot"] for r in isolate_bags(bank, faulty, w, th, args.outdir)
+            if r.get("plot")]
 
 
 def main(argv=None) -> int:

@@ -13,8 +13,8 @@ its estimates, norm error, statistics and fault events under ``/<ns>/`` only
 (``/diagnostics`` is global, each status names its robot in ``hardware_id``).  All
 nodes share one executor and one DDS participant; the executor is rclpy's
 ``EventsExecutor`` (``rclpy.experimental``) unless ``--executor single``: the classic
-executor rebuilds its wait set over every node's entities for each callback, which made
-20 robots cost a full core (docs/scale.md).
+executor rebuilds its wait set over every node's entities for each callback, a cost that
+grows with every robot added (docs/scale.md).
 
 ``--pipeline direct`` (the default): the estimator node calls its monitor's
 ``on_estimate`` with each StateEstimate right after publishing it, and tells it of every
@@ -23,10 +23,10 @@ str/estimate subscription, no second str/state subscription, no DDS hop between 
 Everything published is unchanged (str/estimate, str/norm_error, str/statistics,
 str/fault, /diagnostics: same topics, types, QoS and contents); the monitor's
 rejection of bad estimates and its liveness (input_stale) run as they do over DDS.  The
-two liveness checks and the two 1 Hz diagnostics timers of each robot are replaced by one
-steady timer for the host (:class:`SharedTimers`; the diagnostics spread over the
-second).  ``--pipeline dds``: the monitor subscribes to str/estimate like the separate
-executables, each node with its own timers (the wiring before; for comparison).
+two liveness checks and the two 1 Hz diagnostics timers of each robot are one steady
+timer for the host (:class:`SharedTimers`; the diagnostics spread over the second).
+``--pipeline dds``: the monitor subscribes to str/estimate like the separate executables,
+each node with its own timers (for comparison).
 
 ``--processes K`` starts K child hosts (``python -m str_fault_monitor.nodes.fleet
 --namespaces <share>``), each one DDS participant and one executor thread with a share
@@ -76,8 +76,8 @@ class SharedTimers:
 
     Each node has a liveness check (``check_input``, every ``check_timer`` period: 0.05 s
     by default) and 1 Hz diagnostics (``publish_diagnostics``).  Per node that is 21
-    wake-ups a second; for 50 robots (100 nodes) 2,100, which cost the idle host ~17 % of
-    a core.  Here one timer ticks at the shortest check period, calls every node's
+    wake-ups a second, 2,100 for 50 robots (100 nodes), each a wake-up of the idle host.
+    Here one timer ticks at the shortest check period, calls every node's
     ``check_input`` and the ``publish_diagnostics`` of the nodes in this tick's slot:
     node i publishes in slot i mod S, S = round(diagnostics period / tick), so each node
     still publishes once a second and the publications are spread over the second (no
@@ -280,9 +280,9 @@ def main(argv=None) -> int:
             SharedTimers(nodes, log).start(nodes[0], steady_clock())
         for n in nodes:
             executor.add_node(n)
-        # the start-up objects (nodes, weights, thresholds: ~60,000 for 50 robots) are
-        # never garbage: out of the cyclic collector's reach, a full collection in the
-        # sample path costs ~0.1 ms instead of ~20 ms
+        # the start-up objects (nodes, weights, thresholds) are never garbage: frozen out
+        # of the cyclic collector's reach, a full collection in the sample path does not
+        # walk them
         gc.collect()
         gc.freeze()
         log.info(f"fleet: {len(namespaces)} robot(s): {', '.join(namespaces[:5])}"

@@ -27,13 +27,13 @@ from str_msgs.msg import FaultEvent, FaultIsolation, TrunkState
 
 from ..core import isolation
 from ..core.isolation import WHITENING_PROFILE, healthy_whitening
-from ..core.thresholds import load_thresholds
+from ..core.thresholds import INPUT_STALE, load_thresholds
 
 TOPIC_STATE = 'str/state'
 TOPIC_FAULT = 'str/fault'
 TOPIC_ISOLATION = 'str/fault_isolation'
 TASK_ISOLATOR = 'Fault isolator'
-STALE_PROFILE = 'input_stale'
+STALE_PROFILE = INPUT_STALE
 QOS_LATCHED_LAST = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                               reliability=ReliabilityPolicy.RELIABLE,
                               durability=DurabilityPolicy.TRANSIENT_LOCAL)

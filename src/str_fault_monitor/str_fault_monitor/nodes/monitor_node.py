@@ -40,9 +40,9 @@ from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_FAULT, QOS_LIVENESS, QOS_ST
 from str_msgs.msg import FaultEvent, NormError, ProfileStatistics, StateEstimate, TrunkState
 
 from ..core.detector import FaultDetector
-from ..core.thresholds import DEFAULT_PROFILE, load_thresholds
+from ..core.thresholds import DEFAULT_PROFILE, INPUT_STALE, load_thresholds
 
-STALE_PROFILE = 'input_stale'
+STALE_PROFILE = INPUT_STALE        # a name load_thresholds refuses for a profile
 """FaultEvent profile of a stale input (no str/estimate for stale_periods x sample_period)."""
 OK, WARN, ERROR = 0, 1, 2       # DiagnosticStatus levels (the message constants are bytes)
 
@@ -84,9 +84,6 @@ class MonitorNode(Node):
         if self.norm_profile not in self.th.profiles:
             raise ParameterError(f'norm_error_profile {self.norm_profile!r} is not in {path} '
                                  f'(profiles: {", ".join(self.th.names())})')
-        if STALE_PROFILE in self.th.profiles:
-            raise ParameterError(f'{path}: profile name {STALE_PROFILE!r} is reserved (the '
-                                 'monitor reports a stale input under it)')
         self.det = FaultDetector(self.th, clear_samples=self.clear_samples, latch=self.latch,
                                  warn_fraction=self.warn_fraction)
         self.last = None

@@ -172,13 +172,19 @@ def fmt_seconds(v) -> str:
 
 
 
+def load_bank_on(bank_path, w: DLWeights, weights_name: str = "the weights"):
+    """The mode bank of ``bank_path``; its modes must be on the lattice of ``w``."""
+    bank = modes.load_bank(bank_path)
+    if not bank.lattice.same_as(w.lattice):
+        raise ValueError(f"{bank_path}: its modes are on another lattice than {weights_name}")
+    return bank
+
+
 def bank_report(bank_path, bags, w: DLWeights, thresholds, as_json: bool = False) -> str:
     """`evaluate --modes BANK`: isolation per bag (decision, time from onset and from
     detection, correct or not: truth = the bag's str/fault_injection kind named as in the
     dataset) and the confusion matrix."""
-    bank = modes.load_bank(bank_path)
-    if not bank.lattice.same_as(w.lattice):
-        raise ValueError(f"{bank_path}: its modes are on another lattice than the weights")
+    bank = load_bank_on(bank_path, w)
     rows = isolate_bags(bank, bags, w, thresholds, with_truth=True)
     if as_json:
         return "\n".join(json.dumps({"isolation": r}) for r in rows)
