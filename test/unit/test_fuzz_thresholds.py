@@ -1,4 +1,4 @@
-"""Fuzz suite for thresholds files (issue 14): derived corruptions of a real calibrated
+"""Fuzz suite for thresholds files: derived corruptions of a real calibrated
 file (byte flips, cuts, a value replaced by an extreme or a wrong type, a line doubled)
 either load and run, or are refused with ONE line naming the file (ThresholdsError); the
 `evaluate` CLI then exits 2 with one line.  Never a traceback, never an allocation or a

@@ -180,7 +180,7 @@ def test_layout_is_a_foxglove_layout_of_the_served_topics():
     paths = [p for c in doc['configById'].values() for p in _message_paths(c)]
     for p in paths:
         _check_path(p)
-    # what the issue asks the layout to show
+    # what the layout must show: tip, estimate, norm error and threshold, statistic, faults
     for needed in ('/str/state.tip.x', '/str/estimate.estimate[2]',
                    '/str/norm_error.norm_error[0]', '/str/norm_error.threshold[0]',
                    '/str/statistics.statistic[0]', '/str/fault', '/diagnostics'):
