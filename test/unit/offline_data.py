@@ -4,8 +4,10 @@ fixtures they work with are in offline_fixtures.py."""
 
 import json
 import pathlib
+import subprocess
 
 import numpy as np
+from conftest import executable
 from str_driver import bagio
 from str_fault_monitor.core.thresholds import Profile, Thresholds, save_thresholds
 
@@ -50,3 +52,13 @@ def write_rows(path, s, rows, fault=None):
         kind[s.step[rows] >= fault[1]] = fault[0]
     bagio.write_run(path, s.step[rows], s.stamp[rows], s.X[rows, :2], s.X[rows, 2:5], kind)
     return str(path)
+
+
+def train_tie_bank(d, weights):
+    """``train --mode tie`` on tie_trial1 on the lattice of ``weights``: d/tie.npz and the
+    bank index d/bank.json (mode tie only)."""
+    p = subprocess.run([str(executable("str_dl_estimator", "train")), str(BAGS / "tie_trial1"),
+                        "--mode", "tie", "--lattice-from", str(weights), "--bank",
+                        str(d / "bank.json"), "-o", str(d / "tie.npz")],
+                       capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr

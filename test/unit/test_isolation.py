@@ -1,5 +1,6 @@
-"""Fault isolation: the pure isolator on synthetic residuals, the mode bank file, the
-train --mode hook, and the leave-one-trial-out acceptance numbers on the committed bags."""
+"""Fault isolation (str_fault_monitor.core.isolation): the pure isolator on synthetic
+residuals; and the mode bank it isolates with (the bank file, the train --mode hook).
+Over bags: test_offline_isolation.py; through the CLIs: test_cli_isolate.py."""
 
 import json
 import subprocess
@@ -7,6 +8,7 @@ import subprocess
 import numpy as np
 import pytest
 from conftest import BAGS, executable
+from offline_data import train_tie_bank
 from str_dl_estimator import modes
 from str_fault_monitor.core import isolation as I
 
@@ -83,11 +85,7 @@ def test_isolator_rejects_bad_parameters(kw, msg):
 def bank(tmp_path_factory, model):
     weights, _ = model
     d = tmp_path_factory.mktemp("bank")
-    train = str(executable("str_dl_estimator", "train"))
-    p = subprocess.run([train, str(BAGS / "tie_trial1"), "--mode", "tie", "--lattice-from",
-                        str(weights), "--bank", str(d / "bank.json"), "-o", str(d / "tie.npz")],
-                       capture_output=True, text=True)
-    assert p.returncode == 0, p.stderr
+    train_tie_bank(d, weights)
     return d, weights
 
 
@@ -132,26 +130,6 @@ def test_train_mode_without_onset_is_one_line_error(model, tmp_path):
     assert p.stderr.strip().count("\n") == 0 and "--from-step" in p.stderr
 
 
-# ---------------------------------------------------- acceptance: leave-one-trial-out
-def test_leave_one_trial_out_on_the_committed_bags(model):
-    from str_dl_estimator.weights import load_weights
-    from str_fault_monitor.offline.isolation import leave_one_out
-    from str_fault_monitor.core.thresholds import load_thresholds
-
-    weights, thresholds = model
-    res = leave_one_out(str(BAGS), load_weights(weights), load_thresholds(thresholds))
-    ok = [r for r in res["in_bank"] if r["decision"] == r["truth"]
-          and r["from_detection_s"] <= 2.0]
-    assert len(ok) >= 11, [(r["bag"], r["decision"]) for r in res["in_bank"]]
-    for f in ("weight", "band", "tie", "motor"):
-        rs = [r for r in res["left_out"] if r["truth"] == f]
-        assert sum(r["decision"] == "unknown" for r in rs) >= 2, (f, rs)
-        assert not any(r["decision"] not in ("unknown", "healthy") for r in rs)
-    for h in res["healthy"]:
-        assert h["decision"] in ("", "healthy", "unknown")
-        assert h["forced_decision"] in ("healthy", "unknown")
-
-
 @pytest.mark.parametrize("lag", [0, 1, 7, 25, 99])
 def test_late_detection_event_gives_the_offline_result(lag):
     """Live, str/fault arrives after `lag` more samples: same decision at the same step."""
@@ -192,51 +170,3 @@ def test_scale_range_fits_another_magnitude_of_the_learned_fault():
     assert fit.normalised[1] < fixed.normalised[1]
     with pytest.raises(ValueError, match="scale_range"):
         I.Isolator(NAMES, np.zeros(3), np.eye(3), scale_range=(2, 1))
-
-
-def test_evaluate_modes_reports_isolation_and_confusion(bank, model):
-    d, weights = bank
-    _, thresholds = model
-    modes.add_mode(d / "bank.json", "healthy", weights)
-    ev = str(executable("str_fault_monitor", "evaluate"))
-    p = subprocess.run([ev, "--weights", str(weights), "--thresholds", str(thresholds),
-                        "--modes", str(d / "bank.json"), str(BAGS / "tie_trial2")],
-                       capture_output=True, text=True)
-    assert p.returncode == 0, p.stderr
-    row = next(x for x in p.stdout.splitlines() if x.startswith("| tie_trial2 |"))
-    cells = [c.strip() for c in row.strip("|").split("|")]
-    assert cells[1] == "tie" and cells[3] == "tie" and cells[7] == "yes", row
-    assert "Confusion matrix" in p.stdout
-    p = subprocess.run([ev, "--weights", str(weights), "--thresholds", str(thresholds),
-                        "--modes", str(d / "missing.json"), str(BAGS / "tie_trial2")],
-                       capture_output=True, text=True)
-    assert p.returncode == 2 and p.stdout == ""
-    assert p.stderr.strip() == f"evaluate: error: {d / 'missing.json'}: no such mode bank"
-
-
-def test_isolate_cli_per_bag_and_plot(bank, model, tmp_path):
-    d, weights = bank
-    _, thresholds = model
-    modes.add_mode(d / "bank.json", "healthy", weights)
-    p = subprocess.run([str(executable("str_fault_monitor", "isolate")), "--weights",
-                        str(weights), "--thresholds", str(thresholds), "--bank",
-                        str(d / "bank.json"), str(BAGS / "tie_trial3"), "--plot",
-                        str(tmp_path / "fig")], capture_output=True, text=True)
-    assert p.returncode == 0, p.stderr
-    assert "-> tie at step" in p.stdout and ", final)" in p.stdout
-    png = tmp_path / "fig" / "tie_trial3_isolation.png"
-    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-
-
-def test_report_draws_the_modes_residuals_around_the_decision(bank, model, tmp_path):
-    d, weights = bank
-    _, thresholds = model
-    if "healthy" not in modes.load_bank(d / "bank.json").names:
-        modes.add_mode(d / "bank.json", "healthy", weights)
-    p = subprocess.run([str(executable("str_fault_monitor", "report")), "--weights",
-                        str(weights), "--thresholds", str(thresholds), "--modes",
-                        str(d / "bank.json"), str(BAGS / "tie_trial2"), "-o",
-                        str(tmp_path / "fig")], capture_output=True, text=True)
-    assert p.returncode == 0, p.stderr
-    png = tmp_path / "fig" / "tie_trial2_isolation.png"
-    assert str(png) in p.stdout and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

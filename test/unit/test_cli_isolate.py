@@ -1,0 +1,64 @@
+"""Fault isolation through the CLIs: `isolate --bank` per bag with figures, `evaluate
+--modes` (isolation table and confusion matrix), `report --modes` (the figures), run as
+the installed executables."""
+
+import subprocess
+
+import pytest
+from conftest import BAGS, executable
+from offline_data import train_tie_bank
+from str_dl_estimator import modes
+
+
+@pytest.fixture(scope="module")
+def bank(tmp_path_factory, model):
+    """A bank of healthy (the model's weights) and tie (learned from tie_trial1)."""
+    weights, _ = model
+    d = tmp_path_factory.mktemp("bank")
+    train_tie_bank(d, weights)
+    modes.add_mode(d / "bank.json", "healthy", weights)
+    return d, weights
+
+
+def test_isolate_cli_per_bag_and_plot(bank, model, tmp_path):
+    d, weights = bank
+    _, thresholds = model
+    p = subprocess.run([str(executable("str_fault_monitor", "isolate")), "--weights",
+                        str(weights), "--thresholds", str(thresholds), "--bank",
+                        str(d / "bank.json"), str(BAGS / "tie_trial3"), "--plot",
+                        str(tmp_path / "fig")], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert "-> tie at step" in p.stdout and ", final)" in p.stdout
+    png = tmp_path / "fig" / "tie_trial3_isolation.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_evaluate_modes_reports_isolation_and_confusion(bank, model):
+    d, weights = bank
+    _, thresholds = model
+    ev = str(executable("str_fault_monitor", "evaluate"))
+    p = subprocess.run([ev, "--weights", str(weights), "--thresholds", str(thresholds),
+                        "--modes", str(d / "bank.json"), str(BAGS / "tie_trial2")],
+                       capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    row = next(x for x in p.stdout.splitlines() if x.startswith("| tie_trial2 |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[1] == "tie" and cells[3] == "tie" and cells[7] == "yes", row
+    assert "Confusion matrix" in p.stdout
+    p = subprocess.run([ev, "--weights", str(weights), "--thresholds", str(thresholds),
+                        "--modes", str(d / "missing.json"), str(BAGS / "tie_trial2")],
+                       capture_output=True, text=True)
+    assert p.returncode == 2 and p.stdout == ""
+    assert p.stderr.strip() == f"evaluate: error: {d / 'missing.json'}: no such mode bank"
+
+
+def test_report_draws_the_modes_residuals_around_the_decision(bank, model, tmp_path):
+    d, weights = bank
+    _, thresholds = model
+    p = subprocess.run([str(executable("str_fault_monitor", "report")), "--weights",
+                        str(weights), "--thresholds", str(thresholds), "--modes",
+                        str(d / "bank.json"), str(BAGS / "tie_trial2"), "-o",
+                        str(tmp_path / "fig")], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    png = tmp_path / "fig" / "tie_trial2_isolation.png"
+    assert str(png) in p.stdout and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
