@@ -1,4 +1,4 @@
-"""How fast can ANY fixed-threshold `all` rule detect the committed faults? (issue 5)
+"""How fast can ANY fixed-threshold `all` rule detect the committed faults?
 
     python scripts/fd_bounds.py --weights out/weights.npz            # table
     python scripts/fd_bounds.py --weights out/weights.npz --json     # one object per fault

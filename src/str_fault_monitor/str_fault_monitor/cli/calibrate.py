@@ -18,29 +18,32 @@ Two protocols, kept apart (README "Detection"):
 
 * ``default`` profile, from the healthy bags only: per axis
   t = (1 + margin) x max healthy norm error over samples k >= skip (default
-  window - 1, i.e. after the first window) -- :func:`.calibration.calibrate_default`.
+  window - 1, i.e. after the first window) -- :func:`..core.calibration.calibrate_default`.
   Its rule is ``--default-rule`` (default ``any``: the monitor fires when one axis is
   above its threshold).
 * per-fault profiles (``--fault-trials``): bags with a fault onset on
   ``str/fault_injection`` are grouped by fault kind (1 weight, 2 band, 3 tie,
   4 motor) and each group gives the profile of that name with its FD time
-  (:func:`.calibration.analyze_fault_trials`; never below ``default`` per axis),
+  (:func:`..core.calibration.analyze_fault_trials`; never below ``default`` per axis),
   with rule ``--rule`` (default ``all``, the paper's Table I definition).
 * sequential profiles (``--sequential``, default ``fast``), from the healthy bags only:
   the residual is whitened with its healthy mean and covariance and the threshold is
   derived from the false-alarm budget ``--false-alarm-rate``
-  (:func:`.calibration.calibrate_sequential_threshold`); the rate it was designed for, the
-  rate measured on the calibration runs and the hours behind it go into the profile's
-  ``false_alarm``.  Presets: ``fast`` = loop(one_step) + glr (M = 10, m0 = 2), ``fast_cusum`` =
-  loop(one_step) + cusum, ``one_step`` = one_step + glr, ``baseline`` = loop(tip) + glr
-  (model-free: the tip minus the tip one loop earlier).
+  (:func:`..core.calibration.calibrate_sequential_threshold`); the rate it was designed
+  for, the rate measured on the calibration runs and the hours behind it go into the
+  profile's ``false_alarm``.  Presets: ``fast`` = loop(one_step) + glr (M = 10,
+  m0 = 2), ``fast_cusum`` = loop(one_step) + cusum, ``one_step`` = one_step + glr,
+  ``baseline`` = loop(tip) + glr (model-free: the tip minus the tip one loop earlier).
 * out of domain: level = ``--ood-factor`` x the lowest activation mass that persists
   ``--ood-samples`` samples in any healthy run, clearing after one loop in domain.
-* The YAML (:func:`.thresholds.save_thresholds`) carries provenance: weights file +
+* The YAML (:func:`..core.thresholds.save_thresholds`) carries provenance: weights file +
   SHA-256, bags + SHA-256, margin, window, skip, B, and the calibration details.
 
 Healthy bags must carry no fault onset; fault trials must carry one.  Bad input -> one
 line ``calibrate: error: ...`` on stderr and exit status 2.
+
+The calibration itself is :mod:`..offline.calibrate`; this module checks the options,
+calls it, writes the file and prints the summary.
 """
 
 from __future__ import annotations
