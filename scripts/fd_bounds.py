@@ -31,7 +31,7 @@ import sys
 import numpy as np
 
 from str_driver import bagio, simulate_cli
-from str_fault_monitor.cli.common import CliParser, parse_B, run_cli
+from str_fault_monitor.cli.common import CliParser, exit_status, parse_B
 from str_fault_monitor.offline import runs as offline
 from str_fault_monitor.offline.evaluation import norm_of_run
 from str_fault_monitor.core.calibration import PAPER_TABLE_I, all_rule_lower_bound
@@ -143,7 +143,7 @@ def run(a) -> int:
 
 
 def main(argv=None) -> int:
-    return run_cli('fd_bounds', lambda av: run(build_parser().parse_args(av)), argv)
+    return exit_status('fd_bounds', lambda av: run(build_parser().parse_args(av)), argv)
 
 
 if __name__ == '__main__':

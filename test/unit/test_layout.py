@@ -155,7 +155,7 @@ def _check(module: str, text: str) -> list[str]:
     (f'{PKG}.cli.evaluate', 'def f():\n    from .isolate import bank_report', 'command-line'),
     # bench using a CLI's helpers, or even the CLI plumbing
     ('bench/bench_isolate.py', f'from {PKG}.cli.isolate import isolate_run', 'command-line'),
-    ('bench/bench_x.py', f'from {PKG}.cli.common import run_cli', 'command-line'),
+    ('bench/bench_x.py', f'from {PKG}.cli.common import exit_status', 'command-line'),
     # a library module using the CLI plumbing
     (f'{PKG}.offline.runs', 'from ..cli.common import CliParser', 'command-line'),
     # upward imports

@@ -62,7 +62,7 @@ from ..offline.calibrate import (DEFAULT_FALSE_ALARM_RATE, DEFAULT_OOD_FACTOR,
                                  calibrate_held_out, calibrate_paper_protocol,
                                  parse_sequential)
 from ..offline.runs import OfflineError, gain_matrix, load_checked_weights
-from .common import CliParser, add_model_arguments, expand_bags, parse_B, run_cli
+from .common import CliParser, add_model_arguments, expand_bags, parse_B, exit_status
 
 PROG = "calibrate"
 
@@ -245,7 +245,7 @@ def _paper_protocol(args) -> int:
 
 
 def main(argv=None) -> int:
-    return run_cli(PROG, _body, sys.argv[1:] if argv is None else argv)
+    return exit_status(PROG, _body, sys.argv[1:] if argv is None else argv)
 
 
 if __name__ == "__main__":

@@ -35,8 +35,9 @@ def one_line(exc: BaseException) -> str:
     return " ".join(text.split())
 
 
-def run_cli(prog: str, body, argv) -> int:
-    """Run body(argv) -> int; bad input (INPUT_ERRORS) -> one line on stderr, 2."""
+def exit_status(prog: str, body, argv) -> int:
+    """The exit status of a program whose work is body(argv) -> int: its return value;
+    bad input (INPUT_ERRORS) -> one line on stderr and 2; Ctrl-C -> 130."""
     try:
         return int(body(argv) or 0)
     except SystemExit as exc:            # argparse: --help (0) or a usage error (2)

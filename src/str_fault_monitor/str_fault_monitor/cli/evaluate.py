@@ -33,7 +33,7 @@ from ..core.thresholds import load_thresholds
 from ..offline import parallel
 from ..offline.evaluation import BagEvaluation, fault_profile
 from ..offline.runs import FAULT_LABELS, TABLE_I_ORDER, fault_name, load_checked_weights
-from .common import (CliParser, add_model_arguments, expand_bags, parse_B, run_cli,
+from .common import (CliParser, add_model_arguments, expand_bags, parse_B, exit_status,
                      warn_if_other_weights)
 
 PROG = "evaluate"
@@ -282,7 +282,7 @@ def _body(argv) -> int:
 
 
 def main(argv=None) -> int:
-    return run_cli(PROG, _body, sys.argv[1:] if argv is None else argv)
+    return exit_status(PROG, _body, sys.argv[1:] if argv is None else argv)
 
 
 if __name__ == "__main__":

@@ -25,7 +25,7 @@ from str_dl_estimator import modes
 from ..core.thresholds import load_thresholds
 from ..offline.isolation import FAULTS, fmt_seconds, isolate_bags, leave_one_out, load_bank_on
 from ..offline.runs import load_checked_weights
-from .common import CliParser, run_cli
+from .common import CliParser, exit_status
 
 PROG = "isolate"
 
@@ -127,7 +127,7 @@ def _body(argv) -> int:
 
 
 def main(argv=None) -> int:
-    return run_cli(PROG, _body, sys.argv[1:] if argv is None else argv)
+    return exit_status(PROG, _body, sys.argv[1:] if argv is None else argv)
 
 
 if __name__ == "__main__":

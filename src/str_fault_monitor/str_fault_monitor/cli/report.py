@@ -36,7 +36,7 @@ from ..core.thresholds import load_thresholds
 from ..offline.evaluation import evaluate_run
 from ..offline.plots import plot_estimation, plot_fault_figure, plot_norm_errors
 from ..offline.runs import OfflineError, fault_name, load_checked_weights, run_estimator
-from .common import (CliParser, add_model_arguments, expand_bags, parse_B, run_cli,
+from .common import (CliParser, add_model_arguments, expand_bags, parse_B, exit_status,
                      warn_if_other_weights)
 
 PROG = "report"
@@ -159,7 +159,7 @@ def _isolation_figures(args, evals, th, w) -> list[str]:
 
 
 def main(argv=None) -> int:
-    return run_cli(PROG, _body, sys.argv[1:] if argv is None else argv)
+    return exit_status(PROG, _body, sys.argv[1:] if argv is None else argv)
 
 
 if __name__ == "__main__":
