@@ -62,6 +62,7 @@ DEFAULT_REPLAY_SAMPLES = 100    # live: a str/fault up to 12 s late still gives 
 # The sequential profile whose healthy whitening (μ, A) normalises the evidence: the
 # healthy loop(one_step) residual, so the isolator and the monitor share one noise model.
 WHITENING_PROFILE = "fast"
+TIP = slice(2, 5)                # the tip axes x y z of the state u1 u2 x y z: the evidence
 
 
 @dataclass

@@ -23,10 +23,11 @@ from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_FAULT, QOS_STREAM, TOPIC_DI
                                 ParameterError, declare, declare_hardware_id, declare_number,
                                 declared_all, publish_status, refuse_changes_of, run_node,
                                 steady_clock)
+from str_driver.segments import breaks
 from str_msgs.msg import FaultEvent, FaultIsolation, TrunkState
 
 from ..core import isolation
-from ..core.isolation import WHITENING_PROFILE, healthy_whitening
+from ..core.isolation import TIP, WHITENING_PROFILE, healthy_whitening
 from ..core.thresholds import INPUT_STALE, load_thresholds
 
 TOPIC_STATE = 'str/state'
@@ -38,7 +39,6 @@ QOS_LATCHED_LAST = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                               reliability=ReliabilityPolicy.RELIABLE,
                               durability=DurabilityPolicy.TRANSIENT_LOCAL)
 OK, WARN, ERROR = 0, 1, 2
-TIP = slice(2, 5)
 
 
 class IsolatorNode(Node):
@@ -110,8 +110,8 @@ class IsolatorNode(Node):
 
     def on_state(self, msg: TrunkState):
         step = int(msg.step)
-        if self.last_step is None or step != self.last_step + 1:
-            self.est.reset()                 # a new run segment, as the estimator node
+        if breaks(self.last_step, step):
+            self.est.reset()                 # a new segment, as the estimator node
         self.last_step = step
         x = np.array([msg.u1, msg.u2, msg.tip.x, msg.tip.y, msg.tip.z], dtype=float)
         try:

@@ -22,12 +22,11 @@ from str_driver.segments import segments
 
 from ..core import isolation
 from ..core.detector import run_detector
-from ..core.isolation import healthy_whitening
+from ..core.isolation import TIP, healthy_whitening
 from . import plots
 from .runs import fault_name, run_estimator
 
 FAULTS = ("weight", "band", "tie", "motor")
-TIP = slice(2, 5)
 
 
 def bank_residuals(X, steps, weights) -> np.ndarray:
