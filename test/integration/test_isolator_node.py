@@ -61,8 +61,7 @@ ALL_TRIALS = tuple(f'{f}_trial{t}' for f in FAULTS for t in (1, 2, 3))
 @pytest.mark.parametrize('trial', ALL_TRIALS)
 def test_live_isolation_equals_offline(trial, model, tmp_path):
     if trial not in DEFAULT_TRIALS and not os.environ.get('STR_ISOLATION_ALL_TRIALS'):
-        pytest.skip('two trials by default (~20 s each); STR_ISOLATION_ALL_TRIALS=1 runs '
-                    'all twelve')
+        pytest.skip('two trials by default; STR_ISOLATION_ALL_TRIALS=1 runs all twelve')
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.executors import SingleThreadedExecutor
