@@ -22,7 +22,7 @@ from str_driver.segments import segments
 
 from ..core import isolation
 from ..core.detector import run_detector
-from ..core.isolation import TIP, healthy_whitening
+from ..core.isolation import healthy_whitening
 from . import plots
 from .runs import fault_name, run_estimator
 
@@ -39,7 +39,7 @@ def bank_residuals(X, steps, weights) -> np.ndarray:
         for k in range(a, b):
             out = bank.update(X[k])
             if out.one_step_valid:
-                R[k] = out.one_step_error[:, TIP]
+                R[k] = out.one_step_error[:, isolation.TIP]
     return R
 
 

@@ -120,7 +120,7 @@ class BagRun:
         return self.X[:, :2]
 
     def detector_inputs(self) -> dict:
-        """Keyword arguments of :func:`~..core.detector.run_detector` for this run."""
+        """Keyword arguments of :meth:`~..core.detector.FaultDetector.run` for this run."""
         return dict(in_domain=self.in_domain, steps=self.steps.astype(np.int64),
                     one_step=self.tip_one_step, one_step_valid=self.one_step_valid,
                     u=self.u, tip=self.tip, domain_mass=self.domain_mass)
