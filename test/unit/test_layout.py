@@ -115,19 +115,40 @@ def _module_private(tree: ast.AST) -> set[str]:
     return {n for n in own if n.startswith('_')}
 
 
+def _by_name(node: ast.AST):
+    """(object, attribute name) of a read by a constant name: ``getattr(x, '_a')``,
+    ``hasattr(x, '_a')``, ``x.__dict__['_a']``, ``x.__dict__.get('_a')`` / ``.pop``."""
+    def const(n):
+        return n.value if isinstance(n, ast.Constant) and isinstance(n.value, str) else None
+    if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) \
+            and node.func.id in ('getattr', 'hasattr') and len(node.args) >= 2:
+        return node.args[0], const(node.args[1])
+    if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) \
+            and node.func.attr in ('get', 'pop') and node.args \
+            and isinstance(node.func.value, ast.Attribute) \
+            and node.func.value.attr == '__dict__':
+        return node.func.value.value, const(node.args[0])
+    if isinstance(node, ast.Subscript) and isinstance(node.value, ast.Attribute) \
+            and node.value.attr == '__dict__':
+        return node.value.value, const(node.slice)
+    if isinstance(node, ast.Attribute):
+        return node.value, node.attr
+    return None, None
+
+
 def private_reads(module: str, tree: ast.AST) -> list[str]:
-    """``x._name`` reads of another object's underscore attribute."""
+    """Reads of another object's underscore attribute, ``x._name`` or by its name."""
     own = _module_private(tree)
     bad = []
     for node in ast.walk(tree):
-        if not isinstance(node, ast.Attribute) or not node.attr.startswith('_'):
+        obj, a = _by_name(node)
+        if not a or not a.startswith('_'):
             continue
-        a = node.attr
         if (a.startswith('__') and a.endswith('__')) or a in PUBLIC_UNDERSCORE or a in own:
             continue
-        if isinstance(node.value, ast.Name) and node.value.id in ('self', 'cls'):
+        if isinstance(obj, ast.Name) and obj.id in ('self', 'cls'):
             continue
-        bad.append(f'{module}:{node.lineno} reads .{a} of {ast.unparse(node.value)}')
+        bad.append(f'{module}:{node.lineno} reads .{a} of {ast.unparse(obj)}')
     return bad
 
 
@@ -166,6 +187,9 @@ def _check(module: str, text: str) -> list[str]:
     # reading another object's private state
     (f'{PKG}.core.fastdetect', 'def f(det):\n    return det._pipes', 'reads ._pipes of det'),
     (f'{PKG}.offline.x', 'import m\nm._helper()', 'reads ._helper of m'),
+    (f'{PKG}.offline.x', 'def f(w):\n    w.__dict__.pop("_cache", None)', 'reads ._cache of w'),
+    (f'{PKG}.offline.x', 'def f(w):\n    return getattr(w, "_cache")', 'reads ._cache of w'),
+    (f'{PKG}.nodes.x', 'def f(w):\n    return w.__dict__["_cache"]', 'reads ._cache of w'),
 ])
 def test_checker_catches(module, text, expect):
     found = _check(module, text)

@@ -13,7 +13,7 @@ pickled once each.  A bad bag raises its one-line error in the parent as with
 
 from __future__ import annotations
 
-import copy
+import dataclasses
 import multiprocessing
 import os
 import sys
@@ -103,8 +103,8 @@ def evaluate_bags(bags, w, B, th, paper_th=None, *, clear_samples=10, latch=Fals
             if single_threaded():
                 pool = multiprocessing.get_context("fork").Pool(jobs)
             else:
-                w_plain = copy.copy(w)           # without its (large) cached lookup
-                w_plain.__dict__.pop("_dense_lookup_cache", None)
+                # the weights' fields only: not the (large) lookup an estimator caches
+                w_plain = dataclasses.replace(w)
                 pool = multiprocessing.get_context("spawn").Pool(
                     jobs, initializer=_init, initargs=(dict(_CTX, w=w_plain),))
             it = pool.imap(_task, tasks)
