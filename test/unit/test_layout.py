@@ -6,6 +6,8 @@ Read with ast from the source tree (top-level and lazy imports alike):
   only way in is its ``main`` (setup.py console_scripts; tests call ``main``).  The CLIs'
   shared argument plumbing, ``cli.common``, is imported only by programs: the other cli
   modules and scripts/ (bench/ and every library module or node use library modules);
+* tests use a command-line module through its ``main`` only (in-process runs of the
+  program), so no test holds a CLI to being a library either;
 * imports go downwards only: core/ imports nothing of offline/, cli/ or nodes/; offline/
   nothing of cli/ or nodes/; cli/ and nodes/ not each other;
 * no module reads another object's underscore attribute: ``x._name`` is read only when x
@@ -223,6 +225,44 @@ def test_cli_modules_are_entry_points():
         tree = ast.parse(f.read_text())
         assert any(isinstance(n, ast.FunctionDef) and n.name == 'main' for n in tree.body), f
         assert f'{PKG}.cli.{f.stem}:main' in setup, f'{f.stem}: no console_scripts entry'
+
+
+def cli_uses_in_tests(module: str, tree: ast.AST) -> list[str]:
+    """Uses of a command-line module by a test other than its ``main``."""
+    bad, aliases = [], set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module == f'{PKG}.cli':
+            aliases |= {a.asname or a.name for a in node.names if a.name != 'common'}
+        elif isinstance(node, ast.ImportFrom) and (node.module or '').startswith(f'{PKG}.cli.') \
+                and node.module != CLI_PLUMBING:
+            bad += [f'{module}:{node.lineno} imports {a.name} from {node.module}'
+                    for a in node.names if a.name != 'main']
+        elif isinstance(node, ast.Import):
+            bad += [f'{module}:{node.lineno} imports {a.name} (use it as `from {PKG}.cli '
+                    f'import <command>` and call main)' for a in node.names
+                    if a.name.startswith(f'{PKG}.cli.') and a.name != CLI_PLUMBING]
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) \
+                and node.value.id in aliases and node.attr != 'main':
+            bad.append(f'{module}:{node.lineno} uses {node.value.id}.{node.attr}')
+    return bad
+
+
+@pytest.mark.parametrize('text', [
+    f'from {PKG}.cli import isolate\nisolate.leave_one_out(1)',
+    f'from {PKG}.cli.isolate import bank_residuals',
+    f'import {PKG}.cli.isolate',
+])
+def test_test_checker_catches(text):
+    assert cli_uses_in_tests('test/unit/test_x.py', ast.parse(text))
+
+
+def test_tests_use_a_cli_through_main_only():
+    files = sorted((ROOT / 'test').rglob('*.py'))
+    assert cli_uses_in_tests('x', ast.parse(f'from {PKG}.cli import report as r\nr.main([])')) == []
+    bad = [v for f in files for v in cli_uses_in_tests(str(f.relative_to(ROOT)),
+                                                          ast.parse(f.read_text()))]
+    assert not bad, '\n'.join(bad)
 
 
 @pytest.mark.parametrize('sub', ROLES)
