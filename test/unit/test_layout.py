@@ -6,6 +6,8 @@ Read with ast from the source tree (top-level and lazy imports alike):
   only way in is its ``main`` (setup.py console_scripts; tests call ``main``).  The CLIs'
   shared argument plumbing, ``cli.common``, is imported only by programs: the other cli
   modules and scripts/ (bench/ and every library module or node use library modules);
+* tests use a command-line module through its ``main`` only (in-process runs of the
+  program), so no test holds a CLI to being a library either;
 * imports go downwards only: core/ imports nothing of offline/, cli/ or nodes/; offline/
   nothing of cli/ or nodes/; cli/ and nodes/ not each other;
 * no module reads another object's underscore attribute: ``x._name`` is read only when x
@@ -113,19 +115,40 @@ def _module_private(tree: ast.AST) -> set[str]:
     return {n for n in own if n.startswith('_')}
 
 
+def _by_name(node: ast.AST):
+    """(object, attribute name) of a read by a constant name: ``getattr(x, '_a')``,
+    ``hasattr(x, '_a')``, ``x.__dict__['_a']``, ``x.__dict__.get('_a')`` / ``.pop``."""
+    def const(n):
+        return n.value if isinstance(n, ast.Constant) and isinstance(n.value, str) else None
+    if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) \
+            and node.func.id in ('getattr', 'hasattr') and len(node.args) >= 2:
+        return node.args[0], const(node.args[1])
+    if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) \
+            and node.func.attr in ('get', 'pop') and node.args \
+            and isinstance(node.func.value, ast.Attribute) \
+            and node.func.value.attr == '__dict__':
+        return node.func.value.value, const(node.args[0])
+    if isinstance(node, ast.Subscript) and isinstance(node.value, ast.Attribute) \
+            and node.value.attr == '__dict__':
+        return node.value.value, const(node.slice)
+    if isinstance(node, ast.Attribute):
+        return node.value, node.attr
+    return None, None
+
+
 def private_reads(module: str, tree: ast.AST) -> list[str]:
-    """``x._name`` reads of another object's underscore attribute."""
+    """Reads of another object's underscore attribute, ``x._name`` or by its name."""
     own = _module_private(tree)
     bad = []
     for node in ast.walk(tree):
-        if not isinstance(node, ast.Attribute) or not node.attr.startswith('_'):
+        obj, a = _by_name(node)
+        if not a or not a.startswith('_'):
             continue
-        a = node.attr
         if (a.startswith('__') and a.endswith('__')) or a in PUBLIC_UNDERSCORE or a in own:
             continue
-        if isinstance(node.value, ast.Name) and node.value.id in ('self', 'cls'):
+        if isinstance(obj, ast.Name) and obj.id in ('self', 'cls'):
             continue
-        bad.append(f'{module}:{node.lineno} reads .{a} of {ast.unparse(node.value)}')
+        bad.append(f'{module}:{node.lineno} reads .{a} of {ast.unparse(obj)}')
     return bad
 
 
@@ -153,7 +176,7 @@ def _check(module: str, text: str) -> list[str]:
     (f'{PKG}.cli.evaluate', 'def f():\n    from .isolate import bank_report', 'command-line'),
     # bench using a CLI's helpers, or even the CLI plumbing
     ('bench/bench_isolate.py', f'from {PKG}.cli.isolate import isolate_run', 'command-line'),
-    ('bench/bench_x.py', f'from {PKG}.cli.common import run_cli', 'command-line'),
+    ('bench/bench_x.py', f'from {PKG}.cli.common import exit_status', 'command-line'),
     # a library module using the CLI plumbing
     (f'{PKG}.offline.runs', 'from ..cli.common import CliParser', 'command-line'),
     # upward imports
@@ -164,6 +187,9 @@ def _check(module: str, text: str) -> list[str]:
     # reading another object's private state
     (f'{PKG}.core.fastdetect', 'def f(det):\n    return det._pipes', 'reads ._pipes of det'),
     (f'{PKG}.offline.x', 'import m\nm._helper()', 'reads ._helper of m'),
+    (f'{PKG}.offline.x', 'def f(w):\n    w.__dict__.pop("_cache", None)', 'reads ._cache of w'),
+    (f'{PKG}.offline.x', 'def f(w):\n    return getattr(w, "_cache")', 'reads ._cache of w'),
+    (f'{PKG}.nodes.x', 'def f(w):\n    return w.__dict__["_cache"]', 'reads ._cache of w'),
 ])
 def test_checker_catches(module, text, expect):
     found = _check(module, text)
@@ -197,6 +223,44 @@ def test_cli_modules_are_entry_points():
         tree = ast.parse(f.read_text())
         assert any(isinstance(n, ast.FunctionDef) and n.name == 'main' for n in tree.body), f
         assert f'{PKG}.cli.{f.stem}:main' in setup, f'{f.stem}: no console_scripts entry'
+
+
+def cli_uses_in_tests(module: str, tree: ast.AST) -> list[str]:
+    """Uses of a command-line module by a test other than its ``main``."""
+    bad, aliases = [], set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module == f'{PKG}.cli':
+            aliases |= {a.asname or a.name for a in node.names if a.name != 'common'}
+        elif isinstance(node, ast.ImportFrom) and (node.module or '').startswith(f'{PKG}.cli.') \
+                and node.module != CLI_PLUMBING:
+            bad += [f'{module}:{node.lineno} imports {a.name} from {node.module}'
+                    for a in node.names if a.name != 'main']
+        elif isinstance(node, ast.Import):
+            bad += [f'{module}:{node.lineno} imports {a.name} (use it as `from {PKG}.cli '
+                    f'import <command>` and call main)' for a in node.names
+                    if a.name.startswith(f'{PKG}.cli.') and a.name != CLI_PLUMBING]
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) \
+                and node.value.id in aliases and node.attr != 'main':
+            bad.append(f'{module}:{node.lineno} uses {node.value.id}.{node.attr}')
+    return bad
+
+
+@pytest.mark.parametrize('text', [
+    f'from {PKG}.cli import isolate\nisolate.leave_one_out(1)',
+    f'from {PKG}.cli.isolate import bank_residuals',
+    f'import {PKG}.cli.isolate',
+])
+def test_test_checker_catches(text):
+    assert cli_uses_in_tests('test/unit/test_x.py', ast.parse(text))
+
+
+def test_tests_use_a_cli_through_main_only():
+    files = sorted((ROOT / 'test').rglob('*.py'))
+    assert cli_uses_in_tests('x', ast.parse(f'from {PKG}.cli import report as r\nr.main([])')) == []
+    bad = [v for f in files for v in cli_uses_in_tests(str(f.relative_to(ROOT)),
+                                                          ast.parse(f.read_text()))]
+    assert not bad, '\n'.join(bad)
 
 
 @pytest.mark.parametrize('sub', ROLES)

@@ -24,10 +24,6 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile,
                        ReliabilityPolicy)
 
-# Topic names have one definition (the ROS-free bag I/O); relative, so a namespace moves them.
-from .bagio import (TOPIC_ESTIMATE, TOPIC_FAULT, TOPIC_FAULT_INJECTION,  # noqa: F401
-                    TOPIC_NORM_ERROR, TOPIC_STATE, TOPIC_STATISTICS)
-
 # str/state, str/estimate, str/norm_error: a recursive estimator consumes them sample by
 # sample, so they are RELIABLE with a deep queue (no silent drops under a short stall).
 QOS_STREAM = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
@@ -41,9 +37,9 @@ QOS_EVENTS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
 # its process runs (quiet or not); when the process dies, a subscriber that REQUESTS
 # AUTOMATIC with a lease of FAULT_LEASE_S gets its liveliness-changed callback
 # (alive_count 0) within that lease. Fast DDS times the lease on the reader with the
-# reader's requested lease (measured: requested 1 s -> 0.7 s after SIGKILL, requested 5 s ->
-# 4.7 s, requested default/infinite -> never), and a requested lease shorter than the
-# offered one does not match, so subscribers use exactly QOS_FAULT (see docs/liveness.md).
+# reader's requested lease (a reader requesting the default, infinite lease is never told),
+# and a requested lease shorter than the offered one does not match, so subscribers use
+# exactly QOS_FAULT (see docs/liveness.md).
 # A subscriber with the plain QOS_EVENTS (default liveliness) still matches and gets the
 # events, only no liveliness callback.
 FAULT_LEASE_S = 1.0
@@ -60,7 +56,6 @@ QOS_LIVENESS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
 QOS_DIAGNOSTICS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 QOS_CLOCK = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
 
-TOPIC_DIAGNOSTICS = '/diagnostics'
 # diagnostic_updater task names: statuses are '<node>: <task>' (status_name)
 TASK_DRIVER = 'Trunk driver'
 TASK_ESTIMATOR = 'Dynamic estimator'
@@ -358,7 +353,7 @@ def _name(node, factory) -> str:
 def run_node(factory: Callable[[], Any], args=None) -> int:
     """The Jazzy main(): init, build the node, spin, clean shutdown on Ctrl-C.
 
-    A node ends its own run by raising SystemExit(code) from a callback.
+    A node stops itself by raising SystemExit(code) from a callback.
 
     A ParameterError or another ValueError raised while building the node is printed as
     one clear line and gives exit code 2.
