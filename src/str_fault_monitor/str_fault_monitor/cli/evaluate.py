@@ -3,7 +3,7 @@
     evaluate --weights W.npz --thresholds T.yaml BAG... [--json] [--B 0.5]
              [--clear-samples 10] [--latch] [--jobs N] [--progress]
 
-Per bag (definitions in :mod:`.offline`): the fault onset from ``str/fault_injection``
+Per bag (definitions in :mod:`..offline.evaluation`): the fault onset from ``str/fault_injection``
 (ground truth), the monitor's events, detection (first DETECTED event of any profile at
 or after the onset), false alarm (a DETECTED event before the onset, or any in a run
 without a fault) and the FD times of the default profile (``any`` / ``all`` rule).
@@ -14,7 +14,7 @@ detected, first_detection_step, fd_time_any_s, fd_time_all_s, profile, false_ala
 paper's order) beside the paper's values, and a line for the healthy runs.
 
 ``--jobs N`` evaluates the bags in N worker processes (default: the cores), results in
-the order of the bags and identical to ``--jobs 1`` (:mod:`.parallel`); a progress line
+the order of the bags and identical to ``--jobs 1`` (:mod:`..offline.parallel`); a progress line
 on stderr for runs longer than a second when stderr is a terminal (``--progress``: always).
 
 Exit status 0 when it ran (a missed fault is a result, not an error); 2 on bad input.
@@ -29,11 +29,12 @@ import sys
 from str_driver.segments import segments
 
 from ..core.calibration import PAPER_TABLE_I
-from ..offline import parallel
-from ..offline.runs import (BagEvaluation, CliParser, FAULT_LABELS, TABLE_I_ORDER,
-                            add_model_arguments, expand_bags, fault_name, fault_profile,
-                            load_checked_weights, parse_B, run_cli, warn_if_other_weights)
 from ..core.thresholds import load_thresholds
+from ..offline import parallel
+from ..offline.evaluation import BagEvaluation, fault_profile
+from ..offline.runs import FAULT_LABELS, TABLE_I_ORDER, fault_name, load_checked_weights
+from .common import (CliParser, add_model_arguments, expand_bags, parse_B, exit_status,
+                     warn_if_other_weights)
 
 PROG = "evaluate"
 LOOP_HINT = 120          # samples: one loop of the reference trajectory
@@ -149,6 +150,35 @@ def _max_time(times):
     return f"{max(times):.2f}"
 
 
+def _run_summary(healthy, faulty) -> list[str]:
+    """The lines under Table I: false alarms of the healthy and the faulty runs, missed
+    faults and which profile fired first."""
+    lines = []
+    fa_h = [e for e in healthy if e.false_alarm]
+    msg = (f"Healthy runs: {len(healthy)} runs, false alarms: {len(fa_h)}")
+    if fa_h:
+        msg += " (" + ", ".join(f"{e.name}: {e.false_alarms[0].profile} at step "
+                                f"{e.false_alarms[0].step}" for e in fa_h) + ")"
+    lines.append(msg)
+    if faulty:
+        fa_f = [e for e in faulty if e.false_alarm]
+        missed = [e for e in faulty if not e.detected]
+        msg = (f"Faulty runs: {len(faulty)} runs, detected {len(faulty) - len(missed)}, "
+               f"false alarms before the onset: {len(fa_f)}")
+        if fa_f:
+            msg += " (" + ", ".join(f"{e.name}: {e.false_alarms[0].profile} at step "
+                                    f"{e.false_alarms[0].step}" for e in fa_f) + ")"
+        lines.append(msg)
+        first = {}
+        for e in faulty:
+            if e.detected:
+                first[e.profile] = first.get(e.profile, 0) + 1
+        if first:
+            lines.append("First profile to fire after the onset: " + ", ".join(
+                f"{k} {v}x" for k, v in sorted(first.items(), key=lambda kv: -kv[1])))
+    return lines
+
+
 def format_table(evals: list[BagEvaluation], thresholds, source: str = "") -> str:
     faulty = [e for e in evals if e.faulty]
     healthy = [e for e in evals if not e.faulty]
@@ -188,28 +218,7 @@ def format_table(evals: list[BagEvaluation], thresholds, source: str = "") -> st
                 f"{tp[1]:5.2f} {tp[2]:5.2f} | {fd_all:>6} {fd_any:>6} {'':>6} | {'':>4} "
                 f"{'':>2} |")
     lines.append("-" * len(head))
-    fa_h = [e for e in healthy if e.false_alarm]
-    msg = (f"Healthy runs: {len(healthy)} runs, false alarms: {len(fa_h)}")
-    if fa_h:
-        msg += " (" + ", ".join(f"{e.name}: {e.false_alarms[0].profile} at step "
-                                f"{e.false_alarms[0].step}" for e in fa_h) + ")"
-    lines.append(msg)
-    if faulty:
-        fa_f = [e for e in faulty if e.false_alarm]
-        missed = [e for e in faulty if not e.detected]
-        msg = (f"Faulty runs: {len(faulty)} runs, detected {len(faulty) - len(missed)}, "
-               f"false alarms before the onset: {len(fa_f)}")
-        if fa_f:
-            msg += " (" + ", ".join(f"{e.name}: {e.false_alarms[0].profile} at step "
-                                    f"{e.false_alarms[0].step}" for e in fa_f) + ")"
-        lines.append(msg)
-        first = {}
-        for e in faulty:
-            if e.detected:
-                first[e.profile] = first.get(e.profile, 0) + 1
-        if first:
-            lines.append("First profile to fire after the onset: " + ", ".join(
-                f"{k} {v}x" for k, v in sorted(first.items(), key=lambda kv: -kv[1])))
+    lines += _run_summary(healthy, faulty)
     lines.append("FD all / any: default profile (per-fault profile rows: that profile, its "
                  "rule); alarm = onset -> first fault event of any profile (incl. "
                  "out_of_domain); det = trials detected at/after the onset; FA = trials with "
@@ -241,9 +250,9 @@ def _body(argv) -> int:
     results = parallel.evaluate_bags(bags, w, B, th, paper_th,
                                      clear_samples=args.clear_samples, latch=args.latch,
                                      jobs=jobs, progress=progress)
-    runs = [e for e, _ in results]
+    evals = [e for e, _ in results]
     short = max(th.window, LOOP_HINT)
-    for r in runs:
+    for r in evals:
         segs = segments(r.steps)
         if r.samples < short:
             sys.stderr.write(f"{PROG}: warning: {r.bag}: {r.samples} samples, fewer than "
@@ -253,7 +262,6 @@ def _body(argv) -> int:
             sys.stderr.write(f"{PROG}: note: {r.bag}: {len(segs)} run segments (breaks in the "
                              f"steps at {', '.join(str(int(r.steps[a])) for a, _ in segs[1:])});"
                              f" estimator and monitor restart at each, as the nodes do\n")
-    evals = runs
     paper_evals = None if paper_th is None else [p for _, p in results if p is not None]
     if args.json:
         for e in evals:
@@ -267,14 +275,14 @@ def _body(argv) -> int:
             fast = "fast" if "fast" in seq else (seq[0] if seq else None)
             print()
             print(format_table_i(evals, th, paper_evals, fast))
-    if args.modes:                              # fault isolation (isolate_cli, issue 12)
-        from .isolate import bank_report
+    if args.modes:                              # fault isolation (docs/isolation.md)
+        from ..offline.isolation import bank_report
         print(("" if args.json else "\n") + bank_report(args.modes, bags, w, th, args.json))
     return 0
 
 
 def main(argv=None) -> int:
-    return run_cli(PROG, _body, sys.argv[1:] if argv is None else argv)
+    return exit_status(PROG, _body, sys.argv[1:] if argv is None else argv)
 
 
 if __name__ == "__main__":

@@ -22,21 +22,21 @@ from str_dl_estimator.estimator import EstimatorBank
 from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_FAULT, QOS_STREAM, ParameterError,
                                 declare, declare_hardware_id, declare_number, declared_all,
                                 publish_status, refuse_changes_of, run_node, steady_clock)
+from str_driver.segments import breaks
 from str_driver.topics import TOPIC_DIAGNOSTICS, TOPIC_FAULT, TOPIC_STATE
 from str_driver.topics import TOPIC_FAULT_ISOLATION as TOPIC_ISOLATION
 from str_msgs.msg import FaultEvent, FaultIsolation, TrunkState
 
 from ..core import isolation
-from ..cli.isolate import WHITENING_PROFILE, whitener
-from ..core.thresholds import load_thresholds
+from ..core.isolation import TIP, WHITENING_PROFILE, healthy_whitening
+from ..core.thresholds import INPUT_STALE, load_thresholds
 
 TASK_ISOLATOR = 'Fault isolator'
-STALE_PROFILE = 'input_stale'
+STALE_PROFILE = INPUT_STALE
 QOS_LATCHED_LAST = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                               reliability=ReliabilityPolicy.RELIABLE,
                               durability=DurabilityPolicy.TRANSIENT_LOCAL)
 OK, WARN, ERROR = 0, 1, 2
-TIP = slice(2, 5)
 
 
 class IsolatorNode(Node):
@@ -87,7 +87,7 @@ class IsolatorNode(Node):
         self.bank = modes.load_bank(bank_path)      # ModeBankError (ValueError) names it
         if modes.HEALTHY not in self.bank.names:
             raise ParameterError(f'{bank_path}: no mode {modes.HEALTHY!r} (the reference)')
-        mean, A = whitener(load_thresholds(th_path), prof)
+        mean, A = healthy_whitening(load_thresholds(th_path), prof)
         try:
             self.iso = isolation.Isolator(self.bank.names, mean, A,
                                           healthy_index=self.bank.index(modes.HEALTHY), **kw)
@@ -108,8 +108,8 @@ class IsolatorNode(Node):
 
     def on_state(self, msg: TrunkState):
         step = int(msg.step)
-        if self.last_step is None or step != self.last_step + 1:
-            self.est.reset()                 # a new run segment, as the estimator node
+        if breaks(self.last_step, step):
+            self.est.reset()                 # a new segment, as the estimator node
         self.last_step = step
         x = np.array([msg.u1, msg.u2, msg.tip.x, msg.tip.y, msg.tip.z], dtype=float)
         try:

@@ -2,7 +2,7 @@
 order, a progress line on stderr for long runs.
 
 Each bag is independent (estimator + monitor from a fresh start), so N processes give the
-same :class:`~.offline.BagEvaluation` objects as one, in the order of the bags.  Workers
+same :class:`~.evaluation.BagEvaluation` objects as one, in the order of the bags.  Workers
 are forked with the weights and thresholds already loaded (no reload per bag or per
 worker) when this process has a single thread (the ``evaluate`` command); from a process
 with other threads (rclpy / DDS threads, e.g. in a test session) forking could copy a
@@ -13,7 +13,7 @@ pickled once each.  A bad bag raises its one-line error in the parent as with
 
 from __future__ import annotations
 
-import copy
+import dataclasses
 import multiprocessing
 import os
 import sys
@@ -22,7 +22,8 @@ import time
 from str_dl_estimator import native
 from str_dl_estimator.forking import single_threaded
 
-from .runs import evaluate_run, run_estimators
+from .evaluation import evaluate_run
+from .runs import run_estimators
 
 _CTX: dict = {}          # the job of the forked workers (set before the pool is made)
 # bags per task: their estimator runs share one vectorised pass (run_estimators); the
@@ -102,8 +103,8 @@ def evaluate_bags(bags, w, B, th, paper_th=None, *, clear_samples=10, latch=Fals
             if single_threaded():
                 pool = multiprocessing.get_context("fork").Pool(jobs)
             else:
-                w_plain = copy.copy(w)           # without its (large) cached lookup
-                w_plain.__dict__.pop("_dense_lookup_cache", None)
+                # the weights' fields only: not the (large) lookup an estimator caches
+                w_plain = dataclasses.replace(w)
                 pool = multiprocessing.get_context("spawn").Pool(
                     jobs, initializer=_init, initargs=(dict(_CTX, w=w_plain),))
             it = pool.imap(_task, tasks)
