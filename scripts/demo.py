@@ -57,7 +57,7 @@ def prepare_model(bags: pathlib.Path) -> tuple[pathlib.Path, pathlib.Path]:
         print(f'using {weights} (newer than the training bag)')
     calib = [bags / 'healthy_train'] + [bags / f'healthy_val_{i:02d}' for i in range(1, 11)]
     if not newer(thresholds, weights, installed('str_fault_monitor', 'cli/calibrate.py'),
-                 installed('str_fault_monitor', 'core/sequential.py')):
+                 installed('str_fault_monitor', 'offline/calibrate.py')):
         run([exe('str_fault_monitor', 'calibrate'), '--weights', weights, *calib,
              '-o', thresholds])
     else:

@@ -202,7 +202,7 @@ def test_bad_weights_exit_2(launch, tmp_path, weights_file, case):
 
 
 def test_huge_value_duplicate_and_backward_steps(launch, ros_node, weights_file, val):
-    """Issue 14: tip.x = 1e307 at step 30 (rejected like a NaN, not a crash), u1 = 5000
+    """tip.x = 1e307 at step 30 (rejected like a NaN, not a crash), u1 = 5000
     steps at 45 (out of the stated bound), step 59 sent twice (duplicate: new run), then
     steps 40..49 (backwards: new run). The node survives and reports all on /diagnostics."""
     from str_dl_estimator.estimator import estimate_series

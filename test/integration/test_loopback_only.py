@@ -345,7 +345,7 @@ def test_classifier_flags_dds_and_nothing_else():
     assert parse_udp(bytes(tcp)) is None
 
 
-# ------------------------------------------------------------------ socket bindings (issue 14)
+# ------------------------------------------------------------------ socket bindings
 
 PROFILE = pathlib.Path(__file__).resolve().parents[2] / 'src' / 'str_driver' / 'config' / \
     'fastdds_localhost.xml'

@@ -1,4 +1,4 @@
-"""ROS 2 conventions of the node executables (issue 11, item 4), with the real executables.
+"""ROS 2 conventions of the node executables, with the real executables.
 
 - `--help` on every node prints its parameters (name, type, default, range, description)
   and exits 0 without starting work: no file written (record creates no bag), nothing

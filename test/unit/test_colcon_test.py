@@ -1,4 +1,4 @@
-"""`colcon test` runs each package's tests (issue 11, item 3).
+"""`colcon test` runs each package's tests.
 
 The tests live in the repo's test/; each ament_python package lists its own in setup.cfg
 [tool:pytest] testpaths (colcon's pytest step runs `python -m pytest` in src/<pkg>, and

@@ -1,4 +1,4 @@
-"""scripts/fd_bounds.py: the lower bounds on the FD time quoted for issue 5."""
+"""scripts/fd_bounds.py: the lower bounds on the FD time that docs/detection.md quotes."""
 
 import json
 import pathlib

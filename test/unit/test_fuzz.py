@@ -1,4 +1,4 @@
-"""Fuzz suite (issue 14): derived corruptions of a real committed bag
+"""Fuzz suite: derived corruptions of a real committed bag
 (bags/healthy_val_01) and of a weights file trained on it.  Every case ends in a correct
 result or a one-line error (exit 2 for the CLIs `train`, `replay`, `simulate`), never a
 traceback.  Fast: hypothesis with few examples and no deadline."""

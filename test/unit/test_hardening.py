@@ -1,4 +1,4 @@
-"""Issue 14 (hardening), parts in str_driver / str_dl_estimator: stated bounds, one-line
+"""Hardening, the parts in str_driver / str_dl_estimator: stated bounds, one-line
 errors, no resource bombs, pinned defaults.  Expectations are computed here by hand,
 not with the functions under test."""
 
