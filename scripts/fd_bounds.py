@@ -30,7 +30,7 @@ import sys
 
 import numpy as np
 
-from str_driver import bagio, simulate_cli
+from str_driver import bagio
 from str_fault_monitor.cli.common import CliParser, exit_status, parse_B
 from str_fault_monitor.offline import runs as offline
 from str_fault_monitor.offline.evaluation import norm_of_run
@@ -49,15 +49,14 @@ def twin_divergence(bag) -> int | None:
 
     None if the bag is not one of the committed runs (no known seed) or never differs.
     """
-    args = dict(make_dataset.runs()).get(pathlib.Path(bag).name)
-    if args is None:
+    recipe = dict(make_dataset.runs()).get(pathlib.Path(bag).name)
+    if recipe is None:
         return None
-    a = simulate_cli.build_parser().parse_args(['-o', '-', *args])
-    healthy = simulate_cli.simulate(a, fault=None)
+    healthy = recipe.simulate(faulty=False)
     # the faulty run simulated here too: the twins are compared as computed on this CPU
     # (numpy's vectorised math differs in the last bit between CPUs; make_dataset.py),
     # and the bag must be that run to STATE_ULPS
-    faulty = simulate_cli.simulate(a, fault=simulate_cli.fault_of(a))
+    faulty = recipe.simulate()
     tip = bagio.read_states(bag).X[:, 2:5]
     if tip.shape != faulty.tip.shape:
         raise offline.OfflineError(f'{bag}: {tip.shape[0]} samples, its simulated run has '
@@ -66,11 +65,11 @@ def twin_divergence(bag) -> int | None:
     if not float(np.abs(tip - faulty.tip).max()) <= make_dataset.STATE_ULPS * math.ulp(scale):
         raise offline.OfflineError(f'{bag}: differs from the run its seed simulates; not the '
                                    f'committed bag?')
-    if not np.array_equal(faulty.tip[:a.onset], healthy.tip[:a.onset]):
+    if not np.array_equal(faulty.tip[:recipe.onset], healthy.tip[:recipe.onset]):
         raise offline.OfflineError(f'{bag}: the fault changes the run before its onset '
-                                   f'{a.onset}')
+                                   f'{recipe.onset}')
     diff = np.flatnonzero(np.any(faulty.tip != healthy.tip, axis=1))
-    return None if diff.size == 0 else int(diff[0] - a.onset)
+    return None if diff.size == 0 else int(diff[0] - recipe.onset)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -15,6 +15,7 @@ itself shows as far more than that.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import filecmp
 import math
 import pathlib
@@ -22,7 +23,7 @@ import shutil
 import sys
 import tempfile
 
-from str_driver import simulate_cli
+from str_driver import simulate_cli, simulator
 
 FAULTS = ('weight', 'band', 'tie', 'motor')
 N_VAL = 20
@@ -33,25 +34,46 @@ ONSET = 360
 STATE_ULPS = 64        # tolerance of a bag that is not byte-identical (see the docstring)
 
 
+@dataclasses.dataclass(frozen=True)
+class Recipe:
+    """One committed bag: the `simulate` options that make it (defaults for the rest)."""
+
+    seed: int
+    loops: int
+    fault: str = 'none'
+    onset: int = ONSET
+
+    def argv(self) -> list[str]:
+        """The `simulate` command line (without -o) that writes this bag."""
+        out = ['--seed', str(self.seed), '--loops', str(self.loops)]
+        if self.fault != 'none':
+            out += ['--fault', self.fault, '--onset', str(self.onset)]
+        return out
+
+    def simulate(self, faulty: bool = True) -> simulator.SimRun:
+        """The run in memory (faulty=False: its healthy twin, same seed)."""
+        fault = simulator.fault_from(self.fault, self.onset) if faulty else None
+        return simulator.simulate_run(seed=self.seed, loops=self.loops, fault=fault)
+
+
 def runs():
-    yield 'healthy_train', ['--seed', str(TRAIN_SEED), '--loops', '5']
+    yield 'healthy_train', Recipe(TRAIN_SEED, 5)
     for i in range(1, N_VAL + 1):
-        yield f'healthy_val_{i:02d}', ['--seed', str(VAL_SEED0 + i), '--loops', '6']
+        yield f'healthy_val_{i:02d}', Recipe(VAL_SEED0 + i, 6)
     for f in FAULTS:
         for t in (1, 2, 3):
-            yield f'{f}_trial{t}', ['--seed', str(FAULT_SEED0[f] + t), '--loops', '6',
-                                    '--fault', f, '--onset', str(ONSET)]
+            yield f'{f}_trial{t}', Recipe(FAULT_SEED0[f] + t, 6, f, ONSET)
 
 
 def generate(out: pathlib.Path) -> list[str]:
     out.mkdir(parents=True, exist_ok=True)
     names = []
-    for name, args in runs():
+    for name, recipe in runs():
         target = out / name
         if target.exists():
             shutil.rmtree(target)
-        print(simulate_cli.write_bag(simulate_cli.build_parser().parse_args(['-o', str(target),
-                                                                          *args])))
+        if simulate_cli.main(['-o', str(target), *recipe.argv()]) != 0:
+            raise SystemExit(f'make_dataset: simulate failed for {name}')
         names.append(name)
     return names
 

@@ -29,8 +29,7 @@ def test_twin_divergence_unknown_and_foreign_bags(tmp_path):
     shutil.copytree(BAGS / 'tie_trial1', tmp_path / 'my_tie')
     assert fd_bounds.twin_divergence(tmp_path / 'my_tie') is None        # no known seed
     fake = tmp_path / 'weight_trial1'                                    # right name, other seed
-    simulate_cli.write_bag(simulate_cli.build_parser().parse_args(
-        ['-o', str(fake), '--seed', '7', '--fault', 'weight']))
+    assert simulate_cli.main(['-o', str(fake), '--seed', '7', '--fault', 'weight']) == 0
     with pytest.raises(offline.OfflineError, match='not the committed bag'):
         fd_bounds.twin_divergence(fake)
 

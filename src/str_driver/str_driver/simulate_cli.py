@@ -34,16 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def fault_of(args) -> simulator.Fault | None:
-    """The Fault the options describe, or None for --fault none."""
-    kind = simulator.parse_fault(args.fault)
-    if kind == simulator.FAULT_NONE:
-        return None
-    return simulator.Fault(kind=kind, onset_step=args.onset, magnitude=args.magnitude,
-                           location=args.location)
-
-
-def simulate(args, fault: simulator.Fault | None) -> simulator.SimRun:
+def _simulate(args, fault: simulator.Fault | None) -> simulator.SimRun:
     """The run the options describe, with `fault` (None: the healthy twin, same seed)."""
     return simulator.simulate_run(seed=args.seed, loops=args.loops, fault=fault, ts=args.ts,
                                   noise_std=args.noise, amplitude=args.amplitude)
@@ -52,7 +43,7 @@ def simulate(args, fault: simulator.Fault | None) -> simulator.SimRun:
 MAX_LOOPS = 10_000      # 1.2 M samples (~40 simulated hours at Ts = 0.12 s), ~150 MB of arrays
 
 
-def write_bag(args) -> str:
+def _write_bag(args) -> str:
     """Simulate the run the options describe and write it as a bag; one line saying what."""
     if not 1 <= args.loops <= MAX_LOOPS:
         raise ValueError(f'--loops {args.loops}: expected 1..{MAX_LOOPS}')
@@ -62,8 +53,8 @@ def write_bag(args) -> str:
         raise ValueError(f'--noise {args.noise}: expected a std in [0, 0.01] m')
     if not 1 <= args.amplitude <= 200:
         raise ValueError(f'--amplitude {args.amplitude}: expected 1..200 steps per sample')
-    fault = fault_of(args)
-    sim = simulate(args, fault)
+    fault = simulator.fault_from(args.fault, args.onset, args.magnitude, args.location)
+    sim = _simulate(args, fault)
     details = {fault.kind: simulator.describe_fault(fault)} if fault is not None else {}
     bagio.write_run(args.output, sim.step, sim.stamp, sim.u, sim.tip, sim.fault, details)
     return f'{args.output}: {len(sim.step)} samples, seed {args.seed}, fault {args.fault}' + (
@@ -73,7 +64,7 @@ def write_bag(args) -> str:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        print(write_bag(args))
+        print(_write_bag(args))
     except (ValueError, bagio.BagError) as exc:
         print(f'simulate: error: {one_line(exc)}', file=sys.stderr)
         return 2

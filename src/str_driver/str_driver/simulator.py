@@ -39,7 +39,7 @@ from .reference import (PEAK_STEPS, SAMPLES_PER_MOVE, reference_inputs,
 __all__ = [
     "FAULT_NONE", "FAULT_WEIGHT", "FAULT_ELASTIC_BAND", "FAULT_CABLE_TIE",
     "FAULT_MOTOR_SHUTDOWN", "FAULT_NAMES", "FAULT_KINDS", "DEFAULT_MAGNITUDE",
-    "DEFAULT_LOCATION", "parse_fault_kind", "parse_fault", "fault_name",
+    "DEFAULT_LOCATION", "parse_fault_kind", "parse_fault", "fault_from", "fault_name",
     "validate_fault", "describe_fault", "TrunkParams", "Fault",
     "TrunkSimulator", "SimRun", "simulate_run", "N_SEGMENTS",
 ]
@@ -98,6 +98,16 @@ DEFAULT_LOCATION = {
 BAND_ANCHOR_OFFSET = (0.090, 0.0, 0.0)
 #: elastic band rest length (m); at the straight pose it is stretched 40 mm.
 BAND_REST_LENGTH = 0.050
+
+
+def fault_from(name, onset_step: int, magnitude: float | None = None,
+               location: int | None = None) -> Fault | None:
+    """The Fault a name (:func:`parse_fault_kind`) and its onset describe; None for none/healthy.
+    magnitude / location None: the documented defaults of that kind."""
+    kind = parse_fault_kind(name)
+    if kind == FAULT_NONE:
+        return None
+    return Fault(kind=kind, onset_step=onset_step, magnitude=magnitude, location=location)
 
 
 def parse_fault_kind(value) -> int:
