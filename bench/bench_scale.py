@@ -107,7 +107,10 @@ def main(argv=None) -> int:
     ap.add_argument("--train-only", action="store_true", help="only the train part")
     ap.add_argument("--runs", type=int, default=3, help="--train-only: whole-command runs")
     ap.add_argument("--compare-install", metavar="DIR",
-                    help="--train-only: also time DIR/str_dl_estimator/.../train")
+                    help="also time DIR's train (and, without --train-only, its evaluate), "
+                         "interleaved with this install's")
+    ap.add_argument("--eval-runs", type=int, default=1,
+                    help="evaluate: whole-command runs per install and --jobs (median)")
     args = ap.parse_args(argv)
     repeat = 2 if args.quick else args.repeat
     train_loops = 100 if args.quick else 500
@@ -120,7 +123,8 @@ def main(argv=None) -> int:
                 _bench_train(pathlib.Path(td), train_loops, args.with_load, args.runs,
                              args.compare_install)
             else:
-                _bench(pathlib.Path(td), repeat, train_loops, args.with_load)
+                _bench(pathlib.Path(td), repeat, train_loops, args.with_load,
+                       args.compare_install, args.eval_runs)
     finally:
         if load is not None:
             load.kill()
@@ -128,7 +132,7 @@ def main(argv=None) -> int:
     return 0
 
 
-def _bench(td, repeat, train_loops, with_load):
+def _bench(td, repeat, train_loops, with_load, compare=None, eval_runs=1):
     from str_fault_monitor.offline.runs import load_checked_weights
     from str_fault_monitor.offline.parallel import default_jobs
     from str_fault_monitor.core.thresholds import load_thresholds
@@ -157,19 +161,38 @@ def _bench(td, repeat, train_loops, with_load):
     legacy, n_legacy = legacy_events(bags, w, th)
     t_legacy = time.perf_counter() - t
     same = legacy == new_events(bags, w, th)
+    import statistics
+    evals = {"this install": [exe("str_fault_monitor", "evaluate")]}
+    if compare:
+        evals[compare] = other_install(compare, "str_fault_monitor", "evaluate")
+    times = {(k, j): [] for k in evals for j in (1, default_jobs())}
     figs = {}
-    for jobs in (1, default_jobs()):
-        dt, out = run([exe("str_fault_monitor", "evaluate"), "--weights", str(wf),
-                       "--thresholds", str(tf), "--json", "--jobs", str(jobs), *corpus])
-        recs = [json.loads(line) for line in out.splitlines()]
-        figs[jobs] = (dt, sum(r["samples"] for r in recs), recs)
+    for _ in range(eval_runs):                 # interleaved, so both see the same load
+        for k, c in evals.items():
+            for jobs in (1, default_jobs()):
+                dt, out = run([*c, "--weights", str(wf), "--thresholds", str(tf), "--json",
+                               "--jobs", str(jobs), *corpus])
+                recs = [json.loads(line) for line in out.splitlines()]
+                times[k, jobs].append(dt)
+                if k == "this install":
+                    figs[jobs] = (statistics.median(times[k, jobs]),
+                                  sum(r["samples"] for r in recs), recs)
+                elif recs != figs[jobs][2]:
+                    sys.exit(f"bench_scale: {compare}'s evaluate --jobs {jobs} gives other "
+                             f"records than this install's")
     recs1, recsN = figs[1][2], figs[default_jobs()][2]
     same_jobs = recs1 == recsN
-    print(f"evaluate, today's per-sample path (in-process, {len(bags)} bags, {n_legacy:,} "
+    print(f"evaluate, the per-sample path (in-process, {len(bags)} bags, {n_legacy:,} "
           f"samples): {t_legacy:.2f} s = {n_legacy / t_legacy:,.0f} samples/s")
     for jobs, (dt, n, _) in figs.items():
-        print(f"evaluate --jobs {jobs} (whole command, {len(corpus)} bags, {n:,} samples): "
-              f"{dt:.2f} s = {n / dt:,.0f} samples/s")
+        for k in evals:
+            ts = times[k, jobs]
+            print(f"evaluate --jobs {jobs} (whole command, {len(corpus)} bags, {n:,} samples), "
+                  f"{k}: median {statistics.median(ts):.2f} s = "
+                  f"{n / statistics.median(ts):,.0f} samples/s (runs "
+                  f"{', '.join(f'{t:.2f}' for t in ts)})")
+    if compare:
+        print(f"evaluate: {compare} gives the same JSON records as this install: True")
     print(f"identical detections (every DETECTED profile+step, per-sample vs batch path): "
           f"{same}; --jobs 1 == --jobs {default_jobs()} (every JSON record): {same_jobs}")
 
@@ -200,17 +223,20 @@ def _bench(td, repeat, train_loops, with_load):
     estimate_series(wl, s.X)
     t_check_new = time.perf_counter() - t
     print(f"train, {s.n:,} samples: whole command {dt_train:.2f} s; its parts here: read "
-          f"{t_read_new:.2f} s (today's reader {t_read_old:.2f} s), learning {t_learn:.2f} s, "
-          f"check {t_check_new:.2f} s (today's per-sample check {t_check_old:.2f} s); "
-          f"today's train ~ {t_read_old + t_learn + t_check_old:.2f} s + start-up")
+          f"{t_read_new:.2f} s (per-sample reader {t_read_old:.2f} s), learning {t_learn:.2f} s, "
+          f"check {t_check_new:.2f} s (per-sample check {t_check_old:.2f} s); "
+          f"per-sample train ~ {t_read_old + t_learn + t_check_old:.2f} s + start-up")
     print(f"bench_scale: load average after {os.getloadavg()[0]:.2f}")
     from results import record
     beside = "; a CPU-bound busy loop beside it" if with_load else "; quiet"
     tag = " (busy loop beside)" if with_load else ""
     for jobs, (dt, n, _) in figs.items():
+        other = statistics.median(times[compare, jobs]) if compare else None
         record("bench_scale", f"evaluate --jobs {jobs}, whole command{tag}", n / dt,
-               "samples/s", baseline=n_legacy / t_legacy,
-               baseline_label="per-sample path in-process", load=(load0, os.getloadavg()[0]),
+               "samples/s", baseline=n / other if compare else n_legacy / t_legacy,
+               baseline_label=(f"{compare}, interleaved, median of {eval_runs}" if compare
+                               else "per-sample path in-process"),
+               load=(load0, os.getloadavg()[0]),
                conditions=f"{len(corpus)} bags = the committed bags x {repeat}, {n:,} "
                           f"samples; detections identical {same}, --jobs 1 == --jobs "
                           f"{default_jobs()} {same_jobs}{beside}")
@@ -219,6 +245,16 @@ def _bench(td, repeat, train_loops, with_load):
            baseline_label="per-sample reader and check + the learning, in-process, "
                           "without start-up", load=(load0, os.getloadavg()[0]),
            conditions=f"simulated healthy run of {train_loops} loops{beside}")
+
+
+def other_install(compare: str, pkg: str, name: str) -> list[str]:
+    """An executable of another install, run in that checkout's own environment (its
+    env.sh: venv, PYTHONPATH of its install), not this one's, which would import this
+    install's packages."""
+    root = pathlib.Path(compare).resolve().parent
+    return ["env", "-u", "PYTHONPATH", "-u", "AMENT_PREFIX_PATH", "bash", "-c",
+            f'source "{root}/scripts/env.sh" >/dev/null && exec "$0" "$@"',
+            str(root / "install" / pkg / "lib" / pkg / name)]
 
 
 def _bench_train(td, train_loops, with_load, runs, compare):
@@ -232,13 +268,7 @@ def _bench_train(td, train_loops, with_load, runs, compare):
          "--seed", "7"])
     cmds = {"this install": [exe("str_dl_estimator", "train")]}
     if compare:
-        # that checkout's own environment (its env.sh: venv, PYTHONPATH of its install),
-        # not this one's, which would import this install's packages
-        root = pathlib.Path(compare).resolve().parent
-        cmds[compare] = ["env", "-u", "PYTHONPATH", "-u", "AMENT_PREFIX_PATH", "bash", "-c",
-                         f'source "{root}/scripts/env.sh" >/dev/null && exec "$0" "$@"',
-                         str(root / "install" / "str_dl_estimator" / "lib"
-                             / "str_dl_estimator" / "train")]
+        cmds[compare] = other_install(compare, "str_dl_estimator", "train")
     times = {k: [] for k in cmds}
     for i in range(runs):                    # interleaved, so both see the same load
         for k, c in cmds.items():
