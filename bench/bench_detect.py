@@ -65,18 +65,18 @@ MAGNITUDES = {
 }
 FAULTS = tuple(MAGNITUDES)
 
-_W = _TH = None                                     # per worker process
+W = TH = None                                     # per worker process
 
 
-def _init(weights_path, thresholds_path):
-    global _W, _TH
+def init_worker(weights_path, thresholds_path):
+    global W, TH
     from str_dl_estimator.weights import load_weights
     from str_fault_monitor.core.thresholds import load_thresholds
-    _W = load_weights(weights_path)
-    _TH = load_thresholds(thresholds_path)
+    W = load_weights(weights_path)
+    TH = load_thresholds(thresholds_path)
 
 
-def _simulate(seed, n, fault, spread):
+def simulate(seed, n, fault, spread):
     from str_driver.reference import reference_inputs
     from str_driver.simulator import simulate_run
     loops = int(math.ceil(n / LOOP))
@@ -92,27 +92,27 @@ def _drift(n, seed, ts):
     return np.outer(np.arange(n) * ts / 3600.0 * DRIFT_MM_PER_H * 1e-3, d)
 
 
-def _detect(run_u, tip, steps):
+def detect(run_u, tip, steps):
     """Estimator + detector over one run -> list of (kind, profile, step)."""
     from str_dl_estimator.estimator import estimate_series
     from str_fault_monitor.core.detector import FaultDetector
     X = np.hstack([run_u, tip])
-    r = estimate_series(_W, X)
+    r = estimate_series(W, X)
     valid = np.ones(len(X), bool)
     valid[0] = False
-    events = FaultDetector(_TH).run(r.error[:, 2:5], in_domain=r.in_domain,
+    events = FaultDetector(TH).run(r.error[:, 2:5], in_domain=r.in_domain,
                                     steps=steps.astype(np.int64),
                                     one_step=r.one_step_error[:, 2:5], one_step_valid=valid,
                                     u=run_u, tip=tip,
-                                    domain_mass=r.mass / _W.domain_reference).events
+                                    domain_mass=r.mass / W.domain_reference).events
     return [(e.kind, e.profile, int(e.step)) for e in events]
 
 
 def healthy_task(args):
     seed, n, spread, drift = args
-    run = _simulate(seed, n, None, spread)
+    run = simulate(seed, n, None, spread)
     tip = run.tip + (_drift(n, seed, run.ts) if drift else 0.0)
-    return {"seed": seed, "samples": n, "events": _detect(run.u, tip, run.step)}
+    return {"seed": seed, "samples": n, "events": detect(run.u, tip, run.step)}
 
 
 def fault_task(args):
@@ -120,14 +120,14 @@ def fault_task(args):
     from str_driver.simulator import Fault
     n = onset + 2 * LOOP
     f = Fault(kind, onset_step=onset, magnitude=mag, location=loc)
-    run = _simulate(seed, n, f, spread)
-    twin = _simulate(seed, n, None, spread)
+    run = simulate(seed, n, f, spread)
+    twin = simulate(seed, n, None, spread)
     diff = np.abs(run.tip - twin.tip).max(axis=1)
     over = np.flatnonzero(diff[onset:] > NOISE)
     limit = int(over[0]) if over.size else None           # samples after the onset
     tip = run.tip + (_drift(n, seed, run.ts) if drift else 0.0)
     return {"seed": seed, "kind": kind, "magnitude": mag, "location": loc, "onset": onset,
-            "limit": limit, "samples": n, "events": _detect(run.u, tip, run.step)}
+            "limit": limit, "samples": n, "events": detect(run.u, tip, run.step)}
 
 
 # ----------------------------------------------------------------------------- statistics
@@ -149,11 +149,11 @@ def poisson_upper(k: int, exposure: float, conf: float = 0.95) -> float:
     return hi / exposure
 
 
-def _pct(v, q):
+def pct(v, q):
     return None if not v else float(np.percentile(v, q, method="lower"))
 
 
-def _fmt(v, spec="5.2f"):
+def fmt(v, spec="5.2f"):
     return "    -" if v is None else format(v, spec)
 
 
@@ -193,11 +193,11 @@ def summarise(names, healthy, faults, ts, title):
                 all_d = delays
             frac = len(delays) / len(sc) if sc else 0.0
             lines.append(f"  {n:<14} {kind:<7} {len(sc):>4} {frac:>6.1%} "
-                         f"{_fmt(_pct(delays, 50), '6.2f')} {_fmt(_pct(delays, 90), '6.2f')} "
-                         f"{_fmt(max(delays) if delays else None, '6.2f')} | "
-                         f"{_fmt(_pct(excess, 50), '10.2f')} {_fmt(_pct(excess, 90), '6.2f')} "
-                         f"{_fmt(max(excess) if excess else None, '6.2f')} | {fa:>6d}")
-            summary[(n, kind)] = (frac, _pct(delays, 50))
+                         f"{fmt(pct(delays, 50), '6.2f')} {fmt(pct(delays, 90), '6.2f')} "
+                         f"{fmt(max(delays) if delays else None, '6.2f')} | "
+                         f"{fmt(pct(excess, 50), '10.2f')} {fmt(pct(excess, 90), '6.2f')} "
+                         f"{fmt(max(excess) if excess else None, '6.2f')} | {fa:>6d}")
+            summary[(n, kind)] = (frac, pct(delays, 50))
         del all_d
     ood = [sum(1 for e in f["events"] if e[0] == "DETECTED" and e[1] == "out_of_domain")
            for f in faults]
@@ -242,12 +242,12 @@ def main(argv=None) -> int:
         # warning, publishes none), so its row measures what a user who opts in would get
         subprocess.run([str(cal), "--weights", w, *map(str, CAL), "-o", th, "--sequential",
                         PROFILES, "--ood-events", "fault"], check=True, capture_output=True)
-        _init(w, th)
-        names = _TH.names() + ["out_of_domain"]
-        ts = float(_W.ts)
+        init_worker(w, th)
+        names = TH.names() + ["out_of_domain"]
+        ts = float(W.ts)
         rng = np.random.default_rng(20261215)
         reports = []
-        with mp.get_context("fork").Pool(a.jobs, initializer=_init, initargs=(w, th)) as pool:
+        with mp.get_context("fork").Pool(a.jobs, initializer=init_worker, initargs=(w, th)) as pool:
             for level, (spread, drift, hours, seeds) in enumerate(
                     [(0.02, False, a.hours, a.seeds),
                      (0.05, True, a.hours2, max(10, a.seeds // 2))], start=1):
@@ -278,10 +278,10 @@ def main(argv=None) -> int:
     ok = fa == 0 and frac >= 0.95 and p50 is not None and p50 <= 0.5 and ood == 0
     print(f"TARGET fast profile, level 1: 0 false alarms in >= 10 h ({fa} in {hrs:.1f} h, "
           f"95% bound {poisson_upper(fa, hrs):.3f}/h), >= 95 % of the data-changing "
-          f"scenarios detected ({frac:.1%}), median delay <= 0.5 s ({_fmt(p50)} s), "
+          f"scenarios detected ({frac:.1%}), median delay <= 0.5 s ({fmt(p50)} s), "
           f"out_of_domain silent on healthy hours ({ood}) -> {'PASS' if ok else 'FAIL'}")
     print(f"BASELINE paper profile (default), same runs: detected {pfrac:.1%}, median delay "
-          f"{_fmt(pp50)} s")
+          f"{fmt(pp50)} s")
     from results import record
     cond = (f"level 1 (+-2 % trial spread): {hrs:.1f} healthy h, {a.scenarios} fault "
             f"scenarios; {a.jobs} processes")

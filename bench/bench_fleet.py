@@ -4,7 +4,7 @@
                                 [--processes K] [--pipeline direct|dds] [--quick]
 
 Per N: the installed `fleet --robots N` (weights + thresholds from `train` / `calibrate`
-on the committed bags), a publisher PROCESS of its own (this file with --_publish) that
+on the committed bags), a publisher PROCESS of its own (this file with --publisher) that
 sends each robot's TrunkState at 8.33 Hz (pre-simulated arrays: the committed healthy
 bags, robot i replays bag i mod 20, steps continuing, all robots in one 0.12 s tick,
 spread evenly over it), stamped with the wall clock at publication; this process listens
@@ -156,7 +156,7 @@ def one(n, seconds, wf, tf, td, extra=()):
     for i in range(n):
         node.create_subscription(NormError, f"/robot_{i:0{width}d}/str/norm_error",
                                  lambda m, i=i: cb(m, i), QOS_STREAM)
-    pub = subprocess.Popen([sys.executable, __file__, "--_publish", str(n), str(seconds)],
+    pub = subprocess.Popen([sys.executable, __file__, "--publisher", str(n), str(seconds)],
                            stdout=subprocess.PIPE, text=True)
     while pub.poll() is None:
         ex.spin_once(timeout_sec=0.05)
@@ -195,10 +195,10 @@ def main(argv=None) -> int:
     ap.add_argument("--pipeline", choices=("direct", "dds"), default="direct",
                     help="fleet --pipeline (direct: the default; dds: the separate-node "
                          "wiring over str/estimate)")
-    ap.add_argument("--_publish", nargs=2, help=argparse.SUPPRESS)
+    ap.add_argument("--publisher", nargs=2, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    if args._publish:
-        return publish(int(args._publish[0]), float(args._publish[1]))
+    if args.publisher:
+        return publish(int(args.publisher[0]), float(args.publisher[1]))
     robots = [5, 20] if args.quick else [int(v) for v in args.robots.split(",")]
     seconds = 6.0 if args.quick else args.seconds
     load = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if args.with_load \

@@ -53,7 +53,7 @@ def _init(w_path, th_path, mode_paths, iso_kw=None):
     from str_dl_estimator.weights import load_weights
     from str_fault_monitor.core.isolation import healthy_whitening
     from str_fault_monitor.core.thresholds import load_thresholds
-    BD._init(w_path, th_path)
+    BD.init_worker(w_path, th_path)
     _CTX["w"] = [load_weights(p) for p in mode_paths]
     _CTX["white"] = healthy_whitening(load_thresholds(th_path))
     _CTX["kw"] = iso_kw or {}
@@ -64,14 +64,14 @@ def scenario_task(args):
     from str_driver.simulator import Fault
     seed, kind, mag, loc, onset, spread, drift = args
     n = onset + 2 * BD.LOOP
-    run = BD._simulate(seed, n, Fault(kind, onset_step=onset, magnitude=mag, location=loc),
+    run = BD.simulate(seed, n, Fault(kind, onset_step=onset, magnitude=mag, location=loc),
                        spread)
-    events = BD._detect(run.u, run.tip, run.step)
+    events = BD.detect(run.u, run.tip, run.step)
     det = next((e[2] for e in events if e[0] == "DETECTED"), None)
     X = np.hstack([run.u, run.tip])
     R = bank_residuals(X, run.step, _CTX["w"])
     mean, A = _CTX["white"]
-    r = isolate_run(list(MODES), R, run.step, det, mean, A, BD._W.ts, onset, **_CTX["kw"])
+    r = isolate_run(list(MODES), R, run.step, det, mean, A, BD.W.ts, onset, **_CTX["kw"])
     r.update(kind=kind, magnitude=mag, location=loc)
     return r
 
@@ -105,7 +105,7 @@ def summarise(rows) -> str:
         t = [r["from_detection_s"] for r in d if r.get("from_detection_s") is not None]
         pk = sum(r["plain_final"] == r["kind"] for r in d)
         L.append(f"| {kind} | {len(rs)} | {len(d)} | {ok} | {unk} | {wrong} | "
-                 f"{BD._fmt(BD._pct(t, 50))} / {BD._fmt(max(t) if t else None)} | {pk} | "
+                 f"{BD.fmt(BD.pct(t, 50))} / {BD.fmt(max(t) if t else None)} | {pk} | "
                  f"{len(d) - pk} |")
     return "\n".join(L)
 
