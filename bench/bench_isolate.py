@@ -121,7 +121,7 @@ def cost_times(mode_paths, samples: int = 720, bag=BAGS / "motor_trial1") -> dic
     from str_driver import bagio
     try:
         from str_fault_monitor.core import isolation
-    except ImportError:                  # an install from before the core/ sub-package
+    except ImportError:                  # the flat layout of an older install (--compare-install)
         from str_fault_monitor import isolation
     ws = [load_weights(p) for p in mode_paths]
     X = bagio.read_states(bag).X[:samples]

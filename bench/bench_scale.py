@@ -57,7 +57,7 @@ def run(cmd, **kw):
 
 
 def legacy_events(bags, w, th):
-    """Today's per-sample offline path: {bag: [(profile, step) of DETECTED]}, samples."""
+    """The per-sample offline path: {bag: [(profile, step) of DETECTED]}, samples."""
     from str_dl_estimator.estimator import estimate_series
     from str_driver import bagio
     from str_driver.segments import segments

@@ -55,8 +55,7 @@ else
     # byte-compile the installed packages: with PYTHONDONTWRITEBYTECODE set (as on these
     # machines) every command would otherwise compile them from source at each start
     python -m compileall -q "$ROOT/install" > /dev/null
-    # the C loops of str_dl_estimator (setup.py builds them as an optional extension, so a
-    # failed compile would only be a warning there; this workspace must have them)
+    # the C loops of str_dl_estimator are required: name the cause when they were not built
     if ! compgen -G "$ROOT/install/str_dl_estimator/lib/python3*/site-packages/str_dl_estimator/_dlcore*.so" > /dev/null; then
       grep -n -i -B2 -A10 "_dlcore" "$ROOT/log/colcon_build.out" | tail -40 >&2 || true
       log "str_dl_estimator._dlcore was not built (is gcc with the Python headers installed?)"

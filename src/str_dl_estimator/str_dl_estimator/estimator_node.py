@@ -58,6 +58,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.node import Node
 from str_driver.limits import state_problem
 from str_driver.liveness import InputWatch
+from str_driver.segments import break_kind
 from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_STREAM, TASK_ESTIMATOR, ParameterError,
                                 declare, declare_hardware_id, declare_liveness, publish_status,
                                 refuse_changes_of, run_node, steady_clock)
@@ -147,14 +148,15 @@ class EstimatorNode(Node):
         xl = [msg.u1, msg.u2, tip.x, tip.y, tip.z]     # plain floats: 5 values, no numpy
         prev, self._prev_step = self._prev_step, step
         restart = self._need_restart
-        if prev is not None:
-            if step > prev + 1:
+        brk = break_kind(prev, step)         # the segment rule (str_driver.segments)
+        if brk:
+            if brk == 'gap':
                 self.gaps += 1
                 self._period['gaps'] += 1
                 restart = True
                 self.get_logger().warn(f'gap in {TOPIC_STATE}: step {prev} -> {step} '
                                        f'({step - prev - 1} missing); estimator restarted')
-            elif step <= prev:
+            elif brk == 'new_run':
                 self.new_runs += 1
                 self._period['new_runs'] += 1
                 restart = True
