@@ -36,6 +36,8 @@ import tracemalloc  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+import installs  # noqa: E402  (bench/installs.py: another install, --compare-install)
+
 from str_dl_estimator.estimator import Estimator, EstimatorBank  # noqa: E402
 from str_dl_estimator.lattice import Lattice  # noqa: E402
 from str_dl_estimator.learning import train  # noqa: E402
@@ -208,29 +210,24 @@ def time_update(weights_path, states_path, passes: int, bank_size: int) -> dict:
 
 def _child(install, args):
     """The command that runs this script's --time-update with install's packages."""
-    if install is None:
-        return [sys.executable, __file__, *args]
-    root = pathlib.Path(install).resolve().parent
-    return ["env", "-u", "PYTHONPATH", "-u", "AMENT_PREFIX_PATH", "bash", "-c",
-            f'source "{root}/scripts/env.sh" >/dev/null && exec python "$0" "$@"',
-            __file__, *args]
+    return installs.python(install, __file__, *args)
 
 
 def compare_update(Xe, X, compare, runs: int, passes: int, bank_size: int = 3) -> None:
     """Estimator.update ms/sample of this install beside ``compare``'s, interleaved."""
     lat = Lattice.from_data(X, m=12)
-    installs = {"this install": None}
+    targets = {"this install": None}
     if compare:
-        installs[compare] = compare
+        targets[compare] = compare
     with tempfile.TemporaryDirectory() as td:
         from str_dl_estimator.weights import save_weights
         wp, xp = f"{td}/w.npz", f"{td}/X.npy"
         save_weights(wp, weights_from_result(train(X, TS, lattice=lat)))
         np.save(xp, Xe)
-        res = {k: {"single": [], "bank": []} for k in installs}
+        res = {k: {"single": [], "bank": []} for k in targets}
         load = []
         for _ in range(runs):                     # interleaved: both see the same load
-            for name, inst in installs.items():
+            for name, inst in targets.items():
                 load.append(os.getloadavg()[0])
                 p = subprocess.run(_child(inst, ["--time-update", wp, xp, str(passes),
                                                  str(bank_size)]),

@@ -40,6 +40,8 @@ import time                                        # noqa: E402
 
 import numpy as np                                 # noqa: E402
 
+import installs  # noqa: E402  (bench/installs.py: another install, --compare-install)
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
 import bench_detect as BD                          # noqa: E402
@@ -163,21 +165,14 @@ def cost(mode_paths, runs: int = 3, compare: str | None = None) -> str:
     ``compare``'s (that checkout's own scripts/env.sh), medians of their best-of-3 figures."""
     import json
     import statistics
-    installs = {"this install": None}
+    targets = {"this install": None}
     if compare:
-        installs[compare] = compare
-    res = {k: [] for k in installs}
+        targets[compare] = compare
+    res = {k: [] for k in targets}
     load = []
     for _ in range(runs):                          # interleaved: both see the same load
-        for name, inst in installs.items():
-            args = [__file__, "--cost-worker", *map(str, mode_paths)]
-            if inst is None:
-                cmd = [sys.executable, *args]
-            else:
-                root = pathlib.Path(inst).resolve().parent
-                cmd = ["env", "-u", "PYTHONPATH", "-u", "AMENT_PREFIX_PATH", "bash", "-c",
-                       f'source "{root}/scripts/env.sh" >/dev/null && exec python "$0" "$@"',
-                       *args]
+        for name, inst in targets.items():
+            cmd = installs.python(inst, __file__, "--cost-worker", *map(str, mode_paths))
             load.append(os.getloadavg()[0])
             p = subprocess.run(cmd, capture_output=True, text=True)
             if p.returncode != 0:

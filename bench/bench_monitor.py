@@ -28,6 +28,8 @@ import time                                         # noqa: E402
 
 import numpy as np                                  # noqa: E402
 
+import installs  # noqa: E402  (bench/installs.py: another install, --compare-install)
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 BAGS = ROOT / "bags"
 CAL = [BAGS / "healthy_train"] + [BAGS / f"healthy_val_{i:02d}" for i in range(1, 11)]
@@ -102,10 +104,10 @@ def main(argv=None) -> int:
         print(json.dumps(worker(*a.worker)))
         return 0
     load0 = os.getloadavg()[0]
-    installs = {"this install": None}
+    targets = {"this install": None}
     if a.compare_install:
-        installs[a.compare_install] = a.compare_install
-    res = {k: [] for k in installs}
+        targets[a.compare_install] = a.compare_install
+    res = {k: [] for k in targets}
     with tempfile.TemporaryDirectory() as tmp:
         w, th = f"{tmp}/weights.npz", f"{tmp}/thresholds.yaml"
         inst = ROOT / "install"
@@ -115,15 +117,8 @@ def main(argv=None) -> int:
                         "--weights", w, *map(str, CAL), "-o", th], check=True,
                        capture_output=True)
         for _ in range(a.runs):                     # interleaved: both see the same load
-            for name, other in installs.items():
-                args = [__file__, "--worker", w, th]
-                if other is None:
-                    cmd = [sys.executable, *args]
-                else:
-                    root = pathlib.Path(other).resolve().parent
-                    cmd = ["env", "-u", "PYTHONPATH", "-u", "AMENT_PREFIX_PATH", "bash", "-c",
-                           f'source "{root}/scripts/env.sh" >/dev/null && exec python "$0" "$@"',
-                           *args]
+            for name, other in targets.items():
+                cmd = installs.python(other, __file__, "--worker", w, th)
                 p = subprocess.run(cmd, capture_output=True, text=True)
                 if p.returncode != 0:
                     sys.exit(f"bench_monitor: worker of {name} failed: {p.stderr[-800:]}")

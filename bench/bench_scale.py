@@ -39,6 +39,8 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+import installs  # noqa: E402  (bench/installs.py: another install, --compare-install)
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 BAGS = ROOT / "bags"
 CAL = ["healthy_train"] + [f"healthy_val_{i:02d}" for i in range(1, 11)]
@@ -164,7 +166,7 @@ def _bench(td, repeat, train_loops, with_load, compare=None, eval_runs=1):
     import statistics
     evals = {"this install": [exe("str_fault_monitor", "evaluate")]}
     if compare:
-        evals[compare] = other_install(compare, "str_fault_monitor", "evaluate")
+        evals[compare] = installs.executable(compare, "str_fault_monitor", "evaluate")
     times = {(k, j): [] for k in evals for j in (1, default_jobs())}
     figs = {}
     for _ in range(eval_runs):                 # interleaved, so both see the same load
@@ -247,16 +249,6 @@ def _bench(td, repeat, train_loops, with_load, compare=None, eval_runs=1):
            conditions=f"simulated healthy run of {train_loops} loops{beside}")
 
 
-def other_install(compare: str, pkg: str, name: str) -> list[str]:
-    """An executable of another install, run in that checkout's own environment (its
-    env.sh: venv, PYTHONPATH of its install), not this one's, which would import this
-    install's packages."""
-    root = pathlib.Path(compare).resolve().parent
-    return ["env", "-u", "PYTHONPATH", "-u", "AMENT_PREFIX_PATH", "bash", "-c",
-            f'source "{root}/scripts/env.sh" >/dev/null && exec "$0" "$@"',
-            str(root / "install" / pkg / "lib" / pkg / name)]
-
-
 def _bench_train(td, train_loops, with_load, runs, compare):
     import statistics
     print(f"bench_scale --train-only: OPENBLAS_NUM_THREADS="
@@ -268,7 +260,7 @@ def _bench_train(td, train_loops, with_load, runs, compare):
          "--seed", "7"])
     cmds = {"this install": [exe("str_dl_estimator", "train")]}
     if compare:
-        cmds[compare] = other_install(compare, "str_dl_estimator", "train")
+        cmds[compare] = installs.executable(compare, "str_dl_estimator", "train")
     times = {k: [] for k in cmds}
     for i in range(runs):                    # interleaved, so both see the same load
         for k, c in cmds.items():
