@@ -94,8 +94,8 @@ def _as_series(s, what: str) -> np.ndarray:
     return a
 
 
-def _runs(series) -> list:
-    """A list of runs; a single 2-D array counts as one run."""
+def _series_list(series) -> list:
+    """The series of one or more runs (or segments) as a list; a single 2-D array is one."""
     if isinstance(series, np.ndarray) and series.ndim == 2:
         return [series]
     return list(series)
@@ -165,7 +165,7 @@ def healthy_max(healthy_norm_series, window: int = DEFAULT_WINDOW, skip: int | N
     skip = w - 1 if skip is None else skip
     if isinstance(skip, bool) or not isinstance(skip, (int, np.integer)) or skip < 0:
         raise ValueError(f"skip must be an integer >= 0 (samples) or None, got {skip!r}")
-    runs = _runs(healthy_norm_series)
+    runs = _series_list(healthy_norm_series)
     if not runs:
         raise ValueError("need at least one healthy norm-error series")
     best = np.full(3, -np.inf)
@@ -200,7 +200,7 @@ def calibrate_default(healthy_norm_series, window: int = DEFAULT_WINDOW,
     if not math.isfinite(margin) or margin < 0:
         raise ValueError(f"margin must be a finite number >= 0, got {margin!r}")
     w = validate_window(window)
-    runs = _runs(healthy_norm_series)
+    runs = _series_list(healthy_norm_series)
     H, arg_run, arg_k, used = healthy_max(runs, w, skip)
     if np.any(H <= 0):
         axes = ",".join(a for a, h in zip("xyz", H) if h <= 0)
@@ -287,7 +287,7 @@ def analyze_fault_trials(fault_norm_series, onsets, healthy_threshold, ts: float
     horizon: samples after onset searched for the peak (default: ``window``,
     after which the norm window holds only post-fault errors).
     """
-    trials = _runs(fault_norm_series)
+    trials = _series_list(fault_norm_series)
     onsets = list(onsets)
     if not trials:
         raise ValueError("need at least one fault trial")
@@ -401,7 +401,7 @@ def all_rule_lower_bound(fault_norm_series, onsets, healthy_norm_series, ts: flo
     only maximal points need to be tried (:func:`pareto_max`).  None when no d
     up to ``horizon`` samples works.
     """
-    trials = [_as_series(s, f"fault trial {i}") for i, s in enumerate(_runs(fault_norm_series))]
+    trials = [_as_series(s, f"fault trial {i}") for i, s in enumerate(_series_list(fault_norm_series))]
     onsets = list(onsets)
     if not trials:
         raise ValueError("need at least one fault trial")
@@ -419,7 +419,7 @@ def all_rule_lower_bound(fault_norm_series, onsets, healthy_norm_series, ts: flo
     skip = w - 1 if skip is None else skip
     healthy_max(healthy_norm_series, w, skip)         # validates runs and skip
     H = pareto_max(np.concatenate([_as_series(s, "healthy")[skip:]
-                                   for s in _runs(healthy_norm_series)]))
+                                   for s in _series_list(healthy_norm_series)]))
     fronts = [np.empty((0, 3)) for _ in trials]       # maximal points of a[o : o + d + 1]
     for d in range(int(horizon) + 1):
         cand = None
@@ -559,7 +559,7 @@ def parse_rate(text) -> float:
 def whitening(residuals) -> tuple[np.ndarray, np.ndarray, int]:
     """(mu (3,), A (3, 3), samples used) from healthy residual series (n_i, 3), NaN rows
     = inactive samples (not used)."""
-    rows = [np.asarray(r, dtype=float) for r in _runs(residuals)]
+    rows = [np.asarray(r, dtype=float) for r in _series_list(residuals)]
     R = np.vstack([r[np.all(np.isfinite(r), axis=1)] for r in rows]) if rows else \
         np.zeros((0, 3))
     if R.shape[0] < 30:
@@ -640,7 +640,7 @@ def calibrate_sequential_threshold(stat_series, kind: str, window: int, ts: floa
     rate = float(rate_per_hour)
     if not (math.isfinite(rate) and rate > 0):
         raise ValueError(f"false-alarm rate must be > 0 per hour, got {rate_per_hour!r}")
-    runs = [np.asarray(s, dtype=float) for s in _runs(stat_series)] \
+    runs = [np.asarray(s, dtype=float) for s in _series_list(stat_series)] \
         if not isinstance(stat_series, np.ndarray) or stat_series.ndim != 1 \
         else [np.asarray(stat_series, dtype=float)]
     allv = np.concatenate(runs) if runs else np.zeros(0)
@@ -665,7 +665,7 @@ def ood_level(domain_mass_series, samples: int, factor: float = 0.5) -> tuple[fl
     never stays below the level that long).  Returns (level, that lowest mass)."""
     n = validate_window(samples)
     low = math.inf
-    for s in _runs(domain_mass_series) if not isinstance(domain_mass_series, np.ndarray) \
+    for s in _series_list(domain_mass_series) if not isinstance(domain_mass_series, np.ndarray) \
             else [domain_mass_series]:
         m = np.asarray(s, dtype=float)
         if m.size < n:
