@@ -401,7 +401,8 @@ def all_rule_lower_bound(fault_norm_series, onsets, healthy_norm_series, ts: flo
     only maximal points need to be tried (:func:`pareto_max`).  None when no d
     up to ``horizon`` samples works.
     """
-    trials = [_as_series(s, f"fault trial {i}") for i, s in enumerate(_series_list(fault_norm_series))]
+    trials = [_as_series(s, f"fault trial {i}")
+              for i, s in enumerate(_series_list(fault_norm_series))]
     onsets = list(onsets)
     if not trials:
         raise ValueError("need at least one fault trial")
