@@ -51,7 +51,7 @@ def test_record_merges_and_the_tables_hold_every_figure(tmp_path):
     for s in ("0.0594 ms", "1.27 ms (dense path)", "< 0.5 ms PASS", "12^5, 720 samples",
               "1.25 -> 1.50"):
         assert s in row, (s, row)
-    assert "| speed-up | 144 x |" in md and "99" not in md.split("## bench_b")[0]
+    assert "| speed-up | 144 x |" in md and "| speed-up | 99 x |" not in md     # replaced
     assert "168,000 samples/s" in md
     assert f"{m['cores']} cores" in md
 
