@@ -235,9 +235,9 @@ class Bench:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.executors import SingleThreadedExecutor
-        from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_EVENTS, QOS_STREAM,
-                                        TOPIC_DIAGNOSTICS, TOPIC_FAULT, TOPIC_NORM_ERROR,
-                                        TOPIC_STATE)
+        from str_driver.rosutil import QOS_DIAGNOSTICS, QOS_EVENTS, QOS_STREAM
+        from str_driver.topics import (TOPIC_DIAGNOSTICS, TOPIC_FAULT, TOPIC_NORM_ERROR,
+                                       TOPIC_STATE)
         from str_msgs.msg import FaultEvent, NormError, TrunkState
 
         self.TrunkState = TrunkState
