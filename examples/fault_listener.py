@@ -25,6 +25,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.duration import Duration
 from rclpy.event_handler import SubscriptionEventCallbacks
+from rclpy.executors import ExternalShutdownException
 from rclpy.qos import DurabilityPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy
 from str_msgs.msg import FaultEvent, FaultIsolation
 
@@ -42,6 +43,11 @@ ISOLATION = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
 LEVELS = {0: 'OK', 1: 'WARN', 2: 'ERROR', 3: 'STALE'}
 
 
+def _mm(values) -> str:
+    """Metres (a message's float64 array) as '[1.65, 2.07, 0.74]' millimetres."""
+    return '[' + ', '.join(f'{float(v) * 1e3:.2f}' for v in values) + ']'
+
+
 def main(namespaces):
     rclpy.init()
     node = rclpy.create_node('fault_listener')
@@ -55,8 +61,8 @@ def main(namespaces):
                       f'{ev.detail}', flush=True)
                 return
             print(f'{ns or "/"} {kind} {ev.profile} step={ev.step} '
-                  f'norm_error_mm={[round(v * 1e3, 2) for v in ev.norm_error]} '
-                  f'threshold_mm={[round(v * 1e3, 2) for v in ev.threshold]}', flush=True)
+                  f'norm_error_mm={_mm(ev.norm_error)} threshold_mm={_mm(ev.threshold)}',
+                  flush=True)
         return cb
 
     def on_isolation(ns):
@@ -96,8 +102,8 @@ def main(namespaces):
     node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 10)
     try:
         rclpy.spin(node)
-    except KeyboardInterrupt:
-        pass
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass                                    # Ctrl-C / SIGTERM: a quiet exit
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
