@@ -78,6 +78,16 @@ def test_evaluate_table(wfile, thfile, capsys):
     assert "1.19" in out and "0.84" in out                    # the paper's values beside
     t = load_thresholds(thfile).default.threshold * 1e3
     assert f"{t[0]:5.2f}" in out
+    # the per-profile table: every row's column bars where the header has them
+    # (out_of_domain is longer than the other names)
+    lines = out.split("Per profile")[1].splitlines()
+    head = next(line for line in lines if line.startswith("profile"))
+    bars = [i for i, c in enumerate(head) if c == "|"]
+    rows = [line for line in lines if line.split(" ")[0] in
+            load_thresholds(thfile).names() + ["out_of_domain"]]
+    assert len(rows) == len(load_thresholds(thfile).names()) + 1
+    for row in rows:
+        assert [i for i, c in enumerate(row) if c == "|"] == bars, row
 
 
 def test_evaluate_bad_thresholds_and_B(wfile, tmp_path, capsys):

@@ -86,8 +86,9 @@ def format_profiles(evals: list[BagEvaluation], thresholds) -> str:
     kinds = [k for k in TABLE_I_ORDER if any(e.fault_kind == k for e in faulty)] + \
         sorted({e.fault_kind for e in faulty} - set(TABLE_I_ORDER))
     names = thresholds.names() + ["out_of_domain"]
-    head = (f"{'profile':<11} {'kind':<22} | " + " | ".join(
-        f"{fault_name(k):<6} det  p50   max" for k in kinds) +
+    w = max(len("profile"), *map(len, names))       # every row aligned, long names too
+    head = (f"{'profile':<{w}} {'kind':<22} | " + " | ".join(
+        f"{fault_name(k):<6} {'det':>5} {'p50':>5} {'max':>5}" for k in kinds) +
         f" | {'FA healthy':>10} {'FA pre-onset':>12}")
     lines = ["Per profile (each judged on its own events): det = trials detected at/after "
              "the onset, p50 / max = delay onset -> DETECTED (s), FA = runs with a false "
@@ -99,11 +100,11 @@ def format_profiles(evals: list[BagEvaluation], thresholds) -> str:
             trials = [e for e in faulty if e.fault_kind == k]
             d = [e.profile_delay_s(n) for e in trials]
             det = sum(x is not None for x in d)
-            cells.append(f"{'':<6} {det}/{len(trials)} {_f(_median(d), '5.2f'):>5} "
-                         f"{_max_time(d) if det else '-':>5}")
+            cells.append(f"{'':<{len(f'{fault_name(k):<6}')}} {f'{det}/{len(trials)}':>5} "
+                         f"{_f(_median(d), '5.2f'):>5} {_max_time(d) if det else '-':>5}")
         fa_h = sum(bool(e.profile_false_alarms.get(n)) for e in healthy)
         fa_f = sum(bool(e.profile_false_alarms.get(n)) for e in faulty)
-        lines.append(f"{n:<11} {kind:<22} | " + " | ".join(cells) +
+        lines.append(f"{n:<{w}} {kind:<22} | " + " | ".join(cells) +
                      f" | {f'{fa_h}/{len(healthy)}':>10} {f'{fa_f}/{len(faulty)}':>12}")
     return "\n".join(lines)
 
