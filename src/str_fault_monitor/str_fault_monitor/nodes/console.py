@@ -40,6 +40,7 @@ class Console(Node):
         self.events: list[tuple[FaultEvent, float | None]] = []
         self.active: set[str] = set()
         self.samples = 0
+        self.printed = None                     # (step, active faults) of the last line
         self.create_subscription(TrunkState, TOPIC_STATE, self.on_state, QOS_STREAM)
         self.create_subscription(NormError, TOPIC_NORM_ERROR, self.on_norm, QOS_STREAM)
         self.create_subscription(FaultEvent, TOPIC_FAULT, self.on_event, QOS_EVENTS)
@@ -95,6 +96,9 @@ class Console(Node):
             self.say('waiting for str/state ...')
             return
         k = self.state.step
+        if self.printed == (k, frozenset(self.active)):
+            return                              # nothing new since the last line
+        self.printed = (k, frozenset(self.active))
         line = f'loop {k // SAMPLES_PER_LOOP + 1} step {k:4d}'
         if self.norm is not None:
             line += (f' | norm error x y z {mm(self.norm.norm_error)} mm'
