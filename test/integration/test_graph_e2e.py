@@ -35,8 +35,9 @@ def stale_only_after(events, last_step):
 
 
 def bringup(tmp_path, model, *, namespace='', fault='none', seed=1, loops=6, name='bringup',
-            subscribers=1, extra=()):
-    """bringup in sim time x20; the driver starts once `subscribers` match str/state."""
+            subscribers=1, extra=(), sigint_ignored=False):
+    """bringup in sim time x20; the driver starts once `subscribers` match str/state.
+    sigint_ignored: started as a shell starts a background job (SIGINT ignored)."""
     weights, thresholds = model
     argv = [executable('str_fault_monitor', 'bringup'), '--weights', weights,
             '--thresholds', thresholds, '--use-sim-time',
@@ -49,6 +50,8 @@ def bringup(tmp_path, model, *, namespace='', fault='none', seed=1, loops=6, nam
             *extra]
     if namespace:
         argv += ['--namespace', namespace]
+    if sigint_ignored:
+        argv = ['bash', '-c', 'trap "" INT; exec "$0" "$@"', *argv]
     return Proc(argv, tmp_path / f'{name}.log')
 
 
@@ -150,8 +153,10 @@ def test_bringup_reports_a_dying_node(model, tmp_path):
     assert 'missing.yaml' in out, out
 
 
-def test_ctrl_c_stops_every_node_cleanly(model, ros_node, tmp_path):
-    """SIGINT to bringup (Ctrl-C) stops driver, estimator, monitor and record cleanly: exit 0,
+@pytest.mark.parametrize('background', [False, True], ids=['foreground', 'background'])
+def test_ctrl_c_stops_every_node_cleanly(model, ros_node, tmp_path, background):
+    """SIGINT to bringup (Ctrl-C, or kill -INT of a job started with &, which the shell
+    starts with SIGINT ignored) stops driver, estimator, monitor and record cleanly: exit 0,
     no traceback, and the recorded bag is complete (metadata.yaml written)."""
     import signal
 
@@ -161,7 +166,8 @@ def test_ctrl_c_stops_every_node_cleanly(model, ros_node, tmp_path):
     norms = []
     ros_node.create_subscription(NormError, 'str/norm_error', norms.append, RELIABLE)
     bag = tmp_path / 'session'
-    g = bringup(tmp_path, model, loops=0, extra=('--record', str(bag)))
+    g = bringup(tmp_path, model, loops=0, extra=('--record', str(bag)),
+                sigint_ignored=background)
     assert spin_until(ros_node, lambda: len(norms) >= 50, 60, [g]), g.output()[-3000:]
     rc = g.stop(signal.SIGINT, timeout=30)
     out = g.output()

@@ -308,6 +308,9 @@ def main(argv=None) -> int:
         stopping['flag'] = True
         raise KeyboardInterrupt
 
+    # SIGINT too, explicitly: a shell that starts a job in the background hands it SIGINT
+    # ignored, and an ignored signal stays ignored across exec (the nodes would inherit it)
+    signal.signal(signal.SIGINT, _on_signal)
     signal.signal(signal.SIGTERM, _on_signal)
     code = 0
     try:
