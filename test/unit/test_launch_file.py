@@ -42,10 +42,12 @@ def _stub_modules():
 
     classes = {n: type(n, (_Action,), {}) for n in (
         'LaunchDescription', 'DeclareLaunchArgument', 'OpaqueFunction', 'RegisterEventHandler',
-        'EmitEvent', 'OnProcessExit', 'Shutdown', 'Node', 'LaunchConfiguration')}
+        'EmitEvent', 'OnProcessExit', 'Shutdown', 'Node', 'LaunchConfiguration',
+        'TimerAction')}
     mod('launch', LaunchDescription=classes['LaunchDescription'])
     mod('launch.actions', **{n: classes[n] for n in (
-        'DeclareLaunchArgument', 'OpaqueFunction', 'RegisterEventHandler', 'EmitEvent')})
+        'DeclareLaunchArgument', 'OpaqueFunction', 'RegisterEventHandler', 'EmitEvent',
+        'TimerAction')})
     mod('launch.event_handlers', OnProcessExit=classes['OnProcessExit'])
     mod('launch.events', Shutdown=classes['Shutdown'])
     mod('launch.substitutions', LaunchConfiguration=classes['LaunchConfiguration'])
@@ -153,7 +155,8 @@ def test_launch_file_starts_what_bringup_starts(launch_file, cli, arguments):
         assert got[name][3] == params, f'{name}: parameters file'
         assert got[name][4] == over, f'{name}: parameter overrides'
     for n in nodes:
-        assert n.kwargs['respawn'] is args.respawn
+        # the recorder is restarted by its exit handler (a new bag), not by respawn
+        assert n.kwargs['respawn'] is (args.respawn and n.kwargs['name'] != 'record')
         assert n.kwargs['respawn_delay'] == args.respawn_delay
     assert len(handlers) == len(nodes)
 
@@ -197,3 +200,36 @@ def test_exit_handlers_follow_bringups_policy(launch_file, name, rc, shuts_down)
     if emitted:
         assert isinstance(emitted[0].kwargs['event'], classes['Shutdown'])
     assert (exit_policy(name, rc) != 'died') is shuts_down
+
+
+@pytest.mark.parametrize('respawn', ['true', 'false'])
+def test_a_dead_recorder_restarts_into_a_new_bag_as_with_bringup(launch_file, respawn):
+    from str_fault_monitor.nodes import bringup
+
+    module, classes = launch_file
+    _, nodes, handlers = _perform(module, classes, record='/bags/run', respawn=respawn,
+                                  respawn_delay='2.5')
+    i = [n.kwargs['name'] for n in nodes].index('record')
+    cli = ['--record', '/bags/run'] + (['--no-respawn'] if respawn == 'false' else [])
+    graph = bringup.Graph(bringup.build_parser().parse_args(cli))
+    for restart in (1, 2):
+        out = handlers[i].kwargs['on_exit'](types.SimpleNamespace(returncode=-9), None)
+        if respawn == 'false':
+            assert out is None                   # left dead; the rest keeps running
+            return
+        (timer,) = out
+        assert isinstance(timer, classes['TimerAction']) and timer.kwargs['period'] == 2.5
+        new = [a for a in timer.kwargs['actions'] if isinstance(a, classes['Node'])]
+        handlers = [a.args[0] for a in timer.kwargs['actions']
+                    if isinstance(a, classes['RegisterEventHandler'])]
+        assert len(new) == 1 and len(handlers) == 1 and new[0].kwargs['respawn'] is False
+        i = 0
+        argv = graph.argv('record', 'str_driver', 'record', restarts=restart)
+        assert f'output:=/bags/run_{restart}' in argv
+        assert _launch_graph(new)['record'][4]['output'] == f'/bags/run_{restart}'
+    # no restart while the launch shuts down (the recorder exits with the graph)
+    assert handlers[0].kwargs['on_exit'](types.SimpleNamespace(returncode=0),
+                                         types.SimpleNamespace(is_shutdown=True)) is None
+    # a recorder that refuses its configuration still stops the graph
+    out = handlers[0].kwargs['on_exit'](types.SimpleNamespace(returncode=2), None)
+    assert isinstance(out[0], classes['EmitEvent'])

@@ -11,14 +11,19 @@ parameters file (config/graph.yaml, or params_file:=...), use_sim_time on every 
 the driver (the clock source), and the same policy when a node dies (docs/liveness.md):
 respawn after respawn_delay s unless respawn:=false (then the rest keeps running); a node
 that exits with code 2 (refused its configuration) or the driver finishing its run (exit 0)
-shuts the graph down. test/unit/test_launch_file.py checks this against bringup.
+shuts the graph down. A restarted recorder writes a new bag, <record>_<n> for its n-th
+restart, as bringup's does (the recorder refuses to overwrite a bag, so a plain respawn
+into the same folder would exit 2 and stop the graph): the recorder is started again by
+its exit handler instead of by respawn. test/unit/test_launch_file.py checks this against
+bringup.
 """
 
 import os
 
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument, EmitEvent, OpaqueFunction, RegisterEventHandler
+from launch.actions import (DeclareLaunchArgument, EmitEvent, OpaqueFunction,
+                            RegisterEventHandler, TimerAction)
 from launch.event_handlers import OnProcessExit
 from launch.events import Shutdown
 from launch_ros.actions import Node
@@ -48,29 +53,35 @@ def _true(text: str) -> bool:
 def _graph(context):
     cfg = {name: context.launch_configurations.get(name, default)
            for name, default, _ in ARGUMENTS}
-    params = cfg['params_file'] or os.path.join(
+    cfg['params_file'] = cfg['params_file'] or os.path.join(
         get_package_share_directory('str_fault_monitor'), 'config', 'graph.yaml')
-    respawn = _true(cfg['respawn'])
     actions = []
     for name, pkg, exe in graph_nodes(record=bool(cfg['record']),
                                       no_driver=_true(cfg['no_driver'])):
-        overrides = node_overrides(name, use_sim_time=_true(cfg['use_sim_time']),
-                                   backend=cfg['backend'] or None,
-                                   weights=cfg['weights'] or None,
-                                   thresholds=cfg['thresholds'] or None,
-                                   record=cfg['record'] or None)
-        node = Node(package=pkg, executable=exe, name=name, namespace=cfg['namespace'],
-                    parameters=[params] + ([overrides] if overrides else []),
-                    output='screen', respawn=respawn,
-                    respawn_delay=float(cfg['respawn_delay']),
-                    additional_env={**blas_env(), **dds_profile_env()})
-        actions.append(node)
-        actions.append(RegisterEventHandler(OnProcessExit(
-            target_action=node, on_exit=_on_exit(name))))
+        actions += _started(cfg, name, pkg, exe, restarts=0)
     return actions
 
 
-def _on_exit(name):
+def _started(cfg, name, pkg, exe, restarts):
+    """The Node of one graph member (its ``restarts``-th start) and its exit handler."""
+    respawn = _true(cfg['respawn'])
+    record = cfg['record'] or None
+    if record and restarts:
+        record = f'{record}_{restarts}'        # a new bag: the recorder never overwrites
+    overrides = node_overrides(name, use_sim_time=_true(cfg['use_sim_time']),
+                               backend=cfg['backend'] or None,
+                               weights=cfg['weights'] or None,
+                               thresholds=cfg['thresholds'] or None, record=record)
+    node = Node(package=pkg, executable=exe, name=name, namespace=cfg['namespace'],
+                parameters=[cfg['params_file']] + ([overrides] if overrides else []),
+                output='screen', respawn=respawn and name != 'record',
+                respawn_delay=float(cfg['respawn_delay']),
+                additional_env={**blas_env(), **dds_profile_env()})
+    return [node, RegisterEventHandler(OnProcessExit(
+        target_action=node, on_exit=_on_exit(cfg, name, pkg, exe, restarts)))]
+
+
+def _on_exit(cfg, name, pkg, exe, restarts):
     def handler(event, context):
         policy = exit_policy(name, event.returncode)
         if policy == 'finished':
@@ -78,6 +89,10 @@ def _on_exit(name):
         if policy == 'refused':
             return [EmitEvent(event=Shutdown(
                 reason=f'{name} refused its configuration (exit code {event.returncode})'))]
+        shutting_down = bool(getattr(context, 'is_shutdown', False))
+        if name == 'record' and _true(cfg['respawn']) and not shutting_down:
+            return [TimerAction(period=float(cfg['respawn_delay']),
+                                actions=_started(cfg, name, pkg, exe, restarts + 1))]
         return None    # 'died': respawn (or, with respawn:=false, the rest keeps running)
     return handler
 
