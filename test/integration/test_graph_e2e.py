@@ -259,3 +259,34 @@ def test_live_fault_at_random_phase_detected_as_offline(fault, seed, model, ros_
     live_fast = next(e for e in det if e.profile == 'fast')
     assert live_fast.step == fast.step, (live_fast.step, fast.step, onset)
     assert live_fast.statistic > live_fast.statistic_threshold > 0 and live_fast.detail
+
+
+def test_bringup_starts_the_isolator_and_the_live_view(model, ros_node, tmp_path):
+    """--isolator BANK.json and --live-view add those nodes to the graph: a cable tie is
+    detected and isolated (str/fault_isolation names a mode), and live_view runs until the
+    graph stops (the launch file's isolator_bank / live_view: test_launch_file.py)."""
+    from str_dl_estimator import modes
+    from str_msgs.msg import FaultIsolation
+
+    weights, _ = model
+    bank = tmp_path / 'bank.json'
+    subprocess.run([str(executable('str_dl_estimator', 'train')), str(BAGS / 'tie_trial2'),
+                    str(BAGS / 'tie_trial3'), '--mode', 'tie', '--lattice-from', str(weights),
+                    '--bank', str(bank), '-o', str(tmp_path / 'tie.npz')], check=True,
+                   capture_output=True)
+    modes.add_mode(bank, 'healthy', weights)
+    decisions = []
+    ros_node.create_subscription(FaultIsolation, 'str/fault_isolation', decisions.append,
+                                 LATCHED)
+    g = bringup(tmp_path, model, fault='tie', seed=401, loops=4,
+                extra=('--isolator', str(bank), '--live-view', '-p', 'live_view:port:=0'))
+    try:
+        assert spin_until(ros_node, lambda: any(d.decision for d in decisions), 120, [g]), \
+            g.output()[-3000:]
+        assert g.wait(120) == 0, g.output()[-3000:]
+    finally:
+        g.stop()
+    out = g.output()
+    assert '[bringup] started isolator' in out and '[bringup] started live_view' in out, out
+    assert 'died' not in out, out[-3000:]
+    assert {d.decision for d in decisions if d.decision} <= {'tie', 'healthy', 'unknown'}

@@ -93,7 +93,9 @@ def _bringup_graph(cli: list[str]):
     graph = bringup.Graph(args)
     out = {}
     for name, pkg, exe in bringup.graph_nodes(record=bool(args.record),
-                                              no_driver=args.no_driver):
+                                              no_driver=args.no_driver,
+                                              isolator=bool(args.isolator),
+                                              live_view=args.live_view):
         argv = graph.argv(name, pkg, exe)
         ns, params, over = '', None, {}
         i = argv.index('--ros-args') + 1
@@ -136,6 +138,12 @@ CASES = [
     (['--no-driver', '--use-sim-time', '--params', '/my/graph.yaml'],
      dict(no_driver='true', use_sim_time='true', params_file='/my/graph.yaml')),
     (['--no-respawn', '--respawn-delay', '2.5'], dict(respawn='false', respawn_delay='2.5')),
+    (['--isolator', '/bank.json', '--thresholds', '/t.yaml', '--live-view'],
+     dict(isolator_bank='/bank.json', thresholds='/t.yaml', live_view='true')),
+    (['-p', 'driver:fault:=motor', '-p', 'monitor:clear_samples:=20', '-p',
+      'driver:speedup:=2.5', '-p', 'monitor:latch:=true'],
+     dict(params='driver:fault:=motor; monitor:clear_samples:=20;driver:speedup:=2.5;'
+                 'monitor:latch:=true')),
 ]
 
 

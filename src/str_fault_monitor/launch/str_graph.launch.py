@@ -2,7 +2,9 @@
 
     ros2 launch str_fault_monitor str_graph.launch.py namespace:=/str_a \\
         weights:=/path/weights.npz thresholds:=/path/thresholds.yaml backend:=firmata \\
-        [record:=/path/bag] [no_driver:=true] [use_sim_time:=true] [respawn:=false]
+        [record:=/path/bag] [no_driver:=true] [use_sim_time:=true] [respawn:=false] \\
+        [isolator_bank:=/path/bank.json] [live_view:=true] \\
+        [params:="driver:fault:=motor;monitor:clear_samples:=20"]
 
 At parity with the `bringup` executable (what this repository's tests and demo use, since
 launch is not available as wheels here): the same nodes and parameter overrides, built by
@@ -20,6 +22,7 @@ bringup.
 
 import os
 
+import yaml
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
 from launch.actions import (DeclareLaunchArgument, EmitEvent, OpaqueFunction,
@@ -29,7 +32,8 @@ from launch.events import Shutdown
 from launch_ros.actions import Node
 
 from str_fault_monitor.nodes.bringup import (RESPAWN_DELAY, blas_env, dds_profile_env,
-                                       exit_policy, graph_nodes, node_overrides)
+                                             exit_policy, graph_nodes, node_overrides,
+                                             parse_param)
 
 ARGUMENTS = (  # (name, default, description)
     ('namespace', '', 'namespace of this robot, e.g. /str_a'),
@@ -43,6 +47,10 @@ ARGUMENTS = (  # (name, default, description)
     ('no_driver', 'false', 'start estimator and monitor only (e.g. to consume a replayed bag)'),
     ('respawn', 'true', 'restart a node that dies (false: leave it dead, the rest runs on)'),
     ('respawn_delay', str(RESPAWN_DELAY), 'seconds before a dead node is restarted'),
+    ('isolator_bank', '', "also start the isolator with this mode bank ('' = no isolator)"),
+    ('live_view', 'false', 'also start live_view (Foxglove WebSocket)'),
+    ('params', '', "extra parameters, 'NODE:NAME:=VALUE' separated by ';' "
+                   '(bringup -p NODE:NAME:=VALUE)'),
 )
 
 
@@ -55,9 +63,15 @@ def _graph(context):
            for name, default, _ in ARGUMENTS}
     cfg['params_file'] = cfg['params_file'] or os.path.join(
         get_package_share_directory('str_fault_monitor'), 'config', 'graph.yaml')
+    cfg['extra'] = {}
+    for item in filter(None, (t.strip() for t in cfg['params'].split(';'))):
+        node, key, value = parse_param(item)
+        cfg['extra'].setdefault(node, {})[key] = yaml.safe_load(value)  # as ROS reads -p
     actions = []
     for name, pkg, exe in graph_nodes(record=bool(cfg['record']),
-                                      no_driver=_true(cfg['no_driver'])):
+                                      no_driver=_true(cfg['no_driver']),
+                                      isolator=bool(cfg['isolator_bank']),
+                                      live_view=_true(cfg['live_view'])):
         actions += _started(cfg, name, pkg, exe, restarts=0)
     return actions
 
@@ -71,7 +85,9 @@ def _started(cfg, name, pkg, exe, restarts):
     overrides = node_overrides(name, use_sim_time=_true(cfg['use_sim_time']),
                                backend=cfg['backend'] or None,
                                weights=cfg['weights'] or None,
-                               thresholds=cfg['thresholds'] or None, record=record)
+                               thresholds=cfg['thresholds'] or None, record=record,
+                               bank=cfg['isolator_bank'] or None)
+    overrides.update(cfg['extra'].get(name, {}))
     node = Node(package=pkg, executable=exe, name=name, namespace=cfg['namespace'],
                 parameters=[cfg['params_file']] + ([overrides] if overrides else []),
                 output='screen', respawn=respawn and name != 'record',

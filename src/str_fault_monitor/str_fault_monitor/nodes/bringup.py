@@ -1,4 +1,5 @@
-"""`bringup`: start the STR graph (driver, estimator, monitor and optionally record).
+"""`bringup`: start the STR graph (driver, estimator, monitor; optionally record, isolator
+and live_view).
 
 This machine has no `ros2 launch` (launch_ros is not available as wheels), so bring-up is
 a small supervisor: every node runs as its own process from the install tree
@@ -37,16 +38,32 @@ NODES = (  # (name, package, executable)
     ('monitor', 'str_fault_monitor', 'monitor'),
 )
 RECORD = ('record', 'str_driver', 'record')
+ISOLATOR = ('isolator', 'str_fault_monitor', 'isolator')
+LIVE_VIEW = ('live_view', 'str_fault_monitor', 'live_view')
 EXIT_CONFIG = 2          # a node that refused its parameters (rosutil.run_node): no respawn
 RESPAWN_DELAY = 1.0      # s, default --respawn-delay (launch: respawn_delay)
 
 
-def graph_nodes(*, record: bool, no_driver: bool) -> list[tuple[str, str, str]]:
+def graph_nodes(*, record: bool, no_driver: bool, isolator: bool = False,
+                live_view: bool = False) -> list[tuple[str, str, str]]:
     """(name, package, executable) of the nodes of one robot's graph, recorder first."""
     nodes = [n for n in NODES if not (no_driver and n[0] == 'driver')]
     if record:
         nodes.insert(0, RECORD)
+    if isolator:
+        nodes.append(ISOLATOR)
+    if live_view:
+        nodes.append(LIVE_VIEW)
     return nodes
+
+
+def parse_param(item: str) -> tuple[str, str, str]:
+    """'NODE:NAME:=VALUE' -> (node, name, value text); ValueError naming the item."""
+    node, _, rest = item.partition(':')
+    name, sep, value = rest.partition(':=')
+    if not node or not name or not sep:
+        raise ValueError(f'--param {item!r}: expected NODE:NAME:=VALUE')
+    return node, name, value
 
 
 # BLAS threads of every node (docs/scale.md): one per node unless the user set them.
@@ -63,7 +80,7 @@ def blas_env(environ=None) -> dict[str, str]:
 
 def node_overrides(name: str, *, use_sim_time: bool = False, backend: str | None = None,
                    weights: str | None = None, thresholds: str | None = None,
-                   record: str | None = None) -> dict:
+                   record: str | None = None, bank: str | None = None) -> dict:
     """Parameters given on top of the parameters file, for bringup (-p) and the launch file.
 
     use_sim_time goes to every node but the driver: the driver is the clock source in
@@ -76,8 +93,10 @@ def node_overrides(name: str, *, use_sim_time: bool = False, backend: str | None
         out['backend'] = backend
     if name == 'estimator' and weights:
         out['weights'] = str(weights)
-    if name == 'monitor' and thresholds:
+    if name in ('monitor', 'isolator') and thresholds:
         out['thresholds'] = str(thresholds)
+    if name == 'isolator' and bank:
+        out['bank'] = str(bank)
     if name == 'record' and record:
         out['output'] = str(record)
     return out
@@ -152,6 +171,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help='also record the graph to this bag folder')
     p.add_argument('--no-driver', action='store_true',
                    help='start estimator and monitor only (e.g. to consume a replayed bag)')
+    p.add_argument('--isolator', default=None, metavar='BANK.json',
+                   help='also start the isolator with this mode bank (train --mode ... --bank)')
+    p.add_argument('--live-view', action='store_true',
+                   help='also start live_view (Foxglove WebSocket, docs/live_view.md)')
     p.add_argument('-p', '--param', action='append', default=[], metavar='NODE:NAME:=VALUE',
                    help='extra parameter for one node, e.g. driver:fault:=motor (repeatable)')
     p.add_argument('--no-respawn', dest='respawn', action='store_false',
@@ -195,18 +218,17 @@ class Graph:
         record = a.record if not (a.record and restarts) else f'{a.record}_{restarts}'
         for key, value in node_overrides(name, use_sim_time=a.use_sim_time, backend=a.backend,
                                          weights=a.weights, thresholds=a.thresholds,
-                                         record=record).items():
+                                         record=record, bank=a.isolator).items():
             argv += ['-p', f'{key}:={_param_text(value)}']
         for item in a.param:
-            node, _, rest = item.partition(':')
-            if not rest or ':=' not in rest:
-                raise ValueError(f'--param {item!r}: expected NODE:NAME:=VALUE')
+            node, key, value = parse_param(item)
             if node == name:
-                argv += ['-p', rest]
+                argv += ['-p', f'{key}:={value}']
         return argv
 
     def start(self):
-        nodes = graph_nodes(record=bool(self.args.record), no_driver=self.args.no_driver)
+        nodes = graph_nodes(record=bool(self.args.record), no_driver=self.args.no_driver,
+                            isolator=bool(self.args.isolator), live_view=self.args.live_view)
         # consumers first, so they are subscribed when the driver starts sampling
         for spec in sorted(nodes, key=lambda n: n[0] == 'driver'):
             self._spawn(spec)
