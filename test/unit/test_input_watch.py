@@ -81,3 +81,17 @@ def test_flowing_for_restarts_after_a_silence():
     w.sample(10, 6.0)                             # back after a silence > limit
     w.sample(11, 6.1)
     assert w.flowing_for(6.2) == pytest.approx(0.2)
+
+
+def test_one_bogus_step_is_a_new_run_not_billions_of_lost_samples():
+    w = InputWatch(TS, 7, grace=1.0, now=0.0)
+    for k, step in enumerate([0, 1, 2, 4294967295, 3, 4, 5]):
+        w.sample(step, now=k * TS)
+    assert (w.gaps, w.lost) == (0, 0)             # the jump and the way back: two new runs
+    assert w.new_runs == 2
+    assert w.take_period() == (0, 0)
+    # a gap up to MAX_GAP_S of samples is still lost data
+    from str_driver.liveness import MAX_GAP_S
+    n = int(MAX_GAP_S / TS)
+    w.sample(5 + n + 1, now=10.0)
+    assert (w.gaps, w.lost) == (1, n)

@@ -15,7 +15,10 @@ when the input becomes stale, ``sample`` returns ``StaleChange('CLEARED', ...)``
 first sample after that.
 
 Lost samples: a step > previous step + 1 is one gap of (step - previous - 1) lost samples;
-a step <= previous step starts a new run (counted in ``new_runs``, nothing lost).
+a step <= previous step starts a new run (counted in ``new_runs``, nothing lost).  A jump
+forward by more than ``MAX_GAP_S`` of samples at the period (one bogus step such as
+4294967295) is not samples lost either: it is counted as a new run, so one bad value
+cannot make the lost count meaningless for the rest of the run.
 ``take_period()`` returns and resets the gaps / lost counts since its last call (one
 diagnostics period), the totals stay in ``gaps`` / ``lost``.
 """
@@ -24,6 +27,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+
+MAX_GAP_S = 3600.0       # s of samples: a longer forward jump of the step is a new run
 
 
 @dataclass(frozen=True)
@@ -46,6 +51,7 @@ class InputWatch:
         self.period = float(period)
         self.stale_periods = float(stale_periods)
         self.limit = self.stale_periods * self.period
+        self.max_gap = max(1, int(MAX_GAP_S / self.period))   # samples
         self.grace = float(grace)
         self.start = float(now)
         self.last: float | None = None      # arrival time of the last sample
@@ -82,7 +88,9 @@ class InputWatch:
             self.stale = False
         step = int(step)
         if self.last_step is not None:
-            if step > self.last_step + 1:
+            if step - self.last_step - 1 > self.max_gap:
+                self.new_runs += 1                  # a jump of the counter, not lost data
+            elif step > self.last_step + 1:
                 self.gaps += 1
                 self._period_gaps += 1
                 self.lost += step - self.last_step - 1
