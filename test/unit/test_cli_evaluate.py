@@ -139,6 +139,30 @@ def test_short_bag_warns(wfile, thfile, tmp_path, capsys):
     assert "50 samples, fewer than 120" in err and "too short" in err
 
 
+def test_unknown_fault_kind_and_onset_after_the_end_warn(wfile, thfile, tmp_path, capsys):
+    s = bagio.read_states(bag("healthy_val_05"))
+    n = s.n
+    odd = np.zeros(n, dtype=int)
+    odd[400:] = 200                                # a kind the project does not know
+    bagio.write_run(tmp_path / "odd", s.step, s.stamp, s.X[:, :2], s.X[:, 2:5], odd)
+    late = tmp_path / "late"                      # the onset announced after the last step
+    with bagio.BagWriter(late) as w:
+        w.add_topic(bagio.TOPIC_STATE, bagio.T_TRUNK_STATE)
+        w.add_topic(bagio.TOPIC_FAULT_INJECTION, bagio.T_FAULT_INJECTION)
+        for k in range(n):
+            t = int(round(float(s.stamp[k]) * 1e9))
+            w.write(bagio.TOPIC_STATE, t, bagio.make_trunk_state(
+                t, int(s.step[k]), s.X[k, 0], s.X[k, 1], s.X[k, 2:5], "base"))
+        t = int(round(float(s.stamp[-1]) * 1e9)) + 1
+        w.write(bagio.TOPIC_FAULT_INJECTION, t,
+                bagio.make_fault_injection(t, int(s.step[-1]) + 500, 1, ""))
+    assert evaluate_cli.main(["--weights", wfile, "--thresholds", thfile, str(tmp_path / "odd"),
+                              str(late), "--json"]) == 0
+    err = capsys.readouterr().err
+    assert "fault kind 200 is none of 1 (weight), 2 (band), 3 (tie), 4 (motor)" in err, err
+    assert f"fault onset at step {int(s.step[-1]) + 500}, after its last step" in err, err
+
+
 @pytest.mark.parametrize("name", ["tie_trial1", "motor_trial2", "band_trial3", "weight_trial2",
                                   "healthy_val_12"])
 def test_detections_match_an_independent_implementation(wfile, thfile, name, capsys):

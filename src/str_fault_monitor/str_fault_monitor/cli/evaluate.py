@@ -32,7 +32,8 @@ from ..core.calibration import PAPER_TABLE_I
 from ..core.thresholds import load_thresholds
 from ..offline import parallel
 from ..offline.evaluation import BagEvaluation, fault_profile
-from ..offline.runs import FAULT_LABELS, TABLE_I_ORDER, fault_name, load_checked_weights
+from ..offline.runs import (FAULT_LABELS, FAULT_NAMES, TABLE_I_ORDER, fault_name,
+                           load_checked_weights)
 from .common import (CliParser, add_model_arguments, expand_bags, parse_B, exit_status,
                      warn_if_other_weights)
 
@@ -259,6 +260,14 @@ def _body(argv) -> int:
             sys.stderr.write(f"{PROG}: warning: {r.bag}: {r.samples} samples, fewer than "
                              f"{short} (the norm-error window / one loop): too short for the "
                              f"monitor to judge; 'no false alarm' on it means little\n")
+        if r.faulty and r.onset_index is None:
+            sys.stderr.write(f"{PROG}: warning: {r.bag}: fault onset at step {r.onset_step}, "
+                             f"after its last step {int(r.steps[-1])}: every detection in it "
+                             f"is before the onset (a false alarm)\n")
+        if r.faulty and r.fault_kind not in FAULT_NAMES:
+            sys.stderr.write(f"{PROG}: warning: {r.bag}: fault kind {r.fault_kind} is none of "
+                             f"{', '.join(f'{k} ({n})' for k, n in FAULT_NAMES.items())}: "
+                             f"its rows are labelled {r.fault}\n")
         if len(segs) > 1:
             sys.stderr.write(f"{PROG}: note: {r.bag}: {len(segs)} run segments (breaks in the "
                              f"steps at {', '.join(str(int(r.steps[a])) for a, _ in segs[1:])});"
