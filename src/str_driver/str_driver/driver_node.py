@@ -58,6 +58,8 @@ def parse_detail(detail: str) -> dict:
         if '=' not in item:
             raise ValueError(f'detail item {item!r} is not key=value')
         key, value = item.split('=', 1)
+        if key in out:
+            raise ValueError(f'detail key {key!r} given twice')
         if key == 'magnitude':
             out['magnitude'] = float(value)
         elif key == 'location':
