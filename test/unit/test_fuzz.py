@@ -186,3 +186,35 @@ def test_simulate_fuzzed_options(tmp_path):
                            timeout=60)
         lines = r.stderr.strip().splitlines()
         assert r.returncode == 2 and len(lines) == 1, r.stderr
+
+
+# ------------------------------------------------------------------ lying npy headers
+
+@settings(max_examples=30, deadline=None, derandomize=True, database=None)
+@given(member=st.sampled_from(['wbar_values.npy', 'wbar_indices.npy', 'lattice_lower.npy',
+                               'P.npy', 'state_names.npy', 'prov_window.npy']),
+       shape=st.lists(st.integers(0, 2**40), min_size=0, max_size=4),
+       dtype=st.sampled_from(['<f8', '<i8', '<U64', '|u1', '<c16']),
+       keep=st.integers(0, 256))
+def test_lying_npy_header(tmp_path_factory, weights_bytes, member, shape, dtype, keep):
+    """A member whose npy header declares any shape / dtype over `keep` data bytes: loads
+    (the header happens to fit the data) or one line naming the file and the member;
+    never an allocation of what the header claims (the header is checked first)."""
+    import io
+    import zipfile
+    d = tmp_path_factory.mktemp('lie')
+    src = d / 'w.npz'
+    src.write_bytes(weights_bytes)
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(
+        buf, {'descr': dtype, 'fortran_order': False, 'shape': tuple(shape)})
+    body = buf.getvalue() + b'\x00' * keep
+    p = d / 'bad.npz'
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(p, 'w') as zout:
+        for info in zin.infolist():
+            zout.writestr(info.filename, body if info.filename == member
+                          else zin.read(info.filename))
+    try:
+        load_weights(p)
+    except WeightsError as exc:
+        assert '\n' not in str(exc) and str(p) in str(exc)

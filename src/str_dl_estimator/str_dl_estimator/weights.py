@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import hashlib
+import math
 import os
 import zipfile
 import zlib
@@ -315,6 +316,7 @@ def load_weights(path) -> DLWeights:
         if total > MAX_FILE_BYTES:
             fail(f"archive members total {total} bytes uncompressed "
                  f"(limit {MAX_FILE_BYTES}); not a weights file of the stated bounds")
+        _check_npy_headers(path, fail)
         with np.load(path, allow_pickle=False) as z:
             if not isinstance(z, np.lib.npyio.NpzFile):
                 fail("not an .npz archive")
@@ -395,6 +397,38 @@ def load_weights(path) -> DLWeights:
                      data["wbar_excitation"].astype(np.float64),
                      float(data["domain_iota"]), float(data["domain_reference"]),
                      tuple(str(s) for s in data["state_names"]), prov)
+
+
+def _check_npy_headers(path: str, fail) -> None:
+    """Every member's npy header against the member's real uncompressed size, before numpy
+    allocates what the header says: shape x itemsize must fit in the bytes that follow the
+    header (ZipInfo.file_size, which the zip reader never exceeds), and the dtype must not
+    hold Python objects.  Reads only the headers (numpy caps a header at 10,000 bytes)."""
+    with zipfile.ZipFile(path) as zf:
+        for info in zf.infolist():
+            member = info.filename
+            with zf.open(info) as f:
+                try:
+                    version = np.lib.format.read_magic(f)
+                    if version == (1, 0):
+                        shape, _, dtype = np.lib.format.read_array_header_1_0(f)
+                    elif version in ((2, 0), (3, 0)):
+                        shape, _, dtype = np.lib.format.read_array_header_2_0(f)
+                    else:
+                        raise ValueError(f"npy format version {version}")
+                except ValueError as exc:
+                    fail(f"corrupt or truncated archive (member {member!r}: bad npy header: "
+                         f"{str(exc).splitlines()[0] if str(exc) else type(exc).__name__})")
+                header_bytes = f.tell()
+            if dtype.hasobject:
+                fail(f"member {member!r}: dtype {dtype} holds Python objects (pickled "
+                     f"arrays are refused)")
+            nbytes = math.prod(int(d) for d in shape) * dtype.itemsize
+            have = info.file_size - header_bytes
+            if nbytes > have:
+                fail(f"member {member!r}: npy header declares shape {tuple(shape)} of "
+                     f"{dtype} = {nbytes} bytes, but the member holds {max(have, 0)} bytes "
+                     f"of data (a lying header; limit {MAX_FILE_BYTES} bytes in all)")
 
 
 def _check_size_fields(data: dict, fail) -> None:

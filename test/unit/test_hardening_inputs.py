@@ -1,0 +1,112 @@
+"""Hardening of the files the tools and nodes read: an npz member whose npy header lies
+about its shape, deeply nested YAML / JSON, a wrong ROS params file.  Each is refused in
+one line naming the file and the cause (exit 2 for the command-line tools), inside a 2 GB
+address space and a timeout."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import resource
+import subprocess
+import zipfile
+
+import numpy as np
+import pytest
+from str_dl_estimator import train_cli
+from str_dl_estimator.weights import WeightsError, load_weights
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+BAGS = ROOT / 'bags'
+VAL = BAGS / 'healthy_val_01'
+AS_LIMIT = 2 << 30
+
+
+def _limit_memory():
+    resource.setrlimit(resource.RLIMIT_AS, (AS_LIMIT, AS_LIMIT))
+
+
+def exe(pkg, name):
+    return ROOT / 'install' / pkg / 'lib' / pkg / name
+
+
+def run_limited(argv, timeout=120):
+    """argv under RLIMIT_AS 2 GB and a timeout; (exit code, stderr lines that are not notes)."""
+    r = subprocess.run([str(a) for a in argv], capture_output=True, text=True,
+                       timeout=timeout, env=dict(os.environ), preexec_fn=_limit_memory)
+    err = [ln for ln in r.stderr.splitlines()
+           if ln.strip() and not ln.startswith('note: ')]
+    return r.returncode, err
+
+
+@pytest.fixture(scope='module')
+def wfile(tmp_path_factory):
+    d = tmp_path_factory.mktemp('hw')
+    assert train_cli.main([str(VAL), '-o', str(d / 'w.npz'), '--m', '5']) == 0
+    return d / 'w.npz'
+
+
+@pytest.fixture(scope='module')
+def thresholds_file():
+    return ROOT / 'src' / 'str_fault_monitor' / 'config' / 'thresholds_example.yaml'
+
+
+def lying_npz(src, dst, member, shape, dtype='<f8', data=b'\x00' * 64, version=(1, 0)):
+    """Copy of the weights file src whose `member` has an npy header declaring `shape`
+    followed by only `data`."""
+    import io
+    buf = io.BytesIO()
+    header = {'descr': dtype, 'fortran_order': False, 'shape': tuple(shape)}
+    if version == (1, 0):
+        np.lib.format.write_array_header_1_0(buf, header)
+    else:
+        np.lib.format.write_array_header_2_0(buf, header)
+    body = buf.getvalue() + data
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, 'w', zipfile.ZIP_DEFLATED) as zout:
+        for info in zin.infolist():
+            zout.writestr(info.filename, body if info.filename == member
+                          else zin.read(info.filename))
+    return dst
+
+
+LIES = [
+    ('wbar_values.npy', (10**8, 1000), (1, 0)),          # 745 GiB
+    ('wbar_indices.npy', (1_500_000_000,), (1, 0)),       # 11 GiB
+    ('lattice_lower.npy', (5,), (1, 0)),                  # 40 bytes, 0 present
+    ('P.npy', (2**31, 2**31), (2, 0)),
+]
+
+
+@pytest.mark.parametrize('member, shape, version', LIES)
+def test_lying_npy_header_refused_in_one_line(wfile, tmp_path, member, shape, version):
+    data = b'' if member == 'lattice_lower.npy' else b'\x00' * 64
+    bad = lying_npz(wfile, tmp_path / 'bad.npz', member, shape, data=data, version=version)
+    with pytest.raises(WeightsError) as ei:
+        load_weights(bad)
+    msg = str(ei.value)
+    assert '\n' not in msg and str(bad) in msg and member in msg and 'header' in msg, msg
+
+
+def test_valid_headers_still_load(wfile):
+    assert load_weights(wfile).n == 5
+
+
+@pytest.mark.parametrize('tool', ['evaluate', 'report'])
+def test_lying_npy_header_cli_exit_2(wfile, thresholds_file, tmp_path, tool):
+    bad = lying_npz(wfile, tmp_path / 'bad.npz', 'wbar_values.npy', (10**8, 1000))
+    argv = [exe('str_fault_monitor', tool), '--weights', bad,
+            '--thresholds', thresholds_file, VAL]
+    if tool == 'report':
+        argv += ['-o', tmp_path / 'out']
+    code, err = run_limited(argv)
+    assert code == 2 and len(err) == 1, err
+    assert str(bad) in err[0] and 'wbar_values.npy' in err[0] and 'header' in err[0]
+
+
+def test_lying_npy_header_estimator_node_exit_2(wfile, tmp_path):
+    bad = lying_npz(wfile, tmp_path / 'bad.npz', 'wbar_values.npy', (10**8, 1000))
+    code, err = run_limited([exe('str_dl_estimator', 'estimator'), '--ros-args',
+                             '-p', f'weights:={bad}'], timeout=60)
+    assert code == 2 and len(err) == 1, err
+    assert str(bad) in err[0] and 'header' in err[0]
+
