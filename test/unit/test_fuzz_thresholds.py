@@ -115,3 +115,58 @@ def test_many_profiles_are_refused_before_any_work(tmp_path):
     path.write_text('\n'.join(body) + '\n')
     with pytest.raises(ThresholdsError, match='larger than any thresholds file|at most 64'):
         load_thresholds(path)
+
+
+# ------------------------------------------------------------------ nested documents
+
+def _nested_yaml(kind, depth):
+    """A YAML value nested `depth` levels, written on the lines after `  deep:`."""
+    if kind == 'flow_list':
+        return ' ' + '[' * depth + ']' * depth + '\n'
+    if kind == 'flow_map':
+        return ' ' + '{a: ' * depth + '1' + '}' * depth + '\n'
+    if kind == 'block_map':
+        return '\n' + ''.join('  ' * (i + 2) + f'k{i}:\n' for i in range(depth)) + \
+            '  ' * (depth + 2) + 'leaf: 1\n'
+    return '\n    ' + '- ' * depth + '1\n'                         # compact block sequence
+
+
+@settings(max_examples=24, deadline=None, derandomize=True, database=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(kind=st.sampled_from(['flow_list', 'flow_map', 'block_map', 'block_seq']),
+       depth=st.integers(1, 1200))
+def test_nested_thresholds_load_or_are_refused_in_one_line(files, tmp_path, kind, depth):
+    """Any nesting appended under the calibrated file's provenance: loads (depth within
+    the stated bound) or one line naming the file; never a RecursionError."""
+    from str_driver.nesting import MAX_NESTING
+    _, text = files
+    assert text.rstrip('\n').splitlines()[-1].startswith('  ')
+    assert [ln for ln in text.splitlines() if not ln.startswith((' ', '#'))][-1] == \
+        'provenance:'
+    path = tmp_path / 'th.yaml'
+    path.write_text(text.rstrip('\n') + '\n  deep:' + _nested_yaml(kind, depth))
+    outcome = _outcome(path)
+    # the document itself (root, provenance, deep) adds 2 levels above the value
+    assert outcome == ('ok' if depth + 2 <= MAX_NESTING else 'refused'), (kind, depth)
+
+
+@settings(max_examples=24, deadline=None, derandomize=True, database=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(depth=st.integers(1, 200_000), brace=st.booleans(), strings=st.booleans())
+def test_nested_bank_json_is_refused_in_one_line(tmp_path, depth, brace, strings):
+    """A bank index with any JSON nesting (brackets inside strings do not count): one line
+    naming the file; never a RecursionError."""
+    from str_dl_estimator.modes import ModeBankError, load_bank
+    from str_driver.nesting import MAX_NESTING
+    o, c = ('{"a": ', '}') if brace else ('[', ']')
+    value = o * depth + ('"[[[{{{"' if strings else '0') + c * depth
+    path = tmp_path / 'bank.json'
+    path.write_text('{"format": "str_mode_bank", "version": 1, "modes": [], "x": ' +
+                    value + '}')
+    with pytest.raises(ModeBankError) as ei:          # parsed or not, 'modes' is empty
+        load_bank(path)
+    msg = str(ei.value)
+    assert '\n' not in msg and msg.startswith(str(path)), msg
+    # the root object adds 1 level: within the bound the index parses and its empty
+    # 'modes' is what is refused; beyond, the nesting is, before the decoder runs
+    assert ("'modes' is empty" if depth + 1 <= MAX_NESTING else 'levels deep') in msg, msg

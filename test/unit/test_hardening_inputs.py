@@ -110,3 +110,94 @@ def test_lying_npy_header_estimator_node_exit_2(wfile, tmp_path):
     assert code == 2 and len(err) == 1, err
     assert str(bad) in err[0] and 'header' in err[0]
 
+
+
+# ------------------------------------------------------------------ nested documents
+
+NESTED_YAML = [                      # appended inside the file's last key, provenance
+    '  deep: ' + '[' * 500 + ']' * 500 + '\n',                               # flow
+    '  deep:\n' + ''.join('  ' * (i + 2) + f'k{i}:\n' for i in range(500)) +
+    '  ' * 502 + 'leaf: 1\n',                                                # block
+    '  deep:\n    ' + '- ' * 500 + '1\n',                                   # compact seq
+]
+
+
+def nested_thresholds(src, dst, which=0):
+    """src's text with a 500-level document appended under its last key (provenance)."""
+    text = pathlib.Path(src).read_text()
+    assert text.rstrip('\n').splitlines()[-1].startswith('  ')
+    assert [ln for ln in text.splitlines() if not ln.startswith((' ', '#'))][-1] == \
+        'provenance:'
+    dst.write_text(text.rstrip('\n') + '\n' + NESTED_YAML[which])
+    return dst
+
+
+def nested_bank(dst, levels=100_000):
+    """A mode bank index that is a ~200 KB nested JSON document."""
+    dst.write_text('{"format": "str_mode_bank", "version": 1, "modes": []' +
+                   ', "x": ' + '[' * levels + ']' * levels + '}')
+    return dst
+
+
+@pytest.mark.parametrize('which', range(len(NESTED_YAML)))
+def test_nested_thresholds_refused_in_one_line(thresholds_file, tmp_path, which):
+    from str_fault_monitor.core.thresholds import ThresholdsError, load_thresholds
+    bad = nested_thresholds(thresholds_file, tmp_path / 'deep.yaml', which)
+    with pytest.raises(ThresholdsError) as ei:
+        load_thresholds(bad)
+    msg = str(ei.value)
+    assert '\n' not in msg and msg.startswith(str(bad)) and 'levels deep' in msg, msg
+
+
+def test_nesting_bound_leaves_valid_documents_alone(thresholds_file, tmp_path):
+    from str_driver.nesting import MAX_NESTING, check_json_nesting, json_depth
+    from str_fault_monitor.core.thresholds import load_thresholds
+    assert load_thresholds(thresholds_file).profiles
+    ok = tmp_path / 'ok.yaml'
+    ok.write_text(thresholds_file.read_text().rstrip('\n') + '\n  deep: ' +
+                  '[' * (MAX_NESTING - 2) + ']' * (MAX_NESTING - 2) + '\n')
+    assert load_thresholds(ok).provenance['deep']
+    assert json_depth('{"a": "[[[[[[", "b": [[1], {"c": "\\"]]]"}]}') == 3
+    check_json_nesting('[' * MAX_NESTING + ']' * MAX_NESTING)
+    with pytest.raises(ValueError, match=f'{MAX_NESTING + 1} levels'):
+        check_json_nesting('[' * (MAX_NESTING + 1) + ']' * (MAX_NESTING + 1))
+
+
+def test_nested_bank_refused_in_one_line(tmp_path):
+    from str_dl_estimator.modes import ModeBankError, load_bank
+    bad = nested_bank(tmp_path / 'bank.json')
+    with pytest.raises(ModeBankError) as ei:
+        load_bank(bad)
+    msg = str(ei.value)
+    assert '\n' not in msg and msg.startswith(str(bad)) and 'levels deep' in msg, msg
+
+
+@pytest.mark.parametrize('tool', ['evaluate', 'report', 'isolate'])
+def test_nested_thresholds_cli_exit_2(wfile, thresholds_file, tmp_path, tool):
+    bad = nested_thresholds(thresholds_file, tmp_path / 'deep.yaml')
+    argv = [exe('str_fault_monitor', tool), '--weights', wfile, '--thresholds', bad]
+    if tool == 'report':
+        argv += ['-o', tmp_path / 'out']
+    if tool == 'isolate':
+        argv += ['--bank', nested_bank(tmp_path / 'bank.json', 10)]
+    code, err = run_limited(argv + [VAL])
+    assert code == 2 and len(err) == 1, err
+    assert str(bad) in err[0] and 'levels deep' in err[0], err
+
+
+@pytest.mark.parametrize('tool', ['evaluate', 'isolate'])
+def test_nested_bank_cli_exit_2(wfile, thresholds_file, tmp_path, tool):
+    bad = nested_bank(tmp_path / 'bank.json')
+    argv = [exe('str_fault_monitor', tool), '--weights', wfile, '--thresholds',
+            thresholds_file, '--bank' if tool == 'isolate' else '--modes', bad, VAL]
+    code, err = run_limited(argv)
+    assert code == 2 and len(err) == 1, err
+    assert str(bad) in err[0] and 'levels deep' in err[0], err
+
+
+def test_nested_thresholds_monitor_node_exit_2(thresholds_file, tmp_path):
+    bad = nested_thresholds(thresholds_file, tmp_path / 'deep.yaml')
+    code, err = run_limited([exe('str_fault_monitor', 'monitor'), '--ros-args',
+                             '-p', f'thresholds:={bad}'], timeout=60)
+    assert code == 2 and len(err) == 1, err
+    assert str(bad) in err[0] and 'levels deep' in err[0], err

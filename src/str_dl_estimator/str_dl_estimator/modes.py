@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from str_driver.nesting import NestingError, check_json_nesting
 
 from . import learning
 from .lattice import Lattice
@@ -99,10 +100,12 @@ def train_mode(X, ts: float, lattice: Lattice, segments, window=None, **kw):
 
 def _read_index(path: Path) -> dict:
     try:
-        data = json.loads(path.read_text())
+        text = path.read_text()
+        check_json_nesting(text)             # before the recursive decoder sees it
+        data = json.loads(text)
     except FileNotFoundError:
         raise ModeBankError(f"{path}: no such mode bank") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, NestingError) as exc:
         raise ModeBankError(f"{path}: not a mode bank index ({exc})") from None
     if not isinstance(data, dict) or data.get("format") != BANK_FORMAT:
         raise ModeBankError(f"{path}: field 'format' must be {BANK_FORMAT!r}")

@@ -58,6 +58,7 @@ import numpy as np
 import yaml
 
 from str_driver.fsutil import atomic_write
+from str_driver.nesting import DepthLimitedYamlMixin, NestingError
 
 from .norm_error import DEFAULT_WINDOW
 from .residuals import ResidualSpec
@@ -401,8 +402,9 @@ def _from_dict(data) -> Thresholds:
                       out_of_domain_level=ood_level, out_of_domain_events=ood_events)
 
 
-class _UniqueKeyLoader(yaml.SafeLoader):
-    """safe_load that refuses duplicate keys (YAML itself keeps the last one silently)."""
+class _UniqueKeyLoader(DepthLimitedYamlMixin, yaml.SafeLoader):
+    """safe_load that refuses duplicate keys (YAML itself keeps the last one silently) and
+    documents nested deeper than MAX_NESTING levels (before the composer recurses)."""
 
 
 def _construct_mapping(loader, node, deep=False):
@@ -439,7 +441,7 @@ def load_thresholds(path) -> Thresholds:
         raise ThresholdsError(f"{p}: cannot read thresholds file ({exc})") from None
     try:
         data = yaml.load(text, Loader=_UniqueKeyLoader)
-    except ThresholdsError as exc:
+    except (ThresholdsError, NestingError) as exc:
         raise ThresholdsError(f"{p}: {exc}") from None
     except yaml.YAMLError as exc:
         raise ThresholdsError(f"{p}: not valid YAML ({exc})".replace("\n", " ")) from None
