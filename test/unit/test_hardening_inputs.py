@@ -201,3 +201,35 @@ def test_nested_thresholds_monitor_node_exit_2(thresholds_file, tmp_path):
                              '-p', f'thresholds:={bad}'], timeout=60)
     assert code == 2 and len(err) == 1, err
     assert str(bad) in err[0] and 'levels deep' in err[0], err
+
+
+# ------------------------------------------------------------------ wrong params file
+
+NODES = [('str_dl_estimator', 'estimator'), ('str_fault_monitor', 'monitor'),
+         ('str_fault_monitor', 'isolator'), ('str_driver', 'driver'),
+         ('str_driver', 'record'), ('str_driver', 'replay'),
+         ('str_fault_monitor', 'live_view'), ('str_fault_monitor', 'fleet'),
+         ('str_fault_monitor', 'console')]
+
+
+@pytest.mark.parametrize('pkg, name', NODES)
+@pytest.mark.parametrize('case', ['thresholds', 'missing'])
+def test_wrong_params_file_is_one_line_exit_2(wfile, thresholds_file, tmp_path, pkg, name,
+                                              case):
+    params = tmp_path / 'thresholds.yaml'
+    if case == 'thresholds':             # the classic mistake: the monitor's thresholds
+        params.write_text(thresholds_file.read_text())
+    own = ['--weights', wfile, '--thresholds', thresholds_file] if name == 'fleet' else []
+    code, err = run_limited([exe(pkg, name)] + own +
+                            ['--ros-args', '--params-file', params], timeout=60)
+    assert code == 2 and len(err) == 1, err
+    assert str(params) in err[0] and 'parameters file' in err[0], err
+    assert ('ros__parameters' if case == 'thresholds' else 'opening') in err[0], err
+
+
+def test_valid_params_file_still_accepted(tmp_path):
+    params = tmp_path / 'params.yaml'
+    params.write_text('estimator:\n  ros__parameters:\n    weights: /nonexistent.npz\n')
+    code, err = run_limited([exe('str_dl_estimator', 'estimator'), '-h', '--ros-args',
+                             '--params-file', params], timeout=60)
+    assert code == 0, err

@@ -343,6 +343,38 @@ def _show_help(factory, args) -> int:
     return 0
 
 
+class RosArgsError(ValueError):
+    """The --ros-args part of a command line is refused by rcl (one line)."""
+
+
+_RCL_TRAILER = re.compile(r",? at /\S+:\d+")
+
+
+def ros_args_message(exc) -> str:
+    """One line for rcl's RCLInvalidROSArgsError: the params file (when that is what rcl
+    could not read or parse) and rcl's cause, without rcl's source locations."""
+    text = str(exc)
+    m = re.search(r"Couldn't parse params file: '--params-file (.*?)'\. Error: (.*)", text,
+                  re.S)
+    if m:
+        cause = " ".join(_RCL_TRAILER.sub("", m.group(2)).split()).rstrip(".")
+        return (f"params file {m.group(1)!r}: not a readable ROS 2 parameters file "
+                f"({cause}; expected '<node name>: {{ros__parameters: {{...}}}}')")
+    return f"invalid ROS arguments ({' '.join(_RCL_TRAILER.sub('', text).split())})"
+
+
+def check_ros_args(argv) -> None:
+    """RosArgsError (one line naming the file and the cause) when rcl refuses the ROS
+    arguments of argv (argv[0] is the program), e.g. a --params-file that is not a
+    parameters file; rcl parses them the same way rclpy.init does, without a context."""
+    from rclpy.impl.implementation_singleton import rclpy_implementation as impl
+    from rclpy.utilities import remove_ros_args
+    try:
+        remove_ros_args(list(argv))
+    except impl.RCLInvalidROSArgsError as exc:
+        raise RosArgsError(ros_args_message(exc)) from None
+
+
 def _name(node, factory) -> str:
     """The node's name for an error line, also when it failed before it existed."""
     if node is not None:
@@ -356,11 +388,17 @@ def run_node(factory: Callable[[], Any], args=None) -> int:
     A node stops itself by raising SystemExit(code) from a callback.
 
     A ParameterError or another ValueError raised while building the node is printed as
-    one clear line and gives exit code 2.
+    one clear line and gives exit code 2; so are ROS arguments rcl refuses (a --params-file
+    that is not a parameters file), checked before anything starts.
 
     `-h` / `--help` (before --ros-args) prints the node's parameters (name, type, default,
     range, description; see _show_help) and exits 0 without starting the node's work.
     """
+    try:
+        check_ros_args(sys.argv if args is None else args)
+    except RosArgsError as exc:
+        print(f'[{_name(None, factory)}] error: {exc}', file=sys.stderr, flush=True)
+        return 2
     if _help_requested(args):
         return _show_help(factory, args)
     rclpy.init(args=args)

@@ -16,7 +16,7 @@ import sys
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from str_driver.rosutil import QOS_EVENTS, QOS_STREAM
+from str_driver.rosutil import QOS_EVENTS, QOS_STREAM, RosArgsError, check_ros_args
 from str_driver.topics import TOPIC_FAULT, TOPIC_FAULT_INJECTION, TOPIC_NORM_ERROR, TOPIC_STATE
 from str_msgs.msg import FaultEvent, FaultInjection, NormError, TrunkState
 
@@ -119,6 +119,11 @@ def main(argv=None) -> int:
     args, ros_args = ap.parse_known_args(argv)
     if args.namespace:
         ros_args = ['--ros-args', '-r', f'__ns:={args.namespace}'] + ros_args
+    try:
+        check_ros_args(['console'] + ros_args)
+    except RosArgsError as exc:
+        print(f'console: error: {exc}', file=sys.stderr, flush=True)
+        return 2
     rclpy.init(args=['console'] + ros_args)
     node = Console(args.ts)
     try:

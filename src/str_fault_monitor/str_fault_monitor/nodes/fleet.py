@@ -237,6 +237,13 @@ def main(argv=None) -> int:
         print(f"{PROG}: error: --processes must be in 1..{MAX_PROCESSES}, got "
               f"{args.processes}", file=sys.stderr)
         return 2
+    from str_driver.rosutil import RosArgsError, check_ros_args
+    try:                    # every process would refuse them: one line here instead
+        check_ros_args([PROG] + (ros or ["--ros-args"]) +
+                       (["--params-file", args.params_file] if args.params_file else []))
+    except RosArgsError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
     if args.processes > 1:
         return run_processes(args, namespaces, ros)
     if args.params_file:
