@@ -91,16 +91,18 @@ def test_valid_headers_still_load(wfile):
     assert load_weights(wfile).n == 5
 
 
+@pytest.mark.parametrize('member, shape', [('wbar_values.npy', (10**8, 1000)),
+                                           ('wbar_indices.npy', (1_500_000_000,))])
 @pytest.mark.parametrize('tool', ['evaluate', 'report'])
-def test_lying_npy_header_cli_exit_2(wfile, thresholds_file, tmp_path, tool):
-    bad = lying_npz(wfile, tmp_path / 'bad.npz', 'wbar_values.npy', (10**8, 1000))
+def test_lying_npy_header_cli_exit_2(wfile, thresholds_file, tmp_path, tool, member, shape):
+    bad = lying_npz(wfile, tmp_path / 'bad.npz', member, shape)
     argv = [exe('str_fault_monitor', tool), '--weights', bad,
             '--thresholds', thresholds_file, VAL]
     if tool == 'report':
         argv += ['-o', tmp_path / 'out']
     code, err = run_limited(argv)
     assert code == 2 and len(err) == 1, err
-    assert str(bad) in err[0] and 'wbar_values.npy' in err[0] and 'header' in err[0]
+    assert str(bad) in err[0] and member in err[0] and 'header' in err[0]
 
 
 def test_lying_npy_header_estimator_node_exit_2(wfile, tmp_path):
@@ -233,3 +235,16 @@ def test_valid_params_file_still_accepted(tmp_path):
     code, err = run_limited([exe('str_dl_estimator', 'estimator'), '-h', '--ros-args',
                              '--params-file', params], timeout=60)
     assert code == 0, err
+
+
+def test_train_mode_refuses_lying_lattice_from_and_nested_bank(wfile, tmp_path):
+    train = exe('str_dl_estimator', 'train')
+    lying = lying_npz(wfile, tmp_path / 'lying.npz', 'wbar_values.npy', (10**8, 1000))
+    base = [train, VAL, '--mode', 'weight', '--from-step', '0', '-o', tmp_path / 'm.npz']
+    code, err = run_limited(base + ['--lattice-from', lying])
+    assert code == 2 and len(err) == 1, err
+    assert str(lying) in err[0] and 'wbar_values.npy' in err[0] and 'header' in err[0], err
+    bank = nested_bank(tmp_path / 'bank.json')
+    code, err = run_limited(base + ['--lattice-from', wfile, '--bank', bank])
+    assert code == 2 and len(err) == 1, err
+    assert str(bank) in err[0] and 'levels deep' in err[0], err
