@@ -141,6 +141,8 @@ def _message_paths(config) -> list[str]:
     for key in ('topicPath', 'topicToRender'):
         if key in config:
             out.append(config[key])
+    if 'xAxisPath' in config:
+        out.append(config['xAxisPath']['value'])
     for p in config.get('paths', []):
         out.append(p['value'])
     return out
@@ -185,6 +187,18 @@ def test_layout_is_a_foxglove_layout_of_the_served_topics():
                    '/str/norm_error.norm_error[0]', '/str/norm_error.threshold[0]',
                    '/str/statistics.statistic[0]', '/str/fault', '/diagnostics'):
         assert needed in paths, needed
+    # each profile's statistic on its own axis (a norm-error ratio against 1.0 and a GLR
+    # against ~19 are unreadable on one), each profile's own state line, a tip x-y plot
+    for cfg in doc['configById'].values():
+        stats = {p['value'] for p in cfg.get('paths', [])
+                 if p['value'].startswith('/str/statistics.statistic[')}
+        assert len(stats) <= 1, stats
+    for i in range(3):
+        assert f'/str/statistics.statistic[{i}]' in paths
+        assert f'/str/statistics.fault[{i}]' in paths
+    assert any(c.get('xAxisVal') == 'custom' and c['xAxisPath']['value'] == '/str/state.tip.x'
+               and any(p['value'] == '/str/state.tip.y' for p in c['paths'])
+               for c in doc['configById'].values())
 
 
 def test_layout_path_check_can_fail():
