@@ -18,6 +18,7 @@ from hypothesis import strategies as st
 from str_dl_estimator import train_cli
 from str_dl_estimator.weights import WeightsError, load_weights
 from str_driver import bagio
+from str_driver.bagio import chunks
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 VAL = ROOT / 'bags' / 'healthy_val_01'
@@ -186,3 +187,28 @@ def test_simulate_fuzzed_options(tmp_path):
                            timeout=60)
         lines = r.stderr.strip().splitlines()
         assert r.returncode == 2 and len(lines) == 1, r.stderr
+
+
+# ------------------------------------------------------------------ decompression bombs
+
+@FUZZ
+@given(comp=st.sampled_from(['zstd', 'lz4']), declared_log2=st.integers(8, 34),
+       zeros_log2=st.integers(0, 31), with_meta=st.booleans())
+def test_decompression_bombs(tmp_path_factory, comp, declared_log2, zeros_log2, with_meta):
+    """A chunk holding a real TrunkState record then 2**zeros_log2 zero bytes, declaring
+    2**declared_log2 bytes: read (a chunk within the bounds) or a one-line
+    BagError naming the file, never more memory than the bounds allow."""
+    from test_bagio_bombs import _bag, _message_record
+    m = next(m for m in bagio.read_messages(VAL) if m.topic == 'str/state')
+    rec = len(_message_record(m))
+    zeros = 2**zeros_log2 if zeros_log2 else 0
+    declared = 2**declared_log2
+    bag = _bag(tmp_path_factory.mktemp('bomb'), m, with_meta, comp=comp,
+               declared=declared, zeros=zeros)
+    try:
+        s = bagio.read_states(bag)
+        # read only when the chunk holds no more than it declares (less is harmless:
+        # the mcap library reads what is there, rosbags refuses the size mismatch)
+        assert s.n == 1 and rec + zeros <= declared <= chunks.MAX_CHUNK_BYTES
+    except bagio.BagError as exc:
+        assert '\n' not in str(exc) and str(bag) in str(exc)

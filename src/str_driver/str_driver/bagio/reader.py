@@ -34,17 +34,37 @@ import numpy as np
 
 from ..limits import bad_state_rows, first_bad_state
 from ..topics import T_FAULT_INJECTION, T_TRUNK_STATE, TOPIC_FAULT_INJECTION, TOPIC_STATE
-from . import mcapscan
+from . import chunks, mcapscan
 from .common import BagError, BagMessage, norm_topic, one_line, stamp_ns
 
 
 def check_bag_path(path: pathlib.Path) -> None:
     """BagError unless ``path`` exists and is a .mcap file or a folder with a
-    metadata.yaml or a .mcap file."""
+    metadata.yaml or a .mcap file, and its MCAP files keep the chunk bounds of
+    :mod:`.chunks` (checked before any reader decompresses a chunk)."""
     if not path.exists():
         raise BagError(f'{path}: no such bag')
     if path.is_dir() and not (path / 'metadata.yaml').exists() and not list(path.glob('*.mcap')):
         raise BagError(f'{path}: not a rosbag2 bag (no metadata.yaml and no .mcap file)')
+    for f in _storage_files(path):
+        chunks.check_chunks(f)
+
+
+def _storage_files(path: pathlib.Path) -> list[pathlib.Path]:
+    """The files a reader may open: the .mcap file, or the folder's .mcap files and those
+    its metadata.yaml names (by file name in the folder, as rosbags opens them)."""
+    if not path.is_dir():
+        return [path]
+    files = sorted(path.glob('*.mcap'))
+    try:
+        import yaml
+        loader = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
+        info = yaml.load((path / 'metadata.yaml').read_text(), Loader=loader)
+        names = info['rosbag2_bagfile_information']['relative_file_paths']
+        files += [path / pathlib.PurePath(str(n)).name for n in names]
+    except Exception:  # noqa: BLE001 - no or bad metadata.yaml: the reader words it
+        pass
+    return list(dict.fromkeys(files))
 
 
 def check_mcap_magic(path: pathlib.Path) -> None:
@@ -62,6 +82,7 @@ def recorded_qos(path: pathlib.Path) -> dict[str, object]:
     """{topic (no leading '/'): rosbags Qos} from metadata.yaml, or {} when unavailable."""
     if not (path.is_dir() and (path / 'metadata.yaml').exists()):
         return {}
+    check_bag_path(path)                  # chunk bounds: rosbags may decompress on open
     from rosbags.rosbag2 import Reader
     out = {}
     try:
