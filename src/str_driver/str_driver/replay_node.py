@@ -36,6 +36,10 @@ Timing: message i goes out at start + (t_i - t_0) / rate on a steady clock. When
 replay waits (up to 2 s) until every reliable subscriber acknowledged, lingers 0.5 s,
 prints how many messages it published and exits 0.
 
+Signals: SIGTERM or SIGINT stops it within a second in every state: while the bag is read
+and checked (the handler installed before rclpy's, which calls it, interrupts the read),
+while waiting for subscribers, while playing and while waiting for acknowledgements.
+
 Limits: the whole bag is loaded into memory first (fine for STR runs: thousands of
 small messages); message types must be importable Python modules (pkg.msg.Name).
 """
@@ -43,6 +47,7 @@ small messages); message types must be importable Python modules (pkg.msg.Name).
 from __future__ import annotations
 
 import pathlib
+import signal
 import sys
 import threading
 import time
@@ -63,6 +68,17 @@ from .topics import TOPIC_STATE
 CLOCK_PERIOD = 0.01   # s of wall time between /clock messages while waiting
 LINGER = 0.5          # s after the last message
 ACK_TIMEOUT = 2.0     # s to wait for reliable subscribers to acknowledge
+ACK_SLICE = 0.05      # s per wait for acknowledgements (a stop is seen between two)
+
+_loading = threading.Event()   # set while the node reads the bag (main thread)
+
+
+def _interrupt_loading(signum, frame) -> None:
+    """SIGTERM while the bag is read: rclpy's handler only shuts the context down, which
+    a read in the main thread never looks at; this one (called by rclpy's) ends it."""
+    if _loading.is_set():
+        _loading.clear()
+        raise KeyboardInterrupt
 
 
 def _rclpy_qos(topic: str, recorded) -> QoSProfile:
@@ -122,6 +138,13 @@ class ReplayNode(Node):
         self.exit_code = 0
         self.path = pathlib.Path(bag).expanduser().resolve()
         wanted = [t for t in topics if t]
+        try:
+            self._load(wanted)
+        finally:
+            _loading.clear()
+
+    def _load(self, wanted: list) -> None:
+        """Read and check the bag, make the publishers and start the playing thread."""
 
         try:
             bagio.check_bag_path(self.path)
@@ -269,8 +292,13 @@ class ReplayNode(Node):
             deadline = time.monotonic() + ACK_TIMEOUT
             for pub in self.pubs.values():
                 if pub.qos_profile.reliability == ReliabilityPolicy.RELIABLE:
-                    left = max(deadline - time.monotonic(), 0.0)
-                    pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))
+                    # in slices of ACK_SLICE, so a stop request is seen meanwhile
+                    while not self._stop.is_set() and not pub.wait_for_all_acked(
+                            Duration(nanoseconds=int(ACK_SLICE * 1e9))):
+                        if time.monotonic() >= deadline:
+                            break
+            if self._stop.is_set():
+                return
             self._wait(LINGER, self.t1)
             completed = True
         except Exception as exc:  # report, do not hang the process
@@ -300,6 +328,8 @@ class ReplayNode(Node):
 
 
 def main(args=None) -> int:
+    _loading.set()
+    signal.signal(signal.SIGTERM, _interrupt_loading)    # before rclpy's, which chains it
     return run_node(ReplayNode, args=args)
 
 
