@@ -24,7 +24,8 @@ PYTHON_PACKAGES = ['str_driver', 'str_dl_estimator', 'str_fault_monitor']
 # 8468e88, 2026-08-22): python3-numpy, python3-yaml, python3-serial, python3-matplotlib and
 # python3-pytest* are apt keys; python3-rosbags-pip, python3-pyfirmata2-pip and
 # mcap-ros2-support are pip keys. There is no key for `mcap` itself: the mcap-ros2-support
-# key installs the mcap-ros2-support wheel, which requires mcap.
+# key installs the mcap-ros2-support wheel, which requires mcap; mcap requires zstandard
+# and lz4 (its chunk decompressors, which bagio's chunk check uses too).
 IMPORT_TO_ROSDEP = {
     'numpy': 'python3-numpy',
     'yaml': 'python3-yaml',
@@ -34,6 +35,8 @@ IMPORT_TO_ROSDEP = {
     'pyfirmata2': 'python3-pyfirmata2-pip',
     'mcap': 'mcap-ros2-support',
     'mcap_ros2': 'mcap-ros2-support',
+    'zstandard': 'mcap-ros2-support',
+    'lz4': 'mcap-ros2-support',
     'pytest': 'python3-pytest',
 }
 # Imported, but with no rosdep key at all: installed with pip (docs/install.md says how), and
