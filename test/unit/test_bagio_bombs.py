@@ -12,6 +12,7 @@ import os
 import pathlib
 import resource
 import shutil
+import struct
 import subprocess
 import sys
 
@@ -143,6 +144,31 @@ def test_lying_chunk_index_refused(tmp_path, state_msg):
                 index_declares=rec + 1)
     with pytest.raises(bagio.BagError, match='chunk index at byte .* does not match'):
         bagio.read_states(bag2)
+
+
+def test_chunk_index_hidden_where_the_footer_points_refused(tmp_path, state_msg):
+    """A chunk index inside an unknown record (skipped by a walk over the records), made
+    the summary by the footer: checked too (rosbags reads the summary there)."""
+    rec = len(_message_record(state_msg))
+    f = _bomb_file(tmp_path / 'a' / MCAP.name, state_msg, comp='zstd', declared=rec, zeros=0,
+                   index_declares=rec)
+    data = f.read_bytes()
+    footer = len(data) - 8 - 29
+    summary, = struct.unpack_from('<Q', data, footer + 9)
+    index = data[summary:footer]                        # the honest chunk index record
+    lying = index[:-8] + struct.pack('<Q', 3 * GiB)
+    b = RecordBuilder()
+    b.start_record(0x80)                                # unknown opcode: a reader skips it
+    b.write(lying)
+    b.finish_record()
+    hidden = b.end()
+    out = bytearray(data[:summary]) + hidden
+    out += struct.pack('<BQQQI', 0x02, 20, summary + 9, 0, 0) + data[-8:]
+    bag = tmp_path / 'b'
+    bag.mkdir()
+    (bag / MCAP.name).write_bytes(bytes(out))
+    with pytest.raises(bagio.BagError, match='chunk index at byte .* declares'):
+        bagio.read_states(bag)
 
 
 def test_honest_small_compressed_chunk_reads(tmp_path, state_msg):

@@ -13,7 +13,9 @@ Invariants (a file that breaks one is refused with a :class:`BagError`):
 - a zstd or lz4 chunk decompresses (streamed, the output counted and dropped) to no more
   than it declares, so a lying header cannot make a reader allocate more.
 
-Only complete records are checked: a truncated tail is left to the readers, which stop
+The records are walked from the start and, when the footer names one, from the summary
+start (rosbags reads the chunk indexes there). Only complete records are checked: a
+truncated tail is left to the readers, which stop
 there. Anything else malformed is also left to the readers, which word the error.
 """
 
@@ -30,7 +32,7 @@ MAX_CHUNK_BYTES = 64 * 2**20     # the writers close a chunk at ~1 MiB (rosbags)
 MAX_RATIO = 100                  # real recordings compress ~3x with zstd, ~2x with lz4
 RATIO_FLOOR_BYTES = 2**20        # a small file may always hold 1 MiB of chunks
 
-_OP_CHUNK, _OP_CHUNK_INDEX = 0x06, 0x08
+_OP_FOOTER, _OP_CHUNK, _OP_CHUNK_INDEX = 0x02, 0x06, 0x08
 _REC_HEAD = struct.Struct('<BQ')
 _PIECE = 2**20                   # bytes of decompressed output looked at per step
 
@@ -49,30 +51,48 @@ def check_chunks(file: pathlib.Path) -> None:
     indexes: list[tuple[int, int, str, int, int]] = []
     total = 0
     with open(file, 'rb') as fh:
-        pos = 8
-        while pos + 9 <= size:
-            fh.seek(pos)
-            op, ln = _REC_HEAD.unpack(fh.read(9))
-            end = pos + 9 + ln
-            if end > size:
-                break
-            if op in (_OP_CHUNK, _OP_CHUNK_INDEX):
-                rec = _parse(op, fh.read(min(ln, 2**20)), pos)
-                if rec is None and op == _OP_CHUNK_INDEX:   # rosbags would follow it
-                    raise BagError(f'{file}: MCAP chunk index at byte {pos} is malformed')
-                if rec is not None:
-                    comp, csize, usize = rec[1:4]
-                    if usize > MAX_CHUNK_BYTES:
-                        what = 'chunk' if op == _OP_CHUNK else 'chunk index'
-                        raise BagError(f'{file}: MCAP {what} at byte {pos} declares {usize} '
-                                       f'bytes uncompressed (more than {MAX_CHUNK_BYTES}): '
-                                       'refused as a decompression bomb')
-                    if op == _OP_CHUNK:
-                        total += usize
-                        chunks[pos] = (comp, csize, usize, rec[4])
-                    else:
-                        indexes.append((pos, rec[0], comp, csize, usize))
-            pos = end
+
+        def walk(pos: int, hi: int) -> None:
+            """Check the records from byte pos to hi (a record that overruns hi ends it)."""
+            nonlocal total
+            while pos + 9 <= hi:
+                fh.seek(pos)
+                op, ln = _REC_HEAD.unpack(fh.read(9))
+                end = pos + 9 + ln
+                if end > hi:
+                    return
+                if op in (_OP_CHUNK, _OP_CHUNK_INDEX) and pos not in seen:
+                    seen.add(pos)
+                    rec = _parse(op, fh.read(min(ln, 2**20)), pos)
+                    if rec is None and op == _OP_CHUNK_INDEX:   # rosbags would follow it
+                        raise BagError(f'{file}: MCAP chunk index at byte {pos} is malformed')
+                    if rec is not None:
+                        comp, csize, usize = rec[1:4]
+                        if usize > MAX_CHUNK_BYTES:
+                            what = 'chunk' if op == _OP_CHUNK else 'chunk index'
+                            raise BagError(f'{file}: MCAP {what} at byte {pos} declares '
+                                           f'{usize} bytes uncompressed (more than '
+                                           f'{MAX_CHUNK_BYTES}): refused as a '
+                                           'decompression bomb')
+                        if op == _OP_CHUNK:
+                            total += usize
+                            chunks[pos] = (comp, csize, usize, rec[4])
+                        else:
+                            indexes.append((pos, rec[0], comp, csize, usize))
+                pos = end
+
+        seen: set[int] = set()
+        walk(8, size)
+        # the summary where the footer says it is (rosbags reads the chunk indexes there,
+        # wherever that is): its chunk indexes are checked too
+        if size >= 8 + 29 + 8:
+            fh.seek(size - 8 - 29)
+            tail = fh.read(29 + 8)
+            op, ln = _REC_HEAD.unpack_from(tail)
+            if op == _OP_FOOTER and ln == 20 and tail[-8:] == b'\x89MCAP0\r\n':
+                start, = struct.unpack_from('<Q', tail, 9)
+                if 8 <= start < size - 8 - 29:
+                    walk(start, size - 8 - 29)
         limit = max(MAX_RATIO * size, RATIO_FLOOR_BYTES)
         if total > limit:
             raise BagError(f'{file}: MCAP chunks declare {total} bytes uncompressed, more '
