@@ -10,6 +10,8 @@ evaluation and the dataset need no running ROS graph. This package is the public
   metadata.yaml), read_states, read_fault_injections, read_run;
 - :mod:`.mcapscan`: the fast path of read_run (MCAP records walked with ``struct``,
   TrunkState payloads decoded as numpy columns);
+- :mod:`.chunks`: the bounds on compressed MCAP chunks (decompression bombs), checked
+  by check_bag_path before any reader decompresses;
 - :mod:`.recovery`: recover_bag and ``python3 -m str_driver.bagio recover SRC DST``.
 
 A bag whose recorder was killed has no MCAP summary/footer and no ``metadata.yaml``;

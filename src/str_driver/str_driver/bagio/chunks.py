@@ -15,8 +15,8 @@ Invariants (a file that breaks one is refused with a :class:`BagError`):
 
 The records are walked from the start and, when the footer names one, from the summary
 start (rosbags reads the chunk indexes there). Only complete records are checked: a
-truncated tail is left to the readers, which stop
-there. Anything else malformed is also left to the readers, which word the error.
+truncated tail is left to the readers, which stop there. Anything else malformed is also
+left to the readers, which word the error.
 """
 
 from __future__ import annotations
