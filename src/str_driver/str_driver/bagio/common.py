@@ -18,6 +18,7 @@ import dataclasses
 import functools
 import os
 import pathlib
+import stat
 
 # str_msgs types a bag of the graph needs; the first folder holding all of them is used.
 STR_MSG_NAMES = ('TrunkState', 'StateEstimate', 'NormError', 'FaultEvent', 'FaultInjection',
@@ -36,6 +37,22 @@ def norm_topic(topic: str) -> str:
 def one_line(text) -> str:
     """``text`` on one line: each stretch of whitespace (newlines included) becomes one space."""
     return ' '.join(str(text).split())
+
+
+def require_regular_file(file: pathlib.Path) -> None:
+    """BagError unless ``file`` is, after resolving symlinks, a regular file: a device
+    (``/dev/zero``), a FIFO or a socket would be read forever or block, so it is refused
+    before anything is read from it."""
+    try:
+        mode = os.stat(file).st_mode               # follows symlinks
+    except OSError as exc:
+        raise BagError(f'{file}: cannot be read ({exc.strerror or exc})') from None
+    if not stat.S_ISREG(mode):
+        kind = ('a directory' if stat.S_ISDIR(mode) else 'a FIFO' if stat.S_ISFIFO(mode)
+                else 'a character device' if stat.S_ISCHR(mode)
+                else 'a block device' if stat.S_ISBLK(mode)
+                else 'a socket' if stat.S_ISSOCK(mode) else 'not a regular file')
+        raise BagError(f'{file}: not a regular file ({kind}); a bag file must be one')
 
 
 def _msg_dirs() -> list[pathlib.Path]:

@@ -3,8 +3,9 @@ recording) as the offline tools use it: the states (:func:`read_states`), the fa
 injections (:func:`read_fault_injections`), both in one read (:func:`read_run`).
 
 The generic reader is rosbags for a bag folder with ``metadata.yaml``, and a tolerant
-sequential scan (the mcap library's stream reader) for a bare .mcap file or a folder
-without ``metadata.yaml``, the layout a killed recorder leaves: every complete record is
+sequential scan (the mcap library's stream reader) for a bare .mcap file, a folder
+without ``metadata.yaml`` (the layout a killed recorder leaves) or a bag whose .mcap
+file is cut (no MCAP footer, with its ``metadata.yaml`` kept): every complete record is
 read, a truncated tail ignored, and the user told once per file on stderr how to make it a
 complete bag (:mod:`.recovery`). :func:`read_run` first tries the fast path
 (:mod:`.mcapscan`) and takes the generic reader, once, for anything it declines. The
@@ -13,6 +14,8 @@ replay also reads here the QoS each topic was recorded with (:func:`recorded_qos
 Invariants:
 
 - Same data and same errors whichever path reads a bag (tested on every committed bag).
+- Every file of a bag is checked before it is read (:func:`bag_files`): a regular file
+  after resolving symlinks, and the files metadata.yaml names inside the bag folder.
 - Every problem is a one-line :class:`BagError` naming the bag: no such bag, not a bag,
   corrupt data, a payload that does not deserialize (topic and message index), a topic of
   the wrong type, no messages on the topic, states out of the stated bounds
@@ -35,16 +38,84 @@ import numpy as np
 from ..limits import bad_state_rows, first_bad_state
 from ..topics import T_FAULT_INJECTION, T_TRUNK_STATE, TOPIC_FAULT_INJECTION, TOPIC_STATE
 from . import mcapscan
-from .common import BagError, BagMessage, norm_topic, one_line, stamp_ns
+from .common import BagError, BagMessage, norm_topic, one_line, require_regular_file, stamp_ns
 
 
 def check_bag_path(path: pathlib.Path) -> None:
     """BagError unless ``path`` exists and is a .mcap file or a folder with a
-    metadata.yaml or a .mcap file."""
+    metadata.yaml or a .mcap file, and every file of it (:func:`bag_files`) is a
+    regular file inside the bag."""
     if not path.exists():
         raise BagError(f'{path}: no such bag')
     if path.is_dir() and not (path / 'metadata.yaml').exists() and not list(path.glob('*.mcap')):
         raise BagError(f'{path}: not a rosbag2 bag (no metadata.yaml and no .mcap file)')
+    bag_files(path)
+
+
+def bag_files(path: pathlib.Path) -> list[pathlib.Path]:
+    """The storage files of a bag, checked before anything is read from them: the .mcap
+    file itself, the folder's .mcap files, or the relative_file_paths of its
+    metadata.yaml (each a plain relative name inside the folder: an absolute path or one
+    with '..' would read another bag under this bag's name). Every file that exists must
+    be a regular file after resolving symlinks (a FIFO or /dev/zero would block or be
+    read forever); the metadata.yaml too. A metadata.yaml that does not parse, or a
+    listed file that is missing, is left to rosbags, which words that error."""
+    if not path.is_dir():
+        require_regular_file(path)
+        return [path]
+    meta = path / 'metadata.yaml'
+    if not meta.exists():
+        files = sorted(path.glob('*.mcap'))
+        for f in files:
+            require_regular_file(f)
+        return files
+    require_regular_file(meta)
+    names = _metadata_file_names(meta)
+    if names is None:
+        return []
+    files = []
+    for name in names:
+        rel = pathlib.PurePath(name)
+        if rel.is_absolute() or '..' in rel.parts or not rel.parts:
+            raise BagError(f'{meta}: relative_file_paths entry {name!r} is not a file name '
+                           f'inside the bag folder (absolute or with ..); refused')
+        f = path / rel
+        if f.exists() or f.is_symlink():
+            require_regular_file(f)
+        files.append(f)
+    return files
+
+
+def _metadata_file_names(meta: pathlib.Path) -> list[str] | None:
+    """relative_file_paths of a metadata.yaml as strings; None when it does not parse."""
+    try:
+        text = meta.read_text()
+        names = mcapscan.plain_metadata_files(text)
+        if names is None:
+            import yaml
+            loader = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
+            names = yaml.load(text, Loader=loader)['rosbag2_bagfile_information'][
+                'relative_file_paths']
+        return [str(f) for f in names]
+    except Exception:  # noqa: BLE001 - rosbags reports a bad metadata.yaml
+        return None
+
+
+def _unfinished(files: list[pathlib.Path]) -> bool:
+    """True when some existing file of the bag does not end with the MCAP magic (cut
+    after its data, or its recorder killed: no summary / footer)."""
+    for f in files:
+        try:
+            with open(f, 'rb') as fh:
+                size = fh.seek(0, os.SEEK_END)
+                if size < len(mcapscan.MCAP_MAGIC):
+                    return True
+                fh.seek(size - len(mcapscan.MCAP_MAGIC))
+                if fh.read() != mcapscan.MCAP_MAGIC:
+                    return True
+        except OSError:
+            continue                        # missing / unreadable: rosbags words it
+    return False
 
 
 def check_mcap_magic(path: pathlib.Path) -> None:
@@ -52,6 +123,7 @@ def check_mcap_magic(path: pathlib.Path) -> None:
     magic bytes."""
     files = [path] if path.is_file() else sorted(path.glob('*.mcap'))
     for f in files:
+        require_regular_file(f)
         with open(f, 'rb') as fh:
             head = fh.read(len(mcapscan.MCAP_MAGIC))
         if head != mcapscan.MCAP_MAGIC:
@@ -59,8 +131,11 @@ def check_mcap_magic(path: pathlib.Path) -> None:
 
 
 def recorded_qos(path: pathlib.Path) -> dict[str, object]:
-    """{topic (no leading '/'): rosbags Qos} from metadata.yaml, or {} when unavailable."""
+    """{topic (no leading '/'): rosbags Qos} from metadata.yaml, or {} when unavailable
+    (no metadata.yaml, or an unfinished recording, which rosbags cannot open)."""
     if not (path.is_dir() and (path / 'metadata.yaml').exists()):
+        return {}
+    if _unfinished(bag_files(path)):
         return {}
     from rosbags.rosbag2 import Reader
     out = {}
@@ -90,11 +165,12 @@ def read_messages(path: str | os.PathLike,
     path = pathlib.Path(path)
     check_bag_path(path)
     wanted = set(norm_topic(t) for t in topics) if topics is not None else None
-    if path.is_dir() and (path / 'metadata.yaml').exists():
+    files = bag_files(path)
+    if path.is_dir() and (path / 'metadata.yaml').exists() and not (
+            files and all(f.is_file() for f in files) and _unfinished(files)):
         yield from _read_rosbags(path, wanted)
-    else:
-        mcaps = [path] if path.is_file() else sorted(path.glob('*.mcap'))
-        for f in mcaps:
+    else:               # no metadata.yaml, or its files cut: the tolerant scan
+        for f in files:
             yield from _scan_mcap(f, wanted, path)
 
 

@@ -1,9 +1,10 @@
 """Recovery of an unfinished bag: ``python3 -m str_driver.bagio recover SRC DST``.
 
 A recorder that is killed leaves a bag without MCAP summary/footer and without
-``metadata.yaml``. The readers already take every complete record of it (and say so on
-stderr); :func:`recover_bag` rewrites those records into a complete bag, which rosbag2
-tools (``ros2 bag info``, ``ros2 bag play``) open too.
+``metadata.yaml``; a copy cut short may keep its ``metadata.yaml``. The readers already
+take every complete record of it (and say so on stderr); :func:`recover_bag` rewrites
+those records into a complete bag, which rosbag2 tools (``ros2 bag info``, ``ros2 bag
+play``) open too.
 
 Invariants: the source is only read; the destination must not exist (never overwritten);
 every message the tolerant reader finds is written, with its topic, type, log time and
