@@ -112,8 +112,6 @@ def _layout(tmp_path, kind: str, layout: str) -> tuple[pathlib.Path, pathlib.Pat
 @pytest.mark.parametrize('kind', ['dev_zero', 'fifo', 'fifo_link'])
 @pytest.mark.parametrize('layout', ['file', 'no_metadata', 'with_metadata'])
 def test_special_file_refused_before_reading_by_train(tmp_path, kind, layout):
-    if kind != 'dev_zero' and layout == 'file':
-        pytest.skip('a FIFO given as the bag itself is not a .mcap path a user types')
     bag, f = _layout(tmp_path, kind, layout)
     code, lines, _ = _train(bag, tmp_path / 'w.npz')
     assert code == 2 and len(lines) == 1, lines
@@ -126,11 +124,10 @@ def test_special_file_refused_by_every_reader(tmp_path):
     bag, f = _layout(tmp_path, 'fifo', 'no_metadata')
     for read in (bagio.read_run, bagio.read_states, bagio.read_fault_injections,
                  lambda p: list(bagio.read_messages(p)), bagio.check_mcap_magic,
-                 bagio.recorded_qos, bagio.bag_topics):
-        if read is bagio.recorded_qos:
-            continue                       # no metadata.yaml: nothing of the file is read
+                 bagio.bag_topics):
         with pytest.raises(bagio.BagError, match='not a regular file'):
             read(bag)
+    assert bagio.recorded_qos(bag) == {}   # no metadata.yaml: nothing of the file is read
     (bag / 'metadata.yaml').write_text((VAL / 'metadata.yaml').read_text())
     with pytest.raises(bagio.BagError, match='not a regular file'):
         bagio.recorded_qos(bag)
