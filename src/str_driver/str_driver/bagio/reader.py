@@ -102,16 +102,19 @@ def _metadata_file_names(meta: pathlib.Path) -> list[str] | None:
 
 
 def _unfinished(files: list[pathlib.Path]) -> bool:
-    """True when some existing file of the bag does not end with the MCAP magic (cut
-    after its data, or its recorder killed: no summary / footer)."""
+    """True when some existing file of the bag is an MCAP file cut short: it starts with
+    the MCAP magic but does not end with it (cut after its data, or its recorder killed:
+    no summary / footer). A file that does not start with the magic is not MCAP: rosbags
+    words that error."""
+    n = len(mcapscan.MCAP_MAGIC)
     for f in files:
         try:
             with open(f, 'rb') as fh:
+                if fh.read(n) != mcapscan.MCAP_MAGIC:
+                    continue
                 size = fh.seek(0, os.SEEK_END)
-                if size < len(mcapscan.MCAP_MAGIC):
-                    return True
-                fh.seek(size - len(mcapscan.MCAP_MAGIC))
-                if fh.read() != mcapscan.MCAP_MAGIC:
+                fh.seek(max(size - n, 0))
+                if size < 2 * n or fh.read() != mcapscan.MCAP_MAGIC:
                     return True
         except OSError:
             continue                        # missing / unreadable: rosbags words it
