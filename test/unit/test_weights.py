@@ -142,6 +142,19 @@ def test_invalid_contents(saved, tmp_path, changes, pattern):
     expect_error(rewrite(path, tmp_path / "bad.npz", **changes), pattern)
 
 
+def test_bounds_too_wide_for_a_finite_spacing(saved, tmp_path):
+    """Bounds of +-1e308 are finite but their span is not: one line saying so, and no
+    numpy RuntimeWarning on the way (the message used to read "widths / spacing up to 0")."""
+    import warnings
+    path, _ = saved
+    n = np.load(path)["lattice_lower"].size
+    bad = rewrite(path, tmp_path / "wide.npz", lattice_lower=np.full(n, -1e308),
+                  lattice_upper=np.full(n, 1e308))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        expect_error(bad, r"lattice_upper - lattice_lower is not a finite number")
+
+
 def test_indices_unique_and_values_finite(saved, tmp_path):
     path, w = saved
     idx = w.indices.copy()

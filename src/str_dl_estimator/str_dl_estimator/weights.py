@@ -355,6 +355,11 @@ def load_weights(path) -> DLWeights:
             fail(f"key {key!r} contains NaN or inf")
 
     m = int(data["lattice_m"])
+    with np.errstate(over="ignore", invalid="ignore"):
+        span = data["lattice_upper"] - data["lattice_lower"]
+    if not np.all(np.isfinite(span)):          # e.g. bounds of +-1e308: the spacing overflows
+        fail(f"invalid lattice (lattice_upper - lattice_lower is not a finite number: "
+             f"bounds {data['lattice_lower'].tolist()} .. {data['lattice_upper'].tolist()})")
     try:
         check_lattice_size(m, n, float(data["lattice_truncation"]))
         lattice = Lattice(data["lattice_lower"], data["lattice_upper"], m,
