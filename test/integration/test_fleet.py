@@ -45,14 +45,18 @@ def test_five_robots_fault_in_one_namespace_only(launch, ros_node, model, tmp_pa
     pubs = [ros_node.create_publisher(TrunkState, f'{n}/str/state', QOS_STREAM) for n in ns]
     events = {n: [] for n in ns}
     norms = {n: [] for n in ns}
+    subs = []
     for n in ns:
         ros_node.create_subscription(FaultEvent, f'{n}/str/fault',
                                      lambda m, n=n: events[n].append(m), QOS_FAULT)
-        ros_node.create_subscription(NormError, f'{n}/str/norm_error',
-                                     lambda m, n=n: norms[n].append(m.step), QOS_STREAM)
-    # every robot's estimator subscribed to its str/state, and we to theirs; with
-    # --pipeline dds the monitor to the estimator's str/estimate too (direct: in process)
+        subs.append(ros_node.create_subscription(
+            NormError, f'{n}/str/norm_error', lambda m, n=n: norms[n].append(m.step),
+            QOS_STREAM))
+    # every robot's estimator subscribed to its str/state, and we to theirs (matched, not
+    # only in the graph); with --pipeline dds the monitor to the estimator's str/estimate
+    # too (direct: in process)
     assert spin_until(ros_node, lambda: all(p.get_subscription_count() >= 1 for p in pubs)
+                      and all(s.get_publisher_count() >= 1 for s in subs)
                       and all(ros_node.count_publishers(f'{n}/str/norm_error') >= 1
                               and (pipeline == 'direct'
                                    or ros_node.count_subscribers(f'{n}/str/estimate') >= 1)
@@ -218,25 +222,34 @@ def test_fleet_processes_split_the_robots(launch, ros_node, model, tmp_path):
     run = _states(BAGS / 'healthy_val_12')
     pubs = [ros_node.create_publisher(TrunkState, f'{n}/str/state', QOS_STREAM) for n in ns]
     norms = {n: [] for n in ns}
-    for n in ns:
-        ros_node.create_subscription(NormError, f'{n}/str/norm_error',
-                                     lambda m, n=n: norms[n].append(m.step), QOS_STREAM)
+    subs = [ros_node.create_subscription(NormError, f'{n}/str/norm_error',
+                                         lambda m, n=n: norms[n].append(m.step), QOS_STREAM)
+            for n in ns]
+    # matched both ways as far as this node can see: its writers to the estimators, its
+    # readers to the monitors (the graph's count alone can come before the match)
     assert spin_until(ros_node, lambda: all(p.get_subscription_count() >= 1 for p in pubs)
-                      and all(ros_node.count_publishers(f'{n}/str/norm_error') >= 1
-                              for n in ns), 60, [host])
+                      and all(s.get_publisher_count() >= 1 for s in subs), 60, [host])
     # two host processes (children of the one started), not one
     kids = open(f'/proc/{host.popen.pid}/task/{host.popen.pid}/children').read().split()
     assert len(kids) == 2, kids
-    for k in range(30):
+    # The monitor's writer may match this node's reader a moment after the reader matched
+    # it; what is tested is that every robot's norm errors come, so the states go on (one
+    # loop at most) until each robot has sent 30.
+    for k in range(len(run.X)):
+        if all(len(v) >= 30 for v in norms.values()):
+            break
         for p in pubs:
             m = TrunkState()
             m.step = k
             m.u1, m.u2 = float(run.X[k, 0]), float(run.X[k, 1])
             m.tip.x, m.tip.y, m.tip.z = (float(v) for v in run.X[k, 2:5])
             p.publish(m)
-        ros_node.executor_for_test.spin_once(timeout_sec=0.002)
+        spin_until(ros_node, lambda: False, 0.01)
     assert spin_until(ros_node, lambda: all(len(v) >= 30 for v in norms.values()), 60,
                       [host]), {n: len(v) for n, v in norms.items()}
+    # nothing lost once a robot's norm errors started: its steps are consecutive
+    for n, v in norms.items():
+        assert v == list(range(v[0], v[0] + len(v))), (n, v[:40])
     assert {n: v for n, v in norms.items()} == {n: list(range(30)) for n in ns}
     os.kill(host.popen.pid, signal.SIGINT)         # the parent only: it forwards
     assert host.wait(30) == 0, host.output()[-3000:]
