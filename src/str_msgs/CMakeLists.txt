@@ -14,7 +14,9 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/FaultInjection.msg"
   "msg/ProfileStatistics.msg"
   "msg/FaultIsolation.msg"
+  "msg/FaultRecord.msg"
   "srv/InjectFault.srv"
+  "srv/AcknowledgeFault.srv"
   DEPENDENCIES std_msgs geometry_msgs
 )
 
