@@ -35,6 +35,8 @@ setup(
             'isolate = str_fault_monitor.cli.isolate:main',
             'isolator = str_fault_monitor.nodes.isolator_node:main',
             'fleet = str_fault_monitor.nodes.fleet:main',
+            'fault_manager = str_fault_monitor.nodes.fault_manager:main',
+            'faults = str_fault_monitor.cli.faults:main',
         ],
     },
 )

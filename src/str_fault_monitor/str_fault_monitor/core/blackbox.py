@@ -21,7 +21,8 @@ What holds:
 * Storm policy, in this order, for a new fault of robot R (``decide``):
   1. a capture of R is open: the fault shares it (its record names that bag), and the
      capture's end is not moved (a storm does not make a bag longer);
-  2. the black-box folder holds ``disk_budget_bytes`` or more: no bag (``skipped``);
+  2. the black-box folder has no room left in ``disk_budget_bytes`` for the ring's
+     pre window: no bag (``skipped``);
   3. ``max_open`` captures are open (all robots): no bag;
   4. ``max_per_minute`` captures were opened in the last 60 s (monotonic clock): no bag;
   5. otherwise a new capture, named by the fault id.
@@ -260,9 +261,11 @@ class BlackBox:
                 return Decision('share', f'shares the open capture {cap.path} (fault '
                                 f'{cap.record_ids[0]})', cap)
         p = self.policy
-        if self.used_bytes >= p.disk_budget_bytes:
+        ring = self.ring(robot)
+        need = ring.bytes + len(ring.items) * MESSAGE_OVERHEAD      # its pre window, at most
+        if self.used_bytes + need > p.disk_budget_bytes:
             return Decision('skip', f'disk budget: the black box holds {self.used_bytes} '
-                            f'bytes of {p.disk_budget_bytes}')
+                            f'bytes of {p.disk_budget_bytes}, the pre window needs {need}')
         if len(self.captures) >= p.max_open:
             return Decision('skip', f'{len(self.captures)} captures open (max_open '
                             f'{p.max_open})')

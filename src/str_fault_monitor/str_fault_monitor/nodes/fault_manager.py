@@ -1,0 +1,449 @@
+"""`fault_manager` node: fault records with a history that survives, and a black box.
+
+Wiring only (docs/fault_management.md). For each robot of ``robots`` (namespaces; '' = this
+node's own): str/fault (FaultEvent, QOS_FAULT) and str/fault_isolation (FaultIsolation,
+latched) in, grouped into records by str_fault_monitor.core.faults.FaultBook and stored in
+one SQLite database (core.faultstore.FaultStore, every change one transaction);
+str/state, str/estimate, str/norm_error (raw CDR, never decoded per sample) and the global
+/diagnostics feed the black box (core.blackbox.BlackBox), which writes one rosbag2 MCAP
+bag per new fault (the pre and post windows, bounded by its storm policy).
+
+Out, in this node's namespace: str/faults (FaultRecord, RELIABLE + TRANSIENT_LOCAL, depth
+100: every record change, the open records again at start-up), the service
+str/acknowledge_fault (AcknowledgeFault: acknowledge or clear a record, who and why), and
+/diagnostics at 1 Hz: one status per robot (STALE when no str/state came for
+stale_after s: the records of a robot nobody hears are not current) and one summary with
+the diagnostic aggregator's rule (STALE only if every robot is stale; some stale -> ERROR).
+Changes written to the database by another process (the `faults` command) are noticed
+within a second and published.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import sqlite3
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.node import Node
+from rclpy.serialization import deserialize_message
+from str_driver import bagio
+from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_FAULT, QOS_STREAM, ParameterError,
+                                declare, declare_number, declared_all, publish_status,
+                                run_node, steady_clock)
+from str_driver.topics import (T_DIAGNOSTICS, T_NORM_ERROR, T_STATE_ESTIMATE, T_TRUNK_STATE,
+                               TOPIC_DIAGNOSTICS, TOPIC_ESTIMATE, TOPIC_FAULT,
+                               TOPIC_FAULT_ISOLATION, TOPIC_NORM_ERROR, TOPIC_STATE)
+from str_msgs.msg import (FaultEvent, FaultIsolation, FaultRecord, NormError, StateEstimate,
+                          TrunkState)
+from str_msgs.srv import AcknowledgeFault
+
+from ..core import blackbox, faults
+from ..core.faultstore import FaultStore, StoreError, default_database
+
+TOPIC_FAULTS = 'str/faults'
+SRV_ACKNOWLEDGE = 'str/acknowledge_fault'
+TASK_MANAGER = 'Fault manager'
+QOS_RECORDS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+QOS_ISOLATION = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                           reliability=ReliabilityPolicy.RELIABLE,
+                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
+BAG_TOPICS = {TOPIC_STATE: T_TRUNK_STATE, TOPIC_ESTIMATE: T_STATE_ESTIMATE,
+              TOPIC_NORM_ERROR: T_NORM_ERROR, TOPIC_DIAGNOSTICS: T_DIAGNOSTICS}
+MB = 1024 * 1024
+
+
+def default_blackbox(database: str) -> str:
+    p = pathlib.Path(database)
+    return str(p.with_name(p.stem + '_blackbox'))
+
+
+def open_bag(path: str, topics: dict):
+    """A black-box bag: bagio's writer with the recorded topics declared."""
+    w = bagio.BagWriter(path)
+    for topic, msgtype in topics.items():
+        w.add_topic(topic, msgtype)
+    return w
+
+
+def estimate_context(msg: StateEstimate) -> dict:
+    """The freeze-frame part of a StateEstimate: state, estimate, error (u1, u2, x, y, z)."""
+    return {'state': [float(v) for v in msg.state],
+            'estimate': [float(v) for v in msg.estimate],
+            'error': [float(v) for v in msg.error], 'in_domain': bool(msg.in_domain),
+            'domain_mass': float(msg.domain_mass)}
+
+
+def stamp_s(stamp) -> float:
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+class FaultManagerNode(Node):
+    def __init__(self, **node_kwargs):
+        super().__init__('fault_manager', **node_kwargs)
+        ro = dict(read_only=True)
+        db = declare(self, 'database', '', "SQLite fault database, shared by robots and "
+                     "managers; '' = $ROS_HOME/str_faults.sqlite (~/.ros)", **ro)
+        bb_dir = declare(self, 'blackbox_dir', '', "folder of the black-box bags; '' = "
+                         '<database>_blackbox beside the database', **ro)
+        robots = declare(self, 'robots', [''], "robot namespaces watched ('/str_a', ...); "
+                         "'' = this node's namespace", **ro)
+        window = declare_number(self, 'window', blackbox.DEFAULT_WINDOW_S, 'seconds of sample '
+                                'time kept in the ring buffer and written before a fault',
+                                min_value=0.5, max_value=600.0, **ro)
+        post = declare_number(self, 'post_window', blackbox.DEFAULT_POST_S, 'seconds of '
+                              'sample time written after a fault', min_value=0.0,
+                              max_value=600.0, **ro)
+        policy = blackbox.StormPolicy(
+            max_open=declare(self, 'max_open_captures', 2, 'bags written at once (all '
+                             'robots); a fault beyond gets none (storm policy)', min_value=1,
+                             max_value=64, **ro),
+            max_per_minute=declare(self, 'max_captures_per_minute', 6, 'bags opened per '
+                                   'minute at most (storm policy)', min_value=1,
+                                   max_value=600, **ro),
+            disk_budget_bytes=int(declare_number(self, 'disk_budget_mb', 500.0, 'MB the '
+                                                 'black-box folder may hold; then no new bag',
+                                                 min_value=1.0, max_value=1e7, **ro) * MB))
+        max_messages = declare(self, 'ring_max_messages', blackbox.DEFAULT_MAX_MESSAGES,
+                               'messages per robot the ring keeps at most', min_value=10,
+                               max_value=10_000_000, **ro)
+        confirm = declare(self, 'confirm_samples', faults.DEFAULT_CONFIRM_SAMPLES, 'samples '
+                          'a detection must stay active to be confirmed', min_value=1,
+                          max_value=100000, **ro)
+        self.stale_after = declare_number(self, 'stale_after', 3.0, 'seconds (steady clock) '
+                                          'without str/state after which a robot\'s status '
+                                          'is STALE', min_value=0.1, max_value=3600.0, **ro)
+        flush = declare_number(self, 'flush_period', 1.0, 'seconds between flushes of the '
+                               'open bags (what a kill -9 may lose of them)', min_value=0.05,
+                               max_value=60.0, **ro)
+        declared_all(self)
+        self.db_path = os.path.abspath(db or default_database())
+        bb_dir = os.path.abspath(bb_dir or default_blackbox(self.db_path))
+        if not db:
+            os.makedirs(os.path.dirname(self.db_path), exist_ok=True)
+        try:
+            self.store = FaultStore(self.db_path)
+        except StoreError as exc:
+            raise ParameterError(str(exc)) from None
+        ns = self.get_namespace()
+        self.robots: dict[str, str] = {}          # robot name -> namespace prefix
+        for r in robots:
+            prefix = ('/' + r.strip().strip('/')) if r.strip().strip('/') else ns.rstrip('/')
+            name = prefix.strip('/') or 'str'
+            if name in self.robots:
+                raise ParameterError(f'robots: {r!r} names robot {name!r} twice')
+            self.robots[name] = prefix
+        self.book = faults.FaultBook(confirm)
+        self.book.load(self.store.records(open_only=True))
+        for name in self.robots:
+            self.book.load(self.store.records(robot=name)[-8:])
+        self.bb = blackbox.BlackBox(bb_dir, BAG_TOPICS, open_bag, window_s=window,
+                                    pre_s=window, post_s=post, policy=policy,
+                                    max_messages=max_messages)
+        self.pending: dict[str, tuple[faults.FaultRecord, int]] = {}   # robot -> (rec, step)
+        self.last_state: dict[str, float] = {}     # robot -> monotonic arrival
+        self.seen_seq = self.store.last_history_seq()
+        self.pub = self.create_publisher(FaultRecord, TOPIC_FAULTS, QOS_RECORDS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS,
+                                              QOS_DIAGNOSTICS)
+        self._interrupted()
+        for rec in self.store.records(open_only=True):
+            if rec.robot in self.robots:
+                self._publish(rec, 'restored', 'open at start-up')
+        for name, prefix in self.robots.items():
+            def t(topic, prefix=prefix):
+                return f'{prefix}/{topic}' if prefix else topic
+            self.create_subscription(FaultEvent, t(TOPIC_FAULT),
+                                     lambda m, n=name: self.on_fault(n, m), QOS_FAULT)
+            self.create_subscription(FaultIsolation, t(TOPIC_FAULT_ISOLATION),
+                                     lambda m, n=name: self.on_isolation(n, m), QOS_ISOLATION)
+            self.create_subscription(TrunkState, t(TOPIC_STATE),
+                                     lambda b, n=name: self.on_state(n, b), QOS_STREAM,
+                                     raw=True)
+            self.create_subscription(StateEstimate, t(TOPIC_ESTIMATE),
+                                     lambda b, n=name: self.on_estimate(n, b), QOS_STREAM,
+                                     raw=True)
+            self.create_subscription(NormError, t(TOPIC_NORM_ERROR),
+                                     lambda b, n=name: self.on_stream(n, TOPIC_NORM_ERROR, b),
+                                     QOS_STREAM, raw=True)
+        self.create_subscription(DiagnosticArray, TOPIC_DIAGNOSTICS, self.on_diagnostics,
+                                 QOS_DIAGNOSTICS, raw=True)
+        self.create_service(AcknowledgeFault, SRV_ACKNOWLEDGE, self.on_acknowledge)
+        steady = steady_clock()
+        self.create_timer(1.0, self.publish_diagnostics, clock=steady)
+        self.create_timer(flush, self.bb.flush, clock=steady)
+        self.started = time.monotonic()
+        self.get_logger().info(
+            f'database {self.db_path} (schema {self.store.schema_version()}); black box '
+            f'{bb_dir}: {window:g} s before and {post:g} s after each fault, at most '
+            f'{policy.max_open} open, {policy.max_per_minute} per minute, '
+            f'{policy.disk_budget_bytes // MB} MB; robots {", ".join(self.robots)}')
+
+    # ------------------------------------------------------------------ persisting
+    def _commit(self, changes) -> None:
+        """Persist changes in one transaction, then publish them."""
+        if not changes:
+            return
+        try:
+            with self.store.transaction():
+                done = self._save_all(changes, linked=False)
+        except (StoreError, sqlite3.Error) as exc:
+            self.get_logger().error(f'fault database: {exc}; reloading the open records')
+            self._reload()
+            return
+        for ch in done:
+            self._publish(ch.record, ch.what, ch.why)
+
+    def _save_all(self, changes, linked: bool) -> list:
+        """Inside a transaction: save each change; a new trunk record opens its black-box
+        capture (named by its id) and stores the bag path; ``linked``: attach the event
+        stored last to the record."""
+        done = []
+        for ch in changes:
+            self.store.save(ch)
+            done.append(ch)
+            if linked:
+                self.store.link_event(ch.record.id)
+            if ch.what == 'created':
+                extra = self._open_capture(ch.record)
+                if extra is not None:
+                    self.store.save(extra)
+                    done.append(extra)
+        return done
+
+    def _reload(self):
+        self.book = faults.FaultBook(self.book.confirm_samples)
+        self.book.load(self.store.records(open_only=True))
+
+    def _open_capture(self, rec: faults.FaultRecord):
+        if rec.channel != faults.CHANNEL_TRUNK:
+            return None
+        path, state, why = self.bb.capture(rec.robot, rec.id,
+                                           int(round(rec.first_stamp * blackbox.NS)))
+        rec.bag_path, rec.bag_state = path, f'{state}: {why}'
+        return faults.Change(rec, 'bag', rec.bag_state)
+
+    def _interrupted(self):
+        """Bags a killed manager left open: say so in their records (bagio reads them)."""
+        changes = []
+        for rec in self.store.records():
+            if rec.robot in self.robots and rec.bag_state.startswith(blackbox.RECORDING):
+                rec.bag_state = (f'{blackbox.INTERRUPTED}: the fault manager stopped while '
+                                 'recording (python3 -m str_driver.bagio recover completes it)')
+                rec.updated_at = time.time()
+                changes.append(faults.Change(rec, 'bag', rec.bag_state))
+                self.book.replace(rec)
+        self._commit(changes)
+
+    def _captures_closed(self, closed) -> None:
+        changes = []
+        for cap in closed:
+            text = self.bb.describe(cap)
+            for i, rid in enumerate(cap.record_ids):
+                rec = self.book.find(rid) or self.store.get(rid)
+                if rec is None:
+                    continue
+                rec.bag_state = text if i == 0 else f'{blackbox.SHARED} ({text})'
+                rec.updated_at = time.time()
+                changes.append(faults.Change(rec, 'bag', rec.bag_state))
+            self.get_logger().info(f'black box {cap.path}: {text}')
+        self._commit(changes)
+
+    # ------------------------------------------------------------------ inputs
+    def on_fault(self, robot: str, m: FaultEvent):
+        ev = faults.Event(robot=robot, profile=m.profile, detected=m.kind == FaultEvent.DETECTED,
+                          step=int(m.step), stamp=stamp_s(m.header.stamp),
+                          statistic=float(m.statistic),
+                          statistic_threshold=float(m.statistic_threshold),
+                          norm_error=tuple(float(v) for v in m.norm_error),
+                          threshold=tuple(float(v) for v in m.threshold),
+                          exceeded=tuple(bool(v) for v in m.exceeded),
+                          first_exceeded_step=int(m.first_exceeded_step), detail=m.detail)
+        now = time.time()
+        context = self._context(robot, ev.step) if ev.detected else None
+        done = []
+        try:
+            # the event and every change it causes: one transaction (a kill -9 leaves both
+            # or neither, and an event delivered again is recognised by its key)
+            with self.store.transaction():
+                if self.store.add_event(ev, now):
+                    done = self._save_all(self.book.event(ev, now, context), linked=True)
+        except (StoreError, sqlite3.Error) as exc:
+            self.get_logger().error(f'fault database: {exc}; reloading the open records')
+            self._reload()
+            return
+        for ch in done:
+            self._publish(ch.record, ch.what, ch.why)
+            if ch.what == 'created' and ch.record.channel == faults.CHANNEL_TRUNK \
+                    and 'state' not in ch.record.freeze:
+                self.pending[robot] = (ch.record, ev.step)
+
+    def _context(self, robot: str, step: int) -> dict | None:
+        ring = self.bb.rings.get(robot)
+        if ring is None:
+            return None
+        for _t, topic, payload in reversed(ring.items):
+            if topic == TOPIC_ESTIMATE and blackbox.header_step(payload) == step:
+                return estimate_context(deserialize_message(payload, StateEstimate))
+        return None
+
+    def on_isolation(self, robot: str, m: FaultIsolation):
+        if not m.final:
+            return
+        iso = faults.Isolation(robot=robot, detection_step=int(m.detection_step),
+                               decision=m.decision, confidence=float(m.confidence),
+                               decided_step=int(m.decided_step), mode_names=tuple(m.mode_names),
+                               scores=tuple(float(v) for v in m.scores),
+                               normalised=tuple(float(v) for v in m.normalised),
+                               samples=int(m.samples))
+        self._commit(self.book.isolation(iso, time.time()))
+
+    def on_state(self, robot: str, payload: bytes):
+        self.last_state[robot] = time.monotonic()
+        closed = self.bb.add(robot, TOPIC_STATE, payload)
+        changes = self.book.sample(robot, blackbox.header_step(payload), time.time())
+        if changes:
+            self._commit(changes)
+        if closed:
+            self._captures_closed(closed)
+
+    def on_estimate(self, robot: str, payload: bytes):
+        closed = self.bb.add(robot, TOPIC_ESTIMATE, payload)
+        if self.pending:
+            waiting = self.pending.get(robot)
+            if waiting is not None and blackbox.header_step(payload) == waiting[1]:
+                del self.pending[robot]
+                ctx = estimate_context(deserialize_message(payload, StateEstimate))
+                self._commit(self.book.fill_freeze(waiting[0], ctx, time.time()))
+        if closed:
+            self._captures_closed(closed)
+
+    def on_stream(self, robot: str, topic: str, payload: bytes):
+        closed = self.bb.add(robot, topic, payload)
+        if closed:
+            self._captures_closed(closed)
+
+    def on_diagnostics(self, payload: bytes):
+        closed = self.bb.add_global(TOPIC_DIAGNOSTICS, payload)
+        if closed:
+            self._captures_closed(closed)
+
+    # ------------------------------------------------------------------ operators
+    def on_acknowledge(self, req, resp):
+        action = {AcknowledgeFault.Request.ACKNOWLEDGE: faults.acknowledge,
+                  AcknowledgeFault.Request.CLEAR: faults.clear}.get(req.action)
+        if action is None:
+            resp.accepted, resp.message = False, (f'action {req.action}: expected '
+                                                  '1 (ACKNOWLEDGE) or 2 (CLEAR)')
+            return resp
+        try:
+            ch = self.store.operate(int(req.id), action, req.who, req.why)
+        except (faults.FaultError, StoreError) as exc:
+            resp.accepted, resp.message = False, str(exc)
+            rec = self.store.get(int(req.id))
+            if rec is not None:
+                resp.record = self._msg(rec, 'refused', str(exc))
+            return resp
+        rec = self.book.replace(ch.record)
+        self._publish(rec, ch.what, ch.why)
+        resp.accepted = True
+        resp.message = f'fault {rec.id} {ch.what} by {ch.by}' + (f': {ch.why}' if ch.why else '')
+        resp.record = self._msg(rec, ch.what, ch.why)
+        self.get_logger().info(resp.message)
+        return resp
+
+    def _external_changes(self):
+        """Records another process (the `faults` command) changed: take and publish them."""
+        if not self.store.changed_elsewhere():
+            return
+        rows = self.store.history(after_seq=self.seen_seq)
+        if rows:
+            self.seen_seq = rows[-1]['seq']
+        for rid in dict.fromkeys(r['record_id'] for r in rows):
+            stored = self.store.get(rid)
+            if stored is None or stored.robot not in self.robots:
+                continue
+            mine = self.book.find(rid)
+            before = None if mine is None else mine.as_dict()
+            rec = self.book.replace(stored)
+            if rec.as_dict() != before:
+                self._publish(rec, 'updated', 'changed in the database by another process')
+
+    # ------------------------------------------------------------------ outputs
+    def _msg(self, rec: faults.FaultRecord, change: str, why: str) -> FaultRecord:
+        m = FaultRecord()
+        m.header.stamp = self.get_clock().now().to_msg()
+        m.id = int(rec.id or 0)
+        m.robot, m.state, m.change, m.change_reason = rec.robot, rec.state, change, why
+        m.kind, m.severity = rec.kind, rec.severity
+        m.profiles, m.active_profiles = list(rec.profiles), list(rec.active)
+        m.first_step, m.last_step = int(rec.first_step), int(rec.last_step)
+        m.first_stamp, m.last_stamp = float(rec.first_stamp), float(rec.last_stamp)
+        m.confirm_reason = rec.confirm_reason
+        m.acknowledged, m.acknowledged_by, m.acknowledge_reason = (
+            rec.acknowledged, rec.ack_by, rec.ack_why)
+        m.cleared_by, m.clear_reason = rec.cleared_by, rec.clear_why
+        ff = rec.freeze
+        m.freeze_profile = str(ff.get('profile', ''))
+        m.freeze_statistic = float(ff.get('statistic', 0.0))
+        m.freeze_statistic_threshold = float(ff.get('statistic_threshold', 0.0))
+        m.freeze_norm_error = [float(v) for v in ff.get('norm_error', (0.0,) * 3)]
+        m.freeze_threshold = [float(v) for v in ff.get('threshold', (0.0,) * 3)]
+        m.freeze_state_valid = 'state' in ff
+        m.freeze_state = [float(v) for v in ff.get('state', (0.0,) * 5)]
+        m.freeze_estimate = [float(v) for v in ff.get('estimate', (0.0,) * 5)]
+        iso = ff.get('isolation', {})
+        m.isolation_modes = list(iso.get('mode_names', []))
+        m.isolation_scores = [float(v) for v in iso.get('scores', [])]
+        m.isolation_confidence = float(iso.get('confidence', 0.0))
+        m.bag_path, m.bag_state = rec.bag_path, rec.bag_state
+        return m
+
+    def _publish(self, rec: faults.FaultRecord, change: str, why: str) -> None:
+        self.pub.publish(self._msg(rec, change, why))
+        if change in ('created', 'confirmed', 'cleared', 'acknowledged', 'isolated'):
+            self.get_logger().info(f'fault {rec.id} ({rec.robot}) {change}: {why} -> '
+                                   f'{rec.state}')
+
+    def publish_diagnostics(self):
+        self._external_changes()
+        now = time.monotonic()
+        levels = []
+        for robot in self.robots:
+            last = self.last_state.get(robot)
+            silent = now - (self.started if last is None else last)
+            stale = last is None or silent > self.stale_after
+            recs = [r for r in self.book.records(robot) if r.open]
+            level, text = faults.robot_status(recs, stale, f'no {TOPIC_STATE} for '
+                                              f'{silent:.1f} s' if last is not None else
+                                              f'no {TOPIC_STATE} yet')
+            levels.append(level)
+            publish_status(self, self.pub_diag, f'{TASK_MANAGER} {robot}', robot, level, text, (
+                ('open', ','.join(str(r.id) for r in recs) or 'none'),
+                ('unacknowledged', ','.join(str(r.id) for r in recs if not r.acknowledged)
+                 or 'none'),
+                ('stale', str(stale).lower()), ('database', self.db_path)))
+        level, text = faults.summary_status(dict(zip(self.robots, levels)))
+        publish_status(self, self.pub_diag, TASK_MANAGER, 'fault_manager', level, text, (
+            ('robots', ','.join(self.robots)), ('captures_open', len(self.bb.captures)),
+            ('captures_skipped', self.bb.skipped), ('blackbox_bytes', self.bb.used_bytes),
+            ('database', self.db_path)))
+
+    def close(self):
+        """Shutdown (run_node): close the open bags (complete MCAP), then the database."""
+        closed = self.bb.close_all()
+        if closed:
+            self._captures_closed(closed)
+        self.store.close()
+
+
+def main(args=None):
+    raise SystemExit(run_node(FaultManagerNode, args))
+
+
+if __name__ == '__main__':
+    main()
