@@ -30,6 +30,9 @@ NODES = {  # executable -> parameters its --help must list
                                'wait_for_subscribers'],
     ('str_dl_estimator', 'estimator'): ['weights', 'B', 'domain_fraction'],
     ('str_fault_monitor', 'monitor'): ['thresholds', 'clear_samples', 'warn_fraction'],
+    ('str_fault_monitor', 'fault_manager'): ['database', 'blackbox_dir', 'robots', 'window',
+                                             'post_window', 'max_open_captures',
+                                             'disk_budget_mb'],
 }
 
 

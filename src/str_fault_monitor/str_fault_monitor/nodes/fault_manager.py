@@ -264,7 +264,7 @@ class FaultManagerNode(Node):
                           exceeded=tuple(bool(v) for v in m.exceeded),
                           first_exceeded_step=int(m.first_exceeded_step), detail=m.detail)
         now = time.time()
-        context = self._context(robot, ev.step) if ev.detected else None
+        context = self._freeze_context(robot, ev.step) if ev.detected else None
         done = []
         try:
             # the event and every change it causes: one transaction (a kill -9 leaves both
@@ -282,7 +282,7 @@ class FaultManagerNode(Node):
                     and 'state' not in ch.record.freeze:
                 self.pending[robot] = (ch.record, ev.step)
 
-    def _context(self, robot: str, step: int) -> dict | None:
+    def _freeze_context(self, robot: str, step: int) -> dict | None:
         ring = self.bb.rings.get(robot)
         if ring is None:
             return None
@@ -441,8 +441,13 @@ class FaultManagerNode(Node):
         self.store.close()
 
 
+def fault_manager():
+    """The node under its executable's name (run_node names a node by its factory)."""
+    return FaultManagerNode()
+
+
 def main(args=None):
-    raise SystemExit(run_node(FaultManagerNode, args))
+    raise SystemExit(run_node(fault_manager, args))
 
 
 if __name__ == '__main__':

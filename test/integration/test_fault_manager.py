@@ -1,0 +1,249 @@
+"""The real `fault_manager` executable over real DDS (docs/fault_management.md).
+
+This test's node plays the robot's graph: it publishes str/state, str/estimate,
+str/norm_error (sample time = step x 0.12 s, far faster than real time) and the monitor's
+str/fault events, and it listens on str/faults as a UI would. Checked: a fault with two
+profiles -> exactly one record, confirmed, freeze-frame filled from the estimate of the
+detection sample, a black-box bag >= 25 s before and after the detection read back with
+rosbags and mcap; an acknowledgement from this process is persisted and seen by
+`faults list --json`; kill -9 and restart: every record once, ids continue; 100 faults in
+10 s: no crash, every record stored, the storm policy applied, memory and disk bounded.
+The whole graph (driver, estimator, monitor) feeding the manager: test_graph_e2e.py.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from conftest import call_service, executable, spin_until
+
+pytestmark = pytest.mark.integration
+
+TS = 0.12
+ONSET = 400          # 48 s of sample time before the fault
+
+
+class Robot:
+    """The graph's publishers for one namespace, on the test's node."""
+
+    def __init__(self, node, ns=''):
+        from str_driver.rosutil import QOS_FAULT, QOS_STREAM
+        from str_msgs.msg import FaultEvent, NormError, StateEstimate, TrunkState
+
+        self.node = node
+        p = (ns.rstrip('/') + '/') if ns else ''
+        self.state = node.create_publisher(TrunkState, p + 'str/state', QOS_STREAM)
+        self.est = node.create_publisher(StateEstimate, p + 'str/estimate', QOS_STREAM)
+        self.norm = node.create_publisher(NormError, p + 'str/norm_error', QOS_STREAM)
+        self.fault = node.create_publisher(FaultEvent, p + 'str/fault', QOS_FAULT)
+        self.T = (TrunkState, StateEstimate, NormError, FaultEvent)
+
+    def sample(self, k: int):
+        TrunkState, StateEstimate, NormError, _ = self.T
+        sec, nsec = divmod(int(round(k * TS * 1e9)), 10 ** 9)
+        x = [float(k % 19), -1.0, 0.01 + 1e-5 * k, 0.02, 0.30]
+        m = TrunkState()
+        m.header.stamp.sec, m.header.stamp.nanosec = sec, nsec
+        m.step, m.u1, m.u2 = k, x[0], x[1]
+        m.tip.x, m.tip.y, m.tip.z = x[2], x[3], x[4]
+        self.state.publish(m)
+        e = StateEstimate()
+        e.header = m.header
+        e.step = k
+        e.state = x
+        e.estimate = [v + 1e-4 for v in x]
+        e.error = [1e-4] * 5
+        e.in_domain = True
+        e.domain_mass = 1.0
+        self.est.publish(e)
+        n = NormError()
+        n.header, n.step, n.profile = m.header, k, 'default'
+        self.norm.publish(n)
+
+    def event(self, k: int, profile: str, detected: bool = True):
+        FaultEvent = self.T[3]
+        m = FaultEvent()
+        m.header.stamp.sec, m.header.stamp.nanosec = divmod(int(round(k * TS * 1e9)), 10 ** 9)
+        m.step, m.profile = k, profile
+        m.kind = FaultEvent.DETECTED if detected else FaultEvent.CLEARED
+        m.statistic, m.statistic_threshold = (24.0, 18.7) if detected else (1.0, 18.7)
+        m.norm_error, m.threshold = [0.003, 0.002, 0.0007], [0.0028, 0.0047, 0.0014]
+        m.detail = f'test {profile}'
+        self.fault.publish(m)
+
+
+def run_samples(node, robots, steps, events=(), per_spin=5, procs=()):
+    """Publish samples of every robot in order; events {step: [(robot, profile, det)]}."""
+    events = dict(events)
+    for k in steps:
+        for r in robots:
+            r.sample(k)
+        for robot, profile, det in events.get(k, ()):
+            robot.event(k, profile, det)
+        if k % per_spin == 0:
+            spin_until(node, lambda: False, 0.004, procs)
+
+
+def manager(launch, tmp_path, name='fault_manager', **params):
+    p = {'database': str(tmp_path / 'faults.sqlite'), 'stale_after': 30.0, **params}
+    return launch('str_fault_monitor', 'fault_manager', params=p, name=name)
+
+
+def wait_matched(node, pub_count, topic, timeout=20.0, procs=()):
+    assert spin_until(node, lambda: node.count_subscribers(topic) >= pub_count, timeout, procs)
+
+
+def faults_cli(tmp_path, *argv):
+    p = subprocess.run([str(executable('str_fault_monitor', 'faults')), '--db',
+                        str(tmp_path / 'faults.sqlite'), *argv], capture_output=True,
+                       text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    return p.stdout
+
+
+def records_topic(node, got):
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from str_msgs.msg import FaultRecord
+    qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    return node.create_subscription(FaultRecord, 'str/faults', got.append, qos)
+
+
+def test_fault_record_freeze_frame_bag_ack_kill9_restart(launch, ros_node, tmp_path):
+    from str_driver import bagio
+    from str_msgs.srv import AcknowledgeFault
+
+    got = []
+    records_topic(ros_node, got)
+    robot = Robot(ros_node)
+    fm = manager(launch, tmp_path)
+    for topic in ('str/state', 'str/estimate', 'str/norm_error', 'str/fault'):
+        wait_matched(ros_node, 1, topic, procs=[fm])
+    spin_until(ros_node, lambda: False, 1.0, [fm])
+    # 48 s healthy, fast fires at 400 and default at 405 (a second profile), then 40 s more
+    run_samples(ros_node, [robot], range(0, 740),
+                {ONSET: [(robot, 'fast', True)], ONSET + 5: [(robot, 'default', True)],
+                 ONSET + 40: [(robot, 'out_of_domain', True)]}, procs=[fm])
+
+    def bag_done():
+        return any(m.id == 1 and m.bag_state.startswith('complete') for m in got)
+    assert spin_until(ros_node, bag_done, 30, [fm]), [(m.change, m.bag_state) for m in got]
+    rec = [m for m in got if m.id == 1][-1]
+    assert rec.state == 'confirmed' and rec.profiles == ['fast', 'default', 'out_of_domain']
+    assert rec.freeze_profile == 'fast' and rec.freeze_statistic > rec.freeze_statistic_threshold
+    assert rec.freeze_state_valid and rec.freeze_state[0] == float(ONSET % 19)
+    assert np.allclose(np.array(rec.freeze_estimate) - np.array(rec.freeze_state), 1e-4)
+    assert {m.id for m in got} == {1}                       # exactly one record
+    # the black box: >= 25 s before and after the detection, read by rosbags and by mcap
+    bag = pathlib.Path(rec.bag_path)
+    assert bag.name == 'fault_000001' and bag.parent == tmp_path / 'faults_blackbox'
+    st = bagio.read_states(bag)
+    t_det = ONSET * TS
+    assert t_det - st.stamp[0] >= 25.0 and st.stamp[-1] - t_det >= 25.0, (st.stamp[0],
+                                                                          st.stamp[-1])
+    assert list(st.step) == list(range(st.step[0], st.step[-1] + 1))   # nothing lost
+    from mcap.reader import make_reader
+    (mcap_file,) = bag.glob('*.mcap')
+    with open(mcap_file, 'rb') as f:
+        topics = {ch.topic for _, ch, _ in make_reader(f).iter_messages()}
+    assert {'/str/state', '/str/estimate', '/str/norm_error'} <= topics
+
+    # acknowledge from this (another) process: persisted, published, seen offline
+    client = ros_node.create_client(AcknowledgeFault, 'str/acknowledge_fault')
+    req = AcknowledgeFault.Request(id=1, action=AcknowledgeFault.Request.ACKNOWLEDGE,
+                                   who='ana', why='motor 3 checked')
+    resp = call_service(ros_node, client, req, [fm])
+    assert resp.accepted and resp.record.acknowledged_by == 'ana', resp.message
+    again = call_service(ros_node, client, req, [fm])
+    assert not again.accepted and 'already acknowledged by ana' in again.message
+    unknown = call_service(ros_node, client, AcknowledgeFault.Request(
+        id=42, action=1, who='ana', why=''), [fm])
+    assert not unknown.accepted and 'no fault record 42' in unknown.message
+    assert spin_until(ros_node, lambda: got[-1].acknowledged, 5, [fm])
+    (listed,) = json.loads(faults_cli(tmp_path, 'list', '--json'))
+    assert listed['acknowledged'] and listed['ack_by'] == 'ana' and \
+        listed['ack_why'] == 'motor 3 checked'
+
+    # kill -9 mid-run, restart: the latched events come again and are not applied twice
+    run_samples(ros_node, [robot], range(740, 760),
+                {745: [(robot, p, False) for p in ('fast', 'default', 'out_of_domain')]},
+                procs=[fm])
+    assert spin_until(ros_node, lambda: got[-1].state == 'cleared', 10, [fm])
+    os.killpg(fm.popen.pid, signal.SIGKILL)
+    fm.popen.wait(10)
+    before = json.loads(faults_cli(tmp_path, 'list', '--json'))
+    fm2 = manager(launch, tmp_path, name='fault_manager_again')
+    wait_matched(ros_node, 1, 'str/state', procs=[fm2])
+    spin_until(ros_node, lambda: False, 2.0, [fm2])         # the latched str/fault arrives
+    run_samples(ros_node, [robot], range(760, 800), {770: [(robot, 'fast', True)]},
+                procs=[fm2])
+    assert spin_until(ros_node, lambda: any(m.id == 2 for m in got), 15, [fm2])
+    after = json.loads(faults_cli(tmp_path, 'list', '--json'))
+    assert [r['id'] for r in after] == [1, 2]               # none duplicated, ids continue
+    assert after[0] == before[0]                            # the earlier record unchanged
+    events = json.loads(faults_cli(tmp_path, 'show', '1', '--json'))['events']
+    assert len(events) == 6                                 # 3 DETECTED + 3 CLEARED, once
+
+
+def test_storm_of_100_faults_in_10_s(launch, ros_node, tmp_path):
+    """Two robots; 50 DETECTED/CLEARED pairs each within 10 s of wall time. Policy here:
+    max_open_captures 1, so robot a's first fault opens the only capture, a's later faults
+    share it and b's faults get none (skipped, said in each record)."""
+    got = []
+    records_topic(ros_node, got)
+    a, b = Robot(ros_node, '/ra'), Robot(ros_node, '/rb')
+    fm = manager(launch, tmp_path, robots=['/ra', '/rb'], max_open_captures=1,
+                 disk_budget_mb=5.0, confirm_samples=2)
+    for ns in ('/ra', '/rb'):
+        wait_matched(ros_node, 1, f'{ns}/str/fault', procs=[fm])
+        wait_matched(ros_node, 1, f'{ns}/str/state', procs=[fm])
+    spin_until(ros_node, lambda: False, 1.0, [fm])
+    run_samples(ros_node, [a, b], range(0, 300), procs=[fm])
+    rss0 = rss_kb(fm.popen.pid)
+    t0 = time.monotonic()
+    events = {}
+    for i in range(50):                     # a fault every 4 samples per robot
+        k = 300 + 4 * i
+        for r in (a, b):
+            events.setdefault(k, []).append((r, 'fast', True))
+            events.setdefault(k + 2, []).append((r, 'fast', False))
+    steps = range(300, 300 + 4 * 50 + 10)
+    for k in steps:                          # spread over ~9 s of wall time
+        run_samples(ros_node, [a, b], [k], events, per_spin=1, procs=[fm])
+        spin_until(ros_node, lambda: False, max(0.0, t0 + (k - 300) * 0.043
+                                                - time.monotonic()), [fm])
+    assert time.monotonic() - t0 <= 10.5
+    assert spin_until(ros_node, lambda: len({(m.robot, m.id) for m in got
+                                              if m.state == 'cleared'}) >= 100, 30, [fm])
+    assert fm.alive()
+    recs = json.loads(faults_cli(tmp_path, 'list', '--json'))
+    assert len(recs) == 100 and sorted(r['id'] for r in recs) == list(range(1, 101))
+    by = {rb: [r for r in recs if r['robot'] == rb] for rb in ('ra', 'rb')}
+    assert len(by['ra']) == len(by['rb']) == 50
+    first = by['ra'][0]
+    assert first['bag_state'].startswith('recording') and first['bag_path'].endswith(
+        f'fault_{first["id"]:06d}')
+    assert all(r['bag_state'].startswith('shared') and r['bag_path'] == first['bag_path']
+               for r in by['ra'][1:])
+    assert all(r['bag_state'].startswith('skipped') and 'max_open 1' in r['bag_state']
+               for r in by['rb'])
+    bb = tmp_path / 'faults_blackbox'
+    assert [p.name for p in bb.iterdir()] == [f'fault_{first["id"]:06d}']
+    size = sum(f.stat().st_size for f in bb.rglob('*') if f.is_file())
+    assert size <= 5 * 1024 * 1024
+    assert rss_kb(fm.popen.pid) - rss0 < 50_000, 'memory grew by > 50 MB in the storm'
+
+
+def rss_kb(pid: int) -> int:
+    for line in pathlib.Path(f'/proc/{pid}/status').read_text().splitlines():
+        if line.startswith('VmRSS:'):
+            return int(line.split()[1])
+    return 0
