@@ -101,7 +101,7 @@ def test_capture_has_pre_and_post_windows_and_closes(tmp_path):
     w = writers[0]
     first = min(t for _, t in w.msgs)
     assert (399 * TS * NS - first) / NS == pytest.approx(30.0, abs=TS)
-    assert ('/diagnostics', int(round(399 * TS * NS))) in w.msgs        # at the robot's newest stamp
+    assert ('/diagnostics', int(round(399 * TS * NS))) in w.msgs   # the newest sample stamp
     closed = feed(bb, 'a', range(400, 700))
     assert [c.record_ids for c in closed] == [[7]] and w.closed
     last = max(t for _, t in w.msgs)

@@ -147,12 +147,12 @@ def test_status_levels_follow_the_aggregator_rule():
     assert faults.robot_status([rec], False, '')[0] == faults.WARN
     level, text = faults.robot_status([rec], True, 'no str/state for 4.0 s')
     assert level == faults.STALE and 'no str/state' in text
-    S, E, W, O = faults.STALE, faults.ERROR_LEVEL, faults.WARN, faults.OK
+    S, E, W, OK = faults.STALE, faults.ERROR_LEVEL, faults.WARN, faults.OK
     assert faults.summary_status({'a': S, 'b': S})[0] == S          # all stale: STALE
-    level, text = faults.summary_status({'a': S, 'b': O})
+    level, text = faults.summary_status({'a': S, 'b': OK})
     assert level == E and 'a' in text                               # one stale: ERROR
-    assert faults.summary_status({'a': W, 'b': O})[0] == W
-    assert faults.summary_status({'a': O})[0] == O
+    assert faults.summary_status({'a': W, 'b': OK})[0] == W
+    assert faults.summary_status({'a': OK})[0] == OK
 
 
 def test_confirm_samples_must_be_positive():
