@@ -23,9 +23,17 @@ def test_sim_time_goes_to_every_node_but_the_driver():
 
 def test_graph_nodes_record_first_and_no_driver():
     assert [n for n, _, _ in bringup.graph_nodes(record=True, no_driver=False)] == \
-        ['record', 'driver', 'estimator', 'monitor']
-    assert [n for n, _, _ in bringup.graph_nodes(record=False, no_driver=True)] == \
-        ['estimator', 'monitor']
+        ['record', 'driver', 'estimator', 'monitor', 'fault_manager']
+    assert [n for n, _, _ in bringup.graph_nodes(record=False, no_driver=True,
+                                                 fault_manager=False)] == ['estimator', 'monitor']
+
+
+def test_fault_manager_on_by_default_with_its_database():
+    a = bringup.build_parser().parse_args(['--fault-db', '/data/faults.sqlite'])
+    assert a.fault_manager is True
+    argv = bringup.Graph(a).argv('fault_manager', 'str_fault_monitor', 'fault_manager')
+    assert 'database:=/data/faults.sqlite' in argv
+    assert bringup.build_parser().parse_args(['--no-fault-manager']).fault_manager is False
 
 
 def test_a_restarted_recorder_writes_a_new_bag():

@@ -95,7 +95,8 @@ def _bringup_graph(cli: list[str]):
     for name, pkg, exe in bringup.graph_nodes(record=bool(args.record),
                                               no_driver=args.no_driver,
                                               isolator=bool(args.isolator),
-                                              live_view=args.live_view):
+                                              live_view=args.live_view,
+                                              fault_manager=args.fault_manager):
         argv = graph.argv(name, pkg, exe)
         ns, params, over = '', None, {}
         i = argv.index('--ros-args') + 1
@@ -144,6 +145,8 @@ CASES = [
       'driver:speedup:=2.5', '-p', 'monitor:latch:=true'],
      dict(params='driver:fault:=motor; monitor:clear_samples:=20;driver:speedup:=2.5;'
                  'monitor:latch:=true')),
+    (['--fault-db', '/data/faults.sqlite'], dict(fault_db='/data/faults.sqlite')),
+    (['--no-fault-manager'], dict(fault_manager='false')),
 ]
 
 
@@ -176,7 +179,7 @@ def test_sim_time_never_on_the_driver_and_options_exist(launch_file):
                 'respawn_delay', 'weights', 'thresholds', 'backend'):
         assert arg in declared
     by_name = _launch_graph(nodes)
-    assert set(by_name) == {'driver', 'estimator', 'monitor', 'record'}
+    assert set(by_name) == {'driver', 'estimator', 'monitor', 'record', 'fault_manager'}
     assert 'use_sim_time' not in by_name['driver'][4]
     assert all(by_name[n][4].get('use_sim_time') is True
                for n in ('estimator', 'monitor', 'record'))
@@ -184,7 +187,7 @@ def test_sim_time_never_on_the_driver_and_options_exist(launch_file):
     # the default parameters file is the installed graph.yaml, as for bringup
     assert by_name['driver'][3].endswith('share/str_fault_monitor/config/graph.yaml')
     _, nodes, _ = _perform(module, classes, no_driver='true')
-    assert {n.kwargs['name'] for n in nodes} == {'estimator', 'monitor'}
+    assert {n.kwargs['name'] for n in nodes} == {'estimator', 'monitor', 'fault_manager'}
 
 
 @pytest.mark.parametrize('name, rc, shuts_down', [

@@ -29,3 +29,8 @@
 /**/record:
   ros__parameters:
     flush_period: 1.0
+/**/fault_manager:
+  ros__parameters:
+    database: ''            # SQLite fault history ('' = $ROS_HOME/str_faults.sqlite; bringup --fault-db)
+    window: 30.0            # s of sample time kept and written before each fault
+    post_window: 30.0       # s written after it

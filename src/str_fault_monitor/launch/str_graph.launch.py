@@ -3,7 +3,7 @@
     ros2 launch str_fault_monitor str_graph.launch.py namespace:=/str_a \\
         weights:=/path/weights.npz thresholds:=/path/thresholds.yaml backend:=firmata \\
         [record:=/path/bag] [no_driver:=true] [use_sim_time:=true] [respawn:=false] \\
-        [isolator_bank:=/path/bank.json] [live_view:=true] \\
+        [isolator_bank:=/path/bank.json] [live_view:=true] [fault_db:=/path/faults.sqlite] \\
         [params:="driver:fault:=motor;monitor:clear_samples:=20"]
 
 At parity with the `bringup` executable (what this repository's tests and demo use, since
@@ -49,6 +49,9 @@ ARGUMENTS = (  # (name, default, description)
     ('respawn_delay', str(RESPAWN_DELAY), 'seconds before a dead node is restarted'),
     ('isolator_bank', '', "also start the isolator with this mode bank ('' = no isolator)"),
     ('live_view', 'false', 'also start live_view (Foxglove WebSocket)'),
+    ('fault_manager', 'true', 'start the fault manager (records, history, black box)'),
+    ('fault_db', '', "the fault manager's SQLite database ('' = its parameter, "
+                     '$ROS_HOME/str_faults.sqlite)'),
     ('params', '', "extra parameters, 'NODE:NAME:=VALUE' separated by ';' "
                    '(bringup -p NODE:NAME:=VALUE)'),
 )
@@ -71,7 +74,8 @@ def _graph(context):
     for name, pkg, exe in graph_nodes(record=bool(cfg['record']),
                                       no_driver=_true(cfg['no_driver']),
                                       isolator=bool(cfg['isolator_bank']),
-                                      live_view=_true(cfg['live_view'])):
+                                      live_view=_true(cfg['live_view']),
+                                      fault_manager=_true(cfg['fault_manager'])):
         actions += _started(cfg, name, pkg, exe, restarts=0)
     return actions
 
@@ -86,7 +90,8 @@ def _started(cfg, name, pkg, exe, restarts):
                                backend=cfg['backend'] or None,
                                weights=cfg['weights'] or None,
                                thresholds=cfg['thresholds'] or None, record=record,
-                               bank=cfg['isolator_bank'] or None)
+                               bank=cfg['isolator_bank'] or None,
+                               fault_db=cfg['fault_db'] or None)
     overrides.update(cfg['extra'].get(name, {}))
     node = Node(package=pkg, executable=exe, name=name, namespace=cfg['namespace'],
                 parameters=[cfg['params_file']] + ([overrides] if overrides else []),

@@ -1,5 +1,5 @@
-"""`bringup`: start the STR graph (driver, estimator, monitor; optionally record, isolator
-and live_view).
+"""`bringup`: start the STR graph (driver, estimator, monitor, fault_manager; optionally
+record, isolator and live_view).
 
 This machine has no `ros2 launch` (launch_ros is not available as wheels), so bring-up is
 a small supervisor: every node runs as its own process from the install tree
@@ -40,18 +40,23 @@ NODES = (  # (name, package, executable)
 RECORD = ('record', 'str_driver', 'record')
 ISOLATOR = ('isolator', 'str_fault_monitor', 'isolator')
 LIVE_VIEW = ('live_view', 'str_fault_monitor', 'live_view')
+FAULT_MANAGER = ('fault_manager', 'str_fault_monitor', 'fault_manager')
 EXIT_CONFIG = 2          # a node that refused its parameters (rosutil.run_node): no respawn
 RESPAWN_DELAY = 1.0      # s, default --respawn-delay (launch: respawn_delay)
 
 
 def graph_nodes(*, record: bool, no_driver: bool, isolator: bool = False,
-                live_view: bool = False) -> list[tuple[str, str, str]]:
-    """(name, package, executable) of the nodes of one robot's graph, recorder first."""
+                live_view: bool = False, fault_manager: bool = True
+                ) -> list[tuple[str, str, str]]:
+    """(name, package, executable) of the nodes of one robot's graph, recorder first;
+    the fault manager (records, history, black box) is on unless switched off."""
     nodes = [n for n in NODES if not (no_driver and n[0] == 'driver')]
     if record:
         nodes.insert(0, RECORD)
     if isolator:
         nodes.append(ISOLATOR)
+    if fault_manager:
+        nodes.append(FAULT_MANAGER)
     if live_view:
         nodes.append(LIVE_VIEW)
     return nodes
@@ -80,7 +85,8 @@ def blas_env(environ=None) -> dict[str, str]:
 
 def node_overrides(name: str, *, use_sim_time: bool = False, backend: str | None = None,
                    weights: str | None = None, thresholds: str | None = None,
-                   record: str | None = None, bank: str | None = None) -> dict:
+                   record: str | None = None, bank: str | None = None,
+                   fault_db: str | None = None) -> dict:
     """Parameters given on top of the parameters file, for bringup (-p) and the launch file.
 
     use_sim_time goes to every node but the driver: the driver is the clock source in
@@ -99,6 +105,8 @@ def node_overrides(name: str, *, use_sim_time: bool = False, backend: str | None
         out['bank'] = str(bank)
     if name == 'record' and record:
         out['output'] = str(record)
+    if name == 'fault_manager' and fault_db:
+        out['database'] = str(fault_db)
     return out
 
 
@@ -175,6 +183,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help='also start the isolator with this mode bank (train --mode ... --bank)')
     p.add_argument('--live-view', action='store_true',
                    help='also start live_view (Foxglove WebSocket, docs/live_view.md)')
+    p.add_argument('--fault-db', default=None, metavar='FILE',
+                   help="the fault manager's SQLite database (default: its parameter, "
+                        '$ROS_HOME/str_faults.sqlite; docs/fault_management.md)')
+    p.add_argument('--no-fault-manager', dest='fault_manager', action='store_false',
+                   help='do not start the fault manager')
     p.add_argument('-p', '--param', action='append', default=[], metavar='NODE:NAME:=VALUE',
                    help='extra parameter for one node, e.g. driver:fault:=motor (repeatable)')
     p.add_argument('--no-respawn', dest='respawn', action='store_false',
@@ -218,7 +231,8 @@ class Graph:
         record = a.record if not (a.record and restarts) else f'{a.record}_{restarts}'
         for key, value in node_overrides(name, use_sim_time=a.use_sim_time, backend=a.backend,
                                          weights=a.weights, thresholds=a.thresholds,
-                                         record=record, bank=a.isolator).items():
+                                         record=record, bank=a.isolator,
+                                         fault_db=a.fault_db).items():
             argv += ['-p', f'{key}:={_param_text(value)}']
         for item in a.param:
             node, key, value = parse_param(item)
@@ -228,7 +242,8 @@ class Graph:
 
     def start(self):
         nodes = graph_nodes(record=bool(self.args.record), no_driver=self.args.no_driver,
-                            isolator=bool(self.args.isolator), live_view=self.args.live_view)
+                            isolator=bool(self.args.isolator), live_view=self.args.live_view,
+                            fault_manager=self.args.fault_manager)
         # consumers first, so they are subscribed when the driver starts sampling
         for spec in sorted(nodes, key=lambda n: n[0] == 'driver'):
             self._spawn(spec)
