@@ -4,7 +4,8 @@
 2. calibrate the thresholds on healthy_train + healthy_val_01..10 (out/thresholds.yaml),
 3. bring up driver (simulator, 6 loops, fault at step 360), estimator, monitor and record,
 4. show a live line per second and every FaultEvent with its detection time,
-5. write the report figures of the recorded session and say where everything is.
+5. write the report figures of the recorded session and say where everything is,
+6. print the fault records of this run (out/faults.sqlite) and the path of each black-box bag.
 
     python scripts/demo.py --fault motor --speed 1      # FAULT=none|weight|band|tie|motor
 """
@@ -83,8 +84,10 @@ def main(argv=None) -> int:
     session = OUT / 'demo' / f'session_{a.fault}_{stamp}'
     session.parent.mkdir(parents=True, exist_ok=True)
     sim_time = a.speed != 1.0
+    fault_db = OUT / 'faults.sqlite'
+    first_id = last_fault_id(fault_db) + 1
     bringup = [exe('str_fault_monitor', 'bringup'), '--weights', weights,
-               '--thresholds', thresholds, '--record', session,
+               '--thresholds', thresholds, '--record', session, '--fault-db', fault_db,
                '-p', f'driver:fault:={a.fault}', '-p', f'driver:fault_onset_step:={a.onset}',
                '-p', f'driver:seed:={a.seed}', '-p', f'driver:loops:={a.loops}',
                # estimator, record and this console must be connected before sample 0
@@ -147,8 +150,37 @@ def main(argv=None) -> int:
     figures = session.parent / f'figures_{a.fault}_{stamp}'
     run([exe('str_fault_monitor', 'report'), '--weights', weights, '--thresholds', thresholds,
          session, '-o', figures])
+    print_fault_records(fault_db, first_id)
     print(f'\nsession bag: {session}\nfigures:     {figures}\ngraph log:   {graph_log}')
     return 0
+
+
+def last_fault_id(db: pathlib.Path) -> int:
+    """The newest record id of the fault database (0 when there is none yet)."""
+    if not db.exists():
+        return 0
+    import json
+    p = subprocess.run([exe('str_fault_monitor', 'faults'), '--db', str(db), 'list', '--json'],
+                       capture_output=True, text=True)
+    recs = json.loads(p.stdout) if p.returncode == 0 else []
+    return max((r['id'] for r in recs), default=0)
+
+
+def print_fault_records(db: pathlib.Path, first_id: int) -> None:
+    """The records this run added (`faults show`), with the black-box bag of each."""
+    import json
+    p = subprocess.run([exe('str_fault_monitor', 'faults'), '--db', str(db), 'list', '--json'],
+                       capture_output=True, text=True)
+    if p.returncode != 0:
+        print(f'fault records: {p.stderr.strip()}')
+        return
+    recs = [r for r in json.loads(p.stdout) if r['id'] >= first_id]
+    print(f'\n== fault records of this run ({db}): {len(recs) or "none"}')
+    for r in recs:
+        subprocess.run([exe('str_fault_monitor', 'faults'), '--db', str(db), 'show',
+                        str(r['id'])])
+        if r['bag_path']:
+            print(f'black-box bag of fault {r["id"]}: {r["bag_path"]}')
 
 
 if __name__ == '__main__':
