@@ -75,7 +75,9 @@ def time_manager(samples, capture: bool, tmp: str) -> np.ndarray:
     robot = "str"
     if capture:
         add(robot, "str/state", samples[0][0])
-        bb.capture(robot, len(os.listdir(tmp)) + 1)
+        path, state, why = bb.capture(robot, 1)
+        if state != blackbox.RECORDING:
+            sys.exit(f"bench_fault_manager: no capture ({state}: {why})")
     for i, (s, e, n) in enumerate(samples):
         t0 = time.perf_counter()
         add(robot, "str/state", s)
@@ -83,6 +85,8 @@ def time_manager(samples, capture: bool, tmp: str) -> np.ndarray:
         add(robot, "str/estimate", e)
         add(robot, "str/norm_error", n)
         per[i] = time.perf_counter() - t0
+    if capture and not bb.captures:
+        sys.exit("bench_fault_manager: the capture closed before the end of the timing")
     bb.close_all()
     return per * 1e3
 
@@ -132,7 +136,7 @@ def main(argv=None) -> int:
         for run in runs:
             norm = FaultDetector(th).run(run.tip_error, **run.detector_inputs()).norm_error
             samples += payloads(run, norm)
-        time_manager(samples[:500], False, f"{tmp}/warm")      # warm-up
+        time_manager(samples[:500], True, f"{tmp}/warm")       # warm-up
         time_monitor(runs[:1], th)
         capture = {"fault manager, no capture open": False, "fault manager, capture open": True}
         rows = {"monitor: FaultDetector.update (baseline)": [], **{k: [] for k in capture}}
@@ -142,7 +146,7 @@ def main(argv=None) -> int:
                 if label.startswith("monitor"):
                     ms = time_monitor(runs, th)
                 else:
-                    d = f"{tmp}/bb{r}_{len(p99[label])}"
+                    d = f"{tmp}/bb{r}_{int(capture[label])}"
                     ms = time_manager(samples, capture[label], d)
                 rows[label].append(float(ms.mean()))
                 p99[label].append(float(np.percentile(ms, 99)))

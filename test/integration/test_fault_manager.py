@@ -133,13 +133,26 @@ def test_fault_record_freeze_frame_bag_ack_kill9_restart(launch, ros_node, tmp_p
                 {ONSET: [(robot, 'fast', True)], ONSET + 5: [(robot, 'default', True)],
                  ONSET + 40: [(robot, 'out_of_domain', True)]}, procs=[fm])
 
+    # the isolator's final decision (latched, depth 1) names the kind, fills the scores
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from str_msgs.msg import FaultIsolation
+    iso_pub = ros_node.create_publisher(FaultIsolation, 'str/fault_isolation', QoSProfile(
+        depth=1, reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    iso_pub.publish(FaultIsolation(detection_step=ONSET, mode_names=['healthy', 'motor'],
+                                   scores=[80.0, 4.0], normalised=[9.0, 1.1], samples=16,
+                                   decision='motor', confidence=0.99, decided_step=ONSET + 16,
+                                   final=True))
+
     def bag_done():
-        return any(m.id == 1 and m.bag_state.startswith('complete') for m in got)
+        return any(m.id == 1 and m.bag_state.startswith('complete') for m in got) and \
+            any(m.kind == 'motor' for m in got)
     assert spin_until(ros_node, bag_done, 30, [fm]), [(m.change, m.bag_state) for m in got]
     rec = [m for m in got if m.id == 1][-1]
     assert rec.state == 'confirmed' and rec.profiles == ['fast', 'default', 'out_of_domain']
     assert rec.freeze_profile == 'fast' and rec.freeze_statistic > rec.freeze_statistic_threshold
     assert rec.freeze_state_valid and rec.freeze_state[0] == float(ONSET % 19)
+    assert rec.kind == 'motor' and list(rec.isolation_scores) == [80.0, 4.0]
     assert np.allclose(np.array(rec.freeze_estimate) - np.array(rec.freeze_state), 1e-4)
     assert {m.id for m in got} == {1}                       # exactly one record
     # the black box: >= 25 s before and after the detection, read by rosbags and by mcap
@@ -247,3 +260,39 @@ def rss_kb(pid: int) -> int:
         if line.startswith('VmRSS:'):
             return int(line.split()[1])
     return 0
+
+
+def test_diagnostics_stale_semantics(launch, ros_node, tmp_path):
+    """One status per robot, STALE while its str/state is silent; the summary follows the
+    diagnostic aggregator: ERROR while one robot is stale, STALE once both are."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+    from str_driver.rosutil import QOS_DIAGNOSTICS
+
+    seen = {}
+
+    def on_diag(arr):
+        for st in arr.status:
+            if st.name.startswith('fault_manager: '):
+                seen[st.name] = (st.level, st.message, time.monotonic())
+    ros_node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, QOS_DIAGNOSTICS)
+    a = Robot(ros_node, '/da')
+    fm = manager(launch, tmp_path, robots=['/da', '/db'], stale_after=0.6)
+    wait_matched(ros_node, 1, '/da/str/state', procs=[fm])
+    STALE, ERROR = DiagnosticStatus.STALE, DiagnosticStatus.ERROR
+    name = 'fault_manager: Fault manager'
+    t0 = time.monotonic()
+
+    def fresh(key):
+        return key in seen and seen[key][2] > t0 + 1.5
+    k = 0
+    while not (fresh(name) and fresh(name + ' da')) and time.monotonic() < t0 + 20:
+        a.sample(k)
+        k += 1
+        spin_until(ros_node, lambda: False, 0.05, [fm])
+    assert seen[name + ' da'][0] == DiagnosticStatus.OK, seen
+    assert seen[name + ' db'][0] == STALE and 'no str/state yet' in seen[name + ' db'][1]
+    assert seen[name][0] == ERROR and 'stale robots: db' in seen[name][1], seen[name]
+    t1 = time.monotonic()                    # robot da stops too: every robot is stale
+    assert spin_until(ros_node, lambda: seen[name][2] > t1 + 1.0 and seen[name][0] == STALE,
+                      10, [fm]), seen[name]
+    assert seen[name + ' da'][0] == STALE

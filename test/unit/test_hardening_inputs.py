@@ -211,7 +211,7 @@ NODES = [('str_dl_estimator', 'estimator'), ('str_fault_monitor', 'monitor'),
          ('str_fault_monitor', 'isolator'), ('str_driver', 'driver'),
          ('str_driver', 'record'), ('str_driver', 'replay'),
          ('str_fault_monitor', 'live_view'), ('str_fault_monitor', 'fleet'),
-         ('str_fault_monitor', 'console')]
+         ('str_fault_monitor', 'console'), ('str_fault_monitor', 'fault_manager')]
 
 
 @pytest.mark.parametrize('pkg, name', NODES)

@@ -33,9 +33,10 @@ from str_driver import bagio
 from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_FAULT, QOS_STREAM, ParameterError,
                                 declare, declare_number, declared_all, publish_status,
                                 run_node, steady_clock)
-from str_driver.topics import (T_DIAGNOSTICS, T_NORM_ERROR, T_STATE_ESTIMATE, T_TRUNK_STATE,
-                               TOPIC_DIAGNOSTICS, TOPIC_ESTIMATE, TOPIC_FAULT,
-                               TOPIC_FAULT_ISOLATION, TOPIC_NORM_ERROR, TOPIC_STATE)
+from str_driver.topics import (SRV_ACKNOWLEDGE_FAULT, T_DIAGNOSTICS, T_NORM_ERROR,
+                               T_STATE_ESTIMATE, T_TRUNK_STATE, TOPIC_DIAGNOSTICS,
+                               TOPIC_ESTIMATE, TOPIC_FAULT, TOPIC_FAULT_ISOLATION,
+                               TOPIC_FAULTS, TOPIC_NORM_ERROR, TOPIC_STATE)
 from str_msgs.msg import (FaultEvent, FaultIsolation, FaultRecord, NormError, StateEstimate,
                           TrunkState)
 from str_msgs.srv import AcknowledgeFault
@@ -43,8 +44,6 @@ from str_msgs.srv import AcknowledgeFault
 from ..core import blackbox, faults
 from ..core.faultstore import FaultStore, StoreError, default_database
 
-TOPIC_FAULTS = 'str/faults'
-SRV_ACKNOWLEDGE = 'str/acknowledge_fault'
 TASK_MANAGER = 'Fault manager'
 QOS_RECORDS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
                          reliability=ReliabilityPolicy.RELIABLE,
@@ -172,7 +171,7 @@ class FaultManagerNode(Node):
                                      QOS_STREAM, raw=True)
         self.create_subscription(DiagnosticArray, TOPIC_DIAGNOSTICS, self.on_diagnostics,
                                  QOS_DIAGNOSTICS, raw=True)
-        self.create_service(AcknowledgeFault, SRV_ACKNOWLEDGE, self.on_acknowledge)
+        self.create_service(AcknowledgeFault, SRV_ACKNOWLEDGE_FAULT, self.on_acknowledge)
         steady = steady_clock()
         self.create_timer(1.0, self.publish_diagnostics, clock=steady)
         self.create_timer(flush, self.bb.flush, clock=steady)
