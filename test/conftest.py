@@ -12,6 +12,7 @@ import pathlib
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 
 import pytest
@@ -26,6 +27,9 @@ if 'STR_TEST_DOMAIN_ID' in os.environ:
 else:
     # 80..99: inside 0..101, where Fast DDS ports stay below Linux's ephemeral range
     os.environ['ROS_DOMAIN_ID'] = str(80 + os.getpid() % 20)
+# ROS_HOME of this session: the nodes' defaults under it (the fault manager's database and
+# black box started by bringup, the ROS logs) never touch the user's ~/.ros.
+os.environ['ROS_HOME'] = tempfile.mkdtemp(prefix='str_test_ros_home_')
 
 
 def executable(pkg: str, exe: str) -> pathlib.Path:

@@ -191,7 +191,7 @@ def test_no_node_outlives_a_killed_bringup(model, ros_node, tmp_path):
     assert spin_until(ros_node, lambda: len(states) >= 20, 60, [g]), g.output()[-3000:]
     children = subprocess.run(['pgrep', '-P', str(g.popen.pid)], capture_output=True,
                               text=True).stdout.split()
-    assert len(children) == 3, children
+    assert len(children) == 4, children          # driver, estimator, monitor, fault_manager
     os.kill(g.popen.pid, signal.SIGKILL)
     g.popen.wait(5)
     end = time.monotonic() + 10
