@@ -296,3 +296,36 @@ def test_diagnostics_stale_semantics(launch, ros_node, tmp_path):
     assert spin_until(ros_node, lambda: seen[name][2] > t1 + 1.0 and seen[name][0] == STALE,
                       10, [fm]), seen[name]
     assert seen[name + ' da'][0] == STALE
+
+
+@pytest.mark.parametrize('case', ['no folder', 'not sqlite', 'other sqlite', 'newer',
+                                  'robots twice'])
+def test_bad_database_or_robots_one_line_exit_2(tmp_path, case):
+    import sqlite3
+
+    from str_fault_monitor.core.faultstore import SCHEMA_VERSION, FaultStore
+    db = tmp_path / 'faults.sqlite'
+    extra = []
+    if case == 'no folder':
+        db = tmp_path / 'missing' / 'faults.sqlite'
+    elif case == 'not sqlite':
+        db.write_text('hello\n' * 200)
+    elif case == 'other sqlite':
+        sqlite3.connect(db).execute('CREATE TABLE t (x)').connection.commit()
+    elif case == 'newer':
+        FaultStore(db).close()
+        c = sqlite3.connect(db)
+        c.execute(f'PRAGMA user_version = {SCHEMA_VERSION + 1}')
+        c.commit()
+        c.close()
+    else:
+        extra = ['-p', "robots:=['/a', 'a']"]
+    before = db.read_bytes() if db.exists() else None
+    p = subprocess.run([str(executable('str_fault_monitor', 'fault_manager')), '--ros-args',
+                        '-p', f'database:={db}', *extra], capture_output=True, text=True,
+                       timeout=60)
+    err = [line for line in p.stderr.splitlines() if line.strip()]
+    assert p.returncode == 2 and len(err) == 1, p.stderr
+    assert ('twice' in err[0]) if case == 'robots twice' else (str(db) in err[0]), err
+    if before is not None:
+        assert db.read_bytes() == before                  # nothing written to it

@@ -101,8 +101,10 @@ def test_wrong_files_are_refused_in_one_line(tmp_path):
         FaultStore(junk)
     other = tmp_path / 'other.sqlite'
     sqlite3.connect(other).execute('CREATE TABLE t (x)').connection.commit()
+    before = other.read_bytes()
     with pytest.raises(StoreError, match='not a fault database'):
         FaultStore(other)
+    assert other.read_bytes() == before              # refused before anything is written
     newer = tmp_path / 'newer.sqlite'
     FaultStore(newer).close()
     c = sqlite3.connect(newer)
@@ -160,3 +162,21 @@ def test_kill_9_of_a_writer_loses_no_committed_record(tmp_path):
     book = FaultBook()
     (ch,) = apply(s, book, ev('fast', 10 ** 6))
     assert ch.record.id == n + 1                             # ids continue after the kill
+
+
+def test_two_writers_share_one_database_keyed_by_robot(tmp_path):
+    """Two managers (or a manager and the `faults` command) on one file: ids unique, each
+    robot's records apart, an acknowledgement by one seen by the other."""
+    a, b = FaultStore(tmp_path / 'f.sqlite'), FaultStore(tmp_path / 'f.sqlite')
+    ba, bb = FaultBook(), FaultBook()
+    for k in range(5):
+        apply(a, ba, ev('fast', 10 * k, robot='r1'))
+        apply(b, bb, ev('fast', 10 * k, robot='r2'))
+        apply(a, ba, ev('fast', 10 * k + 1, detected=False, robot='r1'))
+        apply(b, bb, ev('fast', 10 * k + 1, detected=False, robot='r2'))
+    assert [r.id for r in a.records()] == list(range(1, 11))
+    assert {r.robot for r in b.records(robot='r1')} == {'r1'} and len(b.records(robot='r2')) == 5
+    a.changed_elsewhere()                          # b's commits so far
+    assert not a.changed_elsewhere()
+    b.operate(2, faults.acknowledge, 'ana', '')
+    assert a.changed_elsewhere() and a.get(2).ack_by == 'ana'

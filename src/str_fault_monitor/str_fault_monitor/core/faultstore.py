@@ -119,14 +119,20 @@ class FaultStore:
                 self.db = sqlite3.connect(self.path, timeout=BUSY_TIMEOUT_S,
                                           isolation_level=None)
             self.db.row_factory = sqlite3.Row
+            version = self.db.execute('PRAGMA user_version').fetchone()[0]
+            self._refuse(version, migrate)           # before anything is written to it
             if not readonly:
                 self.db.execute('PRAGMA journal_mode=WAL')
                 self.db.execute('PRAGMA synchronous=FULL')
             self.db.execute('PRAGMA foreign_keys=ON')
-            version = self.db.execute('PRAGMA user_version').fetchone()[0]
         except sqlite3.DatabaseError as exc:
+            self.close()
             raise StoreError(f'fault database {self.path}: {exc}') from None
-        self._check_version(version, migrate)
+        except StoreError:
+            self.close()
+            raise
+        for v in range(version + 1, SCHEMA_VERSION + 1):
+            self._migrate(v)
         self._data_version = self.data_version()
 
     # ------------------------------------------------------------------ schema
@@ -134,7 +140,8 @@ class FaultStore:
         return {r[0] for r in self.db.execute(
             "SELECT name FROM sqlite_master WHERE type = 'table'")}
 
-    def _check_version(self, version: int, migrate: bool) -> None:
+    def _refuse(self, version: int, migrate: bool) -> None:
+        """StoreError for a file this program must not use (nothing written yet)."""
         tables = self._tables() - {'sqlite_sequence'}
         if version == 0 and tables:
             raise StoreError(f'fault database {self.path}: not a fault database (tables '
@@ -142,13 +149,10 @@ class FaultStore:
         if version > SCHEMA_VERSION:
             raise StoreError(f'fault database {self.path}: schema version {version} is newer '
                              f'than this program\'s {SCHEMA_VERSION}; use a newer version')
-        if version < SCHEMA_VERSION:
-            if not migrate:
-                raise StoreError(f'fault database {self.path}: schema version {version}, '
-                                 f'expected {SCHEMA_VERSION} (the fault_manager node '
-                                 'migrates it when it starts)')
-            for v in range(version + 1, SCHEMA_VERSION + 1):
-                self._migrate(v)
+        if version < SCHEMA_VERSION and not migrate:
+            raise StoreError(f'fault database {self.path}: schema version {version}, '
+                             f'expected {SCHEMA_VERSION} (the fault_manager node '
+                             'migrates it when it starts)')
 
     def _migrate(self, version: int) -> None:
         description, statements = MIGRATIONS[version]
