@@ -205,6 +205,18 @@ def test_fault_record_freeze_frame_bag_ack_kill9_restart(launch, ros_node, tmp_p
     events = json.loads(faults_cli(tmp_path, 'show', '1', '--json'))['events']
     assert len(events) == 6                                 # 3 DETECTED + 3 CLEARED, once
 
+    # kill -9 while fault 2's bag is being written: after a restart its record says so,
+    # and what was flushed is readable (bagio's tolerant scan of a bag without metadata)
+    assert after[1]['bag_state'].startswith('recording')
+    spin_until(ros_node, lambda: False, 1.5, [fm2])         # one flush period
+    os.killpg(fm2.popen.pid, signal.SIGKILL)
+    fm2.popen.wait(10)
+    fm3 = manager(launch, tmp_path, name='fault_manager_third')
+    assert spin_until(ros_node, lambda: any(m.id == 2 and m.bag_state.startswith(
+        'interrupted') for m in got), 20, [fm3])
+    st2 = bagio.read_states(after[1]['bag_path'])
+    assert st2.step[0] == 760 and st2.step[-1] >= 790
+
 
 def test_storm_of_100_faults_in_10_s(launch, ros_node, tmp_path):
     """Two robots; 50 DETECTED/CLEARED pairs each within 10 s of wall time. Policy here:
