@@ -341,3 +341,41 @@ def test_bad_database_or_robots_one_line_exit_2(tmp_path, case):
     assert ('twice' in err[0]) if case == 'robots twice' else (str(db) in err[0]), err
     if before is not None:
         assert db.read_bytes() == before                  # nothing written to it
+
+
+def test_demo_fault_through_the_whole_graph(model, tmp_path):
+    """bringup as `make demo` runs it (simulator, motor fault at step 360, 6 loops, sim time
+    x20, the fault manager on by default): exactly one fault record, confirmed, its
+    freeze-frame filled, and its black-box bag >= 25 s before and after the detection on
+    sample time, read by rosbags and by mcap."""
+    from conftest import Proc
+
+    from str_driver import bagio
+    weights, thresholds = model
+    db = tmp_path / 'faults.sqlite'
+    g = Proc([executable('str_fault_monitor', 'bringup'), '--weights', weights,
+              '--thresholds', thresholds, '--use-sim-time', '--fault-db', db,
+              '-p', 'driver:fault:=motor', '-p', 'driver:seed:=7',
+              '-p', 'driver:publish_clock:=true', '-p', 'driver:speedup:=20.0',
+              '-p', 'driver:start_delay:=1.0', '-p', 'driver:wait_for_subscribers:=2',
+              '-p', 'monitor:startup_grace:=60.0', '-p', 'estimator:startup_grace:=60.0'],
+             tmp_path / 'bringup.log')
+    assert g.wait(120) == 0, g.output()[-3000:]
+    recs = json.loads(faults_cli(tmp_path, 'list', '--json'))
+    trunk = [r for r in recs if r['channel'] == 'trunk']
+    assert all(r['kind'] == 'input_stale' for r in recs if r['channel'] != 'trunk')
+    assert len(trunk) == 1, recs
+    (r,) = trunk
+    assert r['state'] == 'confirmed' and r['robot'] == 'str' and r['first_step'] >= 360
+    ff = r['freeze']
+    assert ff['step'] == r['first_step'] and ff['statistic'] > ff['statistic_threshold']
+    assert len(ff['state']) == len(ff['estimate']) == 5 and ff['state'][2] != 0.0
+    assert r['bag_state'].startswith('complete'), r['bag_state']
+    st = bagio.read_states(r['bag_path'])
+    t_det = r['first_stamp']
+    assert t_det - st.stamp[0] >= 25.0 and st.stamp[-1] - t_det >= 25.0
+    from mcap.reader import make_reader
+    (mcap_file,) = pathlib.Path(r['bag_path']).glob('*.mcap')
+    with open(mcap_file, 'rb') as f:
+        n = sum(1 for _, ch, _ in make_reader(f).iter_messages() if ch.topic == '/str/state')
+    assert n == len(st.step)
