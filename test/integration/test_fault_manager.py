@@ -205,6 +205,11 @@ def test_fault_record_freeze_frame_bag_ack_kill9_restart(launch, ros_node, tmp_p
     events = json.loads(faults_cli(tmp_path, 'show', '1', '--json'))['events']
     assert len(events) == 6                                 # 3 DETECTED + 3 CLEARED, once
 
+    # an acknowledgement written offline (the `faults` command) is published by the node
+    faults_cli(tmp_path, 'acknowledge', '2', '--who', 'cli', '--why', 'from the shell')
+    assert spin_until(ros_node, lambda: any(m.id == 2 and m.acknowledged_by == 'cli'
+                                            for m in got), 5, [fm2])
+
     # kill -9 while fault 2's bag is being written: after a restart its record says so,
     # and what was flushed is readable (bagio's tolerant scan of a bag without metadata)
     assert after[1]['bag_state'].startswith('recording')

@@ -158,3 +158,15 @@ def test_status_levels_follow_the_aggregator_rule():
 def test_confirm_samples_must_be_positive():
     with pytest.raises(ValueError, match='confirm_samples'):
         FaultBook(confirm_samples=0)
+
+
+def test_an_open_record_is_kept_however_many_records_follow_on_another_channel():
+    book = FaultBook()
+    (trunk,) = created(book.event(ev('fast', 1), 0.0))
+    trunk.id = 1
+    for k in range(20):                                    # 20 stale episodes meanwhile
+        (st,) = created(book.event(ev('input_stale', 10 + 2 * k), 0.0))
+        st.id = 100 + k
+        book.event(ev('input_stale', 11 + 2 * k, detected=False), 0.0)
+    assert trunk in book.records('str_a') and book.find(1) is trunk
+    assert len(book.records('str_a')) == 9                 # the open one + the last 8

@@ -265,7 +265,8 @@ class FaultBook:
         recs = self.recent.setdefault(rec.robot, [])
         if rec not in recs:
             recs.append(rec)
-            del recs[:-8]                # the last records of a robot (isolation arrives late)
+            # the last records of a robot (isolation arrives late), and every open one
+            recs[:] = [r for r in recs[:-8] if r.open] + recs[-8:]
         if rec.open:
             self.open[rec.robot, rec.channel] = rec
             if rec.state == DETECTED and rec.channel == CHANNEL_TRUNK:
