@@ -175,6 +175,7 @@ def test_two_writers_share_one_database_keyed_by_robot(tmp_path):
         apply(a, ba, ev('fast', 10 * k + 1, detected=False, robot='r1'))
         apply(b, bb, ev('fast', 10 * k + 1, detected=False, robot='r2'))
     assert [r.id for r in a.records()] == list(range(1, 11))
+    assert [r.id for r in a.records(robot='r2', newest=2)] == [8, 10]
     assert {r.robot for r in b.records(robot='r1')} == {'r1'} and len(b.records(robot='r2')) == 5
     a.changed_elsewhere()                          # b's commits so far
     assert not a.changed_elsewhere()

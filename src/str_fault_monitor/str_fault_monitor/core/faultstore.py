@@ -247,7 +247,9 @@ class FaultStore:
         return None if row is None else _record(row)
 
     def records(self, *, robot: str | None = None, state: str | None = None,
-                open_only: bool = False, after_id: int = 0) -> list[FaultRecord]:
+                open_only: bool = False, after_id: int = 0,
+                newest: int | None = None) -> list[FaultRecord]:
+        """Records in id order; ``newest``: only the last that many."""
         sql, args = 'SELECT * FROM records WHERE id > ?', [int(after_id)]
         if robot is not None:
             sql, args = sql + ' AND robot = ?', args + [robot]
@@ -255,6 +257,9 @@ class FaultStore:
             sql, args = sql + ' AND state = ?', args + [state]
         if open_only:
             sql += " AND state != 'cleared'"
+        if newest is not None:
+            rows = self.db.execute(sql + ' ORDER BY id DESC LIMIT ?', args + [int(newest)])
+            return [_record(r) for r in reversed(rows.fetchall())]
         return [_record(r) for r in self.db.execute(sql + ' ORDER BY id', args)]
 
     def history(self, rid: int | None = None, after_seq: int = 0) -> list[dict]:

@@ -137,9 +137,7 @@ class FaultManagerNode(Node):
                 raise ParameterError(f'robots: {r!r} names robot {name!r} twice')
             self.robots[name] = prefix
         self.book = faults.FaultBook(confirm)
-        self.book.load(self.store.records(open_only=True))
-        for name in self.robots:
-            self.book.load(self.store.records(robot=name)[-8:])
+        self._load_book()
         self.bb = blackbox.BlackBox(bb_dir, BAG_TOPICS, open_bag, window_s=window,
                                     pre_s=window, post_s=post, policy=policy,
                                     max_messages=max_messages)
@@ -214,9 +212,17 @@ class FaultManagerNode(Node):
                     done.append(extra)
         return done
 
+    def _load_book(self):
+        """The open records and the last few of each robot (one object per record)."""
+        for name in self.robots:
+            recs = {r.id: r for r in self.store.records(robot=name, newest=8)}
+            recs.update((r.id, r) for r in self.store.records(robot=name, open_only=True)
+                        if r.id not in recs)
+            self.book.load(recs.values())
+
     def _reload(self):
         self.book = faults.FaultBook(self.book.confirm_samples)
-        self.book.load(self.store.records(open_only=True))
+        self._load_book()
 
     def _open_capture(self, rec: faults.FaultRecord):
         if rec.channel != faults.CHANNEL_TRUNK:
