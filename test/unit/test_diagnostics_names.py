@@ -23,3 +23,13 @@ def test_aggregator_yaml_is_installed_and_groups_every_task():
             hits = [k for k, a in analyzers.items()
                     if any(c in name for c in a.get('contains', []))]
             assert len(hits) == 1, (name, hits)
+
+
+def test_aggregator_groups_the_fault_managers_statuses():
+    doc = yaml.safe_load(AGGREGATOR.read_text())
+    analyzers = {k: v for k, v in doc['analyzers']['ros__parameters'].items()
+                 if isinstance(v, dict)}
+    for name in ('fault_manager: Fault manager', 'fault_manager: Fault manager str_a',
+                 'fleet/fault_manager: Fault manager robot_00'):
+        hits = [k for k, a in analyzers.items() if any(c in name for c in a['contains'])]
+        assert hits == ['fault_manager'], (name, hits)

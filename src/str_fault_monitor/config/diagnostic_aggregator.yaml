@@ -27,3 +27,9 @@ analyzers:
       path: Monitor
       contains: [': Fault monitor']
       timeout: 5.0
+    fault_manager:
+      type: diagnostic_aggregator/GenericAnalyzer
+      path: Faults
+      # 'fault_manager: Fault manager' (the summary) and '... Fault manager <robot>'
+      contains: [': Fault manager']
+      timeout: 5.0
