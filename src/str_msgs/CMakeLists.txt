@@ -15,6 +15,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/ProfileStatistics.msg"
   "msg/FaultIsolation.msg"
   "msg/FaultRecord.msg"
+  "msg/NodeEvent.msg"
   "srv/InjectFault.srv"
   "srv/AcknowledgeFault.srv"
   DEPENDENCIES std_msgs geometry_msgs

@@ -185,6 +185,17 @@ def test_fault_record_freeze_frame_bag_ack_kill9_restart(launch, ros_node, tmp_p
     assert listed['acknowledged'] and listed['ack_by'] == 'ana' and \
         listed['ack_why'] == 'motor 3 checked'
 
+    # a managed node's reload (str/node_events, latched) lands in the history, once
+    from str_driver.rosutil import QOS_EVENTS
+    from str_msgs.msg import NodeEvent
+    ne = ros_node.create_publisher(NodeEvent, 'str/node_events', QOS_EVENTS)
+    ev = NodeEvent(node='/monitor', kind=NodeEvent.RELOAD, transition='reload', state='active',
+                   success=False, path='/t/bad.yaml', step=740, message='reload refused: x')
+    ev.header.stamp.sec = 89
+    ne.publish(ev)
+    assert spin_until(ros_node, lambda: json.loads(faults_cli(tmp_path, 'nodes', '--json')),
+                      10, [fm])
+
     # kill -9 mid-run, restart: the latched events come again and are not applied twice
     run_samples(ros_node, [robot], range(740, 760),
                 {745: [(robot, p, False) for p in ('fast', 'default', 'out_of_domain')]},
@@ -204,6 +215,8 @@ def test_fault_record_freeze_frame_bag_ack_kill9_restart(launch, ros_node, tmp_p
     assert after[0] == before[0]                            # the earlier record unchanged
     events = json.loads(faults_cli(tmp_path, 'show', '1', '--json'))['events']
     assert len(events) == 6                                 # 3 DETECTED + 3 CLEARED, once
+    (node_event,) = json.loads(faults_cli(tmp_path, 'nodes', '--json'))
+    assert node_event['node'] == '/monitor' and node_event['success'] is False
 
     # an acknowledgement written offline (the `faults` command) is published by the node
     faults_cli(tmp_path, 'acknowledge', '2', '--who', 'cli', '--why', 'from the shell')

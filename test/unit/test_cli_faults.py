@@ -25,6 +25,9 @@ def db(tmp_path):
             for ch in book.event(e, 0.0, ctx):
                 s.save(ch)
                 s.link_event(ch.record.id)
+    s.add_node_event(0.0, robot='str_a', node='/str_a/monitor', kind='reload',
+                     transition='reload', state='active', success=0, path='/t/bad.yaml',
+                     sha256='', step=417, message='reload refused: bad', stamp_ns=50 * 10 ** 9)
     s.close()
     return path
 
@@ -54,6 +57,11 @@ def test_list_show_export(db, capsys, tmp_path):
     assert run(capsys, '--db', str(db), 'export', '-o', str(dest))[0] == 0
     doc = json.loads(dest.read_text())
     assert doc['schema_version'] == SCHEMA_VERSION and [r['id'] for r in doc['records']] == [1, 2]
+    assert [e['step'] for e in doc['node_events']] == [417]
+    code, out, _ = run(capsys, '--db', str(db), 'nodes')
+    assert code == 0 and '/str_a/monitor' in out and 'FAILED  reload refused: bad' in out
+    (e,) = json.loads(run(capsys, '--db', str(db), 'nodes', '--json', '--robot', 'str_a')[1])
+    assert e['success'] is False and e['path'] == '/t/bad.yaml'
 
 
 def test_acknowledge_persists_and_refusals(db, capsys):

@@ -181,3 +181,15 @@ def test_two_writers_share_one_database_keyed_by_robot(tmp_path):
     assert not a.changed_elsewhere()
     b.operate(2, faults.acknowledge, 'ana', '')
     assert a.changed_elsewhere() and a.get(2).ack_by == 'ana'
+
+
+def test_node_events_stored_once(tmp_path):
+    s = FaultStore(tmp_path / 'f.sqlite')
+    e = dict(robot='str_a', node='/str_a/monitor', kind='reload', transition='reload',
+             state='active', success=1, path='/t.yaml', sha256='ab' * 8, step=99,
+             message='thresholds reloaded', stamp_ns=12 * 10 ** 9)
+    assert s.add_node_event(1.0, **e) and not s.add_node_event(2.0, **e)   # latched again
+    assert s.add_node_event(3.0, **{**e, 'stamp_ns': 13 * 10 ** 9, 'success': 0})
+    rows = s.node_events('str_a')
+    assert [r['success'] for r in rows] == [True, False] and rows[0]['sha256'] == 'ab' * 8
+    assert s.node_events('other') == []

@@ -15,6 +15,7 @@ def test_names_of_the_graph():
     assert (topics.SRV_INJECT_FAULT, topics.SRV_RESET) == ('str/inject_fault', 'str/reset')
     assert (topics.TOPIC_FAULTS, topics.SRV_ACKNOWLEDGE_FAULT) == ('str/faults',
                                                                    'str/acknowledge_fault')
+    assert topics.TOPIC_NODE_EVENTS == 'str/node_events'
     assert topics.LATCHED_TOPICS == {'str/fault', 'str/fault_injection'}
     assert list(topics.TOPIC_TYPES.items()) == [
         ('str/state', 'str_msgs/msg/TrunkState'),
@@ -31,5 +32,5 @@ def test_every_type_is_known_to_the_bags():
     from str_driver import bagio
     known = bagio.typestore().fielddefs
     types = [v for k, v in vars(topics).items() if k.startswith('T_')]
-    assert len(types) == 9 and all(t in known for t in types)
+    assert len(types) == 10 and all(t in known for t in types)
     assert all(t in known for t in topics.TOPIC_TYPES.values())

@@ -18,6 +18,7 @@ TOPIC_FAULT = 'str/fault'                       # monitor: DETECTED / CLEARED ev
 TOPIC_FAULT_INJECTION = 'str/fault_injection'   # driver: the fault it simulates
 TOPIC_FAULT_ISOLATION = 'str/fault_isolation'   # isolator: which fault it is
 TOPIC_DIAGNOSTICS = '/diagnostics'              # every node, 1 Hz
+TOPIC_NODE_EVENTS = 'str/node_events'           # managed nodes: transitions, reloads
 TOPIC_FAULTS = 'str/faults'                     # fault_manager: every change of a record
 
 # ------------------------------------------------------------------ services
@@ -34,6 +35,7 @@ T_FAULT_EVENT = 'str_msgs/msg/FaultEvent'
 T_FAULT_INJECTION = 'str_msgs/msg/FaultInjection'
 T_FAULT_ISOLATION = 'str_msgs/msg/FaultIsolation'
 T_DIAGNOSTICS = 'diagnostic_msgs/msg/DiagnosticArray'
+T_NODE_EVENT = 'str_msgs/msg/NodeEvent'
 T_FAULT_RECORD = 'str_msgs/msg/FaultRecord'
 
 # The topics a robot's graph publishes and records, with their types, in the order the

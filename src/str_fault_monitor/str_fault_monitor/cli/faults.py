@@ -4,6 +4,7 @@
     faults [--db FILE] show ID [--json]
     faults [--db FILE] acknowledge ID --who NAME [--why TEXT] [--clear]
     faults [--db FILE] export [-o FILE.json] [--robot R]
+    faults [--db FILE] nodes [--robot R] [--json]   # managed nodes' transitions, reloads
 
 The database defaults to $ROS_HOME/str_faults.sqlite (~/.ros), as the node's. Reading
 never writes to it; `acknowledge` is one transaction, as the node's service (a running
@@ -43,7 +44,12 @@ def build_parser() -> CliParser:
     ack.add_argument('--who', required=True, help='who acknowledges (required)')
     ack.add_argument('--why', default='', help='why, free text')
     ack.add_argument('--clear', action='store_true', help='clear the record as well')
-    ex = sub.add_parser('export', help='every record with its events and history, as JSON')
+    nd = sub.add_parser('nodes', help="the managed nodes' lifecycle transitions and "
+                        'thresholds reloads (str/node_events)')
+    nd.add_argument('--robot', default=None)
+    nd.add_argument('--json', action='store_true')
+    ex = sub.add_parser('export', help='every record with its events and history, and the '
+                        "managed nodes' events, as JSON")
     ex.add_argument('-o', '--output', default='-', help="JSON file ('-' = stdout)")
     ex.add_argument('--robot', default=None)
     return p
@@ -124,9 +130,18 @@ def run(argv=None) -> int:
             if r is None:
                 raise faults.FaultError(f'no fault record {a.id} in {path}')
             print(json.dumps(_full(store, r), indent=1) if a.json else _show(store, r))
+        elif a.command == 'nodes':
+            rows = store.node_events(a.robot)
+            if a.json:
+                print(json.dumps(rows, indent=1))
+            for e in ([] if a.json else rows):
+                print(f'{e["stamp_ns"] / 1e9:14.3f} s  {e["robot"]:<10} {e["node"]:<22} '
+                      f'{e["kind"]:<9} {e["transition"]:<10} -> {e["state"]:<12} '
+                      f'{"ok" if e["success"] else "FAILED"}  {e["message"]}'.rstrip())
         else:
             doc = {'database': path, 'schema_version': SCHEMA_VERSION,
-                   'records': [_full(store, r) for r in store.records(robot=a.robot)]}
+                   'records': [_full(store, r) for r in store.records(robot=a.robot)],
+                   'node_events': store.node_events(a.robot)}
             text = json.dumps(doc, indent=1)
             if a.output == '-':
                 print(text)

@@ -9,6 +9,9 @@ What holds:
   With ``journal_mode=WAL`` and ``synchronous=FULL`` a committed transaction survives a
   kill -9 of the process (and a power cut); an uncommitted one leaves nothing.
 * Ids come from ``AUTOINCREMENT``: never reused, so a restart continues them.
+* The managed nodes' own events (str/node_events: lifecycle transitions, thresholds
+  reloads accepted or refused) are kept beside the records, one row each, unique on
+  (node, kind, transition, stamp).
 * Events are stored with a unique key (robot, profile, kind, step, stamp): the same
   FaultEvent delivered again (str/fault is latched, a restarted manager gets the last ones
   again) is recognised and applied once.
@@ -61,6 +64,13 @@ MIGRATIONS: dict[int, tuple[str, tuple[str, ...]]] = {
              record_id INTEGER NOT NULL REFERENCES records (id),
              at REAL NOT NULL, change TEXT NOT NULL, state TEXT NOT NULL,
              by TEXT NOT NULL, why TEXT NOT NULL)""",
+        """CREATE TABLE node_events (
+             seq INTEGER PRIMARY KEY AUTOINCREMENT,
+             robot TEXT NOT NULL, node TEXT NOT NULL, kind TEXT NOT NULL,
+             transition TEXT NOT NULL, state TEXT NOT NULL, success INTEGER NOT NULL,
+             path TEXT NOT NULL, sha256 TEXT NOT NULL, step INTEGER NOT NULL,
+             message TEXT NOT NULL, stamp_ns INTEGER NOT NULL, received_at REAL NOT NULL,
+             UNIQUE (node, kind, transition, stamp_ns))""",
     )),
 }
 _JSON_FIELDS = ('profiles', 'active', 'freeze')
@@ -240,6 +250,29 @@ class FaultStore:
             change = action(rec, who, why, at)
             self.save(change)
         return change
+
+    NODE_EVENT_FIELDS = ('robot', 'node', 'kind', 'transition', 'state', 'success', 'path',
+                         'sha256', 'step', 'message', 'stamp_ns')
+
+    def add_node_event(self, at: float, **event) -> bool:
+        """A managed node's lifecycle transition or thresholds reload (str/node_events), in
+        its own transaction; False if it was stored already (the topic is latched)."""
+        values = [event[k] for k in self.NODE_EVENT_FIELDS]
+        with self.transaction():
+            cur = self.db.execute(
+                f'INSERT OR IGNORE INTO node_events ({", ".join(self.NODE_EVENT_FIELDS)}, '
+                f'received_at) VALUES ({", ".join("?" * (len(values) + 1))})',
+                [*values, at])
+        return cur.rowcount == 1
+
+    def node_events(self, robot: str | None = None) -> list[dict]:
+        sql, args = 'SELECT * FROM node_events', []
+        if robot is not None:
+            sql, args = sql + ' WHERE robot = ?', [robot]
+        rows = [dict(r) for r in self.db.execute(sql + ' ORDER BY seq', args)]
+        for r in rows:
+            r['success'] = bool(r['success'])
+        return rows
 
     # ------------------------------------------------------------------ reading
     def get(self, rid: int) -> FaultRecord | None:

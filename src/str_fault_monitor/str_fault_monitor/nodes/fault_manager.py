@@ -8,6 +8,9 @@ str/state, str/estimate, str/norm_error (raw CDR, never decoded per sample) and 
 /diagnostics feed the black box (core.blackbox.BlackBox), which writes one rosbag2 MCAP
 bag per new fault (the pre and post windows, bounded by its storm policy).
 
+str/node_events of each robot (NodeEvent: the managed nodes' lifecycle transitions and
+thresholds reloads) are kept in the same database, one row each.
+
 Out, in this node's namespace: str/faults (FaultRecord, RELIABLE + TRANSIENT_LOCAL, depth
 100: every record change, the open records again at start-up), the service
 str/acknowledge_fault (AcknowledgeFault: acknowledge or clear a record, who and why), and
@@ -30,15 +33,17 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 from str_driver import bagio
-from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_FAULT, QOS_STREAM, ParameterError,
+from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_EVENTS, QOS_FAULT, QOS_STREAM,
+                                ParameterError,
                                 declare, declare_number, declared_all, publish_status,
                                 run_node, steady_clock)
 from str_driver.topics import (SRV_ACKNOWLEDGE_FAULT, T_DIAGNOSTICS, T_NORM_ERROR,
                                T_STATE_ESTIMATE, T_TRUNK_STATE, TOPIC_DIAGNOSTICS,
                                TOPIC_ESTIMATE, TOPIC_FAULT, TOPIC_FAULT_ISOLATION,
-                               TOPIC_FAULTS, TOPIC_NORM_ERROR, TOPIC_STATE)
-from str_msgs.msg import (FaultEvent, FaultIsolation, FaultRecord, NormError, StateEstimate,
-                          TrunkState)
+                               TOPIC_FAULTS, TOPIC_NODE_EVENTS, TOPIC_NORM_ERROR,
+                               TOPIC_STATE)
+from str_msgs.msg import (FaultEvent, FaultIsolation, FaultRecord, NodeEvent, NormError,
+                          StateEstimate, TrunkState)
 from str_msgs.srv import AcknowledgeFault
 
 from ..core import blackbox, faults
@@ -164,6 +169,8 @@ class FaultManagerNode(Node):
             self.create_subscription(StateEstimate, t(TOPIC_ESTIMATE),
                                      lambda b, n=name: self.on_estimate(n, b), QOS_STREAM,
                                      raw=True)
+            self.create_subscription(NodeEvent, t(TOPIC_NODE_EVENTS),
+                                     lambda m, n=name: self.on_node_event(n, m), QOS_EVENTS)
             self.create_subscription(NormError, t(TOPIC_NORM_ERROR),
                                      lambda b, n=name: self.on_stream(n, TOPIC_NORM_ERROR, b),
                                      QOS_STREAM, raw=True)
@@ -306,6 +313,23 @@ class FaultManagerNode(Node):
                                normalised=tuple(float(v) for v in m.normalised),
                                samples=int(m.samples))
         self._commit(self.book.isolation(iso, time.time()))
+
+    def on_node_event(self, robot: str, m: NodeEvent):
+        """A managed node's transition or thresholds reload: one row of the history."""
+        kind = {NodeEvent.LIFECYCLE: 'lifecycle', NodeEvent.RELOAD: 'reload'}.get(m.kind,
+                                                                                  str(m.kind))
+        try:
+            new = self.store.add_node_event(
+                time.time(), robot=robot, node=m.node, kind=kind, transition=m.transition,
+                state=m.state, success=int(bool(m.success)), path=m.path, sha256=m.sha256,
+                step=int(m.step), message=m.message,
+                stamp_ns=m.header.stamp.sec * blackbox.NS + m.header.stamp.nanosec)
+        except (StoreError, sqlite3.Error) as exc:
+            self.get_logger().error(f'fault database: {exc}')
+            return
+        if new:
+            self.get_logger().info(f'{m.node}: {kind} {m.transition} '
+                                   f'{"ok" if m.success else "FAILED"}: {m.message}')
 
     def on_state(self, robot: str, payload: bytes):
         self.last_state[robot] = time.monotonic()
