@@ -185,3 +185,14 @@ def test_bad_windows_refused(tmp_path):
         BlackBox(str(tmp_path), TOPICS, FakeWriter, window_s=5.0, pre_s=6.0)
     with pytest.raises(ValueError, match='storm policy'):
         StormPolicy(max_open=0)
+
+
+def test_bad_payloads_are_ignored_and_a_new_run_ends_a_capture(tmp_path):
+    bb = BlackBox(str(tmp_path), TOPICS, FakeWriter, window_s=5.0, pre_s=5.0, post_s=50.0)
+    assert bb.add('a', 'str/state', b'\x00\x01') == [] and bb.rejected == 1
+    with pytest.raises(ValueError, match='too short'):
+        blackbox.header_step(b'\x00\x01\x00\x00' + b'\x00' * 10)
+    feed(bb, 'a', range(100, 150))
+    bb.capture('a', 1)
+    closed = feed(bb, 'a', range(0, 3))               # stamps back to 0: a new run
+    assert [c.state for c in closed] == ['complete'] and 'new run' in closed[0].why

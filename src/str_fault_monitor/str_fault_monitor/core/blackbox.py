@@ -68,11 +68,15 @@ def header_stamp_ns(cdr: bytes) -> int:
 
 
 def header_step(cdr: bytes) -> int:
-    """The uint32 ``step`` right after the header (TrunkState, StateEstimate, NormError)."""
-    (n,) = _U32.unpack_from(cdr, 12)                   # frame_id length, with its NUL
-    pos = 12 + 4 + n
-    pos += (-(pos - 4)) % 4                            # CDR aligns from the payload start
-    return _U32.unpack_from(cdr, pos)[0]
+    """The uint32 ``step`` right after the header (TrunkState, StateEstimate, NormError);
+    ValueError for bytes too short to hold it."""
+    try:
+        (n,) = _U32.unpack_from(cdr, 12)               # frame_id length, with its NUL
+        pos = 12 + 4 + n
+        pos += (-(pos - 4)) % 4                        # CDR aligns from the payload start
+        return _U32.unpack_from(cdr, pos)[0]
+    except struct.error:
+        raise ValueError('CDR message too short for a header and a step') from None
 
 
 class Ring:
@@ -193,6 +197,7 @@ class BlackBox:
         self.opened_at: collections.deque = collections.deque()   # monotonic s
         self.used_bytes = folder_bytes(self.folder) if os.path.isdir(self.folder) else 0
         self.skipped = 0
+        self.rejected = 0                              # payloads without a readable header
 
     def ring(self, robot: str) -> Ring:
         r = self.rings.get(robot)
@@ -206,7 +211,11 @@ class BlackBox:
         captures that closed on it."""
         ring = self.ring(robot)
         if t_ns is None:
-            t_ns = header_stamp_ns(payload)
+            try:
+                t_ns = header_stamp_ns(payload)
+            except (ValueError, struct.error):
+                self.rejected += 1                     # not a message of the graph: ignored
+                return []
         ring.add(t_ns, topic, payload)
         if not self.captures:
             return []
@@ -225,8 +234,10 @@ class BlackBox:
         for cap in self.captures:
             if cap.robot != robot:
                 continue
-            if t_ns > cap.end_ns:
-                self._close(cap, COMPLETE, '')
+            if t_ns > cap.end_ns or t_ns < cap.start_ns:
+                # past its post window, or before its start: the robot began a new run
+                self._close(cap, COMPLETE, '' if t_ns > cap.end_ns else
+                            'the run ended: stamps went back to a new run')
                 closed.append(cap)
                 continue
             if self.used_bytes + len(payload) + MESSAGE_OVERHEAD > \

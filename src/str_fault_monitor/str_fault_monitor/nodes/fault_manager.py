@@ -82,6 +82,14 @@ def estimate_context(msg: StateEstimate) -> dict:
             'domain_mass': float(msg.domain_mass)}
 
 
+def step_of(payload: bytes) -> int | None:
+    """The step of a raw stream message, None for bytes that do not hold one."""
+    try:
+        return blackbox.header_step(payload)
+    except ValueError:
+        return None
+
+
 def stamp_s(stamp) -> float:
     return stamp.sec + stamp.nanosec * 1e-9
 
@@ -299,7 +307,7 @@ class FaultManagerNode(Node):
         if ring is None:
             return None
         for _t, topic, payload in reversed(ring.items):
-            if topic == TOPIC_ESTIMATE and blackbox.header_step(payload) == step:
+            if topic == TOPIC_ESTIMATE and step_of(payload) == step:
                 return estimate_context(deserialize_message(payload, StateEstimate))
         return None
 
@@ -334,7 +342,8 @@ class FaultManagerNode(Node):
     def on_state(self, robot: str, payload: bytes):
         self.last_state[robot] = time.monotonic()
         closed = self.bb.add(robot, TOPIC_STATE, payload)
-        changes = self.book.sample(robot, blackbox.header_step(payload), time.time())
+        step = step_of(payload)
+        changes = self.book.sample(robot, step, time.time()) if step is not None else None
         if changes:
             self._commit(changes)
         if closed:
@@ -344,7 +353,7 @@ class FaultManagerNode(Node):
         closed = self.bb.add(robot, TOPIC_ESTIMATE, payload)
         if self.pending:
             waiting = self.pending.get(robot)
-            if waiting is not None and blackbox.header_step(payload) == waiting[1]:
+            if waiting is not None and step_of(payload) == waiting[1]:
                 del self.pending[robot]
                 ctx = estimate_context(deserialize_message(payload, StateEstimate))
                 self._commit(self.book.fill_freeze(waiting[0], ctx, time.time()))
