@@ -232,8 +232,8 @@ def test_fault_record_freeze_frame_bag_ack_kill9_restart(launch, ros_node, tmp_p
     fm3 = manager(launch, tmp_path, name='fault_manager_third')
     assert spin_until(ros_node, lambda: any(m.id == 2 and m.bag_state.startswith(
         'interrupted') for m in got), 20, [fm3])
-    st2 = bagio.read_states(after[1]['bag_path'])
-    assert st2.step[0] == 760 and st2.step[-1] >= 790
+    st2 = bagio.read_states(after[1]['bag_path'])   # the pre window, on disk at its opening
+    assert st2.step[0] == 760 and st2.step[-1] >= 770
 
 
 def test_storm_of_100_faults_in_10_s(launch, ros_node, tmp_path):

@@ -152,6 +152,7 @@ def test_a_real_bag_is_read_by_rosbags_and_mcap(tmp_path):
     feed(bb, 'a', range(100))
     bb.add_global('/diagnostics', diag_cdr())
     path = bb.capture('a', 12)[0]
+    assert list(bagio.read_states(path).step) == list(range(74, 100))   # flushed at once
     closed = feed(bb, 'a', range(100, 150))
     assert closed and closed[0].state == 'complete'
     states = bagio.read_states(path)                  # rosbags (metadata.yaml + mcap)

@@ -16,8 +16,9 @@ What holds:
   rate.
 * A capture holds the ring's messages from ``pre_s`` before the detection stamp, then
   every message of that robot until ``post_s`` after it; then it closes (a complete
-  rosbag2 MCAP bag). ``flush`` pushes the open captures to disk (a kill -9 loses at most
-  what came after the last flush; bagio reads such a bag and recovers it).
+  rosbag2 MCAP bag). The pre window is pushed to disk when the capture opens, and
+  ``flush`` pushes the open captures (a kill -9 loses at most what came after the last
+  flush; bagio reads such a bag and recovers it).
 * Storm policy, in this order, for a new fault of robot R (``decide``):
   1. a capture of R is open: the fault shares it (its record names that bag), and the
      capture's end is not moved (a storm does not make a bag longer);
@@ -317,6 +318,11 @@ class BlackBox:
             self._write(cap, t_ns, topic, payload)
             if not cap.open:
                 break
+        if cap.open:
+            try:
+                cap.writer.flush()                     # the pre window is on disk at once
+            except (OSError, ValueError) as exc:
+                self._close(cap, FAILED, ' '.join(str(exc).split()))
         if not cap.open:
             self.captures.remove(cap)
             return path, cap.state, cap.why
