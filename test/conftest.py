@@ -7,8 +7,10 @@ processes and listen with an in-test rclpy node, all on loopback.
 
 from __future__ import annotations
 
+import atexit
 import os
 import pathlib
+import shutil
 import signal
 import subprocess
 import sys
@@ -30,6 +32,7 @@ else:
 # ROS_HOME of this session: the nodes' defaults under it (the fault manager's database and
 # black box started by bringup, the ROS logs) never touch the user's ~/.ros.
 os.environ['ROS_HOME'] = tempfile.mkdtemp(prefix='str_test_ros_home_')
+atexit.register(shutil.rmtree, os.environ['ROS_HOME'], ignore_errors=True)
 
 
 def executable(pkg: str, exe: str) -> pathlib.Path:
