@@ -92,6 +92,26 @@ def run_samples(node, robots, steps, events=(), per_spin=5, procs=()):
             spin_until(node, lambda: False, 0.004, procs)
 
 
+def heard(node, robot, step, fm, robot_name='str', timeout=30.0) -> int:
+    """Publish samples from ``step`` on until the manager's /diagnostics says it hears
+    str/state of ``robot_name`` (its status not STALE); the next step to publish."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+    from str_driver.rosutil import QOS_DIAGNOSTICS
+    ok = []
+    name = f'fault_manager: Fault manager {robot_name}'
+    sub = node.create_subscription(DiagnosticArray, '/diagnostics', lambda a: ok.extend(
+        s for s in a.status if s.name == name and s.level != DiagnosticStatus.STALE),
+        QOS_DIAGNOSTICS)
+    end = time.monotonic() + timeout
+    while not ok and time.monotonic() < end:
+        robot.sample(step)
+        step += 1
+        spin_until(node, lambda: False, 0.02, [fm])
+    node.destroy_subscription(sub)
+    assert ok, f'the fault manager never heard str/state:\n{fm.output()[-2000:]}'
+    return step
+
+
 def manager(launch, tmp_path, name='fault_manager', **params):
     p = {'database': str(tmp_path / 'faults.sqlite'), 'stale_after': 30.0, **params}
     return launch('str_fault_monitor', 'fault_manager', params=p, name=name)
@@ -205,9 +225,11 @@ def test_fault_record_freeze_frame_bag_ack_kill9_restart(launch, ros_node, tmp_p
     fm.popen.wait(10)
     before = json.loads(faults_cli(tmp_path, 'list', '--json'))
     fm2 = manager(launch, tmp_path, name='fault_manager_again')
-    wait_matched(ros_node, 1, 'str/state', procs=[fm2])
-    spin_until(ros_node, lambda: False, 2.0, [fm2])         # the latched str/fault arrives
-    run_samples(ros_node, [robot], range(760, 800), {770: [(robot, 'fast', True)]},
+    # the killed manager's subscriptions stay in the graph until their lease ends, so a
+    # subscriber count says nothing here: publish until the new one says it hears str/state
+    k = heard(ros_node, robot, 760, fm2)
+    spin_until(ros_node, lambda: False, 1.0, [fm2])         # the latched str/fault arrives
+    run_samples(ros_node, [robot], range(k, k + 40), {k + 10: [(robot, 'fast', True)]},
                 procs=[fm2])
     assert spin_until(ros_node, lambda: any(m.id == 2 for m in got), 15, [fm2])
     after = json.loads(faults_cli(tmp_path, 'list', '--json'))
@@ -233,7 +255,15 @@ def test_fault_record_freeze_frame_bag_ack_kill9_restart(launch, ros_node, tmp_p
     assert spin_until(ros_node, lambda: any(m.id == 2 and m.bag_state.startswith(
         'interrupted') for m in got), 20, [fm3])
     st2 = bagio.read_states(after[1]['bag_path'])   # the pre window, on disk at its opening
-    assert st2.step[0] == 760 and st2.step[-1] >= 770
+    assert st2.step[0] < k + 10 <= st2.step[-1]      # before and at the detection
+    # a later change of that record keeps what the restart wrote into it
+    k = heard(ros_node, robot, k + 40, fm3)
+    run_samples(ros_node, [robot], range(k, k + 5), {k + 1: [(robot, 'fast', False)]},
+                procs=[fm3])
+    assert spin_until(ros_node, lambda: any(m.id == 2 and m.state == 'cleared' for m in got),
+                      10, [fm3])
+    rec2 = json.loads(faults_cli(tmp_path, 'show', '2', '--json'))
+    assert rec2['bag_state'].startswith('interrupted') and rec2['ack_by'] == 'cli'
 
 
 def test_storm_of_100_faults_in_10_s(launch, ros_node, tmp_path):

@@ -250,13 +250,13 @@ class FaultManagerNode(Node):
     def _interrupted(self):
         """Bags a killed manager left open: say so in their records (bagio reads them)."""
         changes = []
-        for rec in self.store.records():
-            if rec.robot in self.robots and rec.bag_state.startswith(blackbox.RECORDING):
+        for stored in self.store.records():
+            if stored.robot in self.robots and stored.bag_state.startswith(blackbox.RECORDING):
+                rec = self.book.find(stored.id) or stored     # the book's copy, if it has one
                 rec.bag_state = (f'{blackbox.INTERRUPTED}: the fault manager stopped while '
                                  'recording (python3 -m str_driver.bagio recover completes it)')
                 rec.updated_at = time.time()
                 changes.append(faults.Change(rec, 'bag', rec.bag_state))
-                self.book.replace(rec)
         self._commit(changes)
 
     def _captures_closed(self, closed) -> None:
