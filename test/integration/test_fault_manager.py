@@ -129,6 +129,22 @@ def faults_cli(tmp_path, *argv):
     return p.stdout
 
 
+def stored(tmp_path, what='records', *args):
+    """The database as the `faults` command reads it, without starting one (read-only):
+    'records' (list --json), 'show' ID (show --json), 'nodes' (nodes --json)."""
+    from str_fault_monitor.core.faultstore import FaultStore
+    s = FaultStore(tmp_path / 'faults.sqlite', migrate=False, readonly=True)
+    try:
+        if what == 'records':
+            return json.loads(json.dumps([r.as_dict() for r in s.records()]))
+        if what == 'nodes':
+            return s.node_events()
+        rid = int(args[0])
+        return {**s.get(rid).as_dict(), 'events': s.events(rid), 'history': s.history(rid)}
+    finally:
+        s.close()
+
+
 def records_topic(node, got):
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from str_msgs.msg import FaultRecord
@@ -213,8 +229,7 @@ def test_fault_record_freeze_frame_bag_ack_kill9_restart(launch, ros_node, tmp_p
                    success=False, path='/t/bad.yaml', step=740, message='reload refused: x')
     ev.header.stamp.sec = 89
     ne.publish(ev)
-    assert spin_until(ros_node, lambda: json.loads(faults_cli(tmp_path, 'nodes', '--json')),
-                      10, [fm])
+    assert spin_until(ros_node, lambda: stored(tmp_path, 'nodes'), 10, [fm])
 
     # kill -9 mid-run, restart: the latched events come again and are not applied twice
     run_samples(ros_node, [robot], range(740, 760),
@@ -223,7 +238,7 @@ def test_fault_record_freeze_frame_bag_ack_kill9_restart(launch, ros_node, tmp_p
     assert spin_until(ros_node, lambda: got[-1].state == 'cleared', 10, [fm])
     os.killpg(fm.popen.pid, signal.SIGKILL)
     fm.popen.wait(10)
-    before = json.loads(faults_cli(tmp_path, 'list', '--json'))
+    before = stored(tmp_path)
     fm2 = manager(launch, tmp_path, name='fault_manager_again')
     # the killed manager's subscriptions stay in the graph until their lease ends, so a
     # subscriber count says nothing here: publish until the new one says it hears str/state
@@ -232,12 +247,12 @@ def test_fault_record_freeze_frame_bag_ack_kill9_restart(launch, ros_node, tmp_p
     run_samples(ros_node, [robot], range(k, k + 40), {k + 10: [(robot, 'fast', True)]},
                 procs=[fm2])
     assert spin_until(ros_node, lambda: any(m.id == 2 for m in got), 15, [fm2])
-    after = json.loads(faults_cli(tmp_path, 'list', '--json'))
+    after = stored(tmp_path)
     assert [r['id'] for r in after] == [1, 2]               # none duplicated, ids continue
     assert after[0] == before[0]                            # the earlier record unchanged
-    events = json.loads(faults_cli(tmp_path, 'show', '1', '--json'))['events']
+    events = stored(tmp_path, 'show', 1)['events']
     assert len(events) == 6                                 # 3 DETECTED + 3 CLEARED, once
-    (node_event,) = json.loads(faults_cli(tmp_path, 'nodes', '--json'))
+    (node_event,) = stored(tmp_path, 'nodes')
     assert node_event['node'] == '/monitor' and node_event['success'] is False
 
     # an acknowledgement written offline (the `faults` command) is published by the node
@@ -262,7 +277,7 @@ def test_fault_record_freeze_frame_bag_ack_kill9_restart(launch, ros_node, tmp_p
                 procs=[fm3])
     assert spin_until(ros_node, lambda: any(m.id == 2 and m.state == 'cleared' for m in got),
                       10, [fm3])
-    rec2 = json.loads(faults_cli(tmp_path, 'show', '2', '--json'))
+    rec2 = stored(tmp_path, 'show', 2)
     assert rec2['bag_state'].startswith('interrupted') and rec2['ack_by'] == 'cli'
 
 
