@@ -29,6 +29,7 @@ setup(
             'record = str_driver.record_node:main',
             'replay = str_driver.replay_node:main',
             'simulate = str_driver.simulate_cli:main',
+            'import = str_driver.importcsv:main',
         ],
     },
 )

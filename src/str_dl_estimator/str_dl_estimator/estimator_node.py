@@ -65,8 +65,9 @@ from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_STREAM, TASK_ESTIMATOR, Par
 from str_driver.topics import TOPIC_DIAGNOSTICS, TOPIC_ESTIMATE, TOPIC_STATE
 from str_msgs.msg import StateEstimate, TrunkState
 
-from .estimator import DEFAULT_DOMAIN_FRACTION, Estimator
-from .weights import load_weights, require_state_weights, sha256_path
+from .estimator import DEFAULT_DOMAIN_FRACTION
+from .models import describe, is_arx, load_model, make_estimator
+from .weights import require_state_weights, sha256_path
 
 
 class EstimatorNode(Node):
@@ -75,8 +76,8 @@ class EstimatorNode(Node):
         # process (str_fault_monitor fleet); none for the node's own executable
         super().__init__('estimator', **node_kwargs)
         self.exit_code = 0
-        path = declare(self, 'weights', '', 'averaged-weights .npz written by `train` '
-                       '(required)')
+        path = declare(self, 'weights', '', 'model .npz written by `train`: DL averaged '
+                       'weights, or an ARX model (train --model arx) (required)')
         B = declare(self, 'B', -1.0, 'Eq. 6 gain, B = b I; -1 = use the B stored in the '
                     'weights file', min_value=-1.0, max_value=1000.0)
         frac = declare(self, 'domain_fraction', DEFAULT_DOMAIN_FRACTION, 'in_domain when the '
@@ -94,8 +95,10 @@ class EstimatorNode(Node):
                                  'the weights file')
         # WeightsError (a ValueError) names the file; bounds checked before any allocation;
         # weights of another state (e.g. 4-D) refused here, not at the first sample
-        self.w = require_state_weights(load_weights(path), path)
-        self.est = Estimator(self.w, B=None if B == -1.0 else float(B), domain_fraction=frac)
+        # the model file's kind chooses the estimator, once (DL weights or ARX)
+        self.w = require_state_weights(load_model(path), path)
+        self.est = make_estimator(self.w, B=None if B == -1.0 else float(B),
+                                  domain_fraction=frac)
         self.weights_path = path
         self.weights_sha = sha256_path(path)[:16]
         self.ts = self.est.ts
@@ -130,10 +133,11 @@ class EstimatorNode(Node):
         self.diag_timer = self.create_timer(1.0, self.publish_diagnostics, clock=steady)
         p = self.w.provenance
         self.get_logger().info(
-            f'weights {path}: {self.w.indices.size} nodes learned, lattice m={self.w.lattice.m}, '
-            f'ts={self.ts:g} s, B={self.B_text}, domain_fraction={frac:g}, trained on '
-            f'{", ".join(p.bag_paths) or "?"} (samples {p.window[0] + 1}..{p.window[1] + 1} '
-            f'averaged); estimating {TOPIC_STATE} -> {TOPIC_ESTIMATE}')
+            f'weights {path}: {describe(self.w)}, B={self.B_text}, domain_fraction={frac:g}, '
+            f'trained on {", ".join(p.bag_paths) or "?"} '
+            + ('' if is_arx(self.w) else
+               f'(samples {p.window[0] + 1}..{p.window[1] + 1} averaged)')
+            + f'; estimating {TOPIC_STATE} -> {TOPIC_ESTIMATE}')
 
     # ------------------------------------------------------------------ samples
     def on_state(self, msg: TrunkState):
@@ -248,7 +252,8 @@ class EstimatorNode(Node):
             ('stale_events', self.watch.stale_events),
             ('compute_mean_ms', f'{mean_ms:.4f}'), ('compute_max_ms', f'{self._t_max * 1e3:.4f}'),
             ('weights', self.weights_path), ('weights_sha256', self.weights_sha),
-            ('B', self.B_text), ('ts', f'{self.ts:g}'), ('nodes', self.w.indices.size)))
+            ('B', self.B_text), ('ts', f'{self.ts:g}'),
+            ('nodes', 0 if is_arx(self.w) else self.w.indices.size)))
         self._period = dict(gaps=0, new_runs=0, rejected=0)
         self._t_max_period = 0.0
 

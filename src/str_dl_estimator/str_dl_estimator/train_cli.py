@@ -61,7 +61,7 @@ import numpy as np
 from str_driver.fsutil import atomic_write
 from str_driver.topics import TOPIC_STATE
 
-from . import learning, modes
+from . import arx, learning, modes
 from .estimator import DEFAULT_DOMAIN_FRACTION, EstimatorBank
 from .forking import fork_call
 from .lattice import DEFAULT_M, DEFAULT_MARGIN, DEFAULT_TRUNCATION, DEFAULT_WIDTH_FACTOR, Lattice
@@ -153,6 +153,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('-o', '--output', required=True, metavar='WEIGHTS.npz',
                    help='weights file to write (.npz is appended if missing)')
     p.add_argument('--topic', default=TOPIC_STATE, help='TrunkState topic (default: %(default)s)')
+    p.add_argument('--model', choices=('dl', 'arx'), default='dl',
+                   help='dl: deterministic learning on the RBF lattice (the default, the '
+                        "paper's); arx: a linear-in-parameters predictor on delay "
+                        'coordinates that also holds off the learned orbit (str_dl_estimator.arx)')
+    g = p.add_argument_group('ARX model (--model arx)')
+    g.add_argument('--arx-delays', type=int, default=arx.DEFAULT_DELAYS,
+                   help=f'p: states at p delays in the regressor (default {arx.DEFAULT_DELAYS})')
+    g.add_argument('--arx-spacing', type=int, default=arx.DEFAULT_SPACING,
+                   help=f'd: samples between delays (default {arx.DEFAULT_SPACING})')
+    g.add_argument('--arx-ridge', type=float, default=arx.DEFAULT_RIDGE,
+                   help=f'ridge, relative to the mean diagonal of Phi^T Phi (default '
+                        f'{arx.DEFAULT_RIDGE:g})')
     g = p.add_argument_group('lattice')
     g.add_argument('--m', type=int, default=DEFAULT_M,
                    help=f'centres per dimension, N = m^5 nodes (default {DEFAULT_M})')
@@ -302,10 +314,15 @@ def run(args, bar: Progress) -> dict:
     if out.exists() and out.is_dir():
         raise TrainError(f'{out}: is a directory')
 
+    if args.model == 'arx' and args.mode is not None:
+        raise TrainError('--mode trains a DL fault mode on the healthy lattice; it does not '
+                         'apply to --model arx')
     series, gaps = _read_bags(args.bags, args.topic, args.allow_gaps, bar)
     series, mode_lattice = modes.prepare_mode_training(args, series)
     ts, ts_source = _sample_period(series, args.ts)
     _check_B(args.B, ts, n)
+    if args.model == 'arx':
+        return _run_arx(args, series, gaps, ts, ts_source, out, t_start)
 
     # concatenated samples, segments (bag or gap-free part of a bag), index within the bag
     X = np.concatenate([s.X for s in series])
@@ -414,11 +431,69 @@ def run(args, bar: Progress) -> dict:
     }
 
 
+def _run_arx(args, series, gaps, ts, ts_source, out, t_start) -> dict:
+    """``--model arx``: fit the ARX model on every gap-free segment of the bags, write it
+    (loaded back first: never a file the loader rejects), and its one-step rms."""
+    from str_driver.segments import segments as run_segments
+
+    from .weights import Provenance, sha256_path
+    segs = [s.X[a:b] for s in series for a, b in run_segments(s.step)]
+    prov = Provenance(bag_paths=tuple(str(b) for b in args.bags),
+                      bag_sha256=tuple(sha256_path(b) for b in args.bags),
+                      n_samples=int(sum(s.n for s in series)))
+    try:
+        m = arx.fit_arx(segs, ts, args.arx_delays, args.arx_spacing, args.arx_ridge,
+                        B=args.B, provenance=prov)
+    except ValueError as exc:
+        raise TrainError(str(exc)) from None
+    with tempfile.TemporaryDirectory(prefix='train_check_') as d:
+        probe = Path(d) / 'm.npz'
+        arx.save_arx(probe, m)
+        try:
+            arx.load_arx(probe)
+        except WeightsError as exc:
+            raise TrainError(f'{out}: not written: {exc}') from None
+        data = probe.read_bytes()
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write(out, data)
+    except OSError as exc:
+        raise TrainError(f'{out}: cannot write the model file ({exc.strerror or exc})') from None
+    rms = m.train_rms[TIP] * 1e3
+    return {
+        'model': 'arx',
+        'bags': [{'path': str(p), 'samples': s.n, 'first_step': int(s.step[0]),
+                  'last_step': int(s.step[-1]), 'gaps': [list(g) for g in gp]}
+                 for p, s, gp in zip(args.bags, series, gaps)],
+        'samples': int(sum(s.n for s in series)), 'segments': len(segs),
+        'sample_period_s': ts, 'sample_period_source': ts_source,
+        'arx': {'delays': m.delays, 'spacing': m.spacing, 'ridge': m.ridge,
+                'parameters': int(m.theta.size)},
+        'one_step_rms_mm': {a: float(v) for a, v in zip(AXES, rms)},
+        'B': np.diag(m.B).tolist(),
+        'total_time_s': time.perf_counter() - t_start,
+        'weights': str(out), 'weights_bytes': out.stat().st_size,
+    }
+
+
+def _format_arx(s: dict) -> str:
+    a = s['arx']
+    return '\n'.join([
+        f'samples:        {s["samples"]} from {len(s["bags"])} bag(s), {s["segments"]} segment(s)',
+        f'sample period:  {s["sample_period_s"]:.6g} s (from {s["sample_period_source"]})',
+        f'ARX model:      {a["delays"]} delays, {a["spacing"]} sample(s) apart, ridge '
+        f'{a["ridge"]:g}, {a["parameters"]} parameters',
+        f'one-step RMS on the training data, mm: {_fmt_axes(s["one_step_rms_mm"])}',
+        f'model:          {s["weights"]} ({s["weights_bytes"] / 1e3:.1f} kB)'])
+
+
 def _fmt_axes(d: dict) -> str:
     return ' '.join(f'{a} {d[a]:.3f}' if d[a] is not None else f'{a} -' for a in AXES)
 
 
 def format_summary(s: dict) -> str:
+    if s.get('model') == 'arx':
+        return _format_arx(s)
     lat, ident, est = s['lattice'], s['identifier_last_loop'], s['estimator']
     bags = ', '.join(f'{b["path"]} ({b["samples"]}, steps {b["first_step"]}..{b["last_step"]}'
                      + (f', {len(b["gaps"])} gap(s)' if b['gaps'] else '') + ')'

@@ -8,7 +8,8 @@ import os
 
 import numpy as np
 
-from str_dl_estimator.weights import DLWeights, model_sha256, sha256_path
+from str_dl_estimator.models import model_digest as model_sha256
+from str_dl_estimator.weights import DLWeights, sha256_path
 
 from ..core.thresholds import Thresholds
 

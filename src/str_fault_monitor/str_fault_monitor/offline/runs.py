@@ -19,7 +19,8 @@ import os
 import numpy as np
 
 from str_dl_estimator.estimator import EstimatorBank
-from str_dl_estimator.weights import DLWeights, as_gain_matrix, load_weights
+from str_dl_estimator.models import is_arx, load_model, make_estimator
+from str_dl_estimator.weights import DLWeights, as_gain_matrix
 from str_driver import bagio
 from str_driver.segments import segments
 from str_driver.simulator import FAULT_NAMES as SIM_FAULT_NAMES
@@ -48,8 +49,9 @@ def fault_name(kind: int) -> str:
 
 
 def load_checked_weights(path) -> DLWeights:
-    """load_weights plus the checks the offline tools need: 5 states u1 u2 x y z."""
-    w = load_weights(path)
+    """The model file (DL weights or an ARX model, by its kind) plus the checks the
+    offline tools need: 5 states u1 u2 x y z."""
+    w = load_model(path)
     names = tuple(w.state_names)
     if w.n != 5 or any(a not in names for a in TIP_NAMES):
         raise OfflineError(f"weights file {os.fspath(path)!r}: trained on a lattice of "
@@ -167,9 +169,14 @@ def run_estimators(bags, w: DLWeights, B=None) -> list[BagRun]:
     for _, run, _ in reads:
         s = run.states
         pieces.append(segments(s.step) or [(0, s.n)])
-    bank = EstimatorBank([w], B=gain_matrix(w, B))
-    parts = iter(bank.series_many([run.states.X[a:c] for (_, run, _), segs in
-                                   zip(reads, pieces) for a, c in segs]))
+    X_segs = [run.states.X[a:c] for (_, run, _), segs in zip(reads, pieces) for a, c in segs]
+    if is_arx(w):
+        # the ARX model's estimator, segment by segment (the face the node runs per sample)
+        est = make_estimator(w, B=gain_matrix(w, B))
+        parts = iter([SeriesView(est.series(X)) for X in X_segs])
+    else:
+        bank = EstimatorBank([w], B=gain_matrix(w, B))
+        parts = iter(bank.series_many(X_segs))
     out = []
     for (bag, run, ts), segs in zip(reads, pieces):
         s, inj = run.states, run.injections
@@ -185,6 +192,14 @@ def run_estimators(bags, w: DLWeights, B=None) -> list[BagRun]:
                           onset, int(kind), detail, one_step=r1, one_step_valid=valid,
                           domain_mass=mass / float(w.domain_reference)))
     return out
+
+
+class SeriesView:
+    """A single-model SeriesResult seen with the bank's (K, 1, n) / (K, 1) shapes."""
+
+    def __init__(self, res):
+        for f in ("estimate", "error", "in_domain", "mass", "one_step_error"):
+            setattr(self, f, getattr(res, f)[:, None])
 
 
 def run_segments(run: BagRun) -> list[tuple[int, int]]:
