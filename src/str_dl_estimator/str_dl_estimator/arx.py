@@ -118,9 +118,12 @@ def fit_arx(segments: Sequence[np.ndarray], ts: float, delays: int = DEFAULT_DEL
     if Phi.shape[0] < cols:
         raise ValueError(f"arx: {Phi.shape[0]} transitions to fit {cols} parameters per "
                          f"state; record more samples or use fewer delays")
-    G = Phi.T @ Phi
-    lam = ridge * float(np.trace(G)) / cols
-    theta = np.linalg.solve(G + lam * np.eye(cols), Phi.T @ Y)
+    # ridge as an augmented least-squares problem (QR/SVD of Phi, not the normal
+    # equations, whose condition number is squared: inputs and tip differ by 1e3 in scale)
+    lam = ridge * float(np.einsum("ij,ij->", Phi, Phi)) / cols
+    A = np.concatenate([Phi, math.sqrt(lam) * np.eye(cols)]) if lam > 0 else Phi
+    B_ = np.concatenate([Y, np.zeros((cols, n))]) if lam > 0 else Y
+    theta = np.linalg.lstsq(A, B_, rcond=None)[0]
     rms = np.sqrt(np.mean((Phi @ theta - Y) ** 2, axis=0))
     prov = provenance or Provenance(n_samples=int(sum(len(X) for X in segs)))
     return ARXModel(theta, int(delays), int(spacing), float(ts),

@@ -1,0 +1,118 @@
+"""The ARX residual model on delay coordinates (str_dl_estimator.arx): the fit recovers a
+known linear system, ``update`` and ``series`` give the same residuals, the file round
+trips and is told apart from DL weights by its kind, and `train --model arx` feeds the
+offline pipeline (calibrate's runs) the same numbers as the per-sample face."""
+
+import pathlib
+
+import numpy as np
+import pytest
+
+from str_dl_estimator import arx, train_cli
+from str_dl_estimator.models import is_arx, load_model, make_estimator, model_digest
+from str_dl_estimator.weights import WeightsError, load_weights
+from str_fault_monitor.offline.runs import load_checked_weights, run_estimator
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+TRAIN_BAG = ROOT / 'bags' / 'healthy_train'
+
+
+def second_order_run(K=400, seed=0):
+    """A damped oscillator per tip axis driven by u: position only (no velocity), so a
+    map from x[k] alone cannot predict x[k+1]; two delays can, exactly."""
+    rng = np.random.default_rng(seed)
+    u = np.cumsum(rng.normal(0, 0.1, (K, 2)), axis=0)
+    u -= u[0]                  # from rest: x[1] = 0 follows the same law as every sample
+    X = np.zeros((K, 5))
+    X[:, :2] = u
+    a1, a2 = 1.6, -0.7
+    for k in range(2, K):
+        drive = np.array([0.01 * u[k - 1, 0], 0.01 * u[k - 1, 1], 0.005 * u[k - 1].sum()])
+        X[k, 2:] = a1 * X[k - 1, 2:] + a2 * X[k - 2, 2:] + drive
+    return X
+
+
+def test_fit_recovers_second_order_system():
+    X = second_order_run()
+    m = arx.fit_arx([X], ts=0.01, delays=2, spacing=1, ridge=0.0)
+    est = arx.ARXEstimator(m)
+    r = est.series(X)
+    assert np.abs(r.one_step_error[5:, 2:]).max() < 1e-9      # exact on the tip axes
+    one = arx.fit_arx([X], ts=0.01, delays=1, ridge=0.0)     # position only: cannot
+    r1 = arx.ARXEstimator(one).series(X)
+    assert np.abs(r1.one_step_error[5:, 2:]).max() > 1e-4
+
+
+@pytest.mark.parametrize('delays,spacing,K', [(3, 1, 200), (4, 5, 120), (3, 10, 40)])
+def test_update_and_series_agree(delays, spacing, K):
+    X = second_order_run(K, seed=1) + np.random.default_rng(2).normal(0, 1e-3, (K, 5))
+    m = arx.fit_arx([X], ts=0.12, delays=delays, spacing=spacing)
+    est = make_estimator(m)
+    outs = [est.update(x) for x in X]
+    state_after_updates = est.update(X[0])            # what a next sample sees
+    r = est.series(X)
+    state_after_series = est.update(X[0])
+    for k, o in enumerate(outs):
+        np.testing.assert_allclose(o.estimate, r.estimate[k], rtol=1e-12, atol=1e-13)
+        np.testing.assert_allclose(o.one_step_error, r.one_step_error[k], rtol=1e-12,
+                                   atol=1e-15)
+        assert o.one_step_valid == (k > 0) and o.in_domain
+    for a, b in zip(state_after_updates[:2], state_after_series[:2]):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-13)
+    assert r.in_domain.all() and (r.mass == 1.0).all()
+
+
+def test_file_round_trip_and_kind(tmp_path):
+    X = second_order_run()
+    m = arx.fit_arx([X], ts=0.01, delays=3, spacing=2)
+    p = tmp_path / 'm.npz'
+    arx.save_arx(p, m)
+    back = load_model(p)
+    assert is_arx(back) and back.delays == 3 and back.spacing == 2
+    np.testing.assert_array_equal(back.theta, m.theta)
+    assert model_digest(back) == model_digest(m)
+    with pytest.raises(WeightsError, match='an ARX residual model'):
+        load_weights(p)                    # a DL-only tool says what the file is
+    # a tampered file: theta of the wrong shape
+    d = dict(np.load(p))
+    d['theta'] = d['theta'][:-1]
+    np.savez(tmp_path / 'bad.npz', **d)
+    with pytest.raises(WeightsError, match='theta'):
+        load_model(tmp_path / 'bad.npz')
+    d = dict(np.load(p))
+    d.pop('ridge')
+    np.savez(tmp_path / 'bad2.npz', **d)
+    with pytest.raises(WeightsError, match="ridge"):
+        load_model(tmp_path / 'bad2.npz')
+
+
+def test_fit_refuses_bad_parameters():
+    X = second_order_run(30)
+    with pytest.raises(ValueError, match='delays'):
+        arx.fit_arx([X], 0.01, delays=0)
+    with pytest.raises(ValueError, match='transitions to fit'):
+        arx.fit_arx([X[:5]], 0.01, delays=3)
+
+
+def test_train_model_arx_feeds_the_offline_pipeline(tmp_path, capsys):
+    out = tmp_path / 'arx.npz'
+    code = train_cli.main([str(TRAIN_BAG), '-o', str(out), '--model', 'arx',
+                           '--arx-delays', '3'])
+    text, err = capsys.readouterr()
+    assert code == 0, err
+    assert 'ARX model:      3 delays' in text
+    m = load_checked_weights(out)
+    run = run_estimator(TRAIN_BAG, m)               # the offline (series) face
+    est = make_estimator(m)
+    for k in range(run.samples):                    # the node's (update) face
+        o = est.update(run.X[k])
+        np.testing.assert_allclose(o.one_step_error, run.one_step[k], rtol=1e-12, atol=1e-13)
+        np.testing.assert_allclose(o.error, run.error[k], rtol=1e-12, atol=1e-13)
+    # the one-step residual of a delay model beats the persistence guess x[k+1] = x[k]
+    tip = run.tip
+    assert np.sqrt(np.mean(run.tip_one_step[1:] ** 2)) < np.sqrt(np.mean(np.diff(tip, axis=0)
+                                                                         ** 2))
+    code = train_cli.main([str(TRAIN_BAG), '-o', str(tmp_path / 'x.npz'), '--model', 'arx',
+                           '--arx-delays', '0'])
+    _, err = capsys.readouterr()
+    assert code == 2 and 'delays 0' in err and not (tmp_path / 'x.npz').exists()
