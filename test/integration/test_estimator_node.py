@@ -257,3 +257,32 @@ def test_four_d_weights_refused_at_start(launch, tmp_path):
     assert p.wait(20) == 2, p.output()
     lines = [ln for ln in p.output().splitlines() if 'error' in ln.lower()]
     assert len(lines) == 1 and '5-D' in lines[0], p.output()
+
+
+def test_arx_model_file_chooses_the_arx_estimator(launch, ros_node, tmp_path, val):
+    """A `train --model arx` file: the node's estimates and one-step errors are the ARX
+    model's (its series face offline), restarted after a gap like the DL estimator."""
+    from str_dl_estimator.models import load_model, make_estimator
+
+    model = tmp_path / 'arx.npz'
+    r = subprocess.run([str(executable('str_dl_estimator', 'train')),
+                        str(ROOT / 'bags' / 'healthy_train'), '-o', str(model), '--model',
+                        'arx'], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    est = launch('str_dl_estimator', 'estimator', params={'weights': str(model),
+                                                          'stale_periods': 10000})
+    h = Harness(ros_node)
+    h.connect(est)
+    rows = [*range(0, 60), *range(70, 120)]                      # a gap: 60..69 lost
+    h.publish(val, rows)
+    got = h.wait_for(len(rows), est)
+    assert [m.step for m in got] == rows
+    offline = make_estimator(load_model(model))
+    for msgs, steps in ((got[:60], range(0, 60)), (got[60:], range(70, 120))):
+        ref = offline.series(val.X[list(steps)])
+        np.testing.assert_allclose([m.estimate for m in msgs], ref.estimate, rtol=0, atol=1e-9)
+        np.testing.assert_allclose([m.one_step_error for m in msgs], ref.one_step_error,
+                                   rtol=0, atol=1e-9)
+        assert [m.one_step_valid for m in msgs] == [False] + [True] * (len(msgs) - 1)
+        assert all(m.in_domain and m.domain_mass == 1.0 for m in msgs)
+    assert 'ARX model, 3 delays' in est.output()
