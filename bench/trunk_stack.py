@@ -129,7 +129,7 @@ def train_and_calibrate(model, tag, train_bags, cal_bags, work, args):
            "--model", model]
     if model == "dl":
         n = sum(_samples(b) for b in train_bags)
-        cmd += ["--window", f"{n - DL_WINDOW_SAMPLES + 1}:{n}"]
+        cmd += ["--window", f"{max(1, n - DL_WINDOW_SAMPLES + 1)}:{n}"]
     else:
         cmd += ["--arx-delays", str(args.arx_delays), "--arx-spacing", str(args.arx_spacing)]
     _check_run(cmd)
