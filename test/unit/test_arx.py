@@ -80,6 +80,11 @@ def test_file_round_trip_and_kind(tmp_path):
     with pytest.raises(WeightsError, match='theta'):
         load_model(tmp_path / 'bad.npz')
     d = dict(np.load(p))
+    d['theta'] = d['theta'].astype(str)
+    np.savez(tmp_path / 'bad3.npz', **d)
+    with pytest.raises(WeightsError, match="wrong type"):
+        load_model(tmp_path / 'bad3.npz')
+    d = dict(np.load(p))
     d.pop('ridge')
     np.savez(tmp_path / 'bad2.npz', **d)
     with pytest.raises(WeightsError, match="ridge"):

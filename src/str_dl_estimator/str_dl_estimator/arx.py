@@ -274,6 +274,16 @@ def load_arx(path) -> ARXModel:
             d = {k: z[k] for k in z.files}
     except (OSError, zipfile.BadZipFile, ValueError, EOFError) as exc:
         fail(f"cannot be read ({exc})")
+    kinds = dict(model_kind="U", state_names="U", prov_bag_paths="U", prov_bag_sha256="U",
+                 prov_created_utc="U", format_version="iu", delays="iu", spacing="iu",
+                 prov_n_samples="iu", ts="f", B="f", ridge="f", theta="f", train_rms="f")
+    bad = [k for k, kind in kinds.items() if d[k].dtype.kind not in kind]
+    if bad:
+        fail(f"key(s) {bad} of the wrong type (expected {[kinds[k] for k in bad]} dtypes)")
+    scalars = ("model_kind", "format_version", "ts", "delays", "spacing", "ridge",
+               "prov_created_utc", "prov_n_samples")
+    if any(d[k].shape != () for k in scalars):
+        fail(f"{[k for k in scalars if d[k].shape != ()]} must be scalars")
     if str(d["model_kind"]) != MODEL_KIND or int(d["format_version"]) != FORMAT_VERSION:
         fail(f"model_kind {d['model_kind']!s} version {d['format_version']!s}: expected "
              f"{MODEL_KIND} version {FORMAT_VERSION}")
