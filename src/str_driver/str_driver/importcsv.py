@@ -58,7 +58,7 @@ AXES = ('x', 'y', 'z')
 MAX_ROWS = 20_000_000
 
 
-class ImportError_(ValueError):
+class CsvImportError(ValueError):
     """A malformed file, config or option; the message names it and the cause."""
 
 
@@ -95,7 +95,7 @@ class ImportedRun:
 
 
 def _fail(where, msg) -> None:
-    raise ImportError_(f'{where}: {msg}')
+    raise CsvImportError(f'{where}: {msg}')
 
 
 def _number(where, key, value, positive=False) -> float:
@@ -113,7 +113,7 @@ def _name(where, key, value) -> str:
 
 
 def parse_config(data, where='config') -> ImportConfig:
-    """Validate a config mapping (as loaded from YAML); ImportError_ names the key."""
+    """Validate a config mapping (as loaded from YAML); CsvImportError names the key."""
     if not isinstance(data, dict):
         _fail(where, f'expected a mapping of {sorted(CONFIG_KEYS)}, got {type(data).__name__}')
     unknown = set(data) - CONFIG_KEYS
@@ -213,7 +213,7 @@ def load_config(path) -> ImportConfig:
 def read_columns(path, names) -> dict[str, np.ndarray]:
     """The named columns of a CSV file with a header row, as float arrays.
 
-    ImportError_ (naming the file, and the row and column where it applies) for: a file
+    CsvImportError (naming the file, and the row and column where it applies) for: a file
     that cannot be read, an empty file or one without data rows, a missing column, a row
     with too few fields, a non-numeric, NaN or infinite cell.
     """
@@ -322,7 +322,7 @@ def select(run: ImportedRun, cfg: ImportConfig, start=None, stop=None,
     taken over the selected stretch, so it starts from the stretch's first sample."""
     d = cfg.decimate if decimate is None else decimate
     if d < 1:
-        raise ImportError_(f'decimate {d}: expected an integer >= 1')
+        raise CsvImportError(f'decimate {d}: expected an integer >= 1')
     sl = slice(start, stop)
     stamp, u, tip, rows = run.stamp[sl], run.u[sl], run.tip[sl], run.rows[sl]
     if cfg.input_kind == 'increment':
@@ -338,7 +338,7 @@ def select(run: ImportedRun, cfg: ImportConfig, start=None, stop=None,
         if cfg.output_kind == 'increment':
             u = np.diff(u, axis=0, prepend=np.zeros((1, 2)))
     if len(stamp) < 2:
-        raise ImportError_(f'rows {start}:{stop} with decimate {d} leave {len(stamp)} '
+        raise CsvImportError(f'rows {start}:{stop} with decimate {d} leave {len(stamp)} '
                            'sample(s); a run needs at least 2')
     return ImportedRun(stamp.copy(), np.ascontiguousarray(u), tip.copy(), rows.copy(),
                        run.dropped)
@@ -401,13 +401,13 @@ def run_import(args) -> str:
     if args.fault_onset is not None:
         kind = simulator.parse_fault_kind(args.fault_kind)
         if kind == simulator.FAULT_NONE:
-            raise ImportError_(f'--fault-kind {args.fault_kind!r}: a fault onset needs a '
+            raise CsvImportError(f'--fault-kind {args.fault_kind!r}: a fault onset needs a '
                                'fault kind (weight, band, tie or motor)')
         d = cfg.decimate if args.decimate is None else args.decimate
         pos = np.arange(len(run.stamp))[slice(start, stop)][::d]   # data row of each sample
         after = np.flatnonzero(pos >= args.fault_onset)
         if not pos[0] <= args.fault_onset <= pos[-1] or after.size == 0:
-            raise ImportError_(f'--fault-onset {args.fault_onset}: outside the imported '
+            raise CsvImportError(f'--fault-onset {args.fault_onset}: outside the imported '
                                f'rows {pos[0]}..{pos[-1]}')
         onset = int(after[0])
     write_bag(args.output, sel, onset, kind, args.fault_detail)
@@ -422,7 +422,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         print(run_import(args))
-    except (ImportError_, ValueError, bagio.BagError) as exc:
+    except (CsvImportError, ValueError, bagio.BagError) as exc:
         print(f'import: error: {one_line(exc)}', file=sys.stderr)
         return 2
     return 0
