@@ -246,15 +246,6 @@ def save_arx(path, m: ARXModel) -> None:
     np.savez_compressed(path, **_file_arrays(m))
 
 
-def is_arx_file(path) -> bool:
-    """Whether the .npz at path declares itself an ARX model (``model_kind``)."""
-    try:
-        with zipfile.ZipFile(os.fspath(path)) as zf:
-            return "model_kind.npy" in zf.namelist()
-    except (OSError, zipfile.BadZipFile):
-        return False
-
-
 def load_arx(path) -> ARXModel:
     """Read and validate an ARX model file; any problem -> WeightsError naming the file."""
     path = os.fspath(path)

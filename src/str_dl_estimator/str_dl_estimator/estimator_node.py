@@ -66,7 +66,7 @@ from str_driver.topics import TOPIC_DIAGNOSTICS, TOPIC_ESTIMATE, TOPIC_STATE
 from str_msgs.msg import StateEstimate, TrunkState
 
 from .estimator import DEFAULT_DOMAIN_FRACTION
-from .models import describe, is_arx, load_model, make_estimator
+from .models import describe, is_dl, load_model, make_estimator
 from .weights import require_state_weights, sha256_path
 
 
@@ -77,7 +77,7 @@ class EstimatorNode(Node):
         super().__init__('estimator', **node_kwargs)
         self.exit_code = 0
         path = declare(self, 'weights', '', 'model .npz written by `train`: DL averaged '
-                       'weights, or an ARX model (train --model arx) (required)')
+                       'weights, or an ARX / OE model (train --model arx|oe) (required)')
         B = declare(self, 'B', -1.0, 'Eq. 6 gain, B = b I; -1 = use the B stored in the '
                     'weights file', min_value=-1.0, max_value=1000.0)
         frac = declare(self, 'domain_fraction', DEFAULT_DOMAIN_FRACTION, 'in_domain when the '
@@ -95,7 +95,7 @@ class EstimatorNode(Node):
                                  'the weights file')
         # WeightsError (a ValueError) names the file; bounds checked before any allocation;
         # weights of another state (e.g. 4-D) refused here, not at the first sample
-        # the model file's kind chooses the estimator, once (DL weights or ARX)
+        # the model file's kind chooses the estimator, once (DL weights, ARX or OE)
         self.w = require_state_weights(load_model(path), path)
         self.est = make_estimator(self.w, B=None if B == -1.0 else float(B),
                                   domain_fraction=frac)
@@ -135,7 +135,7 @@ class EstimatorNode(Node):
         self.get_logger().info(
             f'weights {path}: {describe(self.w)}, B={self.B_text}, domain_fraction={frac:g}, '
             f'trained on {", ".join(p.bag_paths) or "?"} '
-            + ('' if is_arx(self.w) else
+            + ('' if not is_dl(self.w) else
                f'(samples {p.window[0] + 1}..{p.window[1] + 1} averaged)')
             + f'; estimating {TOPIC_STATE} -> {TOPIC_ESTIMATE}')
 
@@ -253,7 +253,7 @@ class EstimatorNode(Node):
             ('compute_mean_ms', f'{mean_ms:.4f}'), ('compute_max_ms', f'{self._t_max * 1e3:.4f}'),
             ('weights', self.weights_path), ('weights_sha256', self.weights_sha),
             ('B', self.B_text), ('ts', f'{self.ts:g}'),
-            ('nodes', 0 if is_arx(self.w) else self.w.indices.size)))
+            ('nodes', self.w.indices.size if is_dl(self.w) else 0)))
         self._period = dict(gaps=0, new_runs=0, rejected=0)
         self._t_max_period = 0.0
 

@@ -61,7 +61,7 @@ import numpy as np
 from str_driver.fsutil import atomic_write
 from str_driver.topics import TOPIC_STATE
 
-from . import arx, learning, modes
+from . import arx, learning, modes, oe
 from .estimator import DEFAULT_DOMAIN_FRACTION, EstimatorBank
 from .forking import fork_call
 from .lattice import DEFAULT_M, DEFAULT_MARGIN, DEFAULT_TRUNCATION, DEFAULT_WIDTH_FACTOR, Lattice
@@ -153,10 +153,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('-o', '--output', required=True, metavar='WEIGHTS.npz',
                    help='weights file to write (.npz is appended if missing)')
     p.add_argument('--topic', default=TOPIC_STATE, help='TrunkState topic (default: %(default)s)')
-    p.add_argument('--model', choices=('dl', 'arx'), default='dl',
+    p.add_argument('--model', choices=('dl', 'arx', 'oe'), default='dl',
                    help='dl: deterministic learning on the RBF lattice (the default, the '
                         "paper's); arx: a linear-in-parameters predictor on delay "
-                        'coordinates that also holds off the learned orbit (str_dl_estimator.arx)')
+                        'coordinates that also holds off the learned orbit (str_dl_estimator.arx); '
+                        'oe: the tip from the input history alone, an input-driven '
+                        '(simulation) residual (str_dl_estimator.oe)')
     g = p.add_argument_group('ARX model (--model arx)')
     g.add_argument('--arx-delays', type=int, default=arx.DEFAULT_DELAYS,
                    help=f'p: states at p delays in the regressor (default {arx.DEFAULT_DELAYS})')
@@ -165,6 +167,16 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument('--arx-ridge', type=float, default=arx.DEFAULT_RIDGE,
                    help=f'ridge, relative to the mean diagonal of Phi^T Phi (default '
                         f'{arx.DEFAULT_RIDGE:g})')
+    g = p.add_argument_group('OE model (--model oe)')
+    g.add_argument('--oe-delays', type=int, default=oe.DEFAULT_DELAYS,
+                   help=f'p: inputs at p delays in the regressor (default {oe.DEFAULT_DELAYS})')
+    g.add_argument('--oe-spacing', type=int, default=oe.DEFAULT_SPACING,
+                   help=f'd: samples between delays (default {oe.DEFAULT_SPACING})')
+    g.add_argument('--oe-quadratic', action='store_true',
+                   help='also the squares and the product of the inputs at every delay')
+    g.add_argument('--oe-ridge', type=float, default=oe.DEFAULT_RIDGE,
+                   help=f'ridge, relative to the mean diagonal of Psi^T Psi (default '
+                        f'{oe.DEFAULT_RIDGE:g})')
     g = p.add_argument_group('lattice')
     g.add_argument('--m', type=int, default=DEFAULT_M,
                    help=f'centres per dimension, N = m^5 nodes (default {DEFAULT_M})')
@@ -314,15 +326,15 @@ def run(args, bar: Progress) -> dict:
     if out.exists() and out.is_dir():
         raise TrainError(f'{out}: is a directory')
 
-    if args.model == 'arx' and args.mode is not None:
+    if args.model != 'dl' and args.mode is not None:
         raise TrainError('--mode trains a DL fault mode on the healthy lattice; it does not '
-                         'apply to --model arx')
+                         f'apply to --model {args.model}')
     series, gaps = _read_bags(args.bags, args.topic, args.allow_gaps, bar)
     series, mode_lattice = modes.prepare_mode_training(args, series)
     ts, ts_source = _sample_period(series, args.ts)
     _check_B(args.B, ts, n)
-    if args.model == 'arx':
-        return _run_arx(args, series, gaps, ts, ts_source, out, t_start)
+    if args.model != 'dl':
+        return _run_linear(args, series, gaps, ts, ts_source, out, t_start)
 
     # concatenated samples, segments (bag or gap-free part of a bag), index within the bag
     X = np.concatenate([s.X for s in series])
@@ -431,9 +443,10 @@ def run(args, bar: Progress) -> dict:
     }
 
 
-def _run_arx(args, series, gaps, ts, ts_source, out, t_start) -> dict:
-    """``--model arx``: fit the ARX model on every gap-free segment of the bags, write it
-    (loaded back first: never a file the loader rejects), and its one-step rms."""
+def _run_linear(args, series, gaps, ts, ts_source, out, t_start) -> dict:
+    """``--model arx|oe``: fit the model on every gap-free segment of the bags, write it
+    (loaded back first: never a file the loader rejects), and its RMS on the fit data
+    (ARX: one-step; OE: the input-driven residual)."""
     from str_driver.segments import segments as run_segments
 
     from .weights import Provenance, sha256_path
@@ -441,16 +454,22 @@ def _run_arx(args, series, gaps, ts, ts_source, out, t_start) -> dict:
     prov = Provenance(bag_paths=tuple(str(b) for b in args.bags),
                       bag_sha256=tuple(sha256_path(b) for b in args.bags),
                       n_samples=int(sum(s.n for s in series)))
+    save, load = (arx.save_arx, arx.load_arx) if args.model == 'arx' else (oe.save_oe,
+                                                                             oe.load_oe)
     try:
-        m = arx.fit_arx(segs, ts, args.arx_delays, args.arx_spacing, args.arx_ridge,
-                        B=args.B, provenance=prov)
+        if args.model == 'arx':
+            m = arx.fit_arx(segs, ts, args.arx_delays, args.arx_spacing, args.arx_ridge,
+                            B=args.B, provenance=prov)
+        else:
+            m = oe.fit_oe(segs, ts, args.oe_delays, args.oe_spacing, args.oe_quadratic,
+                          args.oe_ridge, provenance=prov)
     except ValueError as exc:
         raise TrainError(str(exc)) from None
     with tempfile.TemporaryDirectory(prefix='train_check_') as d:
         probe = Path(d) / 'm.npz'
-        arx.save_arx(probe, m)
+        save(probe, m)
         try:
-            arx.load_arx(probe)
+            load(probe)
         except WeightsError as exc:
             raise TrainError(f'{out}: not written: {exc}') from None
         data = probe.read_bytes()
@@ -459,21 +478,42 @@ def _run_arx(args, series, gaps, ts, ts_source, out, t_start) -> dict:
         atomic_write(out, data)
     except OSError as exc:
         raise TrainError(f'{out}: cannot write the model file ({exc.strerror or exc})') from None
-    rms = m.train_rms[TIP] * 1e3
-    return {
-        'model': 'arx',
+    summary = {
+        'model': args.model,
         'bags': [{'path': str(p), 'samples': s.n, 'first_step': int(s.step[0]),
                   'last_step': int(s.step[-1]), 'gaps': [list(g) for g in gp]}
                  for p, s, gp in zip(args.bags, series, gaps)],
         'samples': int(sum(s.n for s in series)), 'segments': len(segs),
         'sample_period_s': ts, 'sample_period_source': ts_source,
-        'arx': {'delays': m.delays, 'spacing': m.spacing, 'ridge': m.ridge,
-                'parameters': int(m.theta.size)},
-        'one_step_rms_mm': {a: float(v) for a, v in zip(AXES, rms)},
-        'B': np.diag(m.B).tolist(),
         'total_time_s': time.perf_counter() - t_start,
         'weights': str(out), 'weights_bytes': out.stat().st_size,
     }
+    if args.model == 'arx':
+        rms = m.train_rms[TIP] * 1e3
+        summary.update(arx={'delays': m.delays, 'spacing': m.spacing, 'ridge': m.ridge,
+                            'parameters': int(m.theta.size)},
+                       one_step_rms_mm={a: float(v) for a, v in zip(AXES, rms)},
+                       B=np.diag(m.B).tolist())
+    else:
+        summary.update(oe={'delays': m.delays, 'spacing': m.spacing,
+                           'quadratic': m.quadratic, 'ridge': m.ridge,
+                           'parameters': int(m.theta.size)},
+                       simulation_rms_mm={a: float(v) for a, v in
+                                          zip(AXES, m.train_rms * 1e3)})
+    return summary
+
+
+def _format_oe(s: dict) -> str:
+    a = s['oe']
+    return '\n'.join([
+        f'samples:        {s["samples"]} from {len(s["bags"])} bag(s), {s["segments"]} segment(s)',
+        f'sample period:  {s["sample_period_s"]:.6g} s (from {s["sample_period_source"]})',
+        f'OE model:       {a["delays"]} input delays, {a["spacing"]} sample(s) apart'
+        f'{", quadratic" if a["quadratic"] else ""}, ridge {a["ridge"]:g}, '
+        f'{a["parameters"]} parameters',
+        f'input-driven RMS on the training data (the fit itself), mm: '
+        f'{_fmt_axes(s["simulation_rms_mm"])}',
+        f'model:          {s["weights"]} ({s["weights_bytes"] / 1e3:.1f} kB)'])
 
 
 def _format_arx(s: dict) -> str:
@@ -494,6 +534,8 @@ def _fmt_axes(d: dict) -> str:
 def format_summary(s: dict) -> str:
     if s.get('model') == 'arx':
         return _format_arx(s)
+    if s.get('model') == 'oe':
+        return _format_oe(s)
     lat, ident, est = s['lattice'], s['identifier_last_loop'], s['estimator']
     bags = ', '.join(f'{b["path"]} ({b["samples"]}, steps {b["first_step"]}..{b["last_step"]}'
                      + (f', {len(b["gaps"])} gap(s)' if b['gaps'] else '') + ')'

@@ -305,7 +305,8 @@ def load_weights(path) -> DLWeights:
             infos = zf.infolist()
         names = [i.filename for i in infos]
         if "model_kind.npy" in names:
-            fail("an ARX residual model (train --model arx), not DL averaged weights; "
+            fail("an ARX residual model or an OE model (train --model arx|oe), not DL "
+                 "averaged weights; "
                  "this tool needs DL weights")
         unknown = [nm for nm in names if nm.removesuffix(".npy") not in _SCHEMA
                    or not nm.endswith(".npy")]

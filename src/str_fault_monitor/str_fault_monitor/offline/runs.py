@@ -19,7 +19,7 @@ import os
 import numpy as np
 
 from str_dl_estimator.estimator import EstimatorBank
-from str_dl_estimator.models import is_arx, load_model, make_estimator
+from str_dl_estimator.models import is_dl, load_model, make_estimator
 from str_dl_estimator.weights import DLWeights, as_gain_matrix
 from str_driver import bagio
 from str_driver.segments import segments
@@ -170,8 +170,9 @@ def run_estimators(bags, w: DLWeights, B=None) -> list[BagRun]:
         s = run.states
         pieces.append(segments(s.step) or [(0, s.n)])
     X_segs = [run.states.X[a:c] for (_, run, _), segs in zip(reads, pieces) for a, c in segs]
-    if is_arx(w):
-        # the ARX model's estimator, segment by segment (the face the node runs per sample)
+    if not is_dl(w):
+        # the ARX / OE model's estimator, segment by segment (the face the node runs per
+        # sample)
         est = make_estimator(w, B=gain_matrix(w, B))
         parts = iter([SeriesView(est.series(X)) for X in X_segs])
     else:
