@@ -3,7 +3,7 @@
     calibrate --weights W.npz HEALTHY_BAG... -o THRESHOLDS.yaml [--margin 0.3]
               [--window 120] [--skip K] [--B 0.5] [--default-rule any|all]
               [--sequential fast,baseline,...|none] [--false-alarm-rate 1/100h]
-              [--loop-length 120] [--fault-trials BAG... [--rule all|any]
+              [--loop-length 120] [--cross-fit K] [--fault-trials BAG... [--rule all|any]
               [--rise-fraction 0.25]] [--ood-samples 5] [--ood-factor 0.5]
     calibrate --weights W.npz --paper-protocol FAULT_BAG... -o PAPER.yaml
 
@@ -36,6 +36,10 @@ Two protocols, kept apart (README "Detection"):
   ``baseline`` = loop(tip) + glr (model-free: the tip minus the tip one loop earlier).
 * out of domain: level = ``--ood-factor`` x the lowest activation mass that persists
   ``--ood-samples`` samples in any healthy run, clearing after one loop in domain.
+* ``--cross-fit K`` (ARX / OE models): when the healthy bags are the model's own
+  training data, a threshold from the residuals the model fitted is too low; the bags'
+  rows are then cut into K blocks and each block is scored by the model refitted, with
+  the same options, on the other K - 1 (:func:`..offline.runs.cross_fitted_runs`).
 * The YAML (:func:`..core.thresholds.save_thresholds`) carries provenance: weights file +
   SHA-256, bags + SHA-256, margin, window, skip, B, and the calibration details.
 
@@ -116,6 +120,10 @@ def build_parser() -> CliParser:
     p.add_argument("--loop-length", type=int, default=DEFAULT_LOOP_LENGTH,
                    help="samples per loop of the reference trajectory, for the loop "
                         "residual (default %(default)s)")
+    p.add_argument("--cross-fit", type=int, default=0, metavar="K",
+                   help="the healthy bags are the model's own training data: cut them into K "
+                        "blocks and take each block's residuals from the model refitted on "
+                        "the other blocks (ARX / OE models; default 0: off)")
     p.add_argument("--paper-protocol", nargs="+", action="extend", default=[],
                    metavar="FAULT_BAG",
                    help="the paper's protocol instead: per-fault thresholds from these "
@@ -138,6 +146,8 @@ def _check_options(args) -> None:
         raise OfflineError(f"--margin must be a finite number >= 0, got {args.margin}")
     if args.ood_samples < 1:
         raise OfflineError(f"--ood-samples must be >= 1, got {args.ood_samples}")
+    if args.cross_fit != 0 and not 2 <= args.cross_fit <= 100:
+        raise OfflineError(f"--cross-fit must be 0 (off) or in [2, 100], got {args.cross_fit}")
     if args.skip is not None and args.skip < 0:
         raise OfflineError(f"--skip must be >= 0, got {args.skip}")
     out_dir = os.path.dirname(os.path.abspath(args.output))
@@ -165,7 +175,7 @@ def _body(argv) -> int:
         skip=args.skip, default_rule=args.default_rule, rule=args.rule,
         rise_fraction=args.rise_fraction, sequential=seq_names, rate=rate,
         loop_length=args.loop_length, ood_samples=args.ood_samples,
-        ood_factor=args.ood_factor, ood_events=args.ood_events)
+        ood_factor=args.ood_factor, ood_events=args.ood_events, cross_fit=args.cross_fit)
     save_thresholds(cal.thresholds, args.output)
     _print_default(cal, args, window)
     _print_profiles(cal, args, seq_names, rate)
@@ -180,6 +190,9 @@ def _print_default(cal, args, window: int) -> None:
     names = [os.path.basename(os.path.normpath(r.bag)) for r in runs]
     print(f"calibrate: {len(runs)} healthy run(s), window {window}, samples k >= {rep.skip} "
           f"({rep.n_samples_used} samples)")
+    if args.cross_fit:
+        print(f"  residuals cross-fitted: {args.cross_fit} blocks, each scored by the model "
+              f"refitted on the other {args.cross_fit - 1} (--cross-fit)")
     print("  healthy max norm error (mm): " + _mm(rep.healthy_max) + "   at " + ", ".join(
         f"{a}: {names[owners[r][0]]} step {int(runs[owners[r][0]].steps[owners[r][1] + k])}"
         for a, r, k in zip("xyz", rep.argmax_run, rep.argmax_sample)))

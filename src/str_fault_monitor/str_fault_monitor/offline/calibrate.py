@@ -36,8 +36,8 @@ from ..core.statistics import DEFAULT_GLR_WINDOW, StatisticSpec, statistic_serie
 from ..core.thresholds import DEFAULT_PROFILE, Profile, Thresholds
 from . import provenance
 from .evaluation import norm_of_run
-from .runs import (FAULT_LABELS, MAX_OUT_OF_DOMAIN_FRACTION, BagRun, OfflineError, fault_name,
-                   run_estimator, run_segments)
+from .runs import (FAULT_LABELS, MAX_OUT_OF_DOMAIN_FRACTION, BagRun, OfflineError,
+                   cross_fitted_runs, fault_name, run_estimator, run_segments)
 
 PAPER_RISE_FRACTION = 0.05     # "at the beginning of the constant growth"
 DEFAULT_FALSE_ALARM_RATE = "1/100h"
@@ -105,7 +105,13 @@ def sequential_profile(name: str, runs, ts: float, rate: float, loop_length: int
 # ------------------------------------------------------------------ held out
 def healthy_run(bag, w, B, window: int, weights_path) -> BagRun:
     """A calibration run: no fault onset, mostly in the trained domain, one window long."""
-    run = run_estimator(bag, w, B)
+    return checked_healthy(run_estimator(bag, w, B), window, weights_path)
+
+
+def checked_healthy(run: BagRun, window: int, weights_path) -> BagRun:
+    """The run, unless it has a fault onset, lies mostly out of the trained domain or is
+    shorter than one window (OfflineError naming the bag)."""
+    bag = run.bag
     if run.onset_step is not None:
         raise OfflineError(f"{bag}: has a fault onset ({fault_name(run.fault_kind)} from "
                            f"step {run.onset_step}); not a healthy bag (give it with "
@@ -153,12 +159,16 @@ class DefaultCalibration:
 
 
 def default_from_healthy(bags, w, B, *, window: int, margin: float, skip, rule: str,
-                         weights_path, note: Callable[[str], None] = _to_stderr
-                         ) -> DefaultCalibration:
-    """The ``default`` profile from healthy bags (each checked by :func:`healthy_run`)."""
+                         weights_path, note: Callable[[str], None] = _to_stderr,
+                         cross_fit: int = 0) -> DefaultCalibration:
+    """The ``default`` profile from healthy bags (each checked by :func:`checked_healthy`);
+    ``cross_fit`` K >= 2: the bags are the model's own training data, and each of K
+    blocks is scored by the model refitted on the others (:func:`.runs.cross_fitted_runs`)."""
     runs, norms, owners = [], [], []          # owners[i] = (run index, first row) of norms[i]
-    for bag in bags:
-        runs.append(healthy_run(bag, w, B, window, weights_path))
+    fitted = cross_fitted_runs(bags, w, cross_fit, B) if cross_fit else None
+    for i, bag in enumerate(bags):
+        runs.append(checked_healthy(fitted[i], window, weights_path) if fitted else
+                    healthy_run(bag, w, B, window, weights_path))
         for a, nm in segment_norms(runs[-1], window, note):
             norms.append(nm)
             owners.append((len(runs) - 1, a))
@@ -248,11 +258,14 @@ def calibrate_held_out(healthy_bags, fault_bags, w, B, *, weights_path, window: 
                        margin: float, skip, default_rule: str, rule: str, rise_fraction,
                        sequential, rate: float, loop_length: int, ood_samples: int,
                        ood_factor: float, ood_events: str,
-                       note: Callable[[str], None] = _to_stderr) -> HeldOutCalibration:
+                       note: Callable[[str], None] = _to_stderr,
+                       cross_fit: int = 0) -> HeldOutCalibration:
     """The held-out protocol: every threshold from the healthy bags, plus one profile per
-    fault kind of ``fault_bags``; B is the (n, n) Eq. 6 gain."""
+    fault kind of ``fault_bags``; B is the (n, n) Eq. 6 gain; ``cross_fit`` K: the healthy
+    bags' residuals from K-fold refits (:func:`default_from_healthy`)."""
     dc = default_from_healthy(healthy_bags, w, B, window=window, margin=margin, skip=skip,
-                              rule=default_rule, weights_path=weights_path, note=note)
+                              rule=default_rule, weights_path=weights_path, note=note,
+                              cross_fit=cross_fit)
     runs = dc.runs
     groups = fault_trial_groups(fault_bags, w, B)
     faults = fault_profiles(groups, dc.threshold, window=window, rise_fraction=rise_fraction,
@@ -275,7 +288,8 @@ def calibrate_held_out(healthy_bags, fault_bags, w, B, *, weights_path, window: 
         "window": window,
         "skip": int(dc.report.skip),
         "B": provenance.B_for_yaml(B),
-        "protocol": "held_out (healthy runs only)",
+        "protocol": "held_out (healthy runs only)" + (
+            f"; residuals cross-fitted, {int(cross_fit)} folds" if cross_fit else ""),
         "false_alarm_rate_per_hour": rate,
         "out_of_domain_calibration": {"factor": ood_factor, "lowest_persistent_mass":
                                       lowest, "level": level},

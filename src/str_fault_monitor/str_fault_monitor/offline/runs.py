@@ -19,7 +19,7 @@ import os
 import numpy as np
 
 from str_dl_estimator.estimator import EstimatorBank
-from str_dl_estimator.models import is_dl, load_model, make_estimator
+from str_dl_estimator.models import is_dl, load_model, make_estimator, refit
 from str_dl_estimator.weights import DLWeights, as_gain_matrix
 from str_driver import bagio
 from str_driver.segments import segments
@@ -195,6 +195,53 @@ def run_estimators(bags, w: DLWeights, B=None) -> list[BagRun]:
     return out
 
 
+MAX_CROSS_FIT_FOLDS = 100
+_ROW_FIELDS = ("estimate", "error", "in_domain", "mass", "one_step", "domain_mass")
+
+
+def cross_fitted_runs(bags, w, folds: int, B=None) -> list[BagRun]:
+    """The BagRuns of healthy bags that are also the model's training data, each sample
+    scored by a model that did not fit it: the rows of all bags, in order, are cut into
+    ``folds`` contiguous blocks of (nearly) equal length; block i's residuals come from
+    the model refitted with the same options (:func:`str_dl_estimator.models.refit`) on
+    the other blocks (each unbroken piece of them a segment of its own), run over the
+    whole bag as the estimator would (so a block's first samples see their true past).
+    ARX / OE models only (OfflineError for DL weights)."""
+    if is_dl(w):
+        raise OfflineError("--cross-fit needs an ARX or OE model (train --model arx|oe): "
+                           "DL weights are not refitted on part of the data")
+    if not 2 <= int(folds) <= MAX_CROSS_FIT_FOLDS:
+        raise OfflineError(f"--cross-fit {folds}: expected 2..{MAX_CROSS_FIT_FOLDS} folds")
+    base = run_estimators(bags, w, B)
+    total = sum(r.samples for r in base)
+    if total < 2 * int(folds):
+        raise OfflineError(f"--cross-fit {folds}: {total} samples, too few for {folds} folds")
+    edges = np.linspace(0, total, int(folds) + 1).round().astype(int)
+    offset = np.cumsum([0] + [r.samples for r in base])
+    fields = {f: [np.array(getattr(r, f), copy=True) for r in base] for f in _ROW_FIELDS}
+    for i in range(int(folds)):
+        a, b = edges[i], edges[i + 1]
+        pieces = []
+        for r, o in zip(base, offset):
+            for sa, sb in run_segments(r):      # a segment minus block i: up to 2 pieces
+                for pa, pb in ((sa, min(sb, a - o)), (max(sa, b - o), sb)):
+                    if pb - pa >= 2:
+                        pieces.append(r.X[pa:pb])
+        try:
+            wi = refit(w, pieces)
+        except ValueError as exc:
+            raise OfflineError(f"--cross-fit {folds}: fold {i + 1}: {exc}") from None
+        for j, (r, o) in enumerate(zip(base, offset)):
+            lo, hi = max(a - o, 0), min(b - o, r.samples)
+            if lo >= hi:
+                continue
+            ri = run_estimators([r.bag], wi, B)[0]
+            for f in _ROW_FIELDS:
+                fields[f][j][lo:hi] = getattr(ri, f)[lo:hi]
+    return [dataclasses.replace(r, **{f: fields[f][j] for f in _ROW_FIELDS})
+            for j, r in enumerate(base)]
+
+
 class SeriesView:
     """A single-model SeriesResult seen with the bank's (K, 1, n) / (K, 1) shapes."""
 
@@ -209,6 +256,6 @@ def run_segments(run: BagRun) -> list[tuple[int, int]]:
 
 
 __all__ = ["BagRun", "FAULT_LABELS", "FAULT_NAMES", "MAX_OUT_OF_DOMAIN_FRACTION",
-           "OfflineError", "TABLE_I_ORDER", "TIP_NAMES", "fault_name", "gain_matrix",
-           "load_checked_weights", "run_estimator", "run_estimators", "run_segments",
+           "OfflineError", "TABLE_I_ORDER", "TIP_NAMES", "cross_fitted_runs", "fault_name",
+           "gain_matrix", "load_checked_weights", "run_estimator", "run_estimators", "run_segments",
            "tip_columns"]
