@@ -61,6 +61,15 @@ SPLICE_MARGIN_S = 5.0
 DL_WINDOW_SAMPLES = 1000        # Eq. 5 averaging over the last 10 s of training
 NORM_WINDOW = 120               # norm-error window: 1.2 s at 100 Hz
 PROFILES = "one_step"           # no repeating program: no loop profiles
+SPIKE_M, JUMP_M = 0.003, 0.005  # tracker-glitch census of the training stretch [m]
+CV_FOLDS = 5                    # cross-fitting: blocks of the calibration data
+# OE options tried, each scored by its cross-fitted residual on the training stretch
+# alone (the held-out runs never choose anything)
+OE_GRID = [(p, d, q) for p in (5, 10, 20, 40) for d in (5, 10, 20) for q in (False, True)
+           if (p - 1) * d <= 400]
+# (tag, model kind, cross-fit the calibration of the beta case)
+MODELS = [("dl", "dl", False), ("arx", "arx", False), ("arx+cv", "arx", True),
+          ("oe+cv", "oe", True)]
 
 
 def exe(pkg, name):
@@ -118,23 +127,48 @@ def build_bags(src: pathlib.Path, bags: pathlib.Path) -> dict:
     for i, r in circ.items():
         put(f"c7{i}", ic.select(r, cfg))
     out["_splices"] = splices
+    out["_train_tip"] = beta[200].tip[:s]
     out["_ts"] = cfg.ts
     return out
 
 
-def train_and_calibrate(model, tag, train_bags, cal_bags, work, args):
-    """`train --model MODEL` on train_bags, `calibrate` on cal_bags: (model, thresholds)."""
-    w, th = work / f"{model}_{tag}.npz", work / f"{model}_{tag}.yaml"
+def select_oe(train_bag, ts):
+    """(delays, spacing, quadratic, {option: cross-fitted RMS per axis, m}) of the OE
+    grid on the training bag alone: each option's residual where the model did not fit
+    (CV_FOLDS blocks, :func:`cross_fitted_runs`), the smallest mean RMS over x, y, z."""
+    from str_dl_estimator import oe
+    from str_driver import bagio
+    from str_fault_monitor.offline.runs import cross_fitted_runs
+    X = bagio.read_states(train_bag).X
+    scores = {}
+    for p, d, q in OE_GRID:
+        m = oe.fit_oe([X], ts, p, d, q)
+        e = cross_fitted_runs([train_bag], m, CV_FOLDS)[0].tip_error
+        scores[(p, d, q)] = np.sqrt(np.mean(e ** 2, axis=0))
+    best = min(scores, key=lambda k: float(scores[k].mean()))
+    return (*best, scores)
+
+
+def train_and_calibrate(tag, model, case, train_bags, cal_bags, work, args, cross_fit=False,
+                        oe_options=None):
+    """`train --model MODEL` on train_bags, `calibrate` on cal_bags (``--cross-fit`` when
+    they are the training data): (model, thresholds)."""
+    w, th = work / f"{tag}_{case}.npz", work / f"{tag}_{case}.yaml"
     cmd = [exe("str_dl_estimator", "train"), *map(str, train_bags), "-o", str(w),
            "--model", model]
     if model == "dl":
         n = sum(_samples(b) for b in train_bags)
         cmd += ["--window", f"{max(1, n - DL_WINDOW_SAMPLES + 1)}:{n}"]
-    else:
+    elif model == "arx":
         cmd += ["--arx-delays", str(args.arx_delays), "--arx-spacing", str(args.arx_spacing)]
+    else:
+        p, d, q = oe_options
+        cmd += ["--oe-delays", str(p), "--oe-spacing", str(d)] + (["--oe-quadratic"] if q
+                                                                  else [])
     _check_run(cmd)
     _check_run([exe("str_fault_monitor", "calibrate"), "--weights", str(w), "-o", str(th),
-                "--sequential", PROFILES, "--window", str(NORM_WINDOW), *map(str, cal_bags)])
+                "--sequential", PROFILES, "--window", str(NORM_WINDOW), *map(str, cal_bags)]
+               + (["--cross-fit", str(CV_FOLDS)] if cross_fit else []))
     return w, th
 
 
@@ -196,29 +230,40 @@ def main(argv=None) -> int:
         src = fetch_files(a.repo, work / "csv")
         bags = build_bags(src, work / "bags")
         splices, ts = bags.pop("_splices"), bags.pop("_ts")
+        train_tip = bags.pop("_train_tip")
         beta_cases = ["b200_held", "b300_same", "b400_same", "b300_splice", "b400_splice"]
         rows, sep = [], []
-        for model in ("dl", "arx"):
-            w, th = train_and_calibrate(model, "beta", [bags["b200_train"]],
-                                        [bags["b200_train"]], work, a)
+        oe_beta = select_oe(bags["b200_train"], ts)
+        oe_circle = select_oe(bags["c70"], ts)
+        for tag, model, cv in MODELS:
+            w, th = train_and_calibrate(tag, model, "beta", [bags["b200_train"]],
+                                        [bags["b200_train"]], work, a, cv, oe_beta[:3])
             res = evaluate(w, th, {c: bags[c] for c in beta_cases})
-            wc, thc = train_and_calibrate(model, "circle", [bags["c70"]],
-                                          [bags["c70"], bags["c71"]], work, a)
+            # circle: 7.1 is not training data, so its residuals are out of sample as they are
+            wc, thc = train_and_calibrate(tag, model, "circle", [bags["c70"]],
+                                          [bags["c70"], bags["c71"]], work, a, False,
+                                          oe_circle[:3])
             res.update(evaluate(wc, thc, {"c72": bags["c72"]}))
             names = res["b200_held"][2].names() + ["out_of_domain"]
             for prof in names:
                 cells = [verdict(res[c][1], c, prof) for c in beta_cases + ["c72"]]
-                rows.append((model, prof, cells))
-            sep.append((model, res))
+                rows.append((tag, prof, cells))
+            sep.append((tag, res))
         print(f"trunk-stack, Ts {ts:g} s; splice at {splices[300][0] * ts:.2f} s (300 g, tips "
               f"{splices[300][1] * 1e3:.2f} mm apart) and {splices[400][0] * ts:.2f} s (400 g, "
               f"{splices[400][1] * 1e3:.2f} mm) into the held-out stretch")
         head = ["held 200g", "same 300g", "same 400g", "splice 300g", "splice 400g",
                 "circle 7.2"]
-        print(f"{'model':5s} {'profile':14s} | " + " | ".join(f"{h:>11s}" for h in head)
+        for case, sel in (("beta 200 g training stretch", oe_beta), ("circle 7.0", oe_circle)):
+            p_, d_, q_, scores = sel
+            print(f"OE options chosen on the {case} alone ({CV_FOLDS}-fold cross-fitted "
+                  f"residual RMS, mm x y z): delays {p_}, spacing {d_}"
+                  f"{', quadratic' if q_ else ''}: {_mm(scores[(p_, d_, q_)])} (worst of "
+                  f"{len(scores)}: {_mm(max(scores.values(), key=lambda v: v.mean()))})")
+        print(f"{'model':6s} {'profile':14s} | " + " | ".join(f"{h:>11s}" for h in head)
               + " | all")
         for model, prof, cells in rows:
-            print(f"{model:5s} {prof:14s} | " + " | ".join(f"{t:>11s}" for t, _ in cells)
+            print(f"{model:6s} {prof:14s} | " + " | ".join(f"{t:>11s}" for t, _ in cells)
                   + f" | {'PASS' if all(ok for _, ok in cells) else 'fail'}")
         print("\nseparability on the held-out stretch (tip residual RMS, mm, x y z; payload "
               "effect = RMS of tip(payload) - tip(200 g))")
@@ -231,9 +276,36 @@ def main(argv=None) -> int:
                 eff = (run.tip - t200.tip) * 1e3
                 stats = "  ".join(f"{nm} max {float(np.max(s)):.3g} / "
                                   f"{_thr(th, nm):.3g}" for nm, s in ev.statistics.items())
-                print(f"{model:5s} {c:10s} one_step {_rms(r1)} | estimate {_rms(e)} | "
+                print(f"{model:6s} {c:10s} one_step {_rms(r1)} | estimate {_rms(e)} | "
                       f"payload effect {_rms(eff)} | {stats}")
+        # the OE prediction depends on the inputs only, the same in the three runs: its
+        # residual under a payload is the healthy residual minus the payload effect
+        e200 = dict(sep)["oe+cv"]["b200_held"][0].tip_error
+        print("\nOE input-driven residual: payload effect RMS / healthy held-out residual "
+              "RMS (x y z), and the mean shift (sag) against the healthy residual's mean")
+        for c in ("b300_same", "b400_same"):
+            run = dict(sep)["oe+cv"][c][0]
+            eff = run.tip_error - e200
+            ratio = np.sqrt(np.mean(eff ** 2, axis=0) / np.mean(e200 ** 2, axis=0))
+            print(f"  {c}: ratio {' '.join(f'{v:.2f}' for v in ratio)} | mean shift mm "
+                  f"{_mm(eff.mean(axis=0))} | healthy residual mean mm {_mm(e200.mean(axis=0))}")
+        tip = train_tip
+        step = np.linalg.norm(np.diff(tip, axis=0), axis=1)
+        prev, nxt = (np.linalg.norm(tip[1:-1] - tip[j], axis=1) for j in (slice(0, -2),
+                                                                          slice(2, None)))
+        across = np.linalg.norm(tip[2:] - tip[:-2], axis=1)
+        spikes = int(np.count_nonzero((prev > SPIKE_M) & (nxt > SPIKE_M)
+                                      & (across < 0.5 * np.minimum(prev, nxt))))
+        print(f"\ntracker glitches on the training stretch (the only data they are judged "
+              f"on): {spikes} single-frame spikes (a frame > {SPIKE_M * 1e3:g} mm from both "
+              f"neighbours that agree within half that); {int(np.count_nonzero(step > JUMP_M))} "
+              f"frame-to-frame steps > {JUMP_M * 1e3:g} mm (largest {step.max() * 1e3:.1f} mm), "
+              f"after which the tip goes on")
     return 0
+
+
+def _mm(v) -> str:
+    return " ".join(f"{x * 1e3:.2f}" for x in v)
 
 
 def _rms(e) -> str:
