@@ -1,4 +1,4 @@
-"""Validation on a real trunk: StanfordASL/trunk-stack's DC-motor logs, DL beside ARX.
+"""Validation on a real trunk: StanfordASL/trunk-stack's DC-motor logs, DL beside ARX and OE.
 
     python bench/trunk_stack.py --repo PATH [--out DIR] [--arx-delays 3 --arx-spacing 1]
 
@@ -12,9 +12,11 @@ history renamed control_inputs_controlled_14 to it).
 
 Everything goes through `import` (config/import_trunk_stack.yaml: Ts 0.01 s, tip = disk
 3, u = the authors' net bending vector of the six PercentOutput levels), then `train`
-(``--model dl`` and ``--model arx``) and `calibrate` as a user runs them, then the
-offline evaluation (the monitor's detector over each bag). Nothing is tuned on the
-held-out runs: the options below are fixed before looking at them.
+(``--model dl``, ``arx`` and ``oe``) and `calibrate` as a user runs them (``--cross-fit``
+for the ``+cv`` rows: the beta case calibrates on the training stretch itself), then
+the offline evaluation (the monitor's detector over each bag). Nothing is tuned on the
+held-out runs: the options below are fixed before looking at them, and the OE options
+are chosen by their cross-fitted residual on the training data alone (``select_oe``).
 
 Cases (the first 60 % of the 200 g run trains; calibration on that 200 g stretch only):
 
@@ -29,7 +31,8 @@ Cases (the first 60 % of the 200 g run trains; calibration on that 200 g stretch
 Printed: per model and profile the outcome of every case, then the separability: the tip
 residuals' RMS on the held-out 200 g stretch against the same stretch under 300 / 400 g,
 the payload's effect on the tip itself, and each sequential statistic's maximum against
-its threshold.
+its threshold; for OE the payload effect against its healthy residual, and the
+training stretch's census of tracker glitches (the outlier rule is decided on it).
 """
 
 from __future__ import annotations
