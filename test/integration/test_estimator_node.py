@@ -259,15 +259,19 @@ def test_four_d_weights_refused_at_start(launch, tmp_path):
     assert len(lines) == 1 and '5-D' in lines[0], p.output()
 
 
-def test_arx_model_file_chooses_the_arx_estimator(launch, ros_node, tmp_path, val):
-    """A `train --model arx` file: the node's estimates and one-step errors are the ARX
+@pytest.mark.parametrize('kind,options,described', [
+    ('arx', [], 'ARX model, 3 delays'),
+    ('oe', ['--oe-delays', '6', '--oe-spacing', '2'], 'OE (input-driven) model, 6 input delays')])
+def test_arx_or_oe_model_file_chooses_its_estimator(launch, ros_node, tmp_path, val, kind,
+                                                      options, described):
+    """A `train --model arx|oe` file: the node's estimates and one-step errors are that
     model's (its series face offline), restarted after a gap like the DL estimator."""
     from str_dl_estimator.models import load_model, make_estimator
 
-    model = tmp_path / 'arx.npz'
+    model = tmp_path / f'{kind}.npz'
     r = subprocess.run([str(executable('str_dl_estimator', 'train')),
                         str(ROOT / 'bags' / 'healthy_train'), '-o', str(model), '--model',
-                        'arx'], capture_output=True, text=True, timeout=120)
+                        kind, *options], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     est = launch('str_dl_estimator', 'estimator', params={'weights': str(model),
                                                           'stale_periods': 10000})
@@ -285,4 +289,4 @@ def test_arx_model_file_chooses_the_arx_estimator(launch, ros_node, tmp_path, va
                                    rtol=0, atol=1e-9)
         assert [m.one_step_valid for m in msgs] == [False] + [True] * (len(msgs) - 1)
         assert all(m.in_domain and m.domain_mass == 1.0 for m in msgs)
-    assert 'ARX model, 3 delays' in est.output()
+    assert described in est.output()
