@@ -31,14 +31,21 @@ def test_read_states_refuses_out_of_bound_tip_naming_bag_field_step(tmp_path):
 
 
 @pytest.mark.parametrize('where', [(5, 6), (599, 0), (0, 599)])
-def test_read_states_refuses_duplicate_steps(tmp_path, where):
+def test_read_states_keeps_duplicate_steps_in_arrival_order(tmp_path, where, capfd):
+    """A repeated step is a break of the segment rule, as live: kept where it was
+    logged, never sorted away or refused; the bag is noted once with its breaks."""
     s = bagio.read_states(VAL)
     step = s.step.copy()
     step[where[0]] = step[where[1]]                 # in the middle, last, first
     bag = tmp_path / 'dup'
     bagio.write_run(bag, step, s.stamp, s.X[:, :2], s.X[:, 2:], np.zeros(s.n, int))
-    with pytest.raises(bagio.BagError, match='duplicate step numbers'):
-        bagio.read_states(bag)
+    capfd.readouterr()
+    for read in (lambda: bagio.read_states(bag), lambda: bagio.read_run(bag).states):
+        got = read()
+        assert np.array_equal(got.step, step) and np.array_equal(got.X, s.X)
+    err = capfd.readouterr().err.splitlines()
+    notes = [ln for ln in err if 'not in order' in ln]
+    assert len(notes) == 1 and str(bag) in notes[0] and '1 break(s)' in notes[0], err
 
 
 def _rewrite(src, dst, mutate):

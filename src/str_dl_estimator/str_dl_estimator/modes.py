@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 from str_driver.nesting import NestingError, check_json_nesting
+from str_driver.segments import first_row_from
 
 from . import learning
 from .lattice import Lattice
@@ -77,10 +78,10 @@ def post_onset_start(steps, onset_step: int | None, from_step: int | None, where
         raise ModeBankError(f"{where}: no fault onset on str/fault_injection; pass "
                             f"--from-step K to say where the mode starts")
     steps = np.asarray(steps)
-    i = int(np.searchsorted(steps, start))
-    if i >= steps.size:
+    i = first_row_from(steps, start)         # rows in arrival order, as read
+    if i is None:
         raise ModeBankError(f"{where}: the mode start step {start} is after the last "
-                            f"sample (step {int(steps[-1])})")
+                            f"sample (step {int(steps.max())})")
     return i
 
 

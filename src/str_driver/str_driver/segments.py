@@ -45,6 +45,21 @@ def segments(steps) -> list[tuple[int, int]]:
     return [(bounds[i], bounds[i + 1]) for i in range(len(bounds) - 1)]
 
 
+def new_runs(steps) -> int:
+    """How many rows of ``steps`` (n,) in arrival order start a segment because their step
+    did not advance (went backwards or repeated: :func:`break_kind` 'new_run')."""
+    s = np.asarray(steps, dtype=np.int64).reshape(-1)
+    return int(np.count_nonzero(np.diff(s) <= 0)) if s.size > 1 else 0
+
+
+def first_row_from(steps, step: int) -> int | None:
+    """First row, in arrival order, of ``steps`` (n,) whose step is >= ``step``; None when
+    there is none.  For steps in order this is ``np.searchsorted(steps, step)``."""
+    s = np.asarray(steps, dtype=np.int64).reshape(-1)
+    hit = np.flatnonzero(s >= step)
+    return int(hit[0]) if hit.size else None
+
+
 def segment_starts(steps) -> np.ndarray:
     """(n,) row index of the first row of each row's segment."""
     s = np.asarray(steps, dtype=np.int64).reshape(-1)

@@ -19,8 +19,12 @@ Invariants:
 - Every problem is a one-line :class:`BagError` naming the bag: no such bag, not a bag,
   corrupt data, a payload that does not deserialize (topic and message index), a topic of
   the wrong type, no messages on the topic, states out of the stated bounds
-  (:mod:`str_driver.limits`, unless ``allow_nan``), duplicate step numbers.
-- States come sorted by step (stable); injections sorted by step.
+  (:mod:`str_driver.limits`, unless ``allow_nan``).
+- States come in arrival order, the order they were logged (log time; equal log times
+  in file order, as rosbags gives them), never sorted by step: the segment rule
+  (:mod:`str_driver.segments`) sees them in the order the live nodes did, so a step that
+  goes backwards or repeats is a break offline as it is live; such a bag is noted once
+  per process on stderr with the number of breaks it makes.  Injections sorted by step.
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from ..limits import bad_state_rows, first_bad_state
+from ..segments import new_runs
 from ..topics import T_FAULT_INJECTION, T_TRUNK_STATE, TOPIC_FAULT_INJECTION, TOPIC_STATE
 from . import chunks, mcapscan
 from .common import BagError, BagMessage, norm_topic, one_line, require_regular_file, stamp_ns
@@ -296,15 +301,18 @@ class StateSeries:
         return len(self.step)
 
     def sample_period(self) -> float:
-        """Median stamp difference per step, seconds."""
-        if self.n < 2:
-            raise BagError(f'{self.path}: fewer than 2 samples on {TOPIC_STATE}; '
-                           'cannot tell the sample period')
-        dt = np.diff(self.stamp) / np.maximum(np.diff(self.step.astype(np.int64)), 1)
-        return float(np.median(dt))
+        """Median stamp difference per step over the pairs of rows whose step advances,
+        seconds (a step that goes backwards or repeats says nothing about the period)."""
+        d = np.diff(self.step.astype(np.int64))
+        fwd = d > 0
+        if self.n < 2 or not fwd.any():
+            raise BagError(f'{self.path}: fewer than 2 samples on {TOPIC_STATE} in step '
+                           'order; cannot tell the sample period')
+        return float(np.median(np.diff(self.stamp)[fwd] / d[fwd]))
 
     def gaps(self) -> list[tuple[int, int]]:
-        """[(last step before the gap, first step after)] where steps are not consecutive."""
+        """[(last step before, first step after)] at every break of the segment rule
+        between rows (a gap, or a step that goes backwards or repeats)."""
         d = np.diff(self.step.astype(np.int64))
         return [(int(self.step[i]), int(self.step[i + 1])) for i in np.nonzero(d != 1)[0]]
 
@@ -313,10 +321,11 @@ def read_states(path: str | os.PathLike, topic: str = TOPIC_STATE,
                 allow_nan: bool = False) -> StateSeries:
     """Read the TrunkState samples of a bag; a clear BagError when they are missing or bad."""
     topic = norm_topic(topic)
-    cols = _decode_states(path, topic, read_messages(path, [topic]))
+    msgs = list(read_messages(path, [topic]))
+    cols = _decode_states(path, topic, msgs)
     if not cols[0].size:
         _no_states(path, topic)
-    return _state_series(path, topic, *cols, allow_nan)
+    return _state_series(path, topic, *cols, allow_nan, _log_times(msgs))
 
 
 def _check_state_type(path, topic: str, m) -> None:
@@ -345,9 +354,31 @@ def _decode_states(path, topic: str, msgs) -> tuple:
             np.asarray(rows, dtype=np.float64), frame)
 
 
+def _log_times(msgs) -> np.ndarray:
+    """(n,) int64 log times of a list of BagMessages and MessageBlocks, in list order."""
+    parts, single = [], []
+    for m in msgs:
+        if isinstance(m, mcapscan.MessageBlock):
+            if single:
+                parts.append(np.asarray(single, dtype=np.int64))
+                single = []
+            parts.append(m.log_time_ns.astype(np.int64))
+        else:
+            single.append(m.log_time_ns)
+    if single:
+        parts.append(np.asarray(single, dtype=np.int64))
+    return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
+
+
 def _state_series(path, topic: str, step: np.ndarray, stamps: np.ndarray, X: np.ndarray,
-                  frame: str, allow_nan: bool) -> StateSeries:
-    """The checks and the ordering of read_states on decoded columns."""
+                  frame: str, allow_nan: bool, log_ns: np.ndarray) -> StateSeries:
+    """The ordering and the checks of read_states on decoded columns (rows in the order
+    read, log_ns (n,) their log times)."""
+    if log_ns.size > 1 and np.any(np.diff(log_ns) < 0):
+        # rosbags gives log-time order, the fast and tolerant scans file order: both
+        # become the order logged (a stable sort keeps file order for equal log times)
+        order = np.argsort(log_ns, kind='stable')
+        step, X, stamps = step[order], X[order], stamps[order]
     if not allow_nan:
         # limits.py: finite, |u| <= U_BOUND_STEPS, tip inside the workspace box
         bad = first_bad_state(X)
@@ -355,11 +386,24 @@ def _state_series(path, topic: str, step: np.ndarray, stamps: np.ndarray, X: np.
             n_bad = int(bad_state_rows(X).sum())
             raise BagError(f'{path}: {topic} step {int(step[bad[0]])}: {bad[1]} '
                            f'({n_bad} such sample(s))')
-    order = np.argsort(step, kind='stable')
-    step, X, stamp = step[order], X[order], stamps[order]
-    if step.size > 1 and np.any(step[1:] == step[:-1]):      # sorted: equal neighbours
-        raise BagError(f'{path}: duplicate step numbers on {topic}')
-    return StateSeries(str(path), step, stamp, X, frame)
+    _note_out_of_order(path, topic, step)
+    return StateSeries(str(path), step, stamps, X, frame)
+
+
+_NOTED_ORDER: set[str] = set()
+
+
+def _note_out_of_order(path, topic: str, step: np.ndarray) -> None:
+    """Tell the user once per bag (one line on stderr) that its steps go backwards or
+    repeat somewhere and how many breaks of the segment rule that makes."""
+    k = new_runs(step)
+    if not k or str(path) in _NOTED_ORDER:
+        return
+    _NOTED_ORDER.add(str(path))
+    print(f'note: {path}: {topic} steps are not in order ({k} step(s) going backwards or '
+          f'repeating): read in the order logged, that makes {k} break(s) of the run '
+          f'segments, where the estimator and the monitor restart as the live nodes do',
+          file=sys.stderr, flush=True)
 
 
 @dataclasses.dataclass
@@ -462,5 +506,5 @@ def read_run(path: str | os.PathLike, topic: str = TOPIC_STATE,
                                          else m.data for m in states])
     if cols is None:
         cols = _decode_states(path, topic, mcapscan.expand(states))
-    series = _state_series(path, topic, *cols, allow_nan)
+    series = _state_series(path, topic, *cols, allow_nan, _log_times(states))
     return RunData(series, _injections(path, mcapscan.expand(inj_msgs)))

@@ -262,7 +262,7 @@ def _body(argv) -> int:
                              f"monitor to judge; 'no false alarm' on it means little\n")
         if r.faulty and r.onset_index is None:
             sys.stderr.write(f"{PROG}: warning: {r.bag}: fault onset at step {r.onset_step}, "
-                             f"after its last step {int(r.steps[-1])}: every detection in it "
+                             f"after its last step {int(r.steps.max())}: every detection in it "
                              f"is before the onset (a false alarm)\n")
         if r.faulty and r.fault_kind not in FAULT_NAMES:
             sys.stderr.write(f"{PROG}: warning: {r.bag}: fault kind {r.fault_kind} is none of "

@@ -6,7 +6,7 @@ A run is one recording (one bag); its rows are the TrunkState samples, row k = s
 estimator restarts at every break of the steps, as the node does.  The fault onset is the
 first ``str/fault_injection`` message with a fault != NONE
 (:func:`str_driver.bagio.fault_onset`); ``onset_step`` is its step number, ``onset_index``
-the first row whose step is >= it (None when the run ends before).
+the first row (in arrival order) whose step is >= it (None when there is none).
 
 Pure numpy (no rclpy): bags are read with rosbags through :mod:`str_driver.bagio`.
 """
@@ -21,7 +21,7 @@ import numpy as np
 from str_dl_estimator.estimator import EstimatorBank
 from str_dl_estimator.weights import DLWeights, as_gain_matrix, load_weights
 from str_driver import bagio
-from str_driver.segments import segments
+from str_driver.segments import first_row_from, segments
 from str_driver.simulator import FAULT_NAMES as SIM_FAULT_NAMES
 
 from ..core.calibration import PAPER_FAULT_LABELS
@@ -126,11 +126,8 @@ class BagRun:
                     u=self.u, tip=self.tip, domain_mass=self.domain_mass)
 
     def index_of(self, step: int | None) -> int | None:
-        """First row whose step is >= step (None when the run ends before)."""
-        if step is None:
-            return None
-        i = int(np.searchsorted(self.steps, step))
-        return i if i < self.samples else None
+        """First row, in arrival order, whose step is >= step (None when there is none)."""
+        return None if step is None else first_row_from(self.steps, step)
 
     @property
     def onset_index(self) -> int | None:
