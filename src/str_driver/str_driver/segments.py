@@ -8,6 +8,11 @@ estimator, the norm-error window, the loop references, the sequential statistics
 over at a segment's first sample; a fault's state machine does not (a fault is not
 forgotten because samples were lost).
 
+A repeated step is a break like a backward one, although it may be the same sample
+delivered twice: a node cannot tell that from a new run starting at that step, and a
+restart never feeds a sample out of time (the recursion needs x[k-1] just before x[k]);
+it costs what a gap costs, the norm-error window filling again.
+
 The rule is written once, here, in a streaming and a vectorised face; the estimator
 node, the detector, the isolator and every offline reader use it.  Samples are taken in
 arrival order: a reader must not sort them before the rule sees them.
