@@ -257,3 +257,47 @@ def test_four_d_weights_refused_at_start(launch, tmp_path):
     assert p.wait(20) == 2, p.output()
     lines = [ln for ln in p.output().splitlines() if 'error' in ln.lower()]
     assert len(lines) == 1 and '5-D' in lines[0], p.output()
+
+
+def test_out_of_order_stretch_matches_the_offline_reading_of_its_bag(
+        launch, ros_node, weights_file, val, tmp_path):
+    """Steps out of order over DDS: a swapped pair, a sample delivered twice, a lost
+    stretch that comes late (backwards), a restart from an earlier step.  What the node
+    publishes equals the offline reading (bagio.read_run -> run_estimator, what evaluate,
+    calibrate and train read) of a bag of the same order, row by row: the estimator
+    restarts at the same rows offline as live."""
+    from str_dl_estimator.weights import load_weights
+    from str_driver import bagio
+    from str_driver.segments import segments
+    from str_fault_monitor.offline.runs import run_estimator
+
+    order = [*range(0, 40), 41, 40, *range(42, 70), 69, *range(70, 90), *range(100, 120),
+             *range(90, 100), *range(60, 80), *range(120, 140)]
+    est = launch('str_dl_estimator', 'estimator', params={'weights': str(weights_file),
+                                                          'stale_periods': 10000})
+    h = Harness(ros_node)
+    h.connect(est)
+    h.publish(val, order)
+    got = h.wait_for(len(order), est)
+    assert [m.step for m in got] == [int(val.step[k]) for k in order]
+
+    bag = tmp_path / 'same_order'                # as the recorder logs it: time of arrival
+    with bagio.BagWriter(bag) as w:
+        w.add_topic(bagio.TOPIC_STATE, bagio.T_TRUNK_STATE)
+        for i, k in enumerate(order):
+            x = val.X[k]
+            t = int(round(val.stamp[k] * 1e9))
+            w.write(bagio.TOPIC_STATE, 10**9 + i * 120_000_000,
+                    bagio.make_trunk_state(t, int(val.step[k]), x[0], x[1], x[2:]))
+    run = run_estimator(bag, load_weights(weights_file))
+    assert run.steps.tolist() == [m.step for m in got]
+    starts = [a for a, _ in segments(run.steps)]
+    # first; the swap: a gap, back, a gap; the repeat; the late stretch: a gap, back; the
+    # restart from step 60; the gap after it
+    assert [int(run.steps[a]) for a in starts] == [0, 41, 40, 42, 69, 100, 90, 60, 120]
+    assert [i for i, m in enumerate(got) if not m.one_step_valid] == starts
+    np.testing.assert_allclose([m.estimate for m in got], run.estimate, rtol=0, atol=1e-9)
+    np.testing.assert_allclose([m.error for m in got], run.error, rtol=0, atol=1e-9)
+    assert [m.in_domain for m in got] == run.in_domain.tolist()
+    np.testing.assert_allclose([m.one_step_error for m in got], run.one_step, rtol=0,
+                               atol=1e-9)
