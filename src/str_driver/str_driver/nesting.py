@@ -11,6 +11,9 @@ far above that and far below the interpreter's recursion limit.
 - ``DepthLimitedYamlMixin``: for a ``yaml.SafeLoader`` subclass; counts the composer's
   depth and raises ``NestingError`` at MAX_NESTING + 1, before going deeper (node depth
   covers block and flow collections alike).
+- ``check_yaml_nesting(text)``: the same bound on a whole YAML text from its parser events
+  (libyaml's parser when PyYAML has it: a loop, no recursion, and no Python composer),
+  for a file another library parses afterwards (a bag's metadata.yaml, read by rosbags).
 """
 
 from __future__ import annotations
@@ -64,3 +67,24 @@ class DepthLimitedYamlMixin:
             return super().compose_node(parent, index)
         finally:
             self._nesting -= 1
+
+
+def check_yaml_nesting(text: str, limit: int = MAX_NESTING) -> None:
+    """NestingError naming the line when the YAML text nests deeper than limit (block
+    and flow collections alike).  A text that does not parse is not judged here: the
+    parser that reads it afterwards words that error."""
+    import yaml
+
+    loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+    depth = 0
+    try:
+        for ev in yaml.parse(text, Loader=loader):
+            if isinstance(ev, (yaml.MappingStartEvent, yaml.SequenceStartEvent)):
+                depth += 1
+                if depth > limit:
+                    raise NestingError(f"nested more than {limit} levels deep at line "
+                                       f"{ev.start_mark.line + 1} (limit {limit})")
+            elif isinstance(ev, (yaml.MappingEndEvent, yaml.SequenceEndEvent)):
+                depth -= 1
+    except yaml.YAMLError:
+        return

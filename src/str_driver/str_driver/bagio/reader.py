@@ -40,6 +40,7 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from ..limits import bad_state_rows, first_bad_state
+from ..nesting import NestingError, check_yaml_nesting
 from ..segments import new_runs
 from ..topics import T_FAULT_INJECTION, T_TRUNK_STATE, TOPIC_FAULT_INJECTION, TOPIC_STATE
 from . import chunks, mcapscan
@@ -83,6 +84,7 @@ def bag_files(path: pathlib.Path) -> list[pathlib.Path]:
             require_regular_file(f)
         return files
     require_regular_file(meta)
+    check_metadata(meta)
     names = _metadata_file_names(meta)
     if names is None:
         return []
@@ -97,6 +99,39 @@ def bag_files(path: pathlib.Path) -> list[pathlib.Path]:
             require_regular_file(f)
         files.append(f)
     return files
+
+
+def check_metadata(meta: pathlib.Path) -> None:
+    """BagError naming ``meta`` and the line when the metadata.yaml nests deeper than
+    :data:`str_driver.nesting.MAX_NESTING` levels (rosbag2 writes 8: the YAML parsers
+    recurse once per level and would end in RecursionError), or when it asks for
+    rosbag2's file or message compression (:mod:`.chunks` bounds MCAP's own chunk
+    compression only; rosbag2's is refused, never decompressed).  A metadata.yaml that
+    does not parse is left to rosbags, which words that error."""
+    try:
+        text = meta.read_text()
+        check_yaml_nesting(text)
+    except NestingError as exc:
+        raise BagError(f'{meta}: {exc}; not a rosbag2 metadata.yaml') from None
+    except (OSError, UnicodeDecodeError):
+        return
+    names = mcapscan.plain_metadata_files(text)     # the writers' layout: uncompressed
+    if names is not None:
+        return
+    try:
+        import yaml
+        loader = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
+        info = yaml.load(text, Loader=loader)['rosbag2_bagfile_information']
+        mode, fmt = (str(info.get(k) or '').strip() for k in ('compression_mode',
+                                                             'compression_format'))
+    except Exception:  # noqa: BLE001 - rosbags reports a bad metadata.yaml
+        return
+    if mode.lower() not in ('', 'none') or fmt.lower() not in ('', 'none'):
+        raise BagError(f'{meta}: rosbag2 compression (compression_mode {mode or "none"!s}, '
+                       f'compression_format {fmt or "none"!s}) is not supported: bags are read '
+                       f'without rosbag2 compression (MCAP chunk compression, zstd or lz4, '
+                       f'is read within the chunk bounds); convert it to an uncompressed '
+                       f'bag first (ros2 bag convert)')
 
 
 def _metadata_file_names(meta: pathlib.Path) -> list[str] | None:
