@@ -29,7 +29,8 @@ pytestmark = pytest.mark.integration
 NS = '/lv'
 # foxglove-sdk (>= 0.x, and foxglove_bridge >= 3) speaks the Foxglove WebSocket protocol
 # under the subprotocol name foxglove.sdk.v1 (the same messages as foxglove.websocket.v1,
-# which it no longer accepts); the Foxglove app offers both, and so does this client.
+# which the SDK alone refuses; the live view's front accepts it); the Foxglove app
+# offers both, and so does this client.
 SUBPROTOCOLS = ['foxglove.sdk.v1', 'foxglove.websocket.v1']
 
 
@@ -140,6 +141,36 @@ def test_websocket_client_receives_and_decodes_norm_error(launch, ros_node):
         assert list(msg.threshold) == list(ref.threshold)
         assert list(msg.exceeded) == list(ref.exceeded)
         assert msg.profile == ref.profile
+    assert lv.alive()
+
+
+@pytest.mark.parametrize('offer', [['foxglove.sdk.v1'], ['foxglove.websocket.v1'],
+                                   ['foxglove.websocket.v1', 'foxglove.sdk.v1']])
+def test_either_subprotocol_name_gets_the_channel_advertisements(launch, offer):
+    """A client offering only foxglove.websocket.v1 (older Foxglove, Lichtblick) is served
+    like one offering foxglove.sdk.v1: the handshake names the subprotocol it offered
+    (foxglove.sdk.v1 when it offers both), then serverInfo and all seven channels come;
+    a client offering neither name is refused with HTTP 400, as the SDK refuses it."""
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    from str_fault_monitor.nodes.live_topics import LIVE_TOPICS
+
+    lv = launch('str_fault_monitor', 'live_view', params={'port': 0},
+                ros_args=['-r', f'__ns:={NS}'])
+    port = _port(lv)
+    with connect(f'ws://127.0.0.1:{port}', subprotocols=offer, open_timeout=10) as ws:
+        assert ws.subprotocol == ('foxglove.sdk.v1' if 'foxglove.sdk.v1' in offer
+                                  else 'foxglove.websocket.v1')
+        assert 'name' in _recv_json(ws, 'serverInfo')
+        topics = set()
+        end = time.monotonic() + 10
+        while len(topics) < len(LIVE_TOPICS) and time.monotonic() < end:
+            topics |= {ch['topic'] for ch in _recv_json(ws, 'advertise')['channels']}
+    assert topics == {(t if t.startswith('/') else f'{NS}/{t}') for t, _ in LIVE_TOPICS}
+    with pytest.raises(InvalidStatus) as e:
+        connect(f'ws://127.0.0.1:{port}', subprotocols=['other.v1'], open_timeout=10)
+    assert e.value.response.status_code == 400
     assert lv.alive()
 
 

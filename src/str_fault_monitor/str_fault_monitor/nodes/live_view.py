@@ -6,7 +6,10 @@ str/estimate, str/norm_error, str/statistics, str/fault, str/fault_injection and
 topic name with `ros2msg` schema and `cdr` encoding, as a rosbag2 MCAP bag and
 foxglove_bridge present them, so one layout (share/str_fault_monitor/config/
 foxglove_layout.json) shows a bag, this view and foxglove_bridge alike. Binds to
-127.0.0.1:8765 by default (parameters `host`, `port`; port 0 picks a free port). The last
+127.0.0.1:8765 by default (parameters `host`, `port`; port 0 picks a free port), for
+clients of either subprotocol name, foxglove.sdk.v1 or foxglove.websocket.v1 (the SDK
+server listens on a loopback port behind a front that renames the older one:
+ws_subprotocols). The last
 messages of the latched topics (str/fault, str/fault_injection) are sent to each Foxglove
 client when it subscribes, as TRANSIENT_LOCAL does for ROS subscribers.
 
@@ -30,6 +33,7 @@ from str_driver.topics import TOPIC_DIAGNOSTICS
 
 from .live_topics import (LATCHED_TOPICS, LIVE_TOPICS, MESSAGE_ENCODING, SCHEMA_ENCODING,
                           ros2msg_schema)
+from .ws_subprotocols import SUBPROTOCOLS, SubprotocolFront
 
 # A viewer must never hold the graph back: KEEP_LAST (a reliable writer never blocks on a
 # KEEP_LAST reader), RELIABLE so that it matches every publisher of the graph.
@@ -108,16 +112,26 @@ class LiveViewNode(Node):
                 self.latched.add(channel)
             self.create_subscription(cls, topic, self._forward(topic, channel), qos, raw=True)
         try:
-            self.server = foxglove.start_server(name=f'str live view {self.get_namespace()}',
-                                                host=host, port=port, context=self.fox_context,
-                                                server_listener=self.latched)
-        except Exception as exc:  # the SDK raises its own error types (e.g. port in use)
+            # the user's address is the front's (both subprotocol names, ws_subprotocols);
+            # the SDK server itself listens on a free loopback port behind it
+            self.front = SubprotocolFront(host, port)
+        except OSError as exc:
             raise RuntimeError(f'cannot serve Foxglove WebSocket on {host}:{port}: {exc}') \
                 from exc
+        try:
+            self.server = foxglove.start_server(name=f'str live view {self.get_namespace()}',
+                                                host='127.0.0.1', port=0,
+                                                context=self.fox_context,
+                                                server_listener=self.latched)
+        except Exception as exc:  # the SDK raises its own error types
+            self.front.close()
+            raise RuntimeError(f'cannot start the Foxglove WebSocket server: {exc}') from exc
+        self.front.serve(self.server.port)
         topics = ', '.join(c.topic() for c in self.channels.values())
         self.get_logger().info(
-            f'serving {len(self.channels)} topics ({topics}) on ws://{host}:{self.server.port} '
-            '(Foxglove: Open connection -> Foxglove WebSocket; layout '
+            f'serving {len(self.channels)} topics ({topics}) on ws://{host}:{self.front.port} '
+            f'(subprotocol {" or ".join(SUBPROTOCOLS)}; Foxglove: Open connection -> '
+            'Foxglove WebSocket; layout '
             'share/str_fault_monitor/config/foxglove_layout.json)')
 
     def _forward(self, topic: str, channel):
@@ -132,6 +146,10 @@ class LiveViewNode(Node):
 
     def close(self):
         # no logging here: after Ctrl-C the context (and so /rosout) is already shut down
+        front = getattr(self, 'front', None)
+        if front is not None:
+            front.close()
+            self.front = None
         server = getattr(self, 'server', None)
         if server is not None:
             server.stop()
