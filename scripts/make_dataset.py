@@ -31,6 +31,10 @@ TRAIN_SEED = 1
 VAL_SEED0 = 100        # healthy_val_NN: seed 100 + NN
 FAULT_SEED0 = {'weight': 200, 'band': 300, 'tie': 400, 'motor': 500}  # + trial N
 ONSET = 360
+# The committed bags start at the epoch (stamp = step x 0.12 s), as they were written:
+# their stamps are kept so every result on them stays what it is (docs/hardening.md,
+# known limits); `simulate` alone starts a run at its stated SIM_START_TIME.
+COMMITTED_START = 0
 STATE_ULPS = 64        # tolerance of a bag that is not byte-identical (see the docstring)
 
 
@@ -45,7 +49,8 @@ class Recipe:
 
     def argv(self) -> list[str]:
         """The `simulate` command line (without -o) that writes this bag."""
-        out = ['--seed', str(self.seed), '--loops', str(self.loops)]
+        out = ['--seed', str(self.seed), '--loops', str(self.loops),
+               '--start-time', str(COMMITTED_START)]
         if self.fault != 'none':
             out += ['--fault', self.fault, '--onset', str(self.onset)]
         return out
@@ -90,7 +95,7 @@ def main(argv=None) -> int:
         return 0
     with tempfile.TemporaryDirectory() as tmp:
         names = generate(pathlib.Path(tmp))
-        bad, close = [], []
+        bad, close, relabelled = [], [], []
         for n in names:
             same = True
             for f in ('metadata.yaml', f'{n}.mcap'):
@@ -101,17 +106,22 @@ def main(argv=None) -> int:
             if same:
                 continue
             why = _decoded_difference(out / n, pathlib.Path(tmp) / n)
-            if why is None:
+            if why is None and _same_data(out / n, pathlib.Path(tmp) / n):
+                relabelled.append(n)
+            elif why is None:
                 close.append(n)
             else:
                 bad.append(f'{n} ({why})')
         if bad:
             print('differs from the committed dataset: ' + ', '.join(bad), file=sys.stderr)
             return 1
-        if close:
-            print(f'{len(names)} bags reproduced: {len(names) - len(close)} bit for bit, '
-                  f'{len(close)} to the last bits of the states (this CPU\'s vectorised math; '
-                  f'steps, stamps and faults exact)')
+        exact = len(names) - len(close) - len(relabelled)
+        if close or relabelled:
+            print(f'{len(names)} bags reproduced: {exact} bit for bit'
+                  + (f', {len(relabelled)} with the same data bit for bit and other bag '
+                     f'metadata (the writer now says ros_distro: jazzy)' if relabelled else '')
+                  + (f', {len(close)} to the last bits of the states (this CPU\'s vectorised '
+                     f'math; steps, stamps and faults exact)' if close else ''))
         else:
             print(f'{len(names)} bags reproduced bit for bit')
     return 0
@@ -142,6 +152,15 @@ def _decoded_difference(committed: pathlib.Path, fresh: pathlib.Path):
     if not dev <= tol:
         return f'states differ by up to {dev:.3g} (> {tol:.3g})'
     return None
+
+
+def _same_data(committed: pathlib.Path, fresh: pathlib.Path) -> bool:
+    """True when the two bags hold every message with the same topic, log time and
+    payload, bit for bit (they may differ in their metadata only)."""
+    from str_driver import bagio
+    a, b = bagio.read_messages(committed), bagio.read_messages(fresh)
+    return [(m.topic, m.log_time_ns, m.data) for m in a] == \
+        [(m.topic, m.log_time_ns, m.data) for m in b]
 
 
 if __name__ == '__main__':

@@ -1,5 +1,5 @@
 """Nesting depth of YAML / JSON documents, bounded before a recursive parser sees them
-(pure, standard library only).
+(pure; check_yaml_nesting reads PyYAML's parser events).
 
 The Python YAML composer and the json decoder recurse once per nesting level, so a
 document nested a few hundred levels deep ends in RecursionError.  Every file the project

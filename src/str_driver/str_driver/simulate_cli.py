@@ -17,6 +17,14 @@ from . import bagio, simulator
 from .bagio.common import one_line
 
 
+# The stated start of a simulated recording (its first stamp and log time): a real date,
+# so a viewer shows the run where a recording of that day would be, not at 1970.
+SIM_START_TIME = 1_735_689_600.0
+SIM_START_TEXT = '2025-01-01T00:00:00Z'
+# builtin_interfaces/Time.sec is an int32: the last stamp must stay below 2**31 s
+MAX_STAMP_S = 2**31 - 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog='simulate', description=__doc__.split('\n\n')[0])
     p.add_argument('-o', '--output', required=True, help='bag folder to create')
@@ -31,6 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--noise', type=float, default=2e-4, help='tracker noise std, m')
     p.add_argument('--ts', type=float, default=0.12, help='sample period, s')
     p.add_argument('--amplitude', type=int, default=19, help='peak steps per sample')
+    p.add_argument('--start-time', type=float, default=SIM_START_TIME,
+                   help='stamp of the first sample, seconds since the epoch (default '
+                        f'{SIM_START_TIME:.0f} = {SIM_START_TEXT})')
     return p
 
 
@@ -53,10 +64,17 @@ def _write_bag(args) -> str:
         raise ValueError(f'--noise {args.noise}: expected a std in [0, 0.01] m')
     if not 1 <= args.amplitude <= 200:
         raise ValueError(f'--amplitude {args.amplitude}: expected 1..200 steps per sample')
+    duration = args.loops * 120 * args.ts
+    if not (math.isfinite(args.start_time) and 0.0 <= args.start_time
+            and args.start_time + duration <= MAX_STAMP_S):
+        raise ValueError(f'--start-time {args.start_time}: expected seconds since the epoch '
+                         f'in [0, {MAX_STAMP_S - duration:.0f}] (the last stamp must fit '
+                         f'builtin_interfaces/Time)')
     fault = simulator.fault_from(args.fault, args.onset, args.magnitude, args.location)
     sim = _simulate(args, fault)
     details = {fault.kind: simulator.describe_fault(fault)} if fault is not None else {}
-    bagio.write_run(args.output, sim.step, sim.stamp, sim.u, sim.tip, sim.fault, details)
+    bagio.write_run(args.output, sim.step, sim.stamp, sim.u, sim.tip, sim.fault, details,
+                    start_ns=int(round(args.start_time * 1e9)))
     return f'{args.output}: {len(sim.step)} samples, seed {args.seed}, fault {args.fault}' + (
         f' from step {args.onset}' if fault is not None else '')
 

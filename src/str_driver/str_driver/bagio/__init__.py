@@ -28,8 +28,8 @@ from .reader import (Injection, RunData, StateSeries, bag_topics, check_bag_path
                      check_mcap_magic, fault_onset, read_fault_injections, read_messages,
                      read_run, read_states, recorded_qos)
 from .recovery import main, recover_bag
-from .writer import (BAG_VERSION, GRAPH_TOPICS, BagWriter, make_fault_injection, make_header,
-                     make_trunk_state, qos_profile, write_run)
+from .writer import (BAG_VERSION, GRAPH_TOPICS, ROS_DISTRO, BagWriter, make_fault_injection,
+                     make_header, make_trunk_state, qos_profile, write_run)
 
 __all__ = [
     # topic names and types (str_driver.topics)
@@ -45,6 +45,6 @@ __all__ = [
     # recovery
     'main', 'recover_bag',
     # writing
-    'BAG_VERSION', 'GRAPH_TOPICS', 'BagWriter', 'make_fault_injection', 'make_header',
+    'BAG_VERSION', 'GRAPH_TOPICS', 'ROS_DISTRO', 'BagWriter', 'make_fault_injection', 'make_header',
     'make_trunk_state', 'qos_profile', 'write_run',
 ]

@@ -8,7 +8,11 @@ Invariants:
 
 - A writer never overwrites: an existing path is refused with a BagError.
 - Bags are rosbag2 version :data:`BAG_VERSION` with MCAP storage, topics stored fully
-  qualified ('/str/state'), as rosbag2 records them.
+  qualified ('/str/state'), as rosbag2 records them; their metadata (metadata.yaml and
+  the copy in the MCAP file) says ``ros_distro:`` :data:`ROS_DISTRO`, the distro whose
+  message definitions they carry (rosbags would write its own name there).
+- Message stamps and log times are what the caller gives, in nanoseconds since the epoch;
+  :func:`write_run` adds a stated start (``start_ns``) to a run's stamps.
 - :meth:`BagWriter.flush` closes the pending MCAP chunk and pushes it to disk, so a
   recorder killed later loses only what came after the flush (the readers take every
   complete record of such a bag, :mod:`.recovery` rewrites it into a complete one).
@@ -26,6 +30,9 @@ from .common import BagError, norm_topic, typestore
 
 # The rosbag2 format version written (Jazzy's rosbag2 writes 9).
 BAG_VERSION = 9
+# The ROS distro of the message definitions the bags carry (common.typestore: Jazzy).
+ROS_DISTRO = 'jazzy'
+_ROSBAGS_DISTRO = 'ros_distro: rosbags'
 
 
 def qos_profile(reliable: bool = True, transient_local: bool = False, depth: int = 10):
@@ -112,15 +119,35 @@ class BagWriter:
             os.fsync(storage.bio.fileno())
 
     def close(self) -> None:
-        if self._writer is not None:
-            self._writer.close()
-            self._writer = None
+        if self._writer is None:
+            return
+        writer, self._writer = self._writer, None
+        storage = writer.storage
+        if storage is not None:
+            # the MCAP file's copy of the metadata is handed to the storage as YAML text
+            close_storage = storage.close
+
+            def close_with_distro(version, metadata: str):
+                close_storage(version, _with_distro(metadata))
+            storage.close = close_with_distro
+        writer.close()
+        meta = self.path / 'metadata.yaml'           # replaced whole, as rosbags writes it
+        tmp = meta.with_suffix('.yaml.tmp')
+        tmp.write_text(_with_distro(meta.read_text()))
+        tmp.replace(meta)
 
     def __enter__(self):
         return self
 
     def __exit__(self, *exc):
         self.close()
+
+
+def _with_distro(metadata: str) -> str:
+    """rosbags' metadata YAML text with ``ros_distro`` set to :data:`ROS_DISTRO`."""
+    return '\n'.join(f'{line[:len(line) - len(line.lstrip())]}ros_distro: {ROS_DISTRO}'
+                     if line.strip() == _ROSBAGS_DISTRO else line
+                     for line in metadata.split('\n'))
 
 
 # ---------------------------------------------------------------------------- messages
@@ -150,12 +177,13 @@ def make_fault_injection(t_ns: int, step: int, fault: int, detail: str = ''):
 
 
 def write_run(path, step, stamp, u, tip, fault, details: dict[int, str] | None = None,
-              frame_id: str = 'base') -> None:
+              frame_id: str = 'base', start_ns: int = 0) -> None:
     """Write a run (arrays, e.g. a simulator SimRun) as str/state + str/fault_injection.
 
-    step (n,), stamp (n,) seconds, u (n, 2), tip (n, 3) metres, fault (n,) active kind.
-    A FaultInjection is written at the first sample and at every change of `fault`, as
-    the driver node publishes them.
+    step (n,), stamp (n,) seconds from the run's start, u (n, 2), tip (n, 3) metres, fault
+    (n,) active kind; start_ns: the run's start, nanoseconds since the epoch (added to
+    every stamp and log time, exactly).  A FaultInjection is written at the first sample
+    and at every change of `fault`, as the driver node publishes them.
     """
     details = details or {}
     with BagWriter(path) as w:
@@ -163,7 +191,7 @@ def write_run(path, step, stamp, u, tip, fault, details: dict[int, str] | None =
         w.add_topic(TOPIC_FAULT_INJECTION, T_FAULT_INJECTION)
         prev = None
         for k in range(len(step)):
-            t_ns = int(round(float(stamp[k]) * 1e9))
+            t_ns = int(start_ns) + int(round(float(stamp[k]) * 1e9))
             if prev is None or int(fault[k]) != prev:
                 prev = int(fault[k])
                 w.write(TOPIC_FAULT_INJECTION, t_ns,
