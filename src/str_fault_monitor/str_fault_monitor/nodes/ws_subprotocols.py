@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import socket
 import threading
+import time
 
 SDK_SUBPROTOCOL = 'foxglove.sdk.v1'
 LEGACY_SUBPROTOCOL = 'foxglove.websocket.v1'
@@ -29,11 +30,15 @@ _PROTOCOL_HEADER = b'sec-websocket-protocol'
 
 def _read_head(sock: socket.socket) -> tuple[bytes, bytes] | None:
     """(head up to and including the blank line, bytes read after it); None when the peer
-    closed first or the head is longer than MAX_HEAD."""
+    closed first, the head is longer than MAX_HEAD or not complete within
+    HANDSHAKE_TIMEOUT_S."""
     buf = b''
+    end = time.monotonic() + HANDSHAKE_TIMEOUT_S
     while b'\r\n\r\n' not in buf:
-        if len(buf) > MAX_HEAD:
+        left = end - time.monotonic()
+        if len(buf) > MAX_HEAD or left <= 0:
             return None
+        sock.settimeout(left)
         chunk = sock.recv(4096)
         if not chunk:
             return None
@@ -119,7 +124,6 @@ class SubprotocolFront:
     def _serve(self, client: socket.socket) -> None:
         backend = None
         try:
-            client.settimeout(HANDSHAKE_TIMEOUT_S)
             got = _read_head(client)
             if got is None:
                 return
