@@ -356,11 +356,10 @@ def read_states(path: str | os.PathLike, topic: str = TOPIC_STATE,
                 allow_nan: bool = False) -> StateSeries:
     """Read the TrunkState samples of a bag; a clear BagError when they are missing or bad."""
     topic = norm_topic(topic)
-    msgs = list(read_messages(path, [topic]))
-    cols = _decode_states(path, topic, msgs)
+    cols = _decode_states(path, topic, read_messages(path, [topic]))
     if not cols[0].size:
         _no_states(path, topic)
-    return _state_series(path, topic, *cols, allow_nan, _log_times(msgs))
+    return _state_series(path, topic, *cols, allow_nan)
 
 
 def _check_state_type(path, topic: str, m) -> None:
@@ -374,19 +373,20 @@ def _no_states(path, topic: str) -> None:
 
 
 def _decode_states(path, topic: str, msgs) -> tuple:
-    """Columns (step (n,), stamp (n,) s, X (n, 5), frame_id) of TrunkState BagMessages
-    decoded one by one with the typestore, in order; the first message of another type or
-    that does not deserialize -> BagError naming it."""
-    rows, steps, stamps, frame = [], [], [], ''
+    """Columns (step (n,), stamp (n,) s, X (n, 5), frame_id, log time (n,) ns) of
+    TrunkState BagMessages decoded one by one with the typestore, in order; the first
+    message of another type or that does not deserialize -> BagError naming it."""
+    rows, steps, stamps, logs, frame = [], [], [], [], ''
     for i, m in enumerate(msgs):
         _check_state_type(path, topic, m)
         msg = m.decode(str(path), i)
         steps.append(int(msg.step))
         stamps.append(stamp_ns(msg.header) * 1e-9)
+        logs.append(m.log_time_ns)
         rows.append((msg.u1, msg.u2, msg.tip.x, msg.tip.y, msg.tip.z))
         frame = msg.header.frame_id
     return (np.asarray(steps, dtype=np.int64), np.asarray(stamps, dtype=np.float64),
-            np.asarray(rows, dtype=np.float64), frame)
+            np.asarray(rows, dtype=np.float64), frame, np.asarray(logs, dtype=np.int64))
 
 
 def _log_times(msgs) -> np.ndarray:
@@ -539,7 +539,7 @@ def read_run(path: str | os.PathLike, topic: str = TOPIC_STATE,
         _no_states(path, topic)
     cols = mcapscan.decode_trunk_states([m.payloads if isinstance(m, mcapscan.MessageBlock)
                                          else m.data for m in states])
-    if cols is None:
-        cols = _decode_states(path, topic, mcapscan.expand(states))
-    series = _state_series(path, topic, *cols, allow_nan, _log_times(states))
+    cols = _decode_states(path, topic, mcapscan.expand(states)) if cols is None \
+        else (*cols, _log_times(states))
+    series = _state_series(path, topic, *cols, allow_nan)
     return RunData(series, _injections(path, mcapscan.expand(inj_msgs)))
