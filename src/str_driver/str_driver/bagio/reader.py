@@ -406,7 +406,7 @@ def _log_times(msgs) -> np.ndarray:
 
 
 def _state_series(path, topic: str, step: np.ndarray, stamps: np.ndarray, X: np.ndarray,
-                  frame: str, allow_nan: bool, log_ns: np.ndarray) -> StateSeries:
+                  frame: str, log_ns: np.ndarray, allow_nan: bool) -> StateSeries:
     """The ordering and the checks of read_states on decoded columns (rows in the order
     read, log_ns (n,) their log times)."""
     if log_ns.size > 1 and np.any(np.diff(log_ns) < 0):
