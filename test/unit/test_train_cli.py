@@ -207,6 +207,32 @@ def test_error_gap(tmp_path, capsys, healthy):
     assert not (tmp_path / 'w.npz').exists()
 
 
+def test_steps_going_back_are_breaks_as_live(tmp_path, capsys, healthy):
+    """Steps logged going back (a restart from step 250) are a break, as the estimator
+    node restarts there: refused like a gap, naming it; with --allow-gaps the segments are
+    those of the segment rule in the order logged."""
+    order = np.r_[0:300, 250:600]
+    bag = tmp_path / 'back'
+    with bagio.BagWriter(bag) as w:
+        for i, k in enumerate(order.tolist()):
+            x = healthy.X[k]
+            w.write(bagio.TOPIC_STATE, 10**9 + i * 120_000_000,     # logged in this order
+                    bagio.make_trunk_state(k * 120_000_000, k, x[0], x[1], x[2:]))
+    code, _, err = run_cli(capsys, bag, '-o', tmp_path / 'w.npz')
+    assert code == 2
+    note, line = err.strip().splitlines()       # the reader's note, then the one error
+    assert note.startswith(f'note: {bag}: str/state steps are not in order'), note
+    line = one_error_line(line)
+    assert '1 step(s) going backwards or repeating on str/state' in line, line
+    assert '299->250' in line
+    assert 'gap(s)' not in line and '--allow-gaps' in line
+    code, out, err = run_cli(capsys, bag, '-o', tmp_path / 'w.npz', '--json', '--allow-gaps',
+                             '--m', 7)
+    assert code == 0, err
+    s = json.loads(out)
+    assert s['samples'] == 650 and s['segments'] == 2
+
+
 def test_error_fewer_samples_than_window(tmp_path, capsys, healthy):
     bag = write_states(tmp_path / 'short', healthy.X[:100])
     code, _, err = run_cli(capsys, bag, '-o', tmp_path / 'w.npz')

@@ -19,8 +19,10 @@ learned.  The Eq. 5 window ``--window KA:KB`` (1-based, inclusive, as the paper'
 refers to that concatenated index; the default is the last 120 samples of the training
 data (481:600 for one 600-sample bag).
 
-Gaps.  A bag whose ``step`` numbers are not consecutive (a sample was lost) is refused,
-listing the gaps.  With ``--allow-gaps`` the bag is split into its gap-free segments and
+Gaps.  A bag whose ``step`` numbers are not consecutive in the order they were logged (a
+sample was lost, or a step goes backwards or repeats: :mod:`str_driver.segments`, as the
+estimator node restarts there) is refused, listing the breaks.  With ``--allow-gaps`` the
+bag is split into its unbroken segments and
 each segment is handled like a separate bag (identifier restarted at its first sample;
 the concatenated index simply omits the missing steps).
 
@@ -182,8 +184,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f'trained-node threshold on the activation (default {DEFAULT_IOTA})')
     g = p.add_argument_group('behaviour')
     g.add_argument('--allow-gaps', action='store_true',
-                   help='train on the gap-free segments of bags with missing steps '
-                        '(identifier restarted after each gap) instead of refusing them')
+                   help='train on the unbroken segments of bags whose steps break (missing, '
+                        'backwards or repeated; identifier restarted at each break) instead '
+                        'of refusing them')
     g.add_argument('--json', action='store_true', help='print the summary as JSON on stdout')
     g.add_argument('--progress', action='store_true',
                    help='progress bar on stderr even when it is not a terminal')
@@ -204,14 +207,18 @@ def _read_bags(paths, topic, allow_gaps, bar):
             raise TrainError(str(exc)) from None
         except Exception as exc:  # noqa: BLE001 - any reader failure is a bad bag
             raise TrainError(f'{path}: cannot read bag ({type(exc).__name__}: {exc})') from None
-        gaps = s.gaps()
+        gaps = s.gaps()             # every break of the segment rule, in arrival order
         if gaps and not allow_gaps:
             listed = ', '.join(f'{a}->{b}' for a, b in gaps[:5]) + (
                 f' (+{len(gaps) - 5} more)' if len(gaps) > 5 else '')
-            raise TrainError(f'{path}: {len(gaps)} gap(s) in step on {topic} '
+            back = sum(1 for a, b in gaps if b <= a)
+            what = ' and '.join(w for w in (
+                f'{len(gaps) - back} gap(s) in step' if len(gaps) > back else '',
+                f'{back} step(s) going backwards or repeating' if back else '') if w)
+            raise TrainError(f'{path}: {what} on {topic} '
                              f'(last step before -> first after: {listed}); the identifier '
-                             f'cannot run across a gap: use --allow-gaps to train on the '
-                             f'gap-free segments')
+                             f'cannot run across a break of the steps: use --allow-gaps to '
+                             f'train on the unbroken segments')
         series.append(s)
         gaps_all.append(gaps)
     bar.update(len(paths), len(paths), 'reading', force=True)
