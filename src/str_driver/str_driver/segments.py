@@ -8,6 +8,11 @@ estimator, the norm-error window, the loop references, the sequential statistics
 over at a segment's first sample; a fault's state machine does not (a fault is not
 forgotten because samples were lost).
 
+A repeated step is a break like a backward one, although it may be the same sample
+delivered twice: a node cannot tell that from a new run starting at that step, and a
+restart never feeds a sample out of time (the recursion needs x[k-1] just before x[k]);
+it costs what a gap costs, the norm-error window filling again.
+
 The rule is written once, here, in a streaming and a vectorised face; the estimator
 node, the detector, the isolator and every offline reader use it.  Samples are taken in
 arrival order: a reader must not sort them before the rule sees them.
@@ -43,6 +48,21 @@ def segments(steps) -> list[tuple[int, int]]:
     cut = np.nonzero(np.diff(s) != 1)[0] + 1
     bounds = [0, *cut.tolist(), int(s.size)]
     return [(bounds[i], bounds[i + 1]) for i in range(len(bounds) - 1)]
+
+
+def new_runs(steps) -> int:
+    """How many rows of ``steps`` (n,) in arrival order start a segment because their step
+    did not advance (went backwards or repeated: :func:`break_kind` 'new_run')."""
+    s = np.asarray(steps, dtype=np.int64).reshape(-1)
+    return int(np.count_nonzero(np.diff(s) <= 0)) if s.size > 1 else 0
+
+
+def first_row_from(steps, step: int) -> int | None:
+    """First row, in arrival order, of ``steps`` (n,) whose step is >= ``step``; None when
+    there is none.  For steps in order this is ``np.searchsorted(steps, step)``."""
+    s = np.asarray(steps, dtype=np.int64).reshape(-1)
+    hit = np.flatnonzero(s >= step)
+    return int(hit[0]) if hit.size else None
 
 
 def segment_starts(steps) -> np.ndarray:

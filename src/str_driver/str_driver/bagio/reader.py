@@ -19,8 +19,12 @@ Invariants:
 - Every problem is a one-line :class:`BagError` naming the bag: no such bag, not a bag,
   corrupt data, a payload that does not deserialize (topic and message index), a topic of
   the wrong type, no messages on the topic, states out of the stated bounds
-  (:mod:`str_driver.limits`, unless ``allow_nan``), duplicate step numbers.
-- States come sorted by step (stable); injections sorted by step.
+  (:mod:`str_driver.limits`, unless ``allow_nan``).
+- States come in arrival order, the order they were logged (log time; equal log times
+  in file order, as rosbags gives them), never sorted by step: the segment rule
+  (:mod:`str_driver.segments`) sees them in the order the live nodes did, so a step that
+  goes backwards or repeats is a break offline as it is live; such a bag is noted once
+  per process on stderr with the number of breaks it makes.  Injections sorted by step.
 """
 
 from __future__ import annotations
@@ -36,6 +40,8 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from ..limits import bad_state_rows, first_bad_state
+from ..nesting import NestingError, check_yaml_nesting
+from ..segments import new_runs
 from ..topics import T_FAULT_INJECTION, T_TRUNK_STATE, TOPIC_FAULT_INJECTION, TOPIC_STATE
 from . import chunks, mcapscan
 from .common import BagError, BagMessage, norm_topic, one_line, require_regular_file, stamp_ns
@@ -78,6 +84,7 @@ def bag_files(path: pathlib.Path) -> list[pathlib.Path]:
             require_regular_file(f)
         return files
     require_regular_file(meta)
+    check_metadata(meta)
     names = _metadata_file_names(meta)
     if names is None:
         return []
@@ -92,6 +99,39 @@ def bag_files(path: pathlib.Path) -> list[pathlib.Path]:
             require_regular_file(f)
         files.append(f)
     return files
+
+
+def check_metadata(meta: pathlib.Path) -> None:
+    """BagError naming ``meta`` and the line when the metadata.yaml nests deeper than
+    :data:`str_driver.nesting.MAX_NESTING` levels (rosbag2 writes 8: the YAML parsers
+    recurse once per level and would end in RecursionError), or when it asks for
+    rosbag2's file or message compression (:mod:`.chunks` bounds MCAP's own chunk
+    compression only; rosbag2's is refused, never decompressed).  A metadata.yaml that
+    does not parse is left to rosbags, which words that error."""
+    try:
+        text = meta.read_text()
+        check_yaml_nesting(text)
+    except NestingError as exc:
+        raise BagError(f'{meta}: {exc}; not a rosbag2 metadata.yaml') from None
+    except (OSError, UnicodeDecodeError):
+        return
+    names = mcapscan.plain_metadata_files(text)     # the writers' layout: uncompressed
+    if names is not None:
+        return
+    try:
+        import yaml
+        loader = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
+        info = yaml.load(text, Loader=loader)['rosbag2_bagfile_information']
+        mode, fmt = (str(info.get(k) or '').strip() for k in ('compression_mode',
+                                                             'compression_format'))
+    except Exception:  # noqa: BLE001 - rosbags reports a bad metadata.yaml
+        return
+    if mode.lower() not in ('', 'none') or fmt.lower() not in ('', 'none'):
+        raise BagError(f'{meta}: rosbag2 compression (compression_mode {mode or "none"!s}, '
+                       f'compression_format {fmt or "none"!s}) is not supported: bags are read '
+                       f'without rosbag2 compression (MCAP chunk compression, zstd or lz4, '
+                       f'is read within the chunk bounds); convert it to an uncompressed '
+                       f'bag first (ros2 bag convert)')
 
 
 def _metadata_file_names(meta: pathlib.Path) -> list[str] | None:
@@ -296,15 +336,18 @@ class StateSeries:
         return len(self.step)
 
     def sample_period(self) -> float:
-        """Median stamp difference per step, seconds."""
-        if self.n < 2:
-            raise BagError(f'{self.path}: fewer than 2 samples on {TOPIC_STATE}; '
-                           'cannot tell the sample period')
-        dt = np.diff(self.stamp) / np.maximum(np.diff(self.step.astype(np.int64)), 1)
-        return float(np.median(dt))
+        """Median stamp difference per step over the pairs of rows whose step advances,
+        seconds (a step that goes backwards or repeats says nothing about the period)."""
+        d = np.diff(self.step.astype(np.int64))
+        fwd = d > 0
+        if self.n < 2 or not fwd.any():
+            raise BagError(f'{self.path}: fewer than 2 samples on {TOPIC_STATE} in step '
+                           'order; cannot tell the sample period')
+        return float(np.median(np.diff(self.stamp)[fwd] / d[fwd]))
 
     def gaps(self) -> list[tuple[int, int]]:
-        """[(last step before the gap, first step after)] where steps are not consecutive."""
+        """[(last step before, first step after)] at every break of the segment rule
+        between rows (a gap, or a step that goes backwards or repeats)."""
         d = np.diff(self.step.astype(np.int64))
         return [(int(self.step[i]), int(self.step[i + 1])) for i in np.nonzero(d != 1)[0]]
 
@@ -330,24 +373,47 @@ def _no_states(path, topic: str) -> None:
 
 
 def _decode_states(path, topic: str, msgs) -> tuple:
-    """Columns (step (n,), stamp (n,) s, X (n, 5), frame_id) of TrunkState BagMessages
-    decoded one by one with the typestore, in order; the first message of another type or
-    that does not deserialize -> BagError naming it."""
-    rows, steps, stamps, frame = [], [], [], ''
+    """Columns (step (n,), stamp (n,) s, X (n, 5), frame_id, log time (n,) ns) of
+    TrunkState BagMessages decoded one by one with the typestore, in order; the first
+    message of another type or that does not deserialize -> BagError naming it."""
+    rows, steps, stamps, logs, frame = [], [], [], [], ''
     for i, m in enumerate(msgs):
         _check_state_type(path, topic, m)
         msg = m.decode(str(path), i)
         steps.append(int(msg.step))
         stamps.append(stamp_ns(msg.header) * 1e-9)
+        logs.append(m.log_time_ns)
         rows.append((msg.u1, msg.u2, msg.tip.x, msg.tip.y, msg.tip.z))
         frame = msg.header.frame_id
     return (np.asarray(steps, dtype=np.int64), np.asarray(stamps, dtype=np.float64),
-            np.asarray(rows, dtype=np.float64), frame)
+            np.asarray(rows, dtype=np.float64), frame, np.asarray(logs, dtype=np.int64))
+
+
+def _log_times(msgs) -> np.ndarray:
+    """(n,) int64 log times of a list of BagMessages and MessageBlocks, in list order."""
+    parts, single = [], []
+    for m in msgs:
+        if isinstance(m, mcapscan.MessageBlock):
+            if single:
+                parts.append(np.asarray(single, dtype=np.int64))
+                single = []
+            parts.append(m.log_time_ns.astype(np.int64))
+        else:
+            single.append(m.log_time_ns)
+    if single:
+        parts.append(np.asarray(single, dtype=np.int64))
+    return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
 
 
 def _state_series(path, topic: str, step: np.ndarray, stamps: np.ndarray, X: np.ndarray,
-                  frame: str, allow_nan: bool) -> StateSeries:
-    """The checks and the ordering of read_states on decoded columns."""
+                  frame: str, log_ns: np.ndarray, allow_nan: bool) -> StateSeries:
+    """The ordering and the checks of read_states on decoded columns (rows in the order
+    read, log_ns (n,) their log times)."""
+    if log_ns.size > 1 and np.any(np.diff(log_ns) < 0):
+        # rosbags gives log-time order, the fast and tolerant scans file order: both
+        # become the order logged (a stable sort keeps file order for equal log times)
+        order = np.argsort(log_ns, kind='stable')
+        step, X, stamps = step[order], X[order], stamps[order]
     if not allow_nan:
         # limits.py: finite, |u| <= U_BOUND_STEPS, tip inside the workspace box
         bad = first_bad_state(X)
@@ -355,11 +421,24 @@ def _state_series(path, topic: str, step: np.ndarray, stamps: np.ndarray, X: np.
             n_bad = int(bad_state_rows(X).sum())
             raise BagError(f'{path}: {topic} step {int(step[bad[0]])}: {bad[1]} '
                            f'({n_bad} such sample(s))')
-    order = np.argsort(step, kind='stable')
-    step, X, stamp = step[order], X[order], stamps[order]
-    if step.size > 1 and np.any(step[1:] == step[:-1]):      # sorted: equal neighbours
-        raise BagError(f'{path}: duplicate step numbers on {topic}')
-    return StateSeries(str(path), step, stamp, X, frame)
+    _note_out_of_order(path, topic, step)
+    return StateSeries(str(path), step, stamps, X, frame)
+
+
+_NOTED_ORDER: set[str] = set()
+
+
+def _note_out_of_order(path, topic: str, step: np.ndarray) -> None:
+    """Tell the user once per bag (one line on stderr) that its steps go backwards or
+    repeat somewhere and how many breaks of the segment rule that makes."""
+    k = new_runs(step)
+    if not k or str(path) in _NOTED_ORDER:
+        return
+    _NOTED_ORDER.add(str(path))
+    print(f'note: {path}: {topic} steps are not in order ({k} step(s) going backwards or '
+          f'repeating): read in the order logged, that makes {k} break(s) of the run '
+          f'segments, where the estimator and the monitor restart as the live nodes do',
+          file=sys.stderr, flush=True)
 
 
 @dataclasses.dataclass
@@ -460,7 +539,7 @@ def read_run(path: str | os.PathLike, topic: str = TOPIC_STATE,
         _no_states(path, topic)
     cols = mcapscan.decode_trunk_states([m.payloads if isinstance(m, mcapscan.MessageBlock)
                                          else m.data for m in states])
-    if cols is None:
-        cols = _decode_states(path, topic, mcapscan.expand(states))
+    cols = _decode_states(path, topic, mcapscan.expand(states)) if cols is None \
+        else (*cols, _log_times(states))
     series = _state_series(path, topic, *cols, allow_nan)
     return RunData(series, _injections(path, mcapscan.expand(inj_msgs)))
