@@ -14,7 +14,9 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/FaultInjection.msg"
   "msg/ProfileStatistics.msg"
   "msg/FaultIsolation.msg"
+  "msg/NodeEvent.msg"
   "srv/InjectFault.srv"
+  "srv/ReloadThresholds.srv"
   DEPENDENCIES std_msgs geometry_msgs
 )
 

@@ -44,6 +44,8 @@ def _stub_modules():
         'LaunchDescription', 'DeclareLaunchArgument', 'OpaqueFunction', 'RegisterEventHandler',
         'EmitEvent', 'OnProcessExit', 'Shutdown', 'Node', 'LaunchConfiguration',
         'TimerAction')}
+    # launch_ros' LifecycleNode is a Node (its subclass) that also follows transitions
+    classes['LifecycleNode'] = type('LifecycleNode', (classes['Node'],), {})
     mod('launch', LaunchDescription=classes['LaunchDescription'])
     mod('launch.actions', **{n: classes[n] for n in (
         'DeclareLaunchArgument', 'OpaqueFunction', 'RegisterEventHandler', 'EmitEvent',
@@ -52,7 +54,7 @@ def _stub_modules():
     mod('launch.events', Shutdown=classes['Shutdown'])
     mod('launch.substitutions', LaunchConfiguration=classes['LaunchConfiguration'])
     mod('launch_ros')
-    mod('launch_ros.actions', Node=classes['Node'])
+    mod('launch_ros.actions', Node=classes['Node'], LifecycleNode=classes['LifecycleNode'])
     return mods, classes
 
 
@@ -144,6 +146,8 @@ CASES = [
       'driver:speedup:=2.5', '-p', 'monitor:latch:=true'],
      dict(params='driver:fault:=motor; monitor:clear_samples:=20;driver:speedup:=2.5;'
                  'monitor:latch:=true')),
+    (['--start-state', 'inactive', '--isolator', '/bank.json', '--record', '/bags/r'],
+     dict(start_state='inactive', isolator_bank='/bank.json', record='/bags/r')),
 ]
 
 
@@ -185,6 +189,24 @@ def test_sim_time_never_on_the_driver_and_options_exist(launch_file):
     assert by_name['driver'][3].endswith('share/str_fault_monitor/config/graph.yaml')
     _, nodes, _ = _perform(module, classes, no_driver='true')
     assert {n.kwargs['name'] for n in nodes} == {'estimator', 'monitor'}
+
+
+def test_managed_nodes_are_lifecycle_nodes_and_take_the_start_state(launch_file):
+    """estimator, monitor and isolator start as LifecycleNode actions (launch follows
+    their transitions); start_state goes to them only, and by default to none of them
+    (their own default: active)."""
+    module, classes = launch_file
+    _, nodes, _ = _perform(module, classes, isolator_bank='/bank.json', record='/b')
+    kinds = {n.kwargs['name']: type(n).__name__ for n in nodes}
+    assert kinds == {'record': 'Node', 'driver': 'Node', 'estimator': 'LifecycleNode',
+                     'monitor': 'LifecycleNode', 'isolator': 'LifecycleNode'}
+    assert all('start_state' not in _launch_graph(nodes)[n][4] for n in kinds)
+    _, nodes, _ = _perform(module, classes, isolator_bank='/bank.json',
+                           start_state='unconfigured')
+    over = _launch_graph(nodes)
+    assert {n for n in over if over[n][4].get('start_state') == 'unconfigured'} == \
+        {'estimator', 'monitor', 'isolator'}
+    assert 'start_state' not in over['driver'][4]
 
 
 @pytest.mark.parametrize('name, rc, shuts_down', [

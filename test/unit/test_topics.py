@@ -12,7 +12,9 @@ def test_names_of_the_graph():
             topics.TOPIC_FAULT_ISOLATION, topics.TOPIC_DIAGNOSTICS) == (
         'str/state', 'str/estimate', 'str/norm_error', 'str/statistics', 'str/fault',
         'str/fault_injection', 'str/fault_isolation', '/diagnostics')
-    assert (topics.SRV_INJECT_FAULT, topics.SRV_RESET) == ('str/inject_fault', 'str/reset')
+    assert (topics.SRV_INJECT_FAULT, topics.SRV_RESET, topics.SRV_RELOAD_THRESHOLDS) == (
+        'str/inject_fault', 'str/reset', 'str/reload_thresholds')
+    assert topics.TOPIC_NODE_EVENTS == 'str/node_events'
     assert topics.LATCHED_TOPICS == {'str/fault', 'str/fault_injection'}
     assert list(topics.TOPIC_TYPES.items()) == [
         ('str/state', 'str_msgs/msg/TrunkState'),
@@ -29,5 +31,5 @@ def test_every_type_is_known_to_the_bags():
     from str_driver import bagio
     known = bagio.typestore().fielddefs
     types = [v for k, v in vars(topics).items() if k.startswith('T_')]
-    assert len(types) == 8 and all(t in known for t in types)
+    assert len(types) == 9 and all(t in known for t in types)
     assert all(t in known for t in topics.TOPIC_TYPES.values())

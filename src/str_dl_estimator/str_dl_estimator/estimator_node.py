@@ -45,7 +45,14 @@ Parameters stale_periods, startup_grace and hardware_id (the robot; empty = name
          period (cannot keep up)
 values: samples, gaps, lost, new_runs, rejected, restarts, out_of_domain, last_step,
 input_stale, state_silent_s, stale_limit_s, stale_events, compute_mean_ms, compute_max_ms,
-weights, weights_sha256 (first 16 hex), B, ts, nodes.
+weights, weights_sha256 (first 16 hex), B, ts, nodes, lifecycle_state.
+
+Managed node (str_driver.managed): configure loads and checks the weights and creates the
+topics; activate starts estimating (the str/state watch starts afresh with its start-up
+grace, the recursion restarts at the first sample); deactivate pauses it: str/state
+samples are dropped (counted in paused_samples), no str/estimate, nothing goes stale, and
+/diagnostics says inactive (WARN). start_state (default active) is where the node takes
+itself at start.
 """
 
 from __future__ import annotations
@@ -55,9 +62,9 @@ import time
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from rclpy.node import Node
 from str_driver.limits import state_problem
 from str_driver.liveness import InputWatch
+from str_driver.managed import ACTIVE, PAUSED_TEXT, ManagedNode
 from str_driver.segments import break_kind
 from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_STREAM, TASK_ESTIMATOR, ParameterError,
                                 declare, declare_hardware_id, declare_liveness, publish_status,
@@ -69,23 +76,60 @@ from .estimator import DEFAULT_DOMAIN_FRACTION, Estimator
 from .weights import load_weights, require_state_weights, sha256_path
 
 
-class EstimatorNode(Node):
+class EstimatorNode(ManagedNode):
     def __init__(self, **node_kwargs):
         # node_kwargs (namespace, parameter_overrides, ...): several robots' nodes in one
         # process (str_fault_monitor fleet); none for the node's own executable
         super().__init__('estimator', **node_kwargs)
         self.exit_code = 0
-        path = declare(self, 'weights', '', 'averaged-weights .npz written by `train` '
-                       '(required)')
-        B = declare(self, 'B', -1.0, 'Eq. 6 gain, B = b I; -1 = use the B stored in the '
-                    'weights file', min_value=-1.0, max_value=1000.0)
-        frac = declare(self, 'domain_fraction', DEFAULT_DOMAIN_FRACTION, 'in_domain when the '
-                       'trained-node activation mass >= this fraction of its training median',
-                       min_value=0.001, max_value=1.0)
-        stale_periods, grace = declare_liveness(self)
+        self.weights_param = declare(self, 'weights', '', 'averaged-weights .npz written by '
+                                     '`train` (required; read at configure)')
+        self.B_param = declare(self, 'B', -1.0, 'Eq. 6 gain, B = b I; -1 = use the B stored '
+                               'in the weights file', min_value=-1.0, max_value=1000.0)
+        self.domain_fraction = declare(self, 'domain_fraction', DEFAULT_DOMAIN_FRACTION,
+                                       'in_domain when the trained-node activation mass >= '
+                                       'this fraction of its training median',
+                                       min_value=0.001, max_value=1.0)
+        self._stale_periods, self._grace = declare_liveness(self)
         self.hardware_id = declare_hardware_id(self)
         refuse_changes_of(self, {'weights', 'B', 'domain_fraction', 'stale_periods',
                                  'startup_grace', 'hardware_id'})
+        self.w = self.est = None             # set by configure
+        self.weights_path = self.weights_sha = self.B_text = ''
+        self.ts = None
+        self.watch = None                    # from activation on (a fresh grace each time)
+        self.pub = self.sub = None
+        self.paused_samples = 0              # str/state samples dropped while inactive
+        self._reset_counters()
+        # in-process consumers (the fleet host's direct pipeline wires its monitor here):
+        # state_hook(step, now) at every str/state arrival, estimate_hook(msg) after every
+        # published str/estimate; None (the node's own executable): nothing extra
+        self.state_hook = None
+        self.estimate_hook = None
+        self.pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS,
+                                              QOS_DIAGNOSTICS)
+        steady = steady_clock()
+        # liveness of str/state against Ts, on a steady clock (works when /clock stops);
+        # the period follows Ts once the weights are loaded (configure)
+        # the fleet host replaces these two by one shared timer (fleet.SharedTimers)
+        self.check_timer = self.create_timer(0.05, self.check_input, clock=steady)
+        self.diag_timer = self.create_timer(1.0, self.publish_diagnostics, clock=steady)
+
+    def _reset_counters(self):
+        self.samples = self.gaps = self.new_runs = self.rejected = 0
+        self.restarts = self.out_of_domain = 0
+        self._period = dict(gaps=0, new_runs=0, rejected=0)
+        self._prev_step = None               # last step received (accepted or rejected)
+        self._need_restart = False
+        self._last_in_domain = None
+        self._last_step = None
+        self._t_sum = 0.0
+        self._t_max = 0.0
+        self._t_max_period = 0.0
+
+    # ------------------------------------------------------------------ lifecycle
+    def configure_node(self):
+        path, B, frac = self.weights_param, self.B_param, self.domain_fraction
         if not path:
             raise ParameterError('parameter weights is empty: give the .npz written by `train` '
                                  '(e.g. -p weights:=out/healthy.npz)')
@@ -98,36 +142,16 @@ class EstimatorNode(Node):
         self.est = Estimator(self.w, B=None if B == -1.0 else float(B), domain_fraction=frac)
         self.weights_path = path
         self.weights_sha = sha256_path(path)[:16]
+        self.event_file = (path, self.weights_sha)
         self.ts = self.est.ts
         self.B_text = ' '.join(f'{v:g}' for v in np.diag(self.est.B))
-
-        self.samples = self.gaps = self.new_runs = self.rejected = 0
-        self.restarts = self.out_of_domain = 0
-        self._period = dict(gaps=0, new_runs=0, rejected=0)
-        self._prev_step = None               # last step received (accepted or rejected)
-        self._need_restart = False
-        self._last_in_domain = None
-        self._last_step = None
-        self._t_sum = 0.0
-        self._t_max = 0.0
-        self._t_max_period = 0.0
-        # in-process consumers (the fleet host's direct pipeline wires its monitor here):
-        # state_hook(step, now) at every str/state arrival, estimate_hook(msg) after every
-        # published str/estimate; None (the node's own executable): nothing extra
-        self.state_hook = None
-        self.estimate_hook = None
-
+        self._reset_counters()
+        if self.check_timer is not None:     # Ts of these weights sets the check period
+            limit = self._stale_periods * self.ts
+            self.check_timer.timer_period_ns = int(min(0.05, limit / 10) * 1e9)
         self.pub = self.create_publisher(StateEstimate, TOPIC_ESTIMATE, QOS_STREAM)
-        self.pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS,
-                                              QOS_DIAGNOSTICS)
-        self.create_subscription(TrunkState, TOPIC_STATE, self.on_state, QOS_STREAM)
-        # liveness of str/state against Ts, on a steady clock (works when /clock stops)
-        self.watch = InputWatch(self.ts, stale_periods, grace, time.monotonic())
-        steady = steady_clock()
-        # the fleet host replaces these two by one shared timer (fleet.SharedTimers)
-        self.check_timer = self.create_timer(min(0.05, self.watch.limit / 10),
-                                             self.check_input, clock=steady)
-        self.diag_timer = self.create_timer(1.0, self.publish_diagnostics, clock=steady)
+        self.sub = self.create_subscription(TrunkState, TOPIC_STATE, self.on_state,
+                                            QOS_STREAM)
         p = self.w.provenance
         self.get_logger().info(
             f'weights {path}: {self.w.indices.size} nodes learned, lattice m={self.w.lattice.m}, '
@@ -135,12 +159,33 @@ class EstimatorNode(Node):
             f'{", ".join(p.bag_paths) or "?"} (samples {p.window[0] + 1}..{p.window[1] + 1} '
             f'averaged); estimating {TOPIC_STATE} -> {TOPIC_ESTIMATE}')
 
+    def activate_node(self):
+        self.watch = InputWatch(self.ts, self._stale_periods, self._grace, time.monotonic())
+        # the recursion restarts at the first sample; the samples dropped while paused are
+        # not a gap (nothing was lost), so the step chain starts over too
+        self._need_restart = True
+        self._prev_step = None
+
+    def cleanup_node(self):
+        if self.pub is not None:
+            self.destroy_publisher(self.pub)
+        if self.sub is not None:
+            self.destroy_subscription(self.sub)
+        self.pub = self.sub = None
+        self.w = self.est = self.watch = None
+
+    def event_step(self) -> int:
+        return -1 if self._last_step is None else int(self._last_step)
+
     # ------------------------------------------------------------------ samples
     def on_state(self, msg: TrunkState):
         step = int(msg.step)
         now = time.monotonic()
         if self.state_hook is not None:
-            self.state_hook(step, now)
+            self.state_hook(step, now)       # str/state arrived, even while paused
+        if not self.judging:                 # inactive: dropped
+            self.paused_samples += 1
+            return
         if self.watch.sample(step, now) is not None:
             self.get_logger().info(f'{TOPIC_STATE} flowing again (step {step})')
             self.publish_diagnostics()
@@ -206,6 +251,8 @@ class EstimatorNode(Node):
 
     # ------------------------------------------------------------------ liveness
     def check_input(self):
+        if not self.judging:                 # a paused estimator watches nothing
+            return
         change = self.watch.poll(time.monotonic())
         if change is not None:
             self.get_logger().error(f'{TOPIC_STATE} is stale: '
@@ -214,6 +261,19 @@ class EstimatorNode(Node):
 
     # ------------------------------------------------------------------ diagnostics
     def publish_diagnostics(self):
+        if self.lifecycle_state != ACTIVE or self.watch is None:
+            text = f'{PAUSED_TEXT[self.lifecycle_state]}: not estimating'
+            if self.configure_error and self.w is None:
+                text += f'; configure failed: {self.configure_error}'
+            publish_status(self, self.pub_diag, TASK_ESTIMATOR, self.hardware_id,
+                           DiagnosticStatus.WARN, text, (
+                               ('lifecycle_state', self.lifecycle_state),
+                               ('samples', self.samples),
+                               ('paused_samples', self.paused_samples),
+                               ('input_stale', 'false'), ('weights', self.weights_path),
+                               ('weights_sha256', self.weights_sha),
+                               ('configure_error', self.configure_error)))
+            return
         per = self._period
         now = time.monotonic()
         _, lost = self.watch.take_period()
@@ -248,7 +308,8 @@ class EstimatorNode(Node):
             ('stale_events', self.watch.stale_events),
             ('compute_mean_ms', f'{mean_ms:.4f}'), ('compute_max_ms', f'{self._t_max * 1e3:.4f}'),
             ('weights', self.weights_path), ('weights_sha256', self.weights_sha),
-            ('B', self.B_text), ('ts', f'{self.ts:g}'), ('nodes', self.w.indices.size)))
+            ('B', self.B_text), ('ts', f'{self.ts:g}'), ('nodes', self.w.indices.size),
+            ('lifecycle_state', self.lifecycle_state)))
         self._period = dict(gaps=0, new_runs=0, rejected=0)
         self._t_max_period = 0.0
 

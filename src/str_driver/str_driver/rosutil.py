@@ -406,6 +406,11 @@ def run_node(factory: Callable[[], Any], args=None) -> int:
     code = 0
     try:
         node = factory()
+        # a managed node (str_driver.managed) takes itself to its start_state first; a
+        # configure that fails there raises its one line as a ParameterError (exit 2)
+        start = getattr(node, 'start_lifecycle', None)
+        if start is not None:
+            start()
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

@@ -18,10 +18,12 @@ TOPIC_FAULT = 'str/fault'                       # monitor: DETECTED / CLEARED ev
 TOPIC_FAULT_INJECTION = 'str/fault_injection'   # driver: the fault it simulates
 TOPIC_FAULT_ISOLATION = 'str/fault_isolation'   # isolator: which fault it is
 TOPIC_DIAGNOSTICS = '/diagnostics'              # every node, 1 Hz
+TOPIC_NODE_EVENTS = 'str/node_events'           # managed nodes: transitions, reloads
 
 # ------------------------------------------------------------------ services
 SRV_INJECT_FAULT = 'str/inject_fault'           # driver (simulator only)
 SRV_RESET = 'str/reset'                         # monitor: std_srvs/srv/Trigger
+SRV_RELOAD_THRESHOLDS = 'str/reload_thresholds'  # monitor: str_msgs/srv/ReloadThresholds
 
 # ------------------------------------------------------------------ message types
 T_TRUNK_STATE = 'str_msgs/msg/TrunkState'
@@ -32,6 +34,7 @@ T_FAULT_EVENT = 'str_msgs/msg/FaultEvent'
 T_FAULT_INJECTION = 'str_msgs/msg/FaultInjection'
 T_FAULT_ISOLATION = 'str_msgs/msg/FaultIsolation'
 T_DIAGNOSTICS = 'diagnostic_msgs/msg/DiagnosticArray'
+T_NODE_EVENT = 'str_msgs/msg/NodeEvent'
 
 # The topics a robot's graph publishes and records, with their types, in the order the
 # live view advertises them (str/fault_isolation is the isolator's decision, not part of

@@ -4,6 +4,7 @@
         weights:=/path/weights.npz thresholds:=/path/thresholds.yaml backend:=firmata \\
         [record:=/path/bag] [no_driver:=true] [use_sim_time:=true] [respawn:=false] \\
         [isolator_bank:=/path/bank.json] [live_view:=true] \\
+        [start_state:=active|inactive|unconfigured] \\
         [params:="driver:fault:=motor;monitor:clear_samples:=20"]
 
 At parity with the `bringup` executable (what this repository's tests and demo use, since
@@ -18,6 +19,12 @@ restart, as bringup's does (the recorder refuses to overwrite a bag, so a plain 
 into the same folder would exit 2 and stop the graph): the recorder is started again by
 its exit handler instead of by respawn. test/unit/test_launch_file.py checks this against
 bringup.
+
+The estimator, monitor and isolator are managed (lifecycle) nodes, started as launch_ros
+LifecycleNode actions: launch follows their transition events, and a ChangeState event
+(or `ros2 lifecycle set`) drives them. Each takes itself to its start_state when it starts
+(start_state:=, bringup --start-state; default active), so the graph comes up judging,
+and a respawned node comes back in the same state, with no transition to replay.
 """
 
 import os
@@ -29,11 +36,11 @@ from launch.actions import (DeclareLaunchArgument, EmitEvent, OpaqueFunction,
                             RegisterEventHandler, TimerAction)
 from launch.event_handlers import OnProcessExit
 from launch.events import Shutdown
-from launch_ros.actions import Node
+from launch_ros.actions import LifecycleNode, Node
 
-from str_fault_monitor.nodes.bringup import (RESPAWN_DELAY, blas_env, dds_profile_env,
-                                             exit_policy, graph_nodes, node_overrides,
-                                             parse_param)
+from str_fault_monitor.nodes.bringup import (MANAGED, RESPAWN_DELAY, blas_env,
+                                             dds_profile_env, exit_policy, graph_nodes,
+                                             node_overrides, parse_param)
 
 ARGUMENTS = (  # (name, default, description)
     ('namespace', '', 'namespace of this robot, e.g. /str_a'),
@@ -49,6 +56,8 @@ ARGUMENTS = (  # (name, default, description)
     ('respawn_delay', str(RESPAWN_DELAY), 'seconds before a dead node is restarted'),
     ('isolator_bank', '', "also start the isolator with this mode bank ('' = no isolator)"),
     ('live_view', 'false', 'also start live_view (Foxglove WebSocket)'),
+    ('start_state', '', "lifecycle state of estimator, monitor and isolator at start: "
+                        "active | inactive | unconfigured ('' = active, their default)"),
     ('params', '', "extra parameters, 'NODE:NAME:=VALUE' separated by ';' "
                    '(bringup -p NODE:NAME:=VALUE)'),
 )
@@ -86,9 +95,11 @@ def _started(cfg, name, pkg, exe, restarts):
                                backend=cfg['backend'] or None,
                                weights=cfg['weights'] or None,
                                thresholds=cfg['thresholds'] or None, record=record,
-                               bank=cfg['isolator_bank'] or None)
+                               bank=cfg['isolator_bank'] or None,
+                               start_state=cfg['start_state'] or None)
     overrides.update(cfg['extra'].get(name, {}))
-    node = Node(package=pkg, executable=exe, name=name, namespace=cfg['namespace'],
+    action = LifecycleNode if name in MANAGED else Node
+    node = action(package=pkg, executable=exe, name=name, namespace=cfg['namespace'],
                 parameters=[cfg['params_file']] + ([overrides] if overrides else []),
                 output='screen', respawn=respawn and name != 'record',
                 respawn_delay=float(cfg['respawn_delay']),

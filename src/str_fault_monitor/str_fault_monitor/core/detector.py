@@ -46,6 +46,8 @@ Until the norm-error window has filled again in a later segment, the norm-error
 profiles' samples do not count towards clearing.
 
 With ``latch=True`` nothing clears by itself; only :meth:`FaultDetector.reset` does.
+:meth:`FaultDetector.retune` swaps in new thresholds between two samples (the monitor's
+reload), keeping what was observed wherever it means the same under the new file.
 The status wording (diagnostics level and message) is in :mod:`.status`.
 
 Pure numpy; no ROS imports.
@@ -540,6 +542,19 @@ class FaultDetector:
         self._refill_until = step + self.thresholds.window - 1
 
     # ------------------------------------------------------------------ reset
+    def _cleared(self, name: str, machine: StateMachine, at: int, detail: str,
+                 profile: ProfileDetector | None) -> DetectionEvent:
+        """The CLEARED event of a fault ended from outside the data (reset, retune) at
+        step ``at``, with the last norm error."""
+        dflt = self._last_exceeded.get(DEFAULT_PROFILE, np.zeros(3, bool))
+        if profile is not None and profile.norm_error_profile:
+            thr, exc = profile.event_values(
+                self._last_exceeded.get(name, np.zeros(3, bool)), dflt)
+        else:
+            thr, exc = self.thresholds.default.threshold, dflt
+        return _event(CLEAR, name, at, self._last_norm, thr, exc, machine.fault_first_step,
+                      (0.0, 0.0, detail))
+
     def reset(self, step: int | None = None, reset_window: bool = False) -> list[DetectionEvent]:
         """Acknowledge / clear all active faults; return their CLEARED events.
 
@@ -557,17 +572,9 @@ class FaultDetector:
             else check_int(step, "step", -(2**63))
         events = []
         warn_only = self.thresholds.out_of_domain_events != "fault"
-        dflt = self._last_exceeded.get(DEFAULT_PROFILE, np.zeros(3, bool))
         for name, m in self._machines():
             if m.fault and not (warn_only and name == OUT_OF_DOMAIN):
-                p = self._profiles.get(name)
-                if p is not None and p.norm_error_profile:
-                    thr, exc = p.event_values(
-                        self._last_exceeded.get(name, np.zeros(3, bool)), dflt)
-                else:
-                    thr, exc = self.thresholds.default.threshold, dflt
-                events.append(_event(CLEAR, name, at, self._last_norm, thr, exc,
-                                     m.fault_first_step, (0.0, 0.0, "")))
+                events.append(self._cleared(name, m, at, "", self._profiles.get(name)))
             m.acknowledge()
             if reset_window:
                 m.streak_start = None
@@ -575,6 +582,86 @@ class FaultDetector:
             for chain in self._chains:
                 chain.reset()
             self.out_of_domain_run = 0
+        return events
+
+    # ------------------------------------------------------------------ retune
+    def retune(self, thresholds: Thresholds) -> list[DetectionEvent]:
+        """Judge with ``thresholds`` from the next :meth:`update` on (a reload at run time);
+        return the CLEARED events of the faults it ends.
+
+        What was observed is kept wherever it means the same under the new file, so a
+        reload of the same file changes nothing at all:
+
+        * the norm-error chain (the window of |error|) when ``window`` is unchanged;
+          otherwise it starts over, as at a segment start (its profiles do not count
+          towards clearing until the new window has filled);
+        * a sequential profile of the same name keeps its residual (a loop residual's
+          stored healthy loop) when its residual spec is unchanged, and its statistic too
+          when its statistic spec is unchanged; a part whose spec changed starts over;
+        * every profile still in the file keeps its state machine: a fault stays DETECTED
+          until it clears under the new thresholds (with the new ``clear_samples``), a
+          healthy profile whose statistic is over the new threshold is DETECTED at the
+          next sample;
+        * a profile that is gone and in FAULT gets a CLEARED event now (at the last step);
+          a new profile starts HEALTHY with a fresh chain;
+        * out of domain: the counter and the machine are kept (new ``samples``,
+          ``clear_samples`` and ``level`` apply from the next sample); when ``events``
+          changes between warning and fault, an episode in progress ends (a CLEARED event
+          if it was a fault event) and starts again as the new kind.
+
+        Everything is built first and swapped in last: an exception leaves the detector
+        as it was.
+        """
+        if not isinstance(thresholds, Thresholds):
+            raise TypeError(f"thresholds must be a Thresholds, got {type(thresholds).__name__}")
+        old_th, old = self.thresholds, self._profiles
+        at = -1 if self._last_step is None else self._last_step
+        names = thresholds.names()
+        norm_specs = _norm_error_specs(thresholds.window)
+        same_window = thresholds.window == old_th.window
+        norm_chain = self._norm_chain if same_window else Chain.of(*norm_specs)
+        profiles, clear_n, restarted = {}, {}, set()
+        for name in names:
+            prof, prev = thresholds.profiles[name], old.get(name)
+            if prof.norm_error_profile:
+                chain = norm_chain
+            elif prev is not None and not prev.norm_error_profile \
+                    and prev.profile.residual == prof.residual:
+                chain = prev.chain if prev.profile.statistic == prof.statistic \
+                    else Chain(prev.chain.residual, prof.statistic.make())
+            else:
+                chain = Chain.of(prof.residual, prof.statistic)
+            if prev is not None and chain is not prev.chain:
+                restarted.add(name)          # its streak is cut, as at a segment start
+            n_clear = prof.clear_samples or self.clear_samples
+            machine = prev.machine if prev is not None else StateMachine(n_clear, self.latch)
+            clear_n[name] = n_clear
+            profiles[name] = ProfileDetector(prof, chain, machine, thresholds.default)
+        events = [self._cleared(n, p.machine, at, "profile not in the reloaded thresholds", p)
+                  for n, p in old.items() if n not in profiles and p.machine.fault]
+        ood_kind_changed = thresholds.out_of_domain_events != old_th.out_of_domain_events
+        if ood_kind_changed and self._ood.fault and old_th.out_of_domain_events == "fault":
+            events.append(self._cleared(OUT_OF_DOMAIN, self._ood, at, "out_of_domain events "
+                                        "are warnings in the reloaded thresholds", None))
+        # ---- swap (nothing above changed the detector)
+        self.thresholds = thresholds
+        self._names = names
+        self._norm_specs = norm_specs
+        self._norm_chain, self._profiles = norm_chain, profiles
+        for name, p in profiles.items():
+            p.machine.clear_samples = clear_n[name]
+            if name in restarted:
+                p.machine.streak_start = None
+        self._ood.clear_samples = thresholds.out_of_domain_clear_samples or self.clear_samples
+        if ood_kind_changed:
+            self._ood.acknowledge()
+        self._chains = [self._norm_chain] + [p.chain for p in self._profiles.values()
+                                             if not p.norm_error_profile]
+        self._following = [p for p in self._profiles.values() if p.chain.follows_fault]
+        self._machine_list = [(n, p.machine) for n, p in self._profiles.items()] + \
+            [(OUT_OF_DOMAIN, self._ood)]
+        if not same_window and self._last_step is not None:
+            self._refill_until = self._last_step + 1 + thresholds.window - 1
         return events
 
     # ------------------------------------------------------------------ run

@@ -19,6 +19,13 @@ publishes input_stale on str/fault, /diagnostics goes ERROR) and:
     parameter) and would fail the same way again: bringup stops the graph (exit 1);
   - the driver exiting 0 has finished its run: bringup stops the graph (exit 0).
 
+The estimator, monitor and isolator are managed (lifecycle) nodes (str_driver.managed):
+each takes itself to its start_state when it starts, active by default, so the graph
+comes up judging (and a respawned node comes back judging) with nobody driving
+transitions; --start-state inactive | unconfigured starts them configured-but-paused or
+unconfigured, for a lifecycle manager (`ros2 lifecycle set /monitor activate`, the
+change_state services) to bring up.
+
     bringup --params config/graph.yaml --namespace /str_a --backend sim --fault motor
 """
 
@@ -41,6 +48,9 @@ RECORD = ('record', 'str_driver', 'record')
 ISOLATOR = ('isolator', 'str_fault_monitor', 'isolator')
 LIVE_VIEW = ('live_view', 'str_fault_monitor', 'live_view')
 EXIT_CONFIG = 2          # a node that refused its parameters (rosutil.run_node): no respawn
+# the managed (lifecycle) nodes: they take the start_state parameter (str_driver.managed)
+MANAGED = frozenset({'estimator', 'monitor', 'isolator'})
+START_STATES = ('active', 'inactive', 'unconfigured')     # str_driver.managed.START_STATES
 RESPAWN_DELAY = 1.0      # s, default --respawn-delay (launch: respawn_delay)
 
 
@@ -80,13 +90,18 @@ def blas_env(environ=None) -> dict[str, str]:
 
 def node_overrides(name: str, *, use_sim_time: bool = False, backend: str | None = None,
                    weights: str | None = None, thresholds: str | None = None,
-                   record: str | None = None, bank: str | None = None) -> dict:
+                   record: str | None = None, bank: str | None = None,
+                   start_state: str | None = None) -> dict:
     """Parameters given on top of the parameters file, for bringup (-p) and the launch file.
 
     use_sim_time goes to every node but the driver: the driver is the clock source in
     speed-up (publish_clock) or runs on wall time; on sim time it would wait for itself.
+    start_state goes to the managed nodes (MANAGED) only; None leaves their default
+    (active).
     """
     out: dict = {}
+    if start_state and name in MANAGED:
+        out['start_state'] = str(start_state)
     if use_sim_time and name != 'driver':
         out['use_sim_time'] = True
     if name == 'driver' and backend:
@@ -175,6 +190,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help='also start the isolator with this mode bank (train --mode ... --bank)')
     p.add_argument('--live-view', action='store_true',
                    help='also start live_view (Foxglove WebSocket, docs/live_view.md)')
+    p.add_argument('--start-state', choices=START_STATES, default=None,
+                   help='lifecycle state the estimator, monitor and isolator take at start '
+                        '(default: active, judging at once; inactive / unconfigured: for a '
+                        'lifecycle manager to activate them)')
     p.add_argument('-p', '--param', action='append', default=[], metavar='NODE:NAME:=VALUE',
                    help='extra parameter for one node, e.g. driver:fault:=motor (repeatable)')
     p.add_argument('--no-respawn', dest='respawn', action='store_false',
@@ -218,7 +237,8 @@ class Graph:
         record = a.record if not (a.record and restarts) else f'{a.record}_{restarts}'
         for key, value in node_overrides(name, use_sim_time=a.use_sim_time, backend=a.backend,
                                          weights=a.weights, thresholds=a.thresholds,
-                                         record=record, bank=a.isolator).items():
+                                         record=record, bank=a.isolator,
+                                         start_state=a.start_state).items():
             argv += ['-p', f'{key}:={_param_text(value)}']
         for item in a.param:
             node, key, value = parse_param(item)

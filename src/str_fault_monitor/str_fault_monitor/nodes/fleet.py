@@ -2,7 +2,8 @@
 
     fleet --robots N --weights W.npz --thresholds T.yaml [--prefix robot_]
           [--namespaces /a,/b,...] [--params-file graph.yaml] [--pipeline direct|dds]
-          [--processes K] [--executor events|single] [--ros-args ...]
+          [--processes K] [--executor events|single]
+          [--start-state active|inactive|unconfigured] [--ros-args ...]
 
 Robot i gets the namespace ``/<prefix><i>`` (``robot_00``, ``robot_01``, ...; or the
 names given by ``--namespaces``); in it run one :class:`str_dl_estimator.estimator_node.
@@ -37,6 +38,12 @@ One robot's bad input never stops the others: the nodes reject bad samples thems
 (NaN, out of bounds, gaps -> restart), and an exception escaping any callback is logged
 as one line and the host keeps spinning.  The same weights are loaded once per robot but
 the estimator's dense lookup is shared (one copy in memory).
+
+Both are managed (lifecycle) nodes (str_driver.managed): the host takes each to
+``--start-state`` (default active: judging at once) right after building it, as their own
+executables do; from there each robot's ``/<ns>/estimator`` and ``/<ns>/monitor`` answer
+the lifecycle services (change_state, get_state) on their own, so one robot can be paused
+(deactivate) while the others run on.
 
 A parameters file (``--params-file``) applies to every robot's nodes when keyed
 ``/**/estimator:`` / ``/**/monitor:`` (or ``/**:``).  Exit 2 on bad arguments or a node
@@ -151,7 +158,7 @@ def run_processes(args, namespaces, ros) -> int:
 
     base = [sys.executable, "-m", "str_fault_monitor.nodes.fleet", "--weights", args.weights,
             "--thresholds", args.thresholds, "--pipeline", args.pipeline,
-            "--executor", args.executor]
+            "--executor", args.executor, "--start-state", args.start_state]
     if args.params_file:
         base += ["--params-file", args.params_file]
     children = []
@@ -217,6 +224,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "per callback independent of the number of nodes; default) or "
                         "single (SingleThreadedExecutor, rebuilds its wait set over every "
                         "node's entities for each callback)")
+    p.add_argument("--start-state", choices=("active", "inactive", "unconfigured"),
+                   default="active",
+                   help="lifecycle state every estimator and monitor takes at start "
+                        "(default active; inactive / unconfigured: for a lifecycle manager "
+                        "to bring them up through their change_state services)")
     return p
 
 
@@ -272,15 +284,19 @@ def main(argv=None) -> int:
     try:
         for ns in namespaces:
             hw = Parameter("hardware_id", value=ns.strip("/"))
+            start = Parameter("start_state", value=args.start_state)
             direct = args.pipeline == "direct"
             est = EstimatorNode(namespace=ns, parameter_overrides=[
-                Parameter("weights", value=args.weights), hw])
+                Parameter("weights", value=args.weights), hw, start])
             nodes.append(est)
             mon = MonitorNode(direct=direct, namespace=ns, parameter_overrides=[
-                Parameter("thresholds", value=args.thresholds), hw])
+                Parameter("thresholds", value=args.thresholds), hw, start])
             nodes.append(mon)
             if direct:
                 est.state_hook, est.estimate_hook = mon.state_arrived, mon.on_estimate
+            # to start_state, as their executables' run_node does (a bad file: exit 2)
+            est.start_lifecycle()
+            mon.start_lifecycle()
         log = nodes[0].get_logger()
         if args.pipeline == "direct":
             from str_driver.rosutil import steady_clock

@@ -7,6 +7,11 @@ i.e. the final decision) out on every sample of evidence until final, and /diagn
 (1 Hz) saying the decision.  The bank's modes run together on one S(x) per sample
 (str_dl_estimator.estimator.EstimatorBank); the decision logic is
 str_fault_monitor.core.isolation.Isolator, the same object `isolate` runs offline.
+
+Managed node (str_driver.managed): configure loads and checks the bank and the thresholds
+and creates the topics; activate starts isolating; deactivate pauses it (str/state and
+str/fault are ignored; an isolation in progress resumes at the next detection's evidence);
+/diagnostics says inactive (WARN).
 """
 
 from __future__ import annotations
@@ -15,10 +20,10 @@ import os
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from str_dl_estimator import modes
 from str_dl_estimator.estimator import EstimatorBank
+from str_driver.managed import ACTIVE, PAUSED_TEXT, ManagedNode
 from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_FAULT, QOS_STREAM, ParameterError,
                                 declare, declare_hardware_id, declare_number, declared_all,
                                 publish_status, refuse_changes_of, run_node, steady_clock)
@@ -39,16 +44,18 @@ QOS_LATCHED_LAST = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
 OK, WARN, ERROR = 0, 1, 2
 
 
-class IsolatorNode(Node):
+class IsolatorNode(ManagedNode):
     def __init__(self):
         super().__init__('isolator')
-        bank_path = declare(self, 'bank', '', 'mode bank index (JSON, `train --mode ... '
-                            '--bank`); must contain the mode healthy')
-        th_path = declare(self, 'thresholds', '', 'thresholds YAML (`calibrate`): the '
-                          'whitening of the healthy loop residual')
-        prof = declare(self, 'whitening_profile', WHITENING_PROFILE, 'sequential profile '
-                       'whose healthy mean/whitening normalise the evidence')
-        kw = dict(
+        self.bank_param = declare(self, 'bank', '', 'mode bank index (JSON, `train --mode '
+                                  '... --bank`); must contain the mode healthy')
+        self.thresholds_param = declare(self, 'thresholds', '', 'thresholds YAML '
+                                        '(`calibrate`): the whitening of the healthy loop '
+                                        'residual')
+        self.whitening_profile = declare(self, 'whitening_profile', WHITENING_PROFILE,
+                                         'sequential profile whose healthy mean/whitening '
+                                         'normalise the evidence')
+        self.iso_kw = kw = dict(
             margin=declare_number(self, 'margin', isolation.DEFAULT_MARGIN, 'log-likelihood '
                                   'ratio the best mode must lead the second by',
                                   min_value=0.1, max_value=1e6),
@@ -78,6 +85,20 @@ class IsolatorNode(Node):
         declared_all(self)
         refuse_changes_of(self, {'bank', 'thresholds', 'whitening_profile', 'hardware_id',
                                  *kw})
+        self.bank = self.iso = self.est = None        # set by configure
+        self.last_step = None
+        self.state = None
+        self.samples = 0
+        self.paused_samples = 0
+        self.pub = None
+        self._subs = []
+        self.pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS,
+                                              QOS_DIAGNOSTICS)
+        self.create_timer(1.0, self.publish_diagnostics, clock=steady_clock())
+
+    # ------------------------------------------------------------------ lifecycle
+    def configure_node(self):
+        bank_path, th_path, kw = self.bank_param, self.thresholds_param, self.iso_kw
         for name, p in (('bank', bank_path), ('thresholds', th_path)):
             if not p:
                 raise ParameterError(f'parameter {name} is empty: give the file '
@@ -87,26 +108,40 @@ class IsolatorNode(Node):
         self.bank = modes.load_bank(bank_path)      # ModeBankError (ValueError) names it
         if modes.HEALTHY not in self.bank.names:
             raise ParameterError(f'{bank_path}: no mode {modes.HEALTHY!r} (the reference)')
-        mean, A = healthy_whitening(load_thresholds(th_path), prof)
+        mean, A = healthy_whitening(load_thresholds(th_path), self.whitening_profile)
         try:
             self.iso = isolation.Isolator(self.bank.names, mean, A,
                                           healthy_index=self.bank.index(modes.HEALTHY), **kw)
         except ValueError as exc:
             raise ParameterError(str(exc)) from None
+        self.event_file = (bank_path, '')
         self.est = EstimatorBank(list(self.bank.weights))
         self.last_step = None
         self.state = None
         self.samples = 0
         self.pub = self.create_publisher(FaultIsolation, TOPIC_ISOLATION, QOS_LATCHED_LAST)
-        self.pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS,
-                                              QOS_DIAGNOSTICS)
-        self.create_subscription(TrunkState, TOPIC_STATE, self.on_state, QOS_STREAM)
-        self.create_subscription(FaultEvent, TOPIC_FAULT, self.on_fault, QOS_FAULT)
-        self.create_timer(1.0, self.publish_diagnostics, clock=steady_clock())
+        self._subs = [
+            self.create_subscription(TrunkState, TOPIC_STATE, self.on_state, QOS_STREAM),
+            self.create_subscription(FaultEvent, TOPIC_FAULT, self.on_fault, QOS_FAULT)]
         self.get_logger().info(f'bank {bank_path}: modes {", ".join(self.bank.names)}; '
                                f'final {self.iso.final_samples} samples after the detection')
 
+    def cleanup_node(self):
+        if self.pub is not None:
+            self.destroy_publisher(self.pub)
+        for sub in self._subs:
+            self.destroy_subscription(sub)
+        self.pub, self._subs = None, []
+        self.bank = self.iso = self.est = self.state = None
+
+    def event_step(self) -> int:
+        return -1 if self.last_step is None else int(self.last_step)
+
+    # ------------------------------------------------------------------ samples
     def on_state(self, msg: TrunkState):
+        if not self.judging:                 # inactive: dropped
+            self.paused_samples += 1
+            return
         step = int(msg.step)
         if breaks(self.last_step, step):
             self.est.reset()                 # a new segment, as the estimator node
@@ -129,6 +164,8 @@ class IsolatorNode(Node):
         return len(self.bank.names)
 
     def on_fault(self, msg: FaultEvent):
+        if not self.judging:
+            return
         if msg.kind != FaultEvent.DETECTED or msg.profile == STALE_PROFILE or self.iso.active:
             return
         self.iso.detect(int(msg.step))
@@ -157,6 +194,15 @@ class IsolatorNode(Node):
                                    f'{st.detection_step})')
 
     def publish_diagnostics(self):
+        if self.lifecycle_state != ACTIVE:
+            text = f'{PAUSED_TEXT[self.lifecycle_state]}: not isolating'
+            if self.configure_error and self.bank is None:
+                text += f'; configure failed: {self.configure_error}'
+            publish_status(self, self.pub_diag, TASK_ISOLATOR, self.hardware_id, WARN, text, (
+                ('lifecycle_state', self.lifecycle_state), ('samples', self.samples),
+                ('paused_samples', self.paused_samples),
+                ('configure_error', self.configure_error)))
+            return
         st = self.state
         if st is None:
             level, text = OK, f'no detection; {len(self.bank.names)} modes ready'
@@ -173,7 +219,8 @@ class IsolatorNode(Node):
             ('confidence', '' if st is None else f'{st.confidence:.3f}'),
             ('decided_step', '' if st is None or st.decided_step < 0 else st.decided_step),
             ('detection_step', '' if st is None else st.detection_step),
-            ('final', 'false' if st is None else str(st.final).lower())))
+            ('final', 'false' if st is None else str(st.final).lower()),
+            ('lifecycle_state', self.lifecycle_state)))
 
 
 def main(args=None):

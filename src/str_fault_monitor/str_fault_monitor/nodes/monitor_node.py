@@ -17,6 +17,23 @@ silent, the monitor also watches str/state (best effort, liveness only; subscrib
 first estimate or when the grace expires, so start-up handshakes that count str/state
 subscribers are unchanged): str/state still flowing = the estimator stopped; silent too =
 the driver (or its tracker) stopped.
+
+Managed node (str_driver.managed; docs/fault_management.md "Managed nodes and runtime
+reload"): configure loads and checks the thresholds file and creates the topics and
+services, activate starts judging (the input watch starts afresh with its start-up grace),
+deactivate pauses it -- estimates that arrive are dropped, nothing is judged, nothing goes
+stale; an input_stale still open is CLEARED at the deactivation (nothing is watched any
+more) -- and /diagnostics says inactive (WARN). The detector keeps its state across a
+pause: the first estimate after it starts a new segment when steps were skipped (its
+windows restart, a fault in progress stays DETECTED until it clears). cleanup publishes
+CLEARED for the faults still active (nobody judges them any more) and releases the rest.
+
+Reload (str/reload_thresholds, str_msgs/ReloadThresholds): the new file is loaded and
+validated completely first; a bad file is refused in one line and the running thresholds
+keep running; an accepted one applies from the next estimate (FaultDetector.retune: what
+was observed is kept where it means the same). Each reload, accepted or refused, is a log
+line, a note on /diagnostics and a NodeEvent RELOAD on str/node_events. configure (after a
+cleanup) reads the `thresholds` parameter's file again.
 """
 
 from __future__ import annotations
@@ -27,17 +44,21 @@ import time
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.node import Node
 from std_srvs.srv import Trigger
 from str_driver.limits import TIP_BOUND_M, state_problem
-from str_driver.liveness import InputWatch
+from str_driver.liveness import InputWatch, StaleChange
+from str_driver.managed import ACTIVE, PAUSED_TEXT, ManagedNode, one_line
 from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_FAULT, QOS_LIVENESS, QOS_STREAM,
                                 TASK_MONITOR, ParameterError, declare, declare_hardware_id,
                                 declare_liveness, declare_number, publish_status,
                                 refuse_changes_of, run_node, steady_clock)
-from str_driver.topics import (SRV_RESET, TOPIC_DIAGNOSTICS, TOPIC_ESTIMATE, TOPIC_FAULT,
-                               TOPIC_NORM_ERROR, TOPIC_STATE, TOPIC_STATISTICS)
-from str_msgs.msg import FaultEvent, NormError, ProfileStatistics, StateEstimate, TrunkState
+from str_driver.topics import (SRV_RELOAD_THRESHOLDS, SRV_RESET, TOPIC_DIAGNOSTICS,
+                               TOPIC_ESTIMATE, TOPIC_FAULT, TOPIC_NORM_ERROR, TOPIC_STATE,
+                               TOPIC_STATISTICS)
+from str_dl_estimator.weights import sha256_path
+from str_msgs.msg import (FaultEvent, NodeEvent, NormError, ProfileStatistics, StateEstimate,
+                          TrunkState)
+from str_msgs.srv import ReloadThresholds
 
 from ..core.detector import FaultDetector
 from ..core.thresholds import DEFAULT_PROFILE, INPUT_STALE, load_thresholds
@@ -47,7 +68,7 @@ STALE_PROFILE = INPUT_STALE        # a name load_thresholds refuses for a profil
 OK, WARN, ERROR = 0, 1, 2       # DiagnosticStatus levels (the message constants are bytes)
 
 
-class MonitorNode(Node):
+class MonitorNode(ManagedNode):
     def __init__(self, direct: bool = False, **node_kwargs):
         # node_kwargs (namespace, parameter_overrides, ...): several robots' nodes in one
         # process (str_fault_monitor fleet); none for the node's own executable.
@@ -57,7 +78,9 @@ class MonitorNode(Node):
         # subscribes to neither topic; everything it publishes is unchanged
         super().__init__('monitor', **node_kwargs)
         self.direct = bool(direct)
-        path = declare(self, 'thresholds', '', 'threshold profiles YAML (from `calibrate`)')
+        self.thresholds_param = declare(self, 'thresholds', '', 'threshold profiles YAML '
+                                        '(from `calibrate`); read at configure, replaced at '
+                                        f'run time through {SRV_RELOAD_THRESHOLDS}')
         self.clear_samples = declare(self, 'clear_samples', 10, 'samples back under threshold '
                                      'before a fault clears (hysteresis)', min_value=1,
                                      max_value=100000)
@@ -70,59 +93,160 @@ class MonitorNode(Node):
         self.ts = declare_number(self, 'sample_period', 0.12, 'Ts of str/estimate, s (the '
                                  "driver's sample_period); liveness is counted in Ts",
                                  min_value=0.001, max_value=60.0)
-        stale_periods, grace = declare_liveness(self)
+        self._stale_periods, self._grace = declare_liveness(self)
         self.hardware_id = declare_hardware_id(self)
         refuse_changes_of(self, {'thresholds', 'clear_samples', 'latch', 'norm_error_profile',
                                  'sample_period', 'stale_periods', 'startup_grace',
                                  'hardware_id'})
+        self.th = self.det = None            # set by configure (and a reload)
+        self.thresholds_path = ''            # the file the running thresholds came from
+        self.thresholds_sha = ''
+        self.last = None
+        self.samples = 0
+        self.rejected = 0
+        self._rejected_period = 0
+        self.paused_samples = 0              # estimates dropped while inactive
+        self.events = 0
+        self.reloads = self.reloads_refused = 0
+        self._diag_note = None               # (level, text) of the next /diagnostics only
+        self._last_stamp = None
+        # what configure created (cleanup destroys): publishers, subscriptions, services
+        self._pubs, self._subs, self._srvs, self._state_sub = [], [], [], None
+        self.pub_norm = self.pub_stats = self.pub_fault = self._state_sub = None
+        # the watches exist from activation on (a fresh start-up grace each time)
+        self.watch = self.state_watch = None
+        self.pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS,
+                                              QOS_DIAGNOSTICS)
+        steady = steady_clock()          # keeps running under use_sim_time when /clock stops
+        # the fleet host replaces these two by one shared timer (fleet.SharedTimers)
+        limit = self._stale_periods * self.ts
+        self.check_timer = self.create_timer(min(0.05, limit / 10), self.check_input,
+                                             clock=steady)
+        self.diag_timer = self.create_timer(1.0, self.publish_diagnostics, clock=steady)
+
+    # ------------------------------------------------------------------ lifecycle
+    def _checked_thresholds(self, path: str):
+        """The Thresholds of ``path``, validated for this monitor (ParameterError or
+        ThresholdsError, one line naming the file and the cause)."""
         if not path:
             raise ParameterError('parameter thresholds is empty: give the YAML written by '
                                  '`calibrate` (e.g. -p thresholds:=out/thresholds.yaml)')
         if not os.path.isfile(path):
             raise ParameterError(f'thresholds file {path} does not exist')
-        self.th = load_thresholds(path)  # ThresholdsError (a ValueError) names the field
-        if self.norm_profile not in self.th.profiles:
+        th = load_thresholds(path)  # ThresholdsError (a ValueError) names the field
+        if self.norm_profile not in th.profiles:
             raise ParameterError(f'norm_error_profile {self.norm_profile!r} is not in {path} '
-                                 f'(profiles: {", ".join(self.th.names())})')
-        self.det = FaultDetector(self.th, clear_samples=self.clear_samples, latch=self.latch,
+                                 f'(profiles: {", ".join(th.names())})')
+        return th
+
+    def _use(self, th, path: str) -> None:
+        """The per-sample constants of str/norm_error and str/statistics for ``th``."""
+        self.th = th
+        self.thresholds_path = path
+        self.thresholds_sha = sha256_path(path)[:16]
+        self.event_file = (path, self.thresholds_sha)
+        self._stat_names = th.names()
+        self._stat_kinds = [th.profiles[n].kind for n in self._stat_names]
+        self._norm_threshold = [float(v) for v in th.profiles[self.norm_profile].threshold]
+        self._stat_thresholds = [1.0 if not th.profiles[n].scalar
+                                 else float(th.profiles[n].threshold)
+                                 for n in self._stat_names]
+
+    def configure_node(self):
+        path = self.thresholds_param
+        th = self._checked_thresholds(path)
+        self.det = FaultDetector(th, clear_samples=self.clear_samples, latch=self.latch,
                                  warn_fraction=self.warn_fraction)
+        self._use(th, path)
         self.last = None
-        self.samples = 0
-        self.rejected = 0
-        self._rejected_period = 0
-        self.events = 0
-        self._last_stamp = None
-        now = time.monotonic()
-        self.watch = InputWatch(self.ts, stale_periods, grace, now)   # str/estimate
-        self.state_watch = None          # str/state, liveness only (see the module doc)
-        self._stale_periods = stale_periods
         self.pub_norm = self.create_publisher(NormError, TOPIC_NORM_ERROR, QOS_STREAM)
         self.pub_stats = self.create_publisher(ProfileStatistics, TOPIC_STATISTICS, QOS_STREAM)
-        self._stat_names = self.th.names()
-        self._stat_kinds = [self.th.profiles[n].kind for n in self._stat_names]
-        # per-sample constants of str/norm_error and str/statistics, built once
-        self._norm_threshold = [float(v) for v in self.th.profiles[self.norm_profile].threshold]
-        self._stat_thresholds = [1.0 if not self.th.profiles[n].scalar
-                                 else float(self.th.profiles[n].threshold)
-                                 for n in self._stat_names]
         self.pub_fault = self.create_publisher(FaultEvent, TOPIC_FAULT, QOS_FAULT)
-        self.pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS,
-                                              QOS_DIAGNOSTICS)
+        self._pubs = [self.pub_norm, self.pub_stats, self.pub_fault]
         if not self.direct:
-            self.create_subscription(StateEstimate, TOPIC_ESTIMATE, self.on_estimate,
-                                     QOS_STREAM)
-        self.create_service(Trigger, SRV_RESET, self.on_reset)
-        steady = steady_clock()          # keeps running under use_sim_time when /clock stops
-        # the fleet host replaces these two by one shared timer (fleet.SharedTimers)
-        self.check_timer = self.create_timer(min(0.05, self.watch.limit / 10),
-                                             self.check_input, clock=steady)
-        self.diag_timer = self.create_timer(1.0, self.publish_diagnostics, clock=steady)
+            self._subs.append(self.create_subscription(StateEstimate, TOPIC_ESTIMATE,
+                                                       self.on_estimate, QOS_STREAM))
+        self._srvs = [self.create_service(Trigger, SRV_RESET, self.on_reset),
+                      self.create_service(ReloadThresholds, SRV_RELOAD_THRESHOLDS,
+                                          self.on_reload)]
+        limit = self._stale_periods * self.ts
         self.get_logger().info(f'thresholds {path}: profiles {", ".join(self.th.names())}, '
                                f'window {self.th.window}, latch={self.latch}; input stale '
-                               f'after {stale_periods} x {self.ts:g} s = {self.watch.limit:.2f} s '
-                               f'(start-up grace {grace:g} s)')
+                               f'after {self._stale_periods} x {self.ts:g} s = {limit:.2f} s '
+                               f'(start-up grace {self._grace:g} s)')
 
+    def activate_node(self):
+        self.watch = InputWatch(self.ts, self._stale_periods, self._grace, time.monotonic())
+        self.state_watch = None          # restarted at the first estimate (module doc)
+
+    def deactivate_node(self):
+        w = self.watch
+        if w is not None and w.stale:
+            # nothing is watched while inactive: the open input_stale ends here
+            now = time.monotonic()
+            self._publish_stale(StaleChange('CLEARED', w.silent_for(now), w.current_limit(),
+                                            w.last_step), self._header())
+
+    def cleanup_node(self):
+        if self.det is not None and self.pub_fault is not None:
+            for ev in self.det.reset():      # nobody judges these any more
+                ev.detail = 'monitor cleaned up: no longer judged'
+                self._publish_event(ev, self._header())
+        for pub in self._pubs:
+            self.destroy_publisher(pub)
+        for sub in self._subs:
+            self.destroy_subscription(sub)
+        for srv in self._srvs:
+            self.destroy_service(srv)
+        self._pubs, self._subs, self._srvs = [], [], []
+        self.pub_norm = self.pub_stats = self.pub_fault = None
+        self.th = self.det = self.last = None
+        self.watch = self.state_watch = None
+
+    def event_step(self) -> int:
+        return -1 if self.det is None or self.last is None else int(self.last.step)
+
+    # ------------------------------------------------------------------ reload
+    def on_reload(self, req, resp):
+        path = req.path or self.thresholds_path
+        step = self.event_step()
+        try:
+            th = self._checked_thresholds(path)
+            events = self.det.retune(th)
+        except ValueError as exc:            # ParameterError and ThresholdsError included
+            self.reloads_refused += 1
+            resp.ok = False
+            resp.message = (f'reload refused: {one_line(exc)}; still judging with '
+                            f'{self.thresholds_path}')
+            self.get_logger().error(resp.message)
+            self._diag_note = (WARN, resp.message)
+            self.publish_node_event(NodeEvent.RELOAD, 'reload', False, resp.message, path,
+                                    '', step)
+            self.publish_diagnostics()
+            return resp
+        old = self.thresholds_path
+        self._use(th, path)
+        header = self._header()
+        for ev in events:                    # faults of profiles the new file does not have
+            self._publish_event(ev, header)
+        self.reloads += 1
+        after = 'from the first estimate' if step < 0 else f'from the sample after step {step}'
+        resp.ok = True
+        resp.message = (f'thresholds reloaded from {path} (sha256 {self.thresholds_sha}, was '
+                        f'{old}): profiles {", ".join(th.names())}, window {th.window}; '
+                        f'applied {after}')
+        self.get_logger().info(resp.message)
+        self._diag_note = (OK, resp.message)
+        self.publish_node_event(NodeEvent.RELOAD, 'reload', True, resp.message, path,
+                                self.thresholds_sha, step)
+        self.publish_diagnostics()
+        return resp
+
+    # ------------------------------------------------------------------ samples
     def on_estimate(self, msg: StateEstimate):
+        if not self.judging:                 # inactive (or unconfigured): dropped
+            self.paused_samples += 1
+            return
         prev = self.watch.last_step
         gaps = self.watch.gaps
         change = self.watch.sample(int(msg.step), time.monotonic())
@@ -210,8 +334,10 @@ class MonitorNode(Node):
     def _watch_state(self):
         """Start watching str/state (liveness only), once start-up handshakes are over."""
         self.state_watch = InputWatch(self.ts, self._stale_periods, 0.0, time.monotonic())
-        if not self.direct:
-            self.create_subscription(TrunkState, TOPIC_STATE, self.on_state, QOS_LIVENESS)
+        if not self.direct and self._state_sub is None:     # once per configure
+            self._state_sub = self.create_subscription(TrunkState, TOPIC_STATE, self.on_state,
+                                                       QOS_LIVENESS)
+            self._subs.append(self._state_sub)
 
     def on_state(self, msg: TrunkState):
         self.state_arrived(int(msg.step), time.monotonic())
@@ -224,6 +350,8 @@ class MonitorNode(Node):
             self.state_watch.poll(now)            # keep its stale flag current
 
     def check_input(self):
+        if not self.judging:                 # a paused monitor watches nothing
+            return
         now = time.monotonic()
         if self.state_watch is None and self.watch.overdue(now):
             self._watch_state()
@@ -234,6 +362,13 @@ class MonitorNode(Node):
             header = StateEstimate().header
             header.stamp = self.get_clock().now().to_msg()
             self._publish_stale(change, header)
+
+    def _header(self):
+        """A header stamped with the last estimate's stamp (the node clock before any)."""
+        header = StateEstimate().header
+        header.stamp = self._last_stamp if self._last_stamp is not None \
+            else self.get_clock().now().to_msg()
+        return header
 
     def who_is_silent(self, now: float) -> str:
         """Which node stopped, from the str/state watch (one clause for people)."""
@@ -261,6 +396,9 @@ class MonitorNode(Node):
         if change.kind == 'DETECTED':
             m.detail = (f'{self.watch.describe(TOPIC_ESTIMATE, now)}; '
                         f'{self.who_is_silent(now)}')
+        elif not self.judging:
+            m.detail = (f'monitor deactivated: {TOPIC_ESTIMATE} no longer watched (silent '
+                        f'{change.silent_s:.2f} s when it was paused)')
         else:
             m.detail = (f'{TOPIC_ESTIMATE} flowing again at step {self.watch.last_step} after '
                         f'{change.silent_s:.2f} s without a sample')
@@ -274,11 +412,7 @@ class MonitorNode(Node):
 
     def on_reset(self, req, resp):
         events = self.det.reset()
-        header = StateEstimate().header
-        if self._last_stamp is not None:
-            header.stamp = self._last_stamp
-        else:
-            header.stamp = self.get_clock().now().to_msg()
+        header = self._header()
         for ev in events:
             self._publish_event(ev, header)
         resp.success = True
@@ -286,7 +420,30 @@ class MonitorNode(Node):
                         else 'no latched fault')
         return resp
 
+    def _paused_diagnostics(self):
+        """/diagnostics while not active: WARN, what is not done and how to resume."""
+        faults = self.det.active_faults() if self.det is not None else []
+        text = f'{PAUSED_TEXT[self.lifecycle_state]}: robot not monitored'
+        if self.configure_error and self.det is None:
+            text += f'; configure failed: {self.configure_error}'
+        if faults:
+            text += f' (last FAULT: {", ".join(faults)})'
+        level, note = WARN, self._diag_note
+        if note is not None:
+            text, self._diag_note = f'{note[1]}; {text}', None
+        publish_status(self, self.pub_diag, TASK_MONITOR, self.hardware_id, level, text, (
+            ('lifecycle_state', self.lifecycle_state), ('samples', self.samples),
+            ('paused_samples', self.paused_samples),
+            ('active_faults', ','.join(faults) or 'none'), ('events', self.events),
+            ('input_stale', 'false'), ('thresholds', self.thresholds_path),
+            ('thresholds_sha256', self.thresholds_sha), ('reloads', self.reloads),
+            ('reloads_refused', self.reloads_refused),
+            ('configure_error', self.configure_error)))
+
     def publish_diagnostics(self):
+        if self.lifecycle_state != ACTIVE or self.watch is None:
+            self._paused_diagnostics()
+            return
         now = time.monotonic()
         gaps, lost = self.watch.take_period()
         if self.last is None:
@@ -313,10 +470,14 @@ class MonitorNode(Node):
             text = (f'{self._rejected_period} estimates rejected in the last period (NaN or '
                     f'out of bounds); {text}')
         self._rejected_period = 0
+        if self._diag_note is not None:      # a reload: said once, in this status
+            note_level, note = self._diag_note
+            level, text, self._diag_note = max(int(level), note_level), f'{note}; {text}', None
         thr = self.th.default.threshold
         sw = self.state_watch
         publish_status(self, self.pub_diag, TASK_MONITOR, self.hardware_id, level, text, (
-            ('samples', self.samples), ('active_faults', ','.join(faults) or 'none'),
+            ('lifecycle_state', self.lifecycle_state), ('samples', self.samples),
+            ('active_faults', ','.join(faults) or 'none'),
             ('norm_error_mm', ' '.join(f'{v * 1e3:.3f}' for v in norm)),
             ('threshold_mm', ' '.join(f'{v * 1e3:.3f}' for v in thr)),
             ('gaps', self.watch.gaps), ('lost', self.watch.lost), ('rejected', self.rejected),
@@ -326,6 +487,8 @@ class MonitorNode(Node):
              else f'{sw.silent_for(now):.3f}'),
             ('stale_limit_s', f'{self.watch.current_limit():g}'),
             ('stale_events', self.watch.stale_events),
+            ('thresholds', self.thresholds_path), ('thresholds_sha256', self.thresholds_sha),
+            ('reloads', self.reloads), ('reloads_refused', self.reloads_refused),
             *((f'{n}_statistic', f'{self.th.profiles[n].score(self.last.statistics.get(n)):.3f}'
                f' of threshold' if self.last is not None else '')
               for n in self.th.sequential_names()),
