@@ -20,3 +20,6 @@
     startup_grace: 10.0
     # robot named in /diagnostics hardware_id; '' = the namespace (str_a for /str_a), or str
     hardware_id: ''
+    # lifecycle state at start: active = estimating at once; inactive / unconfigured = for a
+    # lifecycle manager (<node>/change_state) to bring up (docs/fault_management.md)
+    start_state: active

@@ -19,3 +19,4 @@
     reference_delay: 10       # (start) samples before a healthy sample is a reference
     replay_samples: 100       # (start) samples replayed when str/fault arrives late
     hardware_id: ''           # (start) robot in /diagnostics; '' = the namespace, or str
+    start_state: active       # (start) lifecycle state at start: active | inactive | unconfigured

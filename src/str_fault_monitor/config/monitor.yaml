@@ -17,3 +17,6 @@
     stale_periods: 7          # (start) 7 x 0.12 s = 0.84 s
     startup_grace: 10.0       # (start) s
     hardware_id: ''           # (start) robot in /diagnostics; '' = the namespace, or str
+    # (start) lifecycle state at start (docs/fault_management.md): active = judging at once;
+    # inactive / unconfigured = for a lifecycle manager (<node>/change_state) to bring up
+    start_state: active
