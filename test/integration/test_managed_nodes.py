@@ -11,6 +11,9 @@ every sample is judged on its own and each test takes a few seconds:
   2.5 times the stale limit (1.2 s here) give no FaultEvent at all (no
   DETECTED, no input_stale) and no norm error, /diagnostics says inactive; activate again
   and the next faulty estimate is DETECTED. Every transition is a NodeEvent.
+* estimator: started inactive (start_state), it estimates nothing and says so on
+  /diagnostics; activated, every sample from then on is estimated, equal to the offline
+  estimate_series started at the first sample after activation (the recursion restarts).
 * reload: a bad file is refused in one line and the old thresholds keep running (a fault
   is still DETECTED with them); a good file applies from the next sample (its NormError
   carries the new threshold, the sample before the old one) without a restart; both are
@@ -19,11 +22,13 @@ every sample is judged on its own and each test takes a few seconds:
 
 from __future__ import annotations
 
+import subprocess
 import time
 
+import numpy as np
 import pytest
 
-from conftest import call_service, spin_until
+from conftest import BAGS, call_service, executable, spin_until
 
 pytestmark = pytest.mark.integration
 
@@ -238,3 +243,72 @@ def test_reload_refuses_a_bad_file_and_applies_a_good_one_from_the_next_sample(
     d = {kv.key: kv.value for kv in mon.diag[-1].values}
     assert d['thresholds'] == str(new) and d['reloads'] == '1' and \
         d['reloads_refused'] == '1', d
+
+
+def test_estimator_starts_inactive_and_estimates_from_its_activation(launch, ros_node,
+                                                                       tmp_path):
+    from diagnostic_msgs.msg import DiagnosticArray
+    from lifecycle_msgs.srv import ChangeState, GetState
+    from rclpy.duration import Duration
+    from str_dl_estimator.estimator import estimate_series
+    from str_dl_estimator.weights import load_weights
+    from str_driver import bagio
+    from str_driver.rosutil import QOS_DIAGNOSTICS, QOS_EVENTS, QOS_STREAM
+    from str_msgs.msg import NodeEvent, StateEstimate, TrunkState
+
+    weights = tmp_path / 'w.npz'
+    subprocess.run([str(executable('str_dl_estimator', 'train')),
+                    str(BAGS / 'healthy_train'), '-o', str(weights)], check=True,
+                   capture_output=True, timeout=120)
+    val = bagio.read_states(BAGS / 'healthy_val_01')
+    est = launch('str_dl_estimator', 'estimator', params={
+        'weights': str(weights), 'start_state': 'inactive'})
+    got, diag, events = [], [], []
+    pub = ros_node.create_publisher(TrunkState, 'str/state', QOS_STREAM)
+    sub = ros_node.create_subscription(StateEstimate, 'str/estimate', got.append, QOS_STREAM)
+    ros_node.create_subscription(NodeEvent, 'str/node_events', events.append, QOS_EVENTS)
+    ros_node.create_subscription(DiagnosticArray, '/diagnostics', lambda m: diag.extend(
+        s for s in m.status if s.name == 'estimator: Dynamic estimator'), QOS_DIAGNOSTICS)
+    get = ros_node.create_client(GetState, '/estimator/get_state')
+    assert call_service(ros_node, get, GetState.Request(), [est]).current_state.label == \
+        'inactive'
+    assert spin_until(ros_node, lambda: pub.get_subscription_count() >= 1 and
+                      sub.get_publisher_count() >= 1, 20, [est]), est.output()
+    spin_until(ros_node, lambda: False, 1.0, [est])
+
+    def publish(rows):
+        for k in rows:
+            m = TrunkState()
+            m.step = int(val.step[k])
+            x = val.X[k]
+            m.u1, m.u2 = float(x[0]), float(x[1])
+            m.tip.x, m.tip.y, m.tip.z = float(x[2]), float(x[3]), float(x[4])
+            pub.publish(m)
+            ros_node.executor_for_test.spin_once(timeout_sec=0)
+            time.sleep(0.005)
+        assert pub.wait_for_all_acked(Duration(seconds=10))
+
+    publish(range(0, 20))                    # paused: dropped, not estimated
+    assert spin_until(ros_node, lambda: any({kv.key: kv.value for kv in s.values}.get(
+        'paused_samples') == '20' for s in diag), 5, [est]), [s.values for s in diag]
+    assert got == []
+    paused = [s for s in diag if s.message.startswith('inactive')]
+    assert paused and all(s.level == b'\x01' for s in paused)
+
+    change = ros_node.create_client(ChangeState, '/estimator/change_state')
+    req = ChangeState.Request()
+    req.transition.label = 'activate'
+    assert spin_until(ros_node, change.service_is_ready, 20, [est])
+    spin_until(ros_node, lambda: False, 0.5, [est])
+    fut = change.call_async(req)
+    assert spin_until(ros_node, fut.done, 20, [est]) and fut.result().success
+    publish(range(20, 60))
+    assert spin_until(ros_node, lambda: len(got) >= 40, 20, [est]), len(got)
+    assert [m.step for m in got] == list(range(20, 60))
+    ref = estimate_series(load_weights(weights), val.X[20:60])
+    np.testing.assert_allclose(np.array([m.estimate for m in got]), ref.estimate, rtol=0,
+                               atol=1e-9)
+    assert spin_until(ros_node, lambda: len(events) >= 2, 5, [est])
+    assert [(e.transition, e.success, e.state) for e in events] == [
+        ('configure', True, 'inactive'), ('activate', True, 'active')]
+    assert events[0].path == str(weights) and events[0].node == '/estimator'
