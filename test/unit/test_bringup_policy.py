@@ -58,3 +58,18 @@ def test_dds_profile_env_only_under_localhost_and_never_over_the_users(tmp_path)
     assert dds_profile_env({**base, 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET'}) == {}
     assert dds_profile_env({**base, 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
                             'FASTRTPS_DEFAULT_PROFILES_FILE': '/mine.xml'}) == {}
+
+
+def test_start_state_goes_to_the_managed_nodes_only():
+    assert bringup.MANAGED == {'estimator', 'monitor', 'isolator'}
+    for name in ('estimator', 'monitor', 'isolator'):
+        assert bringup.node_overrides(name, start_state='inactive') == \
+            {'start_state': 'inactive'}
+    for name in ('driver', 'record', 'live_view'):
+        assert bringup.node_overrides(name, start_state='inactive') == {}
+    assert bringup.build_parser().parse_args([]).start_state is None      # the nodes' own
+    args = bringup.build_parser().parse_args(['--start-state', 'unconfigured'])
+    argv = bringup.Graph(args).argv('monitor', 'str_fault_monitor', 'monitor')
+    assert 'start_state:=unconfigured' in argv
+    with pytest.raises(SystemExit):
+        bringup.build_parser().parse_args(['--start-state', 'paused'])

@@ -193,7 +193,7 @@ class ManagedNode(LifecycleNode):
             self.deactivate_node()
         except Exception as exc:  # noqa: BLE001 - paused all the same
             self.get_logger().error(f'deactivate: {one_line(exc)}')
-        message = f'{PAUSED_TEXT[INACTIVE]}: samples are dropped, nothing is judged'
+        message = f'{PAUSED_TEXT[INACTIVE]}: input samples are dropped until activate'
         self.get_logger().warn(message)
         return self._done('deactivate', True, message)
 
