@@ -126,24 +126,28 @@ class MonitorNode(ManagedNode):
 
     # ------------------------------------------------------------------ lifecycle
     def _checked_thresholds(self, path: str):
-        """The Thresholds of ``path``, validated for this monitor (ParameterError or
-        ThresholdsError, one line naming the file and the cause)."""
+        """(Thresholds, sha256[:16]) of ``path``, validated for this monitor
+        (ParameterError or ThresholdsError, one line naming the file and the cause)."""
         if not path:
             raise ParameterError('parameter thresholds is empty: give the YAML written by '
                                  '`calibrate` (e.g. -p thresholds:=out/thresholds.yaml)')
         if not os.path.isfile(path):
             raise ParameterError(f'thresholds file {path} does not exist')
+        sha = sha256_path(path)[:16]
         th = load_thresholds(path)  # ThresholdsError (a ValueError) names the field
         if self.norm_profile not in th.profiles:
             raise ParameterError(f'norm_error_profile {self.norm_profile!r} is not in {path} '
                                  f'(profiles: {", ".join(th.names())})')
-        return th
+        if sha256_path(path)[:16] != sha:    # the hash names exactly what was loaded
+            raise ParameterError(f'thresholds file {path} changed while it was read: try '
+                                 'again once it is written')
+        return th, sha
 
-    def _use(self, th, path: str) -> None:
+    def _use(self, th, path: str, sha: str) -> None:
         """The per-sample constants of str/norm_error and str/statistics for ``th``."""
         self.th = th
         self.thresholds_path = path
-        self.thresholds_sha = sha256_path(path)[:16]
+        self.thresholds_sha = sha
         self.event_file = (path, self.thresholds_sha)
         self._stat_names = th.names()
         self._stat_kinds = [th.profiles[n].kind for n in self._stat_names]
@@ -154,10 +158,10 @@ class MonitorNode(ManagedNode):
 
     def configure_node(self):
         path = self.thresholds_param
-        th = self._checked_thresholds(path)
+        th, sha = self._checked_thresholds(path)
         self.det = FaultDetector(th, clear_samples=self.clear_samples, latch=self.latch,
                                  warn_fraction=self.warn_fraction)
-        self._use(th, path)
+        self._use(th, path, sha)
         self.last = None
         self.pub_norm = self.create_publisher(NormError, TOPIC_NORM_ERROR, QOS_STREAM)
         self.pub_stats = self.create_publisher(ProfileStatistics, TOPIC_STATISTICS, QOS_STREAM)
@@ -211,7 +215,7 @@ class MonitorNode(ManagedNode):
         path = req.path or self.thresholds_path
         step = self.event_step()
         try:
-            th = self._checked_thresholds(path)
+            th, sha = self._checked_thresholds(path)
             events = self.det.retune(th)
         except ValueError as exc:            # ParameterError and ThresholdsError included
             self.reloads_refused += 1
@@ -225,7 +229,7 @@ class MonitorNode(ManagedNode):
             self.publish_diagnostics()
             return resp
         old = self.thresholds_path
-        self._use(th, path)
+        self._use(th, path, sha)
         header = self._header()
         for ev in events:                    # faults of profiles the new file does not have
             self._publish_event(ev, header)
