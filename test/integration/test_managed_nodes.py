@@ -14,6 +14,7 @@ every sample is judged on its own and each test takes a few seconds:
 * estimator: started inactive (start_state), it estimates nothing and says so on
   /diagnostics; activated, every sample from then on is estimated, equal to the offline
   estimate_series started at the first sample after activation (the recursion restarts).
+* cleanup: a fault still DETECTED gets its CLEARED, the services go; shutdown: finalized.
 * reload: a bad file is refused in one line and the old thresholds keep running (a fault
   is still DETECTED with them); a good file applies from the next sample (its NormError
   carries the new threshold, the sample before the old one) without a restart; both are
@@ -312,3 +313,30 @@ def test_estimator_starts_inactive_and_estimates_from_its_activation(launch, ros
     assert [(e.transition, e.success, e.state) for e in events] == [
         ('configure', True, 'inactive'), ('activate', True, 'active')]
     assert events[0].path == str(weights) and events[0].node == '/estimator'
+
+
+def test_cleanup_clears_open_faults_and_shutdown_finalizes(launch, ros_node, tmp_path):
+    """cleanup from inactive: a fault still DETECTED gets its CLEARED (nobody judges it any
+    more), the topics and services go (str/reload_thresholds too); shutdown: finalized."""
+    path = tmp_path / 'thresholds.yaml'
+    path.write_text(GOOD % {'t': 0.01})
+    mon = _monitor(launch, ros_node, path)
+    mon.connect()
+    mon.publish(FAULTY)
+    assert spin_until(ros_node, lambda: [f.kind for f in mon.faults] == [1], 10, [mon.proc])
+    assert mon.transition('cleanup') is False             # not from active
+    assert spin_until(ros_node, mon.reload.service_is_ready, 10, [mon.proc])
+    assert mon.transition('deactivate') is True
+    assert mon.transition('cleanup') is True and mon.state() == 'unconfigured'
+    assert spin_until(ros_node, lambda: len(mon.faults) == 2, 10, [mon.proc])
+    cleared = mon.faults[1]
+    assert (cleared.kind, cleared.profile) == (2, 'default') and \
+        'cleaned up' in cleared.detail, cleared
+    assert spin_until(ros_node, lambda: not mon.reload.service_is_ready(), 10, [mon.proc])
+    assert mon.transition('shutdown') is True and mon.state() == 'finalized'
+    assert spin_until(ros_node, lambda: any({kv.key: kv.value for kv in s.values}.get(
+        'lifecycle_state') == 'finalized' for s in mon.diag), 5, [mon.proc])
+    ev = [(e.transition, e.success, e.state) for e in mon.node_events]
+    assert ev[-3:] == [('deactivate', True, 'inactive'), ('cleanup', True, 'unconfigured'),
+                       ('shutdown', True, 'finalized')], ev
+    assert mon.proc.alive()
