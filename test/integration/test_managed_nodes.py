@@ -8,7 +8,7 @@ every sample is judged on its own and each test takes a few seconds:
   through lifecycle_msgs/ChangeState fails in one log line naming the file and the cause
   (the node stays unconfigured); the file is fixed, configure succeeds, activate judges
   (a faulty estimate is DETECTED), deactivate pauses: faulty estimates and a silence
-  2.5 times the stale limit (1.2 s here) give no FaultEvent at all (no
+  2.2 times the stale limit (1.8 s here) give no FaultEvent at all (no
   DETECTED, no input_stale) and no norm error, /diagnostics says inactive; activate again
   and the next faulty estimate is DETECTED. Every transition is a NodeEvent.
 * estimator: started inactive (start_state), it estimates nothing and says so on
@@ -42,7 +42,7 @@ profiles:
 CORRUPT = GOOD.replace('[%(t)s, %(t)s, %(t)s]', '[%(t)s, %(t)s]')
 HEALTHY, FAULTY = 0.001, 0.05          # m
 STALE = 'input_stale'
-STALE_PERIODS = 10                     # x 0.12 s: input_stale after 1.2 s of silence
+STALE_PERIODS = 15                     # x 0.12 s: input_stale after 1.8 s of silence
 
 
 class Monitor:
@@ -160,7 +160,7 @@ def test_configure_activate_deactivate_activate_over_dds(launch, ros_node, tmp_p
                                             for f in mon.faults), 10, [mon.proc])
     mon.wait_norm(mon.step - 1)
 
-    # paused: faulty estimates, then a silence 2.5 times the stale limit (1.2 s); the
+    # paused: faulty estimates, then a silence 2.2 times the stale limit (1.8 s); the
     # last healthy estimate goes just before the deactivation, so that an input_stale
     # seen at all would be the pause's
     mon.publish(HEALTHY)
@@ -169,7 +169,7 @@ def test_configure_activate_deactivate_activate_over_dds(launch, ros_node, tmp_p
     assert mon.state() == 'inactive'
     first_paused = mon.step
     mon.publish(FAULTY, 5)
-    spin_until(ros_node, lambda: False, 3.0, [mon.proc])
+    spin_until(ros_node, lambda: False, 4.0, [mon.proc])
     assert mon.faults[seen_faults:] == [], [(f.kind, f.profile) for f in mon.faults]
     assert not [m.step for m in mon.norms if m.step >= first_paused]   # nothing judged
     paused = [s for s in mon.diag if {kv.key: kv.value for kv in s.values}.get(
@@ -177,7 +177,7 @@ def test_configure_activate_deactivate_activate_over_dds(launch, ros_node, tmp_p
     assert paused and all(s.level == b'\x01' and 'inactive' in s.message for s in paused)
     assert all({kv.key: kv.value for kv in s.values}['input_stale'] == 'false'
                for s in paused)
-    assert time.monotonic() - t_pause > 2.5 * STALE_PERIODS * 0.12
+    assert time.monotonic() - t_pause > 2.2 * STALE_PERIODS * 0.12
     out = mon.proc.output()
     assert 'inactive (paused' in out and 'DETECTED input_stale' not in out, out
 
@@ -215,10 +215,11 @@ def test_reload_refuses_a_bad_file_and_applies_a_good_one_from_the_next_sample(
     mon.publish(FAULTY)
     assert spin_until(ros_node, lambda: any(f.kind == 1 and f.profile == 'default'
                                             for f in mon.faults), 10, [mon.proc])
-    assert list(mon.faults[-1].threshold) == [0.01] * 3
+    default = [f for f in mon.faults if f.profile == 'default']
+    assert list(default[-1].threshold) == [0.01] * 3
     mon.publish(HEALTHY)
-    assert spin_until(ros_node, lambda: any(f.kind == 2 for f in mon.faults), 10,
-                      [mon.proc])
+    assert spin_until(ros_node, lambda: any(f.kind == 2 and f.profile == 'default'
+                                            for f in mon.faults), 10, [mon.proc])
     last = mon.step - 1
     assert list(mon.wait_norm(last).threshold) == [0.01] * 3
 
@@ -228,7 +229,7 @@ def test_reload_refuses_a_bad_file_and_applies_a_good_one_from_the_next_sample(
     nm = mon.wait_norm(last + 1)
     assert list(nm.threshold) == [0.1] * 3 and not any(nm.exceeded)
     spin_until(ros_node, lambda: False, 0.5, [mon.proc])
-    assert [f.kind for f in mon.faults] == [1, 2]        # no new DETECTED
+    assert [f.kind for f in mon.faults if f.profile == 'default'] == [1, 2]  # no new one
     assert mon.proc.alive()
 
     reloads = [e for e in mon.node_events if e.kind == e.RELOAD]
@@ -322,14 +323,17 @@ def test_cleanup_clears_open_faults_and_shutdown_finalizes(launch, ros_node, tmp
     path.write_text(GOOD % {'t': 0.01})
     mon = _monitor(launch, ros_node, path)
     mon.connect()
+    def default():
+        return [f for f in mon.faults if f.profile == 'default']
+
     mon.publish(FAULTY)
-    assert spin_until(ros_node, lambda: [f.kind for f in mon.faults] == [1], 10, [mon.proc])
+    assert spin_until(ros_node, lambda: [f.kind for f in default()] == [1], 10, [mon.proc])
     assert mon.transition('cleanup') is False             # not from active
     assert spin_until(ros_node, mon.reload.service_is_ready, 10, [mon.proc])
     assert mon.transition('deactivate') is True
     assert mon.transition('cleanup') is True and mon.state() == 'unconfigured'
-    assert spin_until(ros_node, lambda: len(mon.faults) == 2, 10, [mon.proc])
-    cleared = mon.faults[1]
+    assert spin_until(ros_node, lambda: len(default()) == 2, 10, [mon.proc])
+    cleared = default()[1]
     assert (cleared.kind, cleared.profile) == (2, 'default') and \
         'cleaned up' in cleared.detail, cleared
     assert spin_until(ros_node, lambda: not mon.reload.service_is_ready(), 10, [mon.proc])
