@@ -111,7 +111,7 @@ class MonitorNode(ManagedNode):
         self._diag_note = None               # (level, text) of the next /diagnostics only
         self._last_stamp = None
         # what configure created (cleanup destroys): publishers, subscriptions, services
-        self._pubs, self._subs, self._srvs, self._state_sub = [], [], [], None
+        self._pubs, self._subs, self._srvs = [], [], []
         self.pub_norm = self.pub_stats = self.pub_fault = self._state_sub = None
         # the watches exist from activation on (a fresh start-up grace each time)
         self.watch = self.state_watch = None
@@ -203,7 +203,7 @@ class MonitorNode(ManagedNode):
         for srv in self._srvs:
             self.destroy_service(srv)
         self._pubs, self._subs, self._srvs = [], [], []
-        self.pub_norm = self.pub_stats = self.pub_fault = None
+        self.pub_norm = self.pub_stats = self.pub_fault = self._state_sub = None
         self.th = self.det = self.last = None
         self.watch = self.state_watch = None
 
