@@ -18,6 +18,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/NodeEvent.msg"
   "srv/InjectFault.srv"
   "srv/AcknowledgeFault.srv"
+  "srv/ReloadThresholds.srv"
   DEPENDENCIES std_msgs geometry_msgs
 )
 

@@ -12,7 +12,8 @@ def test_names_of_the_graph():
             topics.TOPIC_FAULT_ISOLATION, topics.TOPIC_DIAGNOSTICS) == (
         'str/state', 'str/estimate', 'str/norm_error', 'str/statistics', 'str/fault',
         'str/fault_injection', 'str/fault_isolation', '/diagnostics')
-    assert (topics.SRV_INJECT_FAULT, topics.SRV_RESET) == ('str/inject_fault', 'str/reset')
+    assert (topics.SRV_INJECT_FAULT, topics.SRV_RESET, topics.SRV_RELOAD_THRESHOLDS) == (
+        'str/inject_fault', 'str/reset', 'str/reload_thresholds')
     assert (topics.TOPIC_FAULTS, topics.SRV_ACKNOWLEDGE_FAULT) == ('str/faults',
                                                                    'str/acknowledge_fault')
     assert topics.TOPIC_NODE_EVENTS == 'str/node_events'

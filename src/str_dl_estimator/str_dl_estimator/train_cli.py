@@ -19,8 +19,10 @@ learned.  The Eq. 5 window ``--window KA:KB`` (1-based, inclusive, as the paper'
 refers to that concatenated index; the default is the last 120 samples of the training
 data (481:600 for one 600-sample bag).
 
-Gaps.  A bag whose ``step`` numbers are not consecutive (a sample was lost) is refused,
-listing the gaps.  With ``--allow-gaps`` the bag is split into its gap-free segments and
+Gaps.  A bag whose ``step`` numbers are not consecutive in the order they were logged (a
+sample was lost, or a step goes backwards or repeats: :mod:`str_driver.segments`, as the
+estimator node restarts there) is refused, listing the breaks.  With ``--allow-gaps`` the
+bag is split into its unbroken segments and
 each segment is handled like a separate bag (identifier restarted at its first sample;
 the concatenated index simply omits the missing steps).
 
@@ -61,7 +63,7 @@ import numpy as np
 from str_driver.fsutil import atomic_write
 from str_driver.topics import TOPIC_STATE
 
-from . import learning, modes
+from . import arx, learning, modes, oe
 from .estimator import DEFAULT_DOMAIN_FRACTION, EstimatorBank
 from .forking import fork_call
 from .lattice import DEFAULT_M, DEFAULT_MARGIN, DEFAULT_TRUNCATION, DEFAULT_WIDTH_FACTOR, Lattice
@@ -153,6 +155,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('-o', '--output', required=True, metavar='WEIGHTS.npz',
                    help='weights file to write (.npz is appended if missing)')
     p.add_argument('--topic', default=TOPIC_STATE, help='TrunkState topic (default: %(default)s)')
+    p.add_argument('--model', choices=('dl', 'arx', 'oe'), default='dl',
+                   help='dl: deterministic learning on the RBF lattice (the default, the '
+                        "paper's); arx: a linear-in-parameters predictor on delay "
+                        'coordinates that also holds off the learned orbit (str_dl_estimator.arx); '
+                        'oe: the tip from the input history alone, an input-driven '
+                        '(simulation) residual (str_dl_estimator.oe)')
+    g = p.add_argument_group('ARX model (--model arx)')
+    g.add_argument('--arx-delays', type=int, default=arx.DEFAULT_DELAYS,
+                   help=f'p: states at p delays in the regressor (default {arx.DEFAULT_DELAYS})')
+    g.add_argument('--arx-spacing', type=int, default=arx.DEFAULT_SPACING,
+                   help=f'd: samples between delays (default {arx.DEFAULT_SPACING})')
+    g.add_argument('--arx-ridge', type=float, default=arx.DEFAULT_RIDGE,
+                   help=f'ridge, relative to the mean diagonal of Phi^T Phi (default '
+                        f'{arx.DEFAULT_RIDGE:g})')
+    g = p.add_argument_group('OE model (--model oe)')
+    g.add_argument('--oe-delays', type=int, default=oe.DEFAULT_DELAYS,
+                   help=f'p: inputs at p delays in the regressor (default {oe.DEFAULT_DELAYS})')
+    g.add_argument('--oe-spacing', type=int, default=oe.DEFAULT_SPACING,
+                   help=f'd: samples between delays (default {oe.DEFAULT_SPACING})')
+    g.add_argument('--oe-quadratic', action='store_true',
+                   help='also the squares and the product of the inputs at every delay')
+    g.add_argument('--oe-ridge', type=float, default=oe.DEFAULT_RIDGE,
+                   help=f'ridge, relative to the mean diagonal of Psi^T Psi (default '
+                        f'{oe.DEFAULT_RIDGE:g})')
     g = p.add_argument_group('lattice')
     g.add_argument('--m', type=int, default=DEFAULT_M,
                    help=f'centres per dimension, N = m^5 nodes (default {DEFAULT_M})')
@@ -182,8 +208,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f'trained-node threshold on the activation (default {DEFAULT_IOTA})')
     g = p.add_argument_group('behaviour')
     g.add_argument('--allow-gaps', action='store_true',
-                   help='train on the gap-free segments of bags with missing steps '
-                        '(identifier restarted after each gap) instead of refusing them')
+                   help='train on the unbroken segments of bags whose steps break (missing, '
+                        'backwards or repeated; identifier restarted at each break) instead '
+                        'of refusing them')
     g.add_argument('--json', action='store_true', help='print the summary as JSON on stdout')
     g.add_argument('--progress', action='store_true',
                    help='progress bar on stderr even when it is not a terminal')
@@ -204,14 +231,18 @@ def _read_bags(paths, topic, allow_gaps, bar):
             raise TrainError(str(exc)) from None
         except Exception as exc:  # noqa: BLE001 - any reader failure is a bad bag
             raise TrainError(f'{path}: cannot read bag ({type(exc).__name__}: {exc})') from None
-        gaps = s.gaps()
+        gaps = s.gaps()             # every break of the segment rule, in arrival order
         if gaps and not allow_gaps:
             listed = ', '.join(f'{a}->{b}' for a, b in gaps[:5]) + (
                 f' (+{len(gaps) - 5} more)' if len(gaps) > 5 else '')
-            raise TrainError(f'{path}: {len(gaps)} gap(s) in step on {topic} '
+            back = sum(1 for a, b in gaps if b <= a)
+            what = ' and '.join(w for w in (
+                f'{len(gaps) - back} gap(s) in step' if len(gaps) > back else '',
+                f'{back} step(s) going backwards or repeating' if back else '') if w)
+            raise TrainError(f'{path}: {what} on {topic} '
                              f'(last step before -> first after: {listed}); the identifier '
-                             f'cannot run across a gap: use --allow-gaps to train on the '
-                             f'gap-free segments')
+                             f'cannot run across a break of the steps: use --allow-gaps to '
+                             f'train on the unbroken segments')
         series.append(s)
         gaps_all.append(gaps)
     bar.update(len(paths), len(paths), 'reading', force=True)
@@ -302,10 +333,15 @@ def run(args, bar: Progress) -> dict:
     if out.exists() and out.is_dir():
         raise TrainError(f'{out}: is a directory')
 
+    if args.model != 'dl' and args.mode is not None:
+        raise TrainError('--mode trains a DL fault mode on the healthy lattice; it does not '
+                         f'apply to --model {args.model}')
     series, gaps = _read_bags(args.bags, args.topic, args.allow_gaps, bar)
     series, mode_lattice = modes.prepare_mode_training(args, series)
     ts, ts_source = _sample_period(series, args.ts)
     _check_B(args.B, ts, n)
+    if args.model != 'dl':
+        return _run_linear(args, series, gaps, ts, ts_source, out, t_start)
 
     # concatenated samples, segments (bag or gap-free part of a bag), index within the bag
     X = np.concatenate([s.X for s in series])
@@ -414,11 +450,99 @@ def run(args, bar: Progress) -> dict:
     }
 
 
+def _run_linear(args, series, gaps, ts, ts_source, out, t_start) -> dict:
+    """``--model arx|oe``: fit the model on every gap-free segment of the bags, write it
+    (loaded back first: never a file the loader rejects), and its RMS on the fit data
+    (ARX: one-step; OE: the input-driven residual)."""
+    from str_driver.segments import segments as run_segments
+
+    from .weights import Provenance, sha256_path
+    segs = [s.X[a:b] for s in series for a, b in run_segments(s.step)]
+    prov = Provenance(bag_paths=tuple(str(b) for b in args.bags),
+                      bag_sha256=tuple(sha256_path(b) for b in args.bags),
+                      n_samples=int(sum(s.n for s in series)))
+    save, load = (arx.save_arx, arx.load_arx) if args.model == 'arx' else (oe.save_oe,
+                                                                             oe.load_oe)
+    try:
+        if args.model == 'arx':
+            m = arx.fit_arx(segs, ts, args.arx_delays, args.arx_spacing, args.arx_ridge,
+                            B=args.B, provenance=prov)
+        else:
+            m = oe.fit_oe(segs, ts, args.oe_delays, args.oe_spacing, args.oe_quadratic,
+                          args.oe_ridge, provenance=prov)
+    except ValueError as exc:
+        raise TrainError(str(exc)) from None
+    with tempfile.TemporaryDirectory(prefix='train_check_') as d:
+        probe = Path(d) / 'm.npz'
+        save(probe, m)
+        try:
+            load(probe)
+        except WeightsError as exc:
+            raise TrainError(f'{out}: not written: {exc}') from None
+        data = probe.read_bytes()
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write(out, data)
+    except OSError as exc:
+        raise TrainError(f'{out}: cannot write the model file ({exc.strerror or exc})') from None
+    summary = {
+        'model': args.model,
+        'bags': [{'path': str(p), 'samples': s.n, 'first_step': int(s.step[0]),
+                  'last_step': int(s.step[-1]), 'gaps': [list(g) for g in gp]}
+                 for p, s, gp in zip(args.bags, series, gaps)],
+        'samples': int(sum(s.n for s in series)), 'segments': len(segs),
+        'sample_period_s': ts, 'sample_period_source': ts_source,
+        'total_time_s': time.perf_counter() - t_start,
+        'weights': str(out), 'weights_bytes': out.stat().st_size,
+    }
+    if args.model == 'arx':
+        rms = m.train_rms[TIP] * 1e3
+        summary.update(arx={'delays': m.delays, 'spacing': m.spacing, 'ridge': m.ridge,
+                            'parameters': int(m.theta.size)},
+                       one_step_rms_mm={a: float(v) for a, v in zip(AXES, rms)},
+                       B=np.diag(m.B).tolist())
+    else:
+        summary.update(oe={'delays': m.delays, 'spacing': m.spacing,
+                           'quadratic': m.quadratic, 'ridge': m.ridge,
+                           'parameters': int(m.theta.size)},
+                       simulation_rms_mm={a: float(v) for a, v in
+                                          zip(AXES, m.train_rms * 1e3)})
+    return summary
+
+
+def _format_oe(s: dict) -> str:
+    a = s['oe']
+    return '\n'.join([
+        f'samples:        {s["samples"]} from {len(s["bags"])} bag(s), {s["segments"]} segment(s)',
+        f'sample period:  {s["sample_period_s"]:.6g} s (from {s["sample_period_source"]})',
+        f'OE model:       {a["delays"]} input delays, {a["spacing"]} sample(s) apart'
+        f'{", quadratic" if a["quadratic"] else ""}, ridge {a["ridge"]:g}, '
+        f'{a["parameters"]} parameters',
+        f'input-driven RMS on the training data (the fit itself), mm: '
+        f'{_fmt_axes(s["simulation_rms_mm"])}',
+        f'model:          {s["weights"]} ({s["weights_bytes"] / 1e3:.1f} kB)'])
+
+
+def _format_arx(s: dict) -> str:
+    a = s['arx']
+    return '\n'.join([
+        f'samples:        {s["samples"]} from {len(s["bags"])} bag(s), {s["segments"]} segment(s)',
+        f'sample period:  {s["sample_period_s"]:.6g} s (from {s["sample_period_source"]})',
+        f'ARX model:      {a["delays"]} delays, {a["spacing"]} sample(s) apart, ridge '
+        f'{a["ridge"]:g}, {a["parameters"]} parameters',
+        f'one-step RMS on the training data, mm: {_fmt_axes(s["one_step_rms_mm"])}',
+        f'model:          {s["weights"]} ({s["weights_bytes"] / 1e3:.1f} kB)'])
+
+
 def _fmt_axes(d: dict) -> str:
     return ' '.join(f'{a} {d[a]:.3f}' if d[a] is not None else f'{a} -' for a in AXES)
 
 
 def format_summary(s: dict) -> str:
+    if s.get('model') == 'arx':
+        return _format_arx(s)
+    if s.get('model') == 'oe':
+        return _format_oe(s)
     lat, ident, est = s['lattice'], s['identifier_last_loop'], s['estimator']
     bags = ', '.join(f'{b["path"]} ({b["samples"]}, steps {b["first_step"]}..{b["last_step"]}'
                      + (f', {len(b["gaps"])} gap(s)' if b['gaps'] else '') + ')'

@@ -25,6 +25,7 @@ TOPIC_FAULTS = 'str/faults'                     # fault_manager: every change of
 SRV_INJECT_FAULT = 'str/inject_fault'           # driver (simulator only)
 SRV_RESET = 'str/reset'                         # monitor: std_srvs/srv/Trigger
 SRV_ACKNOWLEDGE_FAULT = 'str/acknowledge_fault'  # fault_manager: str_msgs/srv/AcknowledgeFault
+SRV_RELOAD_THRESHOLDS = 'str/reload_thresholds'  # monitor: str_msgs/srv/ReloadThresholds
 
 # ------------------------------------------------------------------ message types
 T_TRUNK_STATE = 'str_msgs/msg/TrunkState'

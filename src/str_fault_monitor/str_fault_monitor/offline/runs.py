@@ -6,7 +6,7 @@ A run is one recording (one bag); its rows are the TrunkState samples, row k = s
 estimator restarts at every break of the steps, as the node does.  The fault onset is the
 first ``str/fault_injection`` message with a fault != NONE
 (:func:`str_driver.bagio.fault_onset`); ``onset_step`` is its step number, ``onset_index``
-the first row whose step is >= it (None when the run ends before).
+the first row (in arrival order) whose step is >= it (None when there is none).
 
 Pure numpy (no rclpy): bags are read with rosbags through :mod:`str_driver.bagio`.
 """
@@ -19,9 +19,10 @@ import os
 import numpy as np
 
 from str_dl_estimator.estimator import EstimatorBank
-from str_dl_estimator.weights import DLWeights, as_gain_matrix, load_weights
+from str_dl_estimator.models import is_dl, load_model, make_estimator, refit
+from str_dl_estimator.weights import DLWeights, as_gain_matrix
 from str_driver import bagio
-from str_driver.segments import segments
+from str_driver.segments import first_row_from, segments
 from str_driver.simulator import FAULT_NAMES as SIM_FAULT_NAMES
 
 from ..core.calibration import PAPER_FAULT_LABELS
@@ -48,8 +49,9 @@ def fault_name(kind: int) -> str:
 
 
 def load_checked_weights(path) -> DLWeights:
-    """load_weights plus the checks the offline tools need: 5 states u1 u2 x y z."""
-    w = load_weights(path)
+    """The model file (DL weights or an ARX model, by its kind) plus the checks the
+    offline tools need: 5 states u1 u2 x y z."""
+    w = load_model(path)
     names = tuple(w.state_names)
     if w.n != 5 or any(a not in names for a in TIP_NAMES):
         raise OfflineError(f"weights file {os.fspath(path)!r}: trained on a lattice of "
@@ -126,11 +128,8 @@ class BagRun:
                     u=self.u, tip=self.tip, domain_mass=self.domain_mass)
 
     def index_of(self, step: int | None) -> int | None:
-        """First row whose step is >= step (None when the run ends before)."""
-        if step is None:
-            return None
-        i = int(np.searchsorted(self.steps, step))
-        return i if i < self.samples else None
+        """First row, in arrival order, whose step is >= step (None when there is none)."""
+        return None if step is None else first_row_from(self.steps, step)
 
     @property
     def onset_index(self) -> int | None:
@@ -167,9 +166,15 @@ def run_estimators(bags, w: DLWeights, B=None) -> list[BagRun]:
     for _, run, _ in reads:
         s = run.states
         pieces.append(segments(s.step) or [(0, s.n)])
-    bank = EstimatorBank([w], B=gain_matrix(w, B))
-    parts = iter(bank.series_many([run.states.X[a:c] for (_, run, _), segs in
-                                   zip(reads, pieces) for a, c in segs]))
+    X_segs = [run.states.X[a:c] for (_, run, _), segs in zip(reads, pieces) for a, c in segs]
+    if not is_dl(w):
+        # the ARX / OE model's estimator, segment by segment (the face the node runs per
+        # sample)
+        est = make_estimator(w, B=gain_matrix(w, B))
+        parts = iter([SeriesView(est.series(X)) for X in X_segs])
+    else:
+        bank = EstimatorBank([w], B=gain_matrix(w, B))
+        parts = iter(bank.series_many(X_segs))
     out = []
     for (bag, run, ts), segs in zip(reads, pieces):
         s, inj = run.states, run.injections
@@ -187,12 +192,67 @@ def run_estimators(bags, w: DLWeights, B=None) -> list[BagRun]:
     return out
 
 
+MAX_CROSS_FIT_FOLDS = 100
+_ROW_FIELDS = ("estimate", "error", "in_domain", "mass", "one_step", "domain_mass")
+
+
+def cross_fitted_runs(bags, w, folds: int, B=None) -> list[BagRun]:
+    """The BagRuns of healthy bags that are also the model's training data, each sample
+    scored by a model that did not fit it: the rows of all bags, in order, are cut into
+    ``folds`` contiguous blocks of (nearly) equal length; block i's residuals come from
+    the model refitted with the same options (:func:`str_dl_estimator.models.refit`) on
+    the other blocks (each unbroken piece of them a segment of its own), run over the
+    whole bag as the estimator would (so a block's first samples see their true past).
+    ARX / OE models only (OfflineError for DL weights)."""
+    if is_dl(w):
+        raise OfflineError("--cross-fit needs an ARX or OE model (train --model arx|oe): "
+                           "DL weights are not refitted on part of the data")
+    if not 2 <= int(folds) <= MAX_CROSS_FIT_FOLDS:
+        raise OfflineError(f"--cross-fit {folds}: expected 2..{MAX_CROSS_FIT_FOLDS} folds")
+    base = run_estimators(bags, w, B)
+    total = sum(r.samples for r in base)
+    if total < 2 * int(folds):
+        raise OfflineError(f"--cross-fit {folds}: {total} samples, too few for {folds} folds")
+    edges = np.linspace(0, total, int(folds) + 1).round().astype(int)
+    offset = np.cumsum([0] + [r.samples for r in base])
+    fields = {f: [np.array(getattr(r, f), copy=True) for r in base] for f in _ROW_FIELDS}
+    for i in range(int(folds)):
+        a, b = edges[i], edges[i + 1]
+        pieces = []
+        for r, o in zip(base, offset):
+            for sa, sb in run_segments(r):      # a segment minus block i: up to 2 pieces
+                for pa, pb in ((sa, min(sb, a - o)), (max(sa, b - o), sb)):
+                    if pb - pa >= 2:
+                        pieces.append(r.X[pa:pb])
+        try:
+            wi = refit(w, pieces)
+        except ValueError as exc:
+            raise OfflineError(f"--cross-fit {folds}: fold {i + 1}: {exc}") from None
+        for j, (r, o) in enumerate(zip(base, offset)):
+            lo, hi = max(a - o, 0), min(b - o, r.samples)
+            if lo >= hi:
+                continue
+            ri = run_estimators([r.bag], wi, B)[0]
+            for f in _ROW_FIELDS:
+                fields[f][j][lo:hi] = getattr(ri, f)[lo:hi]
+    return [dataclasses.replace(r, **{f: fields[f][j] for f in _ROW_FIELDS})
+            for j, r in enumerate(base)]
+
+
+class SeriesView:
+    """A single-model SeriesResult seen with the bank's (K, 1, n) / (K, 1) shapes."""
+
+    def __init__(self, res):
+        for f in ("estimate", "error", "in_domain", "mass", "one_step_error"):
+            setattr(self, f, getattr(res, f)[:, None])
+
+
 def run_segments(run: BagRun) -> list[tuple[int, int]]:
     """Row ranges of the run's segments (:func:`str_driver.segments.segments`)."""
     return segments(run.steps)
 
 
 __all__ = ["BagRun", "FAULT_LABELS", "FAULT_NAMES", "MAX_OUT_OF_DOMAIN_FRACTION",
-           "OfflineError", "TABLE_I_ORDER", "TIP_NAMES", "fault_name", "gain_matrix",
-           "load_checked_weights", "run_estimator", "run_estimators", "run_segments",
+           "OfflineError", "TABLE_I_ORDER", "TIP_NAMES", "cross_fitted_runs", "fault_name",
+           "gain_matrix", "load_checked_weights", "run_estimator", "run_estimators", "run_segments",
            "tip_columns"]
