@@ -442,3 +442,33 @@ def test_demo_fault_through_the_whole_graph(model, tmp_path):
     with open(mcap_file, 'rb') as f:
         n = sum(1 for _, ch, _ in make_reader(f).iter_messages() if ch.topic == '/str/state')
     assert n == len(st.step)
+
+
+def test_the_monitors_reloads_and_transitions_are_in_the_history(model, launch, ros_node,
+                                                                  tmp_path):
+    """The real monitor (a managed node): its start-up transitions and a refused and an
+    accepted thresholds reload reach the fault manager's history over str/node_events."""
+    from str_msgs.srv import ReloadThresholds
+
+    _, thresholds = model
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('format_version: 2\nwindow: 120\nprofiles: {default: {threshold: [1]}}\n')
+    fm = manager(launch, tmp_path)
+    mon = launch('str_fault_monitor', 'monitor', params={'thresholds': str(thresholds),
+                                                         'startup_grace': 60.0})
+    client = ros_node.create_client(ReloadThresholds, 'str/reload_thresholds')
+    refused = call_service(ros_node, client, ReloadThresholds.Request(path=str(bad)), [mon, fm])
+    accepted = call_service(ros_node, client, ReloadThresholds.Request(path=str(thresholds)),
+                            [mon, fm])
+    assert not refused.ok and accepted.ok, (refused.message, accepted.message)
+
+    def reloads():
+        return [e for e in stored(tmp_path, 'nodes') if e['kind'] == 'reload']
+    assert spin_until(ros_node, lambda: len(reloads()) == 2, 15, [mon, fm]), \
+        stored(tmp_path, 'nodes')
+    assert [(e['success'], e['path']) for e in reloads()] == [(False, str(bad)),
+                                                              (True, str(thresholds))]
+    assert reloads()[0]['message'] == refused.message
+    lifecycle = [(e['transition'], e['state']) for e in stored(tmp_path, 'nodes')
+                 if e['kind'] == 'lifecycle' and e['node'] == '/monitor']
+    assert ('activate', 'active') in lifecycle, lifecycle
