@@ -170,3 +170,19 @@ def test_an_open_record_is_kept_however_many_records_follow_on_another_channel()
         book.event(ev('input_stale', 11 + 2 * k, detected=False), 0.0)
     assert trunk in book.records('str_a') and book.find(1) is trunk
     assert len(book.records('str_a')) == 9                 # the open one + the last 8
+
+
+def test_a_new_run_closes_the_record_the_last_run_left_open():
+    book = FaultBook(confirm_samples=8)
+    (rec,) = created(book.event(ev('fast', 373), 0.0))
+    book.event(ev('default', 418), 0.0)                 # the run ends with the fault active
+    assert book.sample('str_a', 370, 0.0) == []         # a sample overtaken by the event
+    (ch,) = book.sample('str_a', 0, 5.0)                 # the next run: step 0
+    assert ch.what == 'cleared' and rec.state == CLEARED and rec.cleared_by == 'fault_manager'
+    assert 'new run' in rec.clear_why and 'fast, default' in rec.clear_why and rec.active == []
+    # the next run's fault is a record of its own, also when its event comes first
+    (rec2,) = created(book.event(ev('fast', 373), 6.0))
+    assert rec2 is not rec
+    (rec3,) = created(book.event(ev('fast', 400, robot='str_b'), 0.0))
+    changes = book.event(ev('fast', 5, robot='str_b'), 1.0)   # event of a new run first
+    assert [c.what for c in changes] == ['cleared', 'created'] and rec3.state == CLEARED

@@ -16,6 +16,10 @@ Grouping rule (what holds):
   active any more the record is ``cleared`` by the monitor. An operator may clear a record
   earlier (the service or ``faults acknowledge --clear``); later events of that robot then
   open a new record.
+* A new run ends an open record: a sample or an event of the robot whose step lies more
+  than ``REORDER_SLACK`` samples before the record's first step (the driver counts steps
+  from 0 at each run) clears it (by ``fault_manager``: the fault was still active when its
+  run ended), so a fault left open by a run that stopped never absorbs the next run's.
 
 States: ``detected`` -> ``confirmed`` -> ``cleared`` (``detected`` -> ``cleared`` for a
 fault that went away before it was confirmed). A trunk record is confirmed when
@@ -59,6 +63,10 @@ HEALTHY_MODE = 'healthy'             # the isolator's reference mode (str_dl_est
 UNKNOWN_MODE = 'unknown'
 DEFAULT_CONFIRM_SAMPLES = 8          # 8 x 0.12 s = 0.96 s still active -> confirmed
 MONITOR = 'monitor'                  # who clears a record whose profiles all cleared
+MANAGER = 'fault_manager'            # who closes a record its run left open
+# samples an event may overtake (different publishers): a step this far before a record's
+# first step cannot be of its run
+REORDER_SLACK = 10
 
 
 class FaultError(ValueError):
@@ -284,11 +292,12 @@ class FaultBook:
     def event(self, ev: Event, at: float, context: dict | None = None) -> list[Change]:
         """Apply one FaultEvent (at = wall time). ``context``: the detection sample's state
         and estimate for the freeze-frame, when this event opens a record."""
+        ended = self._run_ended(ev.robot, ev.step, at)
         rec = self.open.get((ev.robot, ev.channel))
         if ev.detected:
             if rec is None:
-                return [self._create(ev, at, context)]
-            out = []
+                return ended + [self._create(ev, at, context)]
+            out = ended
             new_profile = ev.profile not in rec.profiles
             if new_profile:
                 rec.profiles.append(ev.profile)
@@ -302,18 +311,40 @@ class FaultBook:
                                      + ', '.join(p for p in rec.profiles if p != OUT_OF_DOMAIN))
             return out
         if rec is None or ev.profile not in rec.active:
-            return []                    # a CLEARED of no open record (e.g. cleared by hand)
+            return ended                 # a CLEARED of no open record (e.g. cleared by hand)
         rec.active.remove(ev.profile)
         self._touch(rec, ev, at)
         if rec.active:
-            return [Change(rec, 'joined', f'{ev.profile} CLEARED at step {ev.step}')]
+            return ended + [Change(rec, 'joined', f'{ev.profile} CLEARED at step {ev.step}')]
         rec.state, rec.cleared_by, rec.cleared_at, rec.cleared_step = CLEARED, MONITOR, at, ev.step
         rec.clear_why = f'every profile back under its threshold at step {ev.step}'
         self._forget_if_closed(rec)
-        return [Change(rec, 'cleared', rec.clear_why, MONITOR)]
+        return ended + [Change(rec, 'cleared', rec.clear_why, MONITOR)]
+
+    def _run_ended(self, robot: str, step: int, at: float) -> list[Change]:
+        """Close the robot's open records that a new run (steps from 0 again) left behind."""
+        out = []
+        for channel in (CHANNEL_TRUNK, CHANNEL_INPUT):
+            rec = self.open.get((robot, channel))
+            if rec is None or step + REORDER_SLACK >= rec.first_step:
+                continue
+            rec.state, rec.cleared_by, rec.cleared_at, rec.cleared_step = (
+                CLEARED, MANAGER, at, rec.last_step)
+            rec.clear_why = (f'a new run started (step {step} after step {rec.last_step}); '
+                             f'still active when its run ended: {", ".join(rec.active)}')
+            rec.active = []
+            rec.updated_at = at
+            self._forget_if_closed(rec)
+            out.append(Change(rec, 'cleared', rec.clear_why, MANAGER))
+        return out
 
     def sample(self, robot: str, step: int, at: float) -> list[Change]:
-        """A sample of ``robot`` (per sample: one dict lookup unless a record is pending)."""
+        """A sample of ``robot`` (per sample: three dict lookups unless a record is open)."""
+        open_ = self.open
+        if (robot, CHANNEL_TRUNK) in open_ or (robot, CHANNEL_INPUT) in open_:
+            ended = self._run_ended(robot, step, at)
+            if ended:
+                return ended
         rec = self._pending.get(robot)
         if rec is None or step - rec.first_step < self.confirm_samples:
             return []
