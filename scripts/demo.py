@@ -90,8 +90,9 @@ def main(argv=None) -> int:
                '--thresholds', thresholds, '--record', session, '--fault-db', fault_db,
                '-p', f'driver:fault:={a.fault}', '-p', f'driver:fault_onset_step:={a.onset}',
                '-p', f'driver:seed:={a.seed}', '-p', f'driver:loops:={a.loops}',
-               # estimator, record and this console must be connected before sample 0
-               '-p', 'driver:wait_for_subscribers:=3', '-p', 'driver:start_delay:=1.0']
+               # estimator, record, fault manager and this console must be connected
+               # before sample 0
+               '-p', 'driver:wait_for_subscribers:=4', '-p', 'driver:start_delay:=1.0']
     if sim_time:
         bringup += ['--use-sim-time', '-p', 'driver:publish_clock:=true',
                     '-p', f'driver:speedup:={a.speed}']

@@ -30,7 +30,8 @@ def main(argv=None) -> int:
     weights, thresholds = demo.prepare_model(demo.ROOT / 'bags')
     graph = subprocess.Popen([demo.exe('str_fault_monitor', 'bringup'), '--no-driver',
                               '--use-sim-time', '--weights', str(weights),
-                              '--thresholds', str(thresholds)],
+                              '--thresholds', str(thresholds),
+                              '--fault-db', str(demo.OUT / 'faults.sqlite')],
                              stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
                              start_new_session=True)
     import rclpy
@@ -43,7 +44,7 @@ def main(argv=None) -> int:
     ex.add_node(console)
     player = subprocess.Popen([demo.exe('str_driver', 'replay'), '--ros-args',
                                '-p', f'bag:={bag}', '-p', f'rate:={a.rate}',
-                               '-p', 'wait_for_subscribers:=2'])
+                               '-p', 'wait_for_subscribers:=3'])   # + the fault manager
     try:
         while player.poll() is None:
             ex.spin_once(timeout_sec=0.1)

@@ -36,7 +36,8 @@ def stale_only_after(events, last_step):
 
 def bringup(tmp_path, model, *, namespace='', fault='none', seed=1, loops=6, name='bringup',
             subscribers=1, extra=(), sigint_ignored=False):
-    """bringup in sim time x20; the driver starts once `subscribers` match str/state.
+    """bringup in sim time x20; the driver starts once `subscribers` and the fault manager
+    (bringup starts it by default) match str/state.
     sigint_ignored: started as a shell starts a background job (SIGINT ignored)."""
     weights, thresholds = model
     argv = [executable('str_fault_monitor', 'bringup'), '--weights', weights,
@@ -44,7 +45,7 @@ def bringup(tmp_path, model, *, namespace='', fault='none', seed=1, loops=6, nam
             '-p', f'driver:fault:={fault}', '-p', f'driver:seed:={seed}',
             '-p', f'driver:loops:={loops}', '-p', 'driver:publish_clock:=true',
             '-p', f'driver:speedup:={SPEEDUP}', '-p', 'driver:start_delay:=1.5',
-            '-p', f'driver:wait_for_subscribers:={subscribers}',
+            '-p', f'driver:wait_for_subscribers:={subscribers + 1}',
             # a slow start on a loaded machine is not what these tests check (test_liveness)
             '-p', 'monitor:startup_grace:=60.0', '-p', 'estimator:startup_grace:=60.0',
             *extra]
