@@ -51,7 +51,7 @@ MODES = ("healthy", "weight", "band", "tie", "motor")
 _CTX = {}
 
 
-def _init(w_path, th_path, mode_paths, iso_kw=None):
+def _init(w_path, th_path, mode_paths, iso_kw=None, names=MODES):
     from str_dl_estimator.weights import load_weights
     from str_fault_monitor.core.isolation import healthy_whitening
     from str_fault_monitor.core.thresholds import load_thresholds
@@ -59,10 +59,22 @@ def _init(w_path, th_path, mode_paths, iso_kw=None):
     _CTX["w"] = [load_weights(p) for p in mode_paths]
     _CTX["white"] = healthy_whitening(load_thresholds(th_path))
     _CTX["kw"] = iso_kw or {}
+    _CTX["names"] = list(names)
+
+
+def _isolate(R, D, steps, det, onset, names, keep=None):
+    from str_fault_monitor.offline.isolation import isolate_run
+    mean, A = _CTX["white"]
+    if keep is not None:
+        R, D, names = R[:, keep], D[:, keep], [names[j] for j in keep]
+    return isolate_run(list(names), R, steps, det, mean, A, BD.W.ts, onset, D, **_CTX["kw"])
 
 
 def scenario_task(args):
-    from str_fault_monitor.offline.isolation import bank_residuals, isolate_run
+    """One fault scenario: the isolator with the whole bank, and with the scenario's own
+    kind left out of it (the same samples, the other modes' columns)."""
+    from str_fault_monitor.core.isolation import mode_kind
+    from str_fault_monitor.offline.isolation import bank_evidence
     from str_driver.simulator import Fault
     seed, kind, mag, loc, onset, spread, drift = args
     n = onset + 2 * BD.LOOP
@@ -71,11 +83,26 @@ def scenario_task(args):
     events = BD.detect(run.u, run.tip, run.step)
     det = next((e[2] for e in events if e[0] == "DETECTED"), None)
     X = np.hstack([run.u, run.tip])
-    R = bank_residuals(X, run.step, _CTX["w"])
-    mean, A = _CTX["white"]
-    r = isolate_run(list(MODES), R, run.step, det, mean, A, BD.W.ts, onset, **_CTX["kw"])
-    r.update(kind=kind, magnitude=mag, location=loc)
+    R, D = bank_evidence(X, run.step, _CTX["w"])
+    names = _CTX["names"]
+    r = _isolate(R, D, run.step, det, onset, names)
+    keep = [j for j, m in enumerate(names) if mode_kind(m) != kind]
+    lo = _isolate(R, D, run.step, det, onset, names, keep)
+    r.update(kind=kind, magnitude=mag, location=loc, left_out=lo["decision"],
+             left_out_plain=lo["plain_final"])
     return r
+
+
+def healthy_task(args):
+    """A healthy run with the isolator forced to start at `start` (as if a false alarm)."""
+    from str_fault_monitor.offline.isolation import bank_evidence
+    seed, start, spread = args
+    run = BD.simulate(seed, start + 2 * BD.LOOP, None, spread)
+    X = np.hstack([run.u, run.tip])
+    R, D = bank_evidence(X, run.step, _CTX["w"])
+    r = _isolate(R, D, run.step, start, None, _CTX["names"])
+    return {"seed": seed, "start": start, "decision": r["decision"],
+            "plain": r["plain_final"]}
 
 
 def bank_condition_scenarios(count, seed0, rng, spread_mag: float):
@@ -94,7 +121,13 @@ def bank_condition_scenarios(count, seed0, rng, spread_mag: float):
     return out
 
 
+def _kind(name):
+    from str_fault_monitor.core.isolation import mode_kind
+    return mode_kind(name) if name else name
+
+
 def summarise(rows) -> str:
+    """Per fault kind: detected, right, unknown, wrong name, decision time, plain bank."""
     L = ["| fault | scenarios | detected | isolator correct | unknown | wrong name | "
          "decision p50 / max (s from detection) | plain bank correct | plain wrong |",
          "|---|---|---|---|---|---|---|---|---|"]
@@ -104,11 +137,51 @@ def summarise(rows) -> str:
         ok = sum(r["decision"] == r["kind"] for r in d)
         unk = sum(r["decision"] == "unknown" for r in d)
         wrong = len(d) - ok - unk
-        t = [r["from_detection_s"] for r in d if r.get("from_detection_s") is not None]
-        pk = sum(r["plain_final"] == r["kind"] for r in d)
+        t = [r["from_detection_s"] for r in d
+             if r.get("from_detection_s") is not None and r["decision"] == r["kind"]]
+        pk = sum(_kind(r["plain_final"]) == r["kind"] for r in d)
         L.append(f"| {kind} | {len(rs)} | {len(d)} | {ok} | {unk} | {wrong} | "
                  f"{BD.fmt(BD.pct(t, 50))} / {BD.fmt(max(t) if t else None)} | {pk} | "
                  f"{len(d) - pk} |")
+    return "\n".join(L)
+
+
+def confusion(rows, key="decision") -> str:
+    """Rows = truth, columns = decision (none = not detected)."""
+    cols = ["healthy", *BD.FAULTS, "unknown", "none"]
+    L = ["| truth \\ decision | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    for kind in BD.FAULTS:
+        rs = [r for r in rows if r["kind"] == kind]
+        got = [_kind(r[key]) or "none" for r in rs]
+        L.append(f"| {kind} | " + " | ".join(str(got.count(c)) for c in cols) + " |")
+    return "\n".join(L)
+
+
+def time_distribution(rows) -> str:
+    """Time from detection to a right decision: quantiles and a histogram (0.12 s bins)."""
+    t = sorted(r["from_detection_s"] for r in rows
+               if r["decision"] == r["kind"] and r.get("from_detection_s") is not None)
+    if not t:
+        return "time to isolate: no right decision"
+    q = " / ".join(f"{BD.fmt(BD.pct(t, p))}" for p in (10, 50, 90))
+    edges = [0.0, 0.36, 0.6, 1.0, 1.5, 2.0, 99]
+    hist = ", ".join(f"{lo:.2f}-{hi:.2f} s: {sum(lo < v <= hi for v in t)}" if hi < 99 else
+                     f"> {lo:.2f} s: {sum(v > lo for v in t)}" for lo, hi in zip(edges, edges[1:]))
+    return (f"time from detection to the right decision ({len(t)} scenarios): p10 / p50 / "
+            f"p90 {q} s, max {max(t):.2f} s; {hist}")
+
+
+def left_out(rows) -> str:
+    """Each kind left out of the bank (its modes removed), over its scenarios."""
+    L = ["| left out | scenarios (detected) | unknown | healthy | a fault name | plain bank: "
+         "a fault name |", "|---|---|---|---|---|---|"]
+    for kind in BD.FAULTS + ("all",):
+        d = [r for r in rows if kind in ("all", r["kind"]) and r["detection_step"] is not None]
+        unk = sum(r["left_out"] == "unknown" for r in d)
+        hl = sum(r["left_out"] == "healthy" for r in d)
+        pn = sum(_kind(r["left_out_plain"]) not in ("healthy", "") for r in d)
+        L.append(f"| {kind} | {len(d)} | {unk} ({100 * unk / max(len(d), 1):.0f} %) | {hl} | "
+                 f"{len(d) - unk - hl} | {pn} |")
     return "\n".join(L)
 
 
@@ -217,19 +290,56 @@ def cost(mode_paths, runs: int = 3, compare: str | None = None) -> str:
     return "\n".join(lines)
 
 
+# Scenario seeds.  TUNING: the sets the isolator was developed and its parameters chosen
+# on (the sets of the first isolator's published table).  JUDGING: the held-out sets the
+# acceptance numbers are measured on; never used to choose anything.  Both are disjoint
+# from the dataset's and from bench_detect's seeds.
+SEEDS = {
+    "tuning": {"rng": 20261215, "sets": (30_000, 40_000, 50_000), "healthy": 60_000},
+    "judging": {"rng": 20261218, "sets": (130_000, 140_000, 150_000), "healthy": 160_000},
+}
+SET_TITLES = ("1: random kind, magnitude and location (bench_detect's ranges)",
+              "2: the bank's conditions (default location and magnitude), new seeds and "
+              "onset phases",
+              "3: the bank's locations, magnitude x U[0.5, 1.5] of the default")
+
+
+def scenario_sets(count, which: str):
+    """The three scenario sets (seed, kind, magnitude, location, onset) of `which`."""
+    cfg = SEEDS[which]
+    rng = np.random.default_rng(cfg["rng"])
+    s1, s2, s3 = cfg["sets"]
+    return [BD.scenarios(count, s1, rng), bank_condition_scenarios(count, s2, rng, 0.0),
+            bank_condition_scenarios(count, s3, rng, 0.5)]
+
+
+def healthy_runs(count, which: str):
+    """(seed, forced start, spread) of the healthy runs: a start at any phase."""
+    cfg = SEEDS[which]
+    rng = np.random.default_rng(cfg["rng"] + 1)
+    return [(cfg["healthy"] + i, int(rng.integers(2 * BD.LOOP, 4 * BD.LOOP)), 0.02)
+            for i in range(count)]
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--scenarios", type=int, default=40)
+    p.add_argument("--scenarios", type=int, default=40, help="scenarios per set")
+    p.add_argument("--sets", default="1,2,3", help="which scenario sets (1, 2, 3)")
+    p.add_argument("--seeds", choices=tuple(SEEDS), default="judging",
+                   help="judging: the held-out seeds of the stated numbers; tuning: the "
+                   "seeds the parameters were chosen on")
+    p.add_argument("--healthy", type=int, default=10, help="healthy runs with the isolator "
+                   "forced to start")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     p.add_argument("--cost-only", action="store_true")
+    p.add_argument("--no-cost", action="store_true", help="skip the cost table")
     p.add_argument("--cost-runs", type=int, default=3,
                    help="processes per install for the cost table")
     p.add_argument("--compare-install", metavar="DIR",
                    help="the cost table also for this install (e.g. /work/baseline/install)")
     p.add_argument("--cost-worker", nargs=len(MODES), metavar="NPZ", help=argparse.SUPPRESS)
-    p.add_argument("--scale-range", default=None, metavar="LO,HI",
-                   help="isolator scale_range (default: the isolator's)")
-    p.add_argument("--explained-fraction", type=float, default=None)
+    p.add_argument("--margin", type=float, default=None, help="isolator margin (default: "
+                   "the isolator's)")
     a = p.parse_args(argv)
     if a.cost_worker:
         import json
@@ -250,30 +360,41 @@ def main(argv=None) -> int:
                             "--mode", f, "--lattice-from", w, "-o", out], check=True,
                            capture_output=True)
             paths.append(out)
-        print(cost(paths, a.cost_runs, a.compare_install), flush=True)
+        if not a.no_cost:
+            print(cost(paths, a.cost_runs, a.compare_install), flush=True)
         if a.cost_only:
             return 0
         subprocess.run([str(cal), "--weights", w, *map(str, BD.CAL), "-o", th], check=True,
                        capture_output=True)
-        rng = np.random.default_rng(20261215)
-        sets = [("random kind, magnitude and location (bench_detect's ranges)",
-                 BD.scenarios(a.scenarios, 30_000, rng)),
-                ("the bank's conditions (default location and magnitude), new seeds and "
-                 "onset phases", bank_condition_scenarios(a.scenarios, 40_000, rng, 0.0)),
-                ("the bank's locations, magnitude x U[0.5, 1.5] of the default",
-                 bank_condition_scenarios(a.scenarios, 50_000, rng, 0.5))]
-        kw = {}
-        if a.scale_range:
-            kw["scale_range"] = tuple(float(v) for v in a.scale_range.split(","))
-        if a.explained_fraction is not None:
-            kw["explained_fraction"] = a.explained_fraction
+        sets = scenario_sets(a.scenarios, a.seeds)
+        chosen = [int(v) for v in a.sets.split(",") if v]
+        kw = {} if a.margin is None else {"margin": a.margin}
+        everything = []
         with mp.get_context("fork").Pool(a.jobs, initializer=_init,
                                          initargs=(w, th, paths, kw)) as pool:
-            for title, scen in sets:
-                rows = pool.map(scenario_task, [x + (0.02, False) for x in scen], chunksize=2)
-                print(f"\nisolation on {len(rows)} scenarios: {title}; +-2 % trial spread; "
-                      f"bank = the committed faults; isolator {kw or 'defaults'}:")
-                print(summarise(rows), flush=True)
+            for i in chosen:
+                rows = pool.map(scenario_task, [x + (0.02, False) for x in sets[i - 1]],
+                                chunksize=2)
+                everything += [r for r in rows if i in (2, 3)]
+                print(f"\nset {SET_TITLES[i - 1]} ({a.seeds} seeds {SEEDS[a.seeds]['sets'][i - 1]}+"
+                      f"); {len(rows)} scenarios, +-2 % trial spread, onset at a random phase; "
+                      f"bank = healthy + the committed faults; isolator {kw or 'defaults'}:")
+                print(summarise(rows))
+                print("\nconfusion matrix (isolator; rows = truth, columns = decision):\n")
+                print(confusion(rows))
+                print("\n" + time_distribution(rows), flush=True)
+            if everything:
+                print("\neach kind left out of the bank (its mode removed), over its "
+                      "scenarios of sets 2 and 3:\n")
+                print(left_out(everything), flush=True)
+            if a.healthy:
+                hs = pool.map(healthy_task, healthy_runs(a.healthy, a.seeds))
+                named = [h for h in hs if h["decision"] not in ("healthy", "unknown")]
+                print(f"\nhealthy runs ({a.seeds} seeds {SEEDS[a.seeds]['healthy']}+), the "
+                      f"isolator forced to start at a random step: "
+                      f"{', '.join(sorted({h['decision'] for h in hs}))}; {len(named)}/{len(hs)}"
+                      f" given a fault name (plain bank: "
+                      f"{sum(_kind(h['plain']) != 'healthy' for h in hs)}/{len(hs)})", flush=True)
     print(f"-- {time.time() - t0:.0f} s on {a.jobs} process(es)")
     return 0
 

@@ -104,8 +104,8 @@ class EstimatorBank:
         self.lattice, self.ts, self.B, self.M, self.n = lat, float(ts), Bs, M, n
         self.weights = weights
         self.domain_fraction = float(domain_fraction)
-        self.domain_threshold = np.array([domain_fraction * w.domain_reference
-                                          for w in weights])                    # (M,)
+        self.domain_reference = np.array([w.domain_reference for w in weights])   # (M,)
+        self.domain_threshold = domain_fraction * self.domain_reference            # (M,)
         # dense lookup (N, M, n + 1): Wbar_j and the trained-node indicator of set j,
         # built once per weights object (cached on it: a DLWeights is not changed after
         # loading) so that one estimator per bag / segment costs no rebuild
@@ -124,6 +124,14 @@ class EstimatorBank:
         self._xbar = None
         self._pred = None
         self.last_mass = None
+
+    def domain_level(self) -> np.ndarray:
+        """(M,) each set's trained-node activation mass at the last sample over its median
+        on that set's training samples (1 ~ where it was trained, 0 = never visited);
+        in_domain is domain_level >= domain_fraction."""
+        if self.last_mass is None:
+            raise ValueError("estimator bank: no sample yet")
+        return self.last_mass / self.domain_reference
 
     def update(self, x) -> EstimatorOutput:
         """Feed x[k] (n,); returns (xbar[k] (M, n), xbar[k] - x[k] (M, n), in_domain (M,)).

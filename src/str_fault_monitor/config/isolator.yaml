@@ -10,9 +10,12 @@
     bank: ''                  # (start) mode bank index (train --mode NAME --bank BANK.json)
     thresholds: ''            # (start) calibrate output: the healthy loop-residual whitening
     whitening_profile: fast   # (start) sequential profile whose mean/whitening is used
-    margin: 10.0              # (start) log-likelihood ratio best vs second mode
-    explained_fraction: 0.25  # (start) share of the healthy deviation a fault mode removes
-    healthy_alpha: 0.001      # (start) chi2 tail for "healthy explains it" (final only)
+    margin: 6.0               # (start) score lead of the best fault kind over the other kinds
+    residual_scale: 30.0      # (start) whitened squared one-step error where the score bends
+    domain_penalty: 3.0       # (start) score of a sample outside a mode's trained domain
+    domain_level: 0.5         # (start) in domain from this share of the training mass on
+    domain_share: 0.5         # (start) share of samples the decided mode was in its domain
+    healthy_alpha: 0.001      # (start) chi2 tail: the change did not last (healthy, final)
     min_samples: 3            # (start) samples of evidence before a decision
     final_samples: 16         # (start) final after 16 samples (1.92 s at Ts = 0.12 s)
     loop_length: 120          # (start) samples per reference loop

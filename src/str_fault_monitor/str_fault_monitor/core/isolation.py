@@ -1,41 +1,40 @@
 """Fault isolation from a bank of learned modes (pure numpy, no ROS).
 
-Evidence (docs/isolation.md says why): the **loop-referenced prediction error of each
-mode**.  With r_m[k] = x[k-1] + Ts W̄_mᵀS(x[k-1]) - x[k] the one-step prediction error of
-mode m (tip axes; ``EstimatorBank`` gives all M from one S(x)), and ref[φ] the healthy
-mode's one-step error at phase φ = step mod L of the last healthy loop before the
-detection,
+Evidence (docs/isolation.md says why): how well each mode's **own prediction along the
+states actually visited since the detection** fits the data, and whether those states lie
+where the mode was trained.  With r_m[k] = x[k-1] + Ts W̄_mᵀS(x[k-1]) - x[k] the one-step
+prediction error of mode m (tip axes) and d_m[k] = (trained-node activation mass at
+x[k]) / (its median over mode m's training samples) (``EstimatorBank.domain_level``; both
+for all M modes from one S(x)), the per-sample score of mode m is
 
-    e_m[k] = r_m[k] - ref[φ(k)]                                             (3,)
+    ℓ_m[k] = log(1 + ||A r_m[k]||² / c) + β (1 - min(d_m[k] / τ, 1))              (1)
 
-Why: r_h[k] - r_h[k-L] is the `fast` profile's loop residual.  A run's own physical
-offsets (what the healthy model gets wrong on *this* arm along the reference trajectory)
-are in both terms and cancel; what is left after a fault is Ts (f_fault - f_h)(x), the
-fault's deviation along the phase.  r_m - r_h = -Ts (W̄_m - W̄_h)ᵀS(x) is mode m's
-predicted deviation, so e_m[k] is the observed deviation minus mode m's prediction of it:
-white (~ the healthy loop-residual noise) when mode m is the fault, biased otherwise.
+A = the healthy whitening (``fit_whitening``, the `fast` profile's), c = ``residual_scale``,
+β = ``domain_penalty``, τ = ``domain_level``.  Why this form: it needs no reference
+from the same loop phase, so a mode learned from one onset explains the same fault
+starting at any phase once the arm is on the fault's trajectory.  The log keeps the onset
+transient (a sample every mode misses by 10^3..10^4 noise units) from swamping the
+samples that separate the modes; the domain term says a mode cannot explain states it
+never visited (W̄ᵀS ~ 0 there).  Scores from the first sample after the detection:
 
-Whitening: z_m = A (e_m - μ), μ and A = L⁻¹ (Σ = L Lᵀ) of the healthy loop residual
-(the `fast` profile's statistic, or ``fit_whitening`` on healthy runs).  Scores, from the
-first sample after the detection on:
+    Λ_m[n] = Σ_{j<=n} ℓ_m[j]                         normalised: Λ_m / n
 
-    Λ_m[n] = Σ_{j<=n} ½ ||z_m[j]||²                                (negative log-likelihood)
-    q_m[n] = Σ_{j<=n} ||z_m[j]||² / (3 n)                           (normalised residual)
+Whether the change lasts is the healthy mode's **loop-referenced** error, e_h[k] = r_h[k]
+- r_h at the same phase of the last healthy loop before the detection, whitened
+(z = A (e_h - μ)): q_h = Σ ||z||² / (3 n) above the chi2(3n) (1 - ``healthy_alpha``)
+bound is a lasting change.
 
-Decision after each sample (once ``min_samples`` are in): best = argmin Λ; a fault mode
-is decided when Λ_second - Λ_best >= ``margin`` (a log-likelihood ratio) and it explains
-the data: q_best <= (1 - ``explained_fraction``) q_healthy, i.e. it removes at least that
-share of the deviation the healthy mode leaves.  (An absolute chi2 bound on q_best is not
-reachable for a mode learned on *other* trials: the correct mode's q is 10^2 on the
-committed faults, see docs/isolation.md.)  healthy is decided only at the final sample,
-when q_healthy is within the chi2(3n) (1 - ``healthy_alpha``) bound -- the alarm was not
-a lasting change.  Nothing decided after ``final_samples`` -> ``unknown``.  A decision,
-once taken, is kept; it is ``final`` after ``final_samples`` (the stated time).
+Decision after each sample (once ``min_samples`` are in), on the *kind* of the mode
+(``mode_kind``: a mode ``weight__light`` is of kind ``weight``, so several modes may cover
+one fault's magnitudes or places):
 
-Option ``scale_range`` (lo, hi), default (1, 1) = off: the mode's predicted deviation
-p_m = r_h - r_m may be scaled, Λ_m = ½ min_{a in [lo, hi]} Σ ||z_d - a z_p,m||² (z_d the
-whitened observed deviation e_h); a fault of another magnitude than the learned one.
-Measured in docs/isolation.md (it did not help on the benchmark).
+* a fault kind when the change lasts, its best mode b leads every mode of another fault
+  kind by ``margin`` (Λ difference), fits at least as well as the healthy mode (Λ_b <=
+  Λ_healthy) and was in its domain (d_b >= τ) on at least ``domain_share`` of the samples;
+* at ``final_samples`` with nothing decided: ``healthy`` if the change did not last, else
+  ``unknown``.  A lasting change is never called healthy.
+
+A decision, once taken, is kept; it is ``final`` after ``final_samples``.
 
 Baseline ``PlainBank``: the mode with the smallest mean ||r_m||² (un-referenced one-step
 residual) since the detection -- the ACC 2023 bank, reported beside it.
@@ -51,13 +50,16 @@ import numpy as np
 
 UNKNOWN = "unknown"
 DEFAULT_LOOP_LENGTH = 120
-DEFAULT_MARGIN = 10.0            # log-likelihood ratio best vs second
-DEFAULT_HEALTHY_ALPHA = 1e-3     # healthy explains it: q_h within the chi2 (1 - alpha) bound
-DEFAULT_EXPLAINED_FRACTION = 0.25  # a fault mode removes >= 25 % of the healthy q
+DEFAULT_MARGIN = 6.0             # score lead of the best fault kind over the next kind
+DEFAULT_HEALTHY_ALPHA = 1e-3     # no lasting change: q_h within the chi2 (1 - alpha) bound
+DEFAULT_RESIDUAL_SCALE = 30.0    # c of Eq. 1 (whitened squared error): where the log bends
+DEFAULT_DOMAIN_PENALTY = 3.0     # β of Eq. 1: score of a sample outside the mode's domain
+DEFAULT_DOMAIN_LEVEL = 0.5       # τ: in domain from half the training activation mass on
+DEFAULT_DOMAIN_SHARE = 0.5       # the decided mode was in its domain on >= half the samples
+KIND_SEPARATOR = "__"            # mode weight__light is of kind weight
 DEFAULT_MIN_SAMPLES = 3
 DEFAULT_FINAL_SAMPLES = 16       # 1.92 s at Ts = 0.12 s: final within 2 s of detection
 DEFAULT_REFERENCE_DELAY = 10
-DEFAULT_SCALE_RANGE = (1.0, 1.0)  # the mode's deviation as learned (no magnitude fit)
 DEFAULT_REPLAY_SAMPLES = 100    # live: a str/fault up to 12 s late still gives the offline result
 # The sequential profile whose healthy whitening (μ, A) normalises the evidence: the
 # healthy loop(one_step) residual, so the isolator and the monitor share one noise model.
@@ -73,11 +75,18 @@ class IsolationState:
     scores: np.ndarray             # (M,) Λ_m, negative log-likelihood since detection
     normalised: np.ndarray         # (M,) q_m
     samples: int                   # samples of evidence
-    decision: str                  # a mode name, 'unknown', or '' (undecided)
+    decision: str                  # a fault kind, 'healthy', 'unknown', or '' (undecided)
     confidence: float              # posterior of the decision under equal priors (0 if none)
     decided_step: int              # step the decision was taken at (-1: none)
     final: bool
     detection_step: int
+    mode: str = ""                 # the bank mode behind a fault decision ('' otherwise)
+    lasting: bool = False          # the healthy loop-referenced error says the change lasts
+
+
+def mode_kind(name: str) -> str:
+    """The fault kind a mode names: ``weight__light`` -> ``weight``; ``band`` -> ``band``."""
+    return name.split(KIND_SEPARATOR, 1)[0]
 
 
 def fit_whitening(D) -> tuple[np.ndarray, np.ndarray]:
@@ -128,8 +137,9 @@ def _posterior(scores: np.ndarray) -> np.ndarray:
 class Isolator:
     """Per-sample isolator over M modes; feed it every sample (before and after detection).
 
-    names: (M,) mode names, healthy_index: which mode is the healthy reference;
-    mean (3,), whitening (3, 3): the healthy whitening of the loop residual.
+    names: (M,) mode names (kinds by ``mode_kind``), healthy_index: which mode is the
+    healthy reference; mean (3,), whitening (3, 3): the healthy whitening of the loop
+    residual (it whitens the one-step errors of Eq. 1 too).
     """
 
     names: tuple
@@ -139,12 +149,14 @@ class Isolator:
     loop_length: int = DEFAULT_LOOP_LENGTH
     margin: float = DEFAULT_MARGIN
     healthy_alpha: float = DEFAULT_HEALTHY_ALPHA
-    explained_fraction: float = DEFAULT_EXPLAINED_FRACTION
+    residual_scale: float = DEFAULT_RESIDUAL_SCALE
+    domain_penalty: float = DEFAULT_DOMAIN_PENALTY
+    domain_level: float = DEFAULT_DOMAIN_LEVEL
+    domain_share: float = DEFAULT_DOMAIN_SHARE
     min_samples: int = DEFAULT_MIN_SAMPLES
     final_samples: int = DEFAULT_FINAL_SAMPLES
     reference_delay: int = DEFAULT_REFERENCE_DELAY
     replay_samples: int = DEFAULT_REPLAY_SAMPLES
-    scale_range: tuple = DEFAULT_SCALE_RANGE
 
     def __post_init__(self):
         self.names = tuple(self.names)
@@ -156,19 +168,19 @@ class Isolator:
             raise ValueError(f"isolator: healthy_index {self.healthy_index} out of 0..{M - 1}")
         self.mean = np.asarray(self.mean, dtype=np.float64).reshape(3)
         self.whitening = np.asarray(self.whitening, dtype=np.float64).reshape(3, 3)
-        if not (math.isfinite(self.margin) and self.margin > 0):
-            raise ValueError(f"isolator: margin must be > 0, got {self.margin!r}")
+        for name in ("margin", "residual_scale", "domain_level"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"isolator: {name} must be > 0, got {v!r}")
+        if not (math.isfinite(self.domain_penalty) and self.domain_penalty >= 0):
+            raise ValueError(f"isolator: domain_penalty must be >= 0, got "
+                             f"{self.domain_penalty!r}")
+        if not 0.0 <= self.domain_share <= 1.0:
+            raise ValueError(f"isolator: domain_share must be in [0, 1], got "
+                             f"{self.domain_share!r}")
         if not 0.0 < self.healthy_alpha < 0.5:
             raise ValueError(f"isolator: healthy_alpha must be in (0, 0.5), got "
                              f"{self.healthy_alpha!r}")
-        if not 0.0 < self.explained_fraction < 1.0:
-            raise ValueError(f"isolator: explained_fraction must be in (0, 1), got "
-                             f"{self.explained_fraction!r}")
-        self.scale_range = tuple(float(v) for v in self.scale_range)
-        if len(self.scale_range) != 2 or not 0 <= self.scale_range[0] <= self.scale_range[1] \
-                or not math.isfinite(self.scale_range[1]):
-            raise ValueError(f"isolator: scale_range must be (lo, hi) with 0 <= lo <= hi, got "
-                             f"{self.scale_range}")
         if not 0 <= self.replay_samples <= self.loop_length - self.reference_delay - 1:
             raise ValueError(f"isolator: replay_samples must be in [0, loop_length - "
                              f"reference_delay - 1], got {self.replay_samples}")
@@ -177,20 +189,29 @@ class Isolator:
                 raise ValueError(f"isolator: {name} must be >= 1")
         if self.final_samples < self.min_samples:
             raise ValueError("isolator: final_samples must be >= min_samples")
+        h = self.healthy_index
+        self.kinds = tuple(mode_kind(n) for n in self.names)
+        self._faults = np.array([j for j in range(M) if j != h], dtype=int)
+        # other[i, j]: fault modes i and j are of different kinds (the margin is kept
+        # against those only: two modes of one kind do not compete)
+        fk = [self.kinds[j] for j in self._faults]
+        self._other = np.array([[a != b for b in fk] for a in fk], dtype=bool).reshape(
+            len(fk), len(fk))
         self.reset()
 
     def reset(self) -> None:
         """Forget everything (new run)."""
         self._ref = {}               # phase -> [(step, r_h (3,))], the newest two
         self._pending = []           # (step, phase, r_h) not yet a reference
-        self._recent = deque(maxlen=self.replay_samples)   # (step, R (M, 3)) before detection
+        self._recent = deque(maxlen=self.replay_samples)   # (step, R, level) before detection
         self.detection_step = -1
         M = len(self.names)
         self._scores = np.zeros(M)
-        self._sq = np.zeros(M)
-        self._sdd, self._sdp, self._spp = 0.0, np.zeros(M), np.zeros(M)
+        self._in_domain = np.zeros(M)
+        self._sdd = 0.0
         self._n = 0
         self._decision, self._conf, self._decided_step, self._final = "", 0.0, -1, False
+        self._mode = ""
         self._last_step = None
 
     @property
@@ -216,20 +237,24 @@ class Isolator:
                 self._ref[ph] = keep
             else:
                 del self._ref[ph]
-        for st, R in [e for e in self._recent if e[0] > d]:
-            self._evidence(st, R)
+        for st, R, lv in [e for e in self._recent if e[0] > d]:
+            self._evidence(st, R, lv)
         self._recent.clear()
 
-    def update(self, step: int, r) -> IsolationState | None:
+    def update(self, step: int, r, level=None) -> IsolationState | None:
         """r: (M, 3) the modes' one-step prediction errors at `step` (tip axes; NaN rows
-        for an invalid sample).  Returns the state once detection happened, else None."""
+        for an invalid sample); level: (M,) each mode's domain level d_m at the sample
+        (``EstimatorBank.domain_level``; None = every mode in its domain).  Returns the
+        state once detection happened, else None."""
         step = int(step)
-        r = np.asarray(r, dtype=np.float64).reshape(len(self.names), 3)
+        M = len(self.names)
+        r = np.asarray(r, dtype=np.float64).reshape(M, 3)
+        lv = np.ones(M) if level is None else np.asarray(level, dtype=np.float64).reshape(M)
         if self._last_step is not None and step <= self._last_step:
             self.reset()                              # steps went backwards: a new run
         self._last_step = step
         if not self.active:
-            self._recent.append((step, r.copy()))
+            self._recent.append((step, r.copy(), lv.copy()))
             if np.all(np.isfinite(r)):                # delayed storing of healthy references
                 self._pending.append((step, step % self.loop_length,
                                       r[self.healthy_index].copy()))
@@ -237,61 +262,72 @@ class Isolator:
                     st, ph, v = self._pending.pop(0)
                     self._ref[ph] = (self._ref.get(ph, []) + [(st, v)])[-2:]
             return None
-        self._evidence(step, r)
+        self._evidence(step, r, lv)
         return self.state()
 
-    def _evidence(self, step: int, r) -> None:
+    def _evidence(self, step: int, r, level) -> None:
         phase = step % self.loop_length
-        if step > self.detection_step and np.all(np.isfinite(r)) and phase in self._ref:
+        if step > self.detection_step and np.all(np.isfinite(r)) and phase in self._ref \
+                and np.all(np.isfinite(level)):
             h = self.healthy_index
-            e = r - self._ref[phase][-1][1]                            # (M, 3) e_m
-            zd = self.whitening @ (e[h] - self.mean)                   # (3,) observed deviation
-            zp = (r[h] - r) @ self.whitening.T                         # (M, 3) predicted by m
+            z = r @ self.whitening.T                                   # (M, 3)
+            e2 = np.einsum("mi,mi->m", z, z)
+            dom = np.minimum(np.maximum(level, 0.0) / self.domain_level, 1.0)
+            self._scores += np.log1p(e2 / self.residual_scale) + self.domain_penalty * (1 - dom)
+            self._in_domain += level >= self.domain_level
+            zd = self.whitening @ (r[h] - self._ref[phase][-1][1] - self.mean)  # loop-referenced
             self._sdd += float(zd @ zd)
-            self._sdp += zp @ zd
-            self._spp += np.einsum("mi,mi->m", zp, zp)
             self._n += 1
-            # Λ_m = ½ min over the scale a in scale_range of Σ ||zd - a zp_m||²
-            lo, hi = self.scale_range
-            a = np.clip(np.divide(self._sdp, self._spp, out=np.ones_like(self._spp),
-                                  where=self._spp > 0), lo, hi)
-            self._sq = np.maximum(self._sdd - 2 * a * self._sdp + a * a * self._spp, 0.0)
-            self._scale = a
-            self._scores = 0.5 * self._sq
             self._decide(step)
 
-    def _candidate(self) -> tuple[int, bool, np.ndarray]:
-        """(best mode, whether it is a decidable answer now, posterior)."""
-        order = np.argsort(self._scores, kind="stable")
-        best = int(order[0])
-        lead = (self._scores[order[1]] - self._scores[best]) if len(order) > 1 else math.inf
-        qn = self._sq / (3 * self._n)
-        h = self.healthy_index
-        if best == h:              # healthy explains it only as noise, and only when final
-            explains = (self._n >= self.final_samples
-                        and qn[h] <= chi2_mean_bound(3 * self._n, self.healthy_alpha))
-        else:                      # a fault mode must remove a share of the deviation
-            explains = qn[best] <= (1.0 - self.explained_fraction) * qn[h]
-        return best, bool(lead >= self.margin and explains), _posterior(self._scores)
+    def _lasting(self) -> bool:
+        n = self._n
+        return self._sdd / (3 * n) > chi2_mean_bound(3 * n, self.healthy_alpha)
+
+    def _candidate(self) -> tuple[int, bool]:
+        """(best fault mode or -1, whether it is a decidable answer now)."""
+        if self._faults.size == 0:
+            return -1, False
+        L = self._scores[self._faults]
+        i = int(np.argmin(L))
+        rivals = L[self._other[i]]
+        lead = float(rivals.min() - L[i]) if rivals.size else math.inf
+        b = int(self._faults[i])
+        ok = (self._lasting() and lead >= self.margin
+              and self._scores[b] <= self._scores[self.healthy_index]
+              and self._in_domain[b] >= self.domain_share * self._n)
+        return b, ok
 
     def _decide(self, step: int) -> None:
         if self._final:
             return
-        best, ok, post = self._candidate()
-        if not self._decision and self._n >= self.min_samples and ok:
-            self._decision, self._conf, self._decided_step = (self.names[best],
-                                                              float(post[best]), step)
+        if not self._decision and self._n >= self.min_samples:
+            b, ok = self._candidate()
+            if ok:
+                self._decision, self._mode = self.kinds[b], self.names[b]
+                self._conf, self._decided_step = self._kind_posterior(b), step
         if self._n >= self.final_samples:
             if not self._decision:
-                self._decision, self._conf = UNKNOWN, float(1.0 - post.max())
+                h = self.healthy_index
+                if self._lasting():                  # a lasting change is never healthy
+                    self._decision, self._conf = UNKNOWN, 1.0 - self._kind_posterior(h)
+                else:
+                    self._decision, self._conf = self.names[h], self._kind_posterior(h)
                 self._decided_step = step
             self._final = True
 
+    def _kind_posterior(self, j: int) -> float:
+        """Posterior of mode j's kind under equal priors on the modes (scores as negative
+        log-likelihoods)."""
+        post = _posterior(self._scores)
+        return float(sum(p for p, k in zip(post, self.kinds) if k == self.kinds[j]))
+
     def state(self) -> IsolationState:
-        qn = self._sq / (3 * self._n) if self._n else np.zeros(len(self.names))
+        qn = self._scores / self._n if self._n else np.zeros(len(self.names))
         return IsolationState(self.names, self._scores.copy(), qn, self._n, self._decision,
                               self._conf, self._decided_step, self._final,
-                              self.detection_step)
+                              self.detection_step, self._mode,
+                              bool(self._n and self._lasting()))
 
 
 class PlainBank:
@@ -318,13 +354,14 @@ class PlainBank:
         return self.names[int(np.argmin(self._sq))] if self._n else ""
 
 
-def isolate_series(iso: Isolator, steps, R, detection_step: int | None):
-    """Run the isolator over a run: steps (K,), R (K, M, 3).  Returns the list of states
-    (None before the detection), one per sample."""
+def isolate_series(iso: Isolator, steps, R, detection_step: int | None, D=None):
+    """Run the isolator over a run: steps (K,), R (K, M, 3), D (K, M) the modes' domain
+    levels (None: all in domain).  Returns the list of states (None before the
+    detection), one per sample."""
     iso.reset()
     out = []
     for k, step in enumerate(np.asarray(steps).tolist()):
         if detection_step is not None and step == detection_step:
             iso.detect(step)
-        out.append(iso.update(step, R[k]))
+        out.append(iso.update(step, R[k], None if D is None else D[k]))
     return out

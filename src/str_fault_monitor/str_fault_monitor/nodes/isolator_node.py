@@ -6,7 +6,8 @@ any profile but input_stale, is the detection instant) in; str/fault_isolation
 i.e. the final decision) out on every sample of evidence until final, and /diagnostics
 (1 Hz) saying the decision.  The bank's modes run together on one S(x) per sample
 (str_dl_estimator.estimator.EstimatorBank); the decision logic is
-str_fault_monitor.core.isolation.Isolator, the same object `isolate` runs offline.
+str_fault_monitor.core.isolation.Isolator (fed each mode's one-step error and domain level),
+the same object `isolate` runs offline.
 """
 
 from __future__ import annotations
@@ -49,14 +50,24 @@ class IsolatorNode(Node):
         prof = declare(self, 'whitening_profile', WHITENING_PROFILE, 'sequential profile '
                        'whose healthy mean/whitening normalise the evidence')
         kw = dict(
-            margin=declare_number(self, 'margin', isolation.DEFAULT_MARGIN, 'log-likelihood '
-                                  'ratio the best mode must lead the second by',
+            margin=declare_number(self, 'margin', isolation.DEFAULT_MARGIN, 'score lead the '
+                                  'best fault kind must have over every other fault kind',
                                   min_value=0.1, max_value=1e6),
-            explained_fraction=declare_number(self, 'explained_fraction',
-                                              isolation.DEFAULT_EXPLAINED_FRACTION,
-                                              'share of the healthy mode\'s deviation a '
-                                              'fault mode must remove', min_value=0.01,
-                                              max_value=0.99),
+            residual_scale=declare_number(self, 'residual_scale',
+                                          isolation.DEFAULT_RESIDUAL_SCALE, 'whitened squared '
+                                          'one-step error where the score bends to a log',
+                                          min_value=1e-3, max_value=1e6),
+            domain_penalty=declare_number(self, 'domain_penalty',
+                                          isolation.DEFAULT_DOMAIN_PENALTY, 'score of a sample '
+                                          'outside a mode\'s trained domain', min_value=0.0,
+                                          max_value=1e3),
+            domain_level=declare_number(self, 'domain_level', isolation.DEFAULT_DOMAIN_LEVEL,
+                                        'share of the training activation mass from which a '
+                                        'state is in a mode\'s domain', min_value=0.01,
+                                        max_value=10.0),
+            domain_share=declare_number(self, 'domain_share', isolation.DEFAULT_DOMAIN_SHARE,
+                                        'share of the samples the decided mode must have been '
+                                        'in its domain', min_value=0.0, max_value=1.0),
             healthy_alpha=declare_number(self, 'healthy_alpha', isolation.DEFAULT_HEALTHY_ALPHA,
                                          'chi2 tail probability for "healthy explains it"',
                                          min_value=1e-9, max_value=0.49),
@@ -120,7 +131,7 @@ class IsolatorNode(Node):
         self.samples += 1
         R = out.one_step_error[:, TIP] if out.one_step_valid else np.full((self.bank_m, 3),
                                                                            np.nan)
-        st = self.iso.update(step, R)
+        st = self.iso.update(step, R, self.est.domain_level())
         if st is not None:
             self._publish(st, msg.header)
 

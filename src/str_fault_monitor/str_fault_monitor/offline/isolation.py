@@ -29,18 +29,26 @@ from .runs import fault_name, run_estimator
 FAULTS = ("weight", "band", "tie", "motor")
 
 
-def bank_residuals(X, steps, weights) -> np.ndarray:
-    """One-step prediction errors of every mode, tip axes: (K, M, 3); NaN rows where the
-    estimator (re)starts (first sample of each gap-free segment).  One S(x) per sample."""
+def bank_evidence(X, steps, weights) -> tuple[np.ndarray, np.ndarray]:
+    """What the isolator reads per sample, for every mode: the one-step prediction errors
+    (tip axes) R (K, M, 3), NaN rows where the estimator (re)starts (first sample of each
+    gap-free segment), and the domain levels D (K, M).  One S(x) per sample."""
     K = X.shape[0]
     R = np.full((K, len(weights), 3), np.nan)
+    D = np.zeros((K, len(weights)))
     for a, b in segments(steps) or [(0, K)]:
         bank = EstimatorBank(list(weights))
         for k in range(a, b):
             out = bank.update(X[k])
+            D[k] = bank.domain_level()
             if out.one_step_valid:
                 R[k] = out.one_step_error[:, isolation.TIP]
-    return R
+    return R, D
+
+
+def bank_residuals(X, steps, weights) -> np.ndarray:
+    """The one-step prediction errors R (K, M, 3) of :func:`bank_evidence`."""
+    return bank_evidence(X, steps, weights)[0]
 
 
 def first_detection(bag, w: DLWeights, thresholds):
@@ -51,12 +59,14 @@ def first_detection(bag, w: DLWeights, thresholds):
     return (int(det[0].step), det[0].profile) if det else (None, None)
 
 
-def isolate_run(names, R, steps, detection_step, mean, A, ts, onset_step=None, **iso_kw):
-    """Isolator + plain bank over one run; a JSON-able dict."""
+def isolate_run(names, R, steps, detection_step, mean, A, ts, onset_step=None, D=None,
+                **iso_kw):
+    """Isolator + plain bank over one run (R, D as :func:`bank_evidence`); a JSON-able
+    dict.  The plain bank names modes; the isolator, kinds (``mode`` = its best mode)."""
     iso = isolation.Isolator(tuple(names), mean, A, healthy_index=names.index(modes.HEALTHY)
                              if modes.HEALTHY in names else 0, **iso_kw)
     plain = isolation.PlainBank(names)
-    states = isolation.isolate_series(iso, steps, R, detection_step)
+    states = isolation.isolate_series(iso, steps, R, detection_step, D)
     res = {"detection_step": detection_step, "onset_step": onset_step, "decision": "",
            "decided_step": None, "confidence": 0.0, "final": False, "plain_early": "",
            "plain_final": ""}
@@ -67,6 +77,7 @@ def isolate_run(names, R, steps, detection_step, mean, A, ts, onset_step=None, *
     s = final or last
     res.update(decision=s.decision, decided_step=s.decided_step if s.decided_step >= 0 else None,
                confidence=round(float(s.confidence), 4), final=bool(s.final),
+               mode=s.mode, lasting=s.lasting,
                scores=dict(zip(names, np.round(s.scores, 2).tolist())),
                normalised=dict(zip(names, np.round(s.normalised, 3).tolist())))
     if res["decided_step"] is not None:
@@ -139,14 +150,14 @@ def leave_one_out(dataset, w: DLWeights, thresholds, faults=FAULTS, trials=(1, 2
             names = [modes.HEALTHY] + list(faults)
             ws = [w] + [mode([trial(g, u) for u in trials if not (g == f and u == t)])
                         for g in faults]
-            R = bank_residuals(s.X, s.step, ws)
-            r = isolate_run(names, R, s.step, det, mean, A, w.ts, onset, **iso_kw)
+            R, D = bank_evidence(s.X, s.step, ws)
+            r = isolate_run(names, R, s.step, det, mean, A, w.ts, onset, D, **iso_kw)
             r.update(bag=trial(f, t), truth=f, detected_by=prof)
             out["in_bank"].append(r)
             names2 = [modes.HEALTHY] + [g for g in faults if g != f]
             ws2 = [w] + [mode([trial(g, u) for u in trials]) for g in faults if g != f]
-            R2 = bank_residuals(s.X, s.step, ws2)
-            r2 = isolate_run(names2, R2, s.step, det, mean, A, w.ts, onset, **iso_kw)
+            R2, D2 = bank_evidence(s.X, s.step, ws2)
+            r2 = isolate_run(names2, R2, s.step, det, mean, A, w.ts, onset, D2, **iso_kw)
             r2.update(bag=trial(f, t), truth=f, left_out=f, detected_by=prof)
             out["left_out"].append(r2)
     names = [modes.HEALTHY] + list(faults)
@@ -156,9 +167,9 @@ def leave_one_out(dataset, w: DLWeights, thresholds, faults=FAULTS, trials=(1, 2
         bag = os.path.join(dataset, h)
         s = bagio.read_states(bag)
         det, prof = first_detection(bag, w, thresholds)
-        R = bank_residuals(s.X, s.step, ws)
-        r = isolate_run(names, R, s.step, det, mean, A, w.ts, None, **iso_kw)
-        rf = isolate_run(names, R, s.step, forced, mean, A, w.ts, None, **iso_kw)
+        R, D = bank_evidence(s.X, s.step, ws)
+        r = isolate_run(names, R, s.step, det, mean, A, w.ts, None, D, **iso_kw)
+        rf = isolate_run(names, R, s.step, forced, mean, A, w.ts, None, D, **iso_kw)
         out["healthy"].append({"bag": h, "detected_by": prof, "decision": r["decision"],
                                "forced_step": forced, "forced_decision": rf["decision"],
                                "forced_plain": rf["plain_final"]})
@@ -220,18 +231,19 @@ def isolate_bags(bank, bags, w: DLWeights, thresholds, plot_dir=None,
         s = bagio.read_states(bag)
         onset, kind = bagio.fault_onset(bagio.read_fault_injections(bag))
         det, prof = first_detection(bag, w, thresholds)
-        R = bank_residuals(s.X, s.step, bank.weights)
-        r = isolate_run(list(bank.names), R, s.step, det, mean, A, w.ts, onset)
+        R, D = bank_evidence(s.X, s.step, bank.weights)
+        r = isolate_run(list(bank.names), R, s.step, det, mean, A, w.ts, onset, D)
         r.update(bag=str(bag) if with_truth else bag, detected_by=prof)
         if with_truth:
             truth = fault_name(kind).lower() if onset is not None else modes.HEALTHY
-            r.update(truth=truth, correct=(r["decision"] == truth) if r["decision"] else None)
+            r.update(truth=truth, correct=(r["decision"] == isolation.mode_kind(truth))
+                     if r["decision"] else None)
         rows.append(r)
         if plot_dir and det is not None:
             os.makedirs(plot_dir, exist_ok=True)
             name = os.path.basename(os.path.normpath(bag))
             out = os.path.join(plot_dir, f"{name}_isolation.png")
-            plots.plot_isolation(list(bank.names), R, s.step, det, mean, A, w.ts, out,
+            plots.plot_isolation(list(bank.names), R, s.step, det, mean, A, w.ts, out, D=D,
                            title=f"{name}: {r['decision'] or '-'}",
                            healthy_index=bank.index(modes.HEALTHY)
                            if modes.HEALTHY in bank.names else 0)

@@ -229,15 +229,16 @@ def plot_norm_errors(evals, thresholds, window: int, path: str, dpi: int) -> Non
 
 
 def plot_isolation(names, R, steps, detection_step, mean, A, ts, path, title="",
-                   healthy_index=0, dpi=110) -> None:
-    """The modes' normalised residual q_m (mean ||z_m||²/3 since the detection) around the
-    decision, one line per mode, the decision and the final instant marked."""
+                   healthy_index=0, dpi=110, D=None) -> None:
+    """The modes' mean score Λ_m / n since the detection (Eq. 1 of core.isolation; R, D as
+    offline.isolation.bank_evidence) around the decision, one line per mode, the decision
+    and the final instant marked."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     iso = isolation.Isolator(tuple(names), mean, A, healthy_index=healthy_index)
     states = [(st, s) for st, s in zip(np.asarray(steps).tolist(),
-                                       isolation.isolate_series(iso, steps, R, detection_step))
+                                       isolation.isolate_series(iso, steps, R, detection_step, D))
               if s is not None and s.samples > 0]
     fig, ax = plt.subplots(figsize=(7, 3.6))
     t = np.array([(st - detection_step) * ts for st, _ in states])
@@ -251,7 +252,7 @@ def plot_isolation(names, R, steps, detection_step, mean, A, ts, path, title="",
     ax.axvline(iso.final_samples * ts, color="grey", ls=":", label="final")
     ax.set_xlim(0, max(t.max() if t.size else 1.0, iso.final_samples * ts * 1.5))
     ax.set_xlabel("time from detection (s)")
-    ax.set_ylabel("q_m: mean ||z||²/3 since detection")
+    ax.set_ylabel("mean score per sample since detection")
     ax.set_title(title)
     ax.legend(fontsize=8, ncol=2)
     fig.tight_layout()
