@@ -5,7 +5,8 @@ offline path (`offline.isolation.isolate_run` on the same bank and the monitor's
 DETECTED): same detection step, decision, decided step and scores.  The bank is the
 leave-one-trial-out bank of the trial (each fault mode from the OTHER trials).
 Two trials by default (motor_trial1: the late detection; band_trial2); all twelve with
-STR_ISOLATION_ALL_TRIALS=1.
+STR_ISOLATION_ALL_TRIALS=1.  The same on simulated faults with the onset at other phases of
+the loop (one by default, all four with STR_ISOLATION_ALL_TRIALS=1).
 Bad parameters: exit 2 and one line naming the culprit."""
 
 from __future__ import annotations
@@ -25,7 +26,9 @@ TASK = 'isolator: Fault isolator'
 
 
 def _bank(tmp, weights, trial):
-    f, t = trial.split('_trial')
+    """Each fault mode from the committed trials of that fault other than `trial` (None:
+    from all three)."""
+    f, t = trial.split('_trial') if trial else ('', '')
     bank = tmp / 'bank.json'
     train = str(executable('str_dl_estimator', 'train'))
     for g in FAULTS:
@@ -43,15 +46,15 @@ def _offline(bank, weights, thresholds, bag):
     from str_dl_estimator.weights import load_weights
     from str_driver import bagio
     from str_fault_monitor.core.isolation import healthy_whitening
-    from str_fault_monitor.offline.isolation import bank_residuals, first_detection, isolate_run
+    from str_fault_monitor.offline.isolation import bank_evidence, first_detection, isolate_run
     from str_fault_monitor.core.thresholds import load_thresholds
 
     b, w, th = modes.load_bank(bank), load_weights(weights), load_thresholds(thresholds)
     s = bagio.read_states(bag)
     det, _ = first_detection(bag, w, th)
     mean, A = healthy_whitening(th)
-    R = bank_residuals(s.X, s.step, b.weights)
-    return isolate_run(list(b.names), R, s.step, det, mean, A, w.ts), b.names
+    R, D = bank_evidence(s.X, s.step, b.weights)
+    return isolate_run(list(b.names), R, s.step, det, mean, A, w.ts, D=D), b.names
 
 
 DEFAULT_TRIALS = ('motor_trial1', 'band_trial2')
@@ -62,6 +65,34 @@ ALL_TRIALS = tuple(f'{f}_trial{t}' for f in FAULTS for t in (1, 2, 3))
 def test_live_isolation_equals_offline(trial, model, tmp_path):
     if trial not in DEFAULT_TRIALS and not os.environ.get('STR_ISOLATION_ALL_TRIALS'):
         pytest.skip('two trials by default; STR_ISOLATION_ALL_TRIALS=1 runs all twelve')
+    weights, _ = model
+    off = _live_equals_offline(_bank(tmp_path, weights, trial), BAGS / trial, model, tmp_path)
+    assert off['decision'] == trial.split('_')[0]       # the offline answer is the truth
+
+
+# Simulated faults with the onset at other loop phases (bag written by `simulate`; the
+# bank = healthy + the four committed faults, each from all three trials).  The phases
+# are drawn once from a fixed generator, apart from the benchmark's seeds.
+_RNG = np.random.default_rng(20261219)
+PHASE_SCENARIOS = tuple((f, 170_000 + i, 240 + int(_RNG.integers(0, 240)))
+                        for i, f in enumerate(FAULTS))
+
+
+@pytest.mark.parametrize('kind, seed, onset', PHASE_SCENARIOS)
+def test_live_isolation_equals_offline_at_other_phases(kind, seed, onset, model, tmp_path):
+    if kind != 'band' and not os.environ.get('STR_ISOLATION_ALL_TRIALS'):
+        pytest.skip('one scenario by default; STR_ISOLATION_ALL_TRIALS=1 runs all four')
+    weights, _ = model
+    bag = tmp_path / f'{kind}_{seed}'
+    subprocess.run([str(executable('str_driver', 'simulate')), '-o', str(bag), '--seed',
+                    str(seed), '--loops', str((onset + 240 + 119) // 120), '--fault', kind,
+                    '--onset', str(onset)], check=True, capture_output=True)
+    _live_equals_offline(_bank(tmp_path, weights, None), bag, model, tmp_path)
+
+
+def _live_equals_offline(bank, bag, model, tmp_path):
+    """Replay `bag` into the real estimator, monitor and isolator; the final
+    FaultIsolation equals the offline result, which is returned."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.executors import SingleThreadedExecutor
@@ -70,9 +101,7 @@ def test_live_isolation_equals_offline(trial, model, tmp_path):
     from str_msgs.msg import FaultIsolation
 
     weights, thresholds = model
-    bank = _bank(tmp_path, weights, trial)
-    off, names = _offline(bank, weights, thresholds, BAGS / trial)
-    assert off['decision'] == trial.split('_')[0]       # the offline answer is the truth
+    off, names = _offline(bank, weights, thresholds, bag)
 
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
@@ -113,7 +142,7 @@ def test_live_isolation_equals_offline(trial, model, tmp_path):
                     and node.count_subscribers('/str/fault') >= 1, 40), \
             '\n'.join(p.output()[-1500:] for p in procs)
         procs.append(Proc([executable('str_driver', 'replay'), '--ros-args',
-                           '-p', f'bag:={BAGS / trial}', '-p', 'rate:=10.0',
+                           '-p', f'bag:={bag}', '-p', 'rate:=10.0',
                            '-p', 'wait_for_subscribers:=2', '-p', 'delay:=1.0',
                            '-p', 'publish_clock:=true'], tmp_path / 'replay.log'))
         assert spin(lambda: any(m.final for m in got), 90), \
@@ -143,6 +172,7 @@ def test_live_isolation_equals_offline(trial, model, tmp_path):
         in line, listener
     last = [{kv.key: kv.value for kv in s.values} for s in diag][-1]
     assert last['decision'] == off['decision'] and last['final'] == 'true'
+    return off
 
 
 def test_bad_bank_is_one_line(model, tmp_path):

@@ -13,32 +13,45 @@ from str_dl_estimator import modes
 from str_fault_monitor.core import isolation as I
 
 NAMES = ("healthy", "a", "b")
-DELTA = {"a": np.array([4.0, 0.0, 0.0]), "b": np.array([0.0, 4.0, 0.0])}   # noise sd 1
+DELTA = {"a": np.array([4.0, 0.0, 0.0]), "b": np.array([0.0, 4.0, 0.0]),
+         "a__big": np.array([8.0, 0.0, 0.0])}   # noise sd 1
 
 
-def _run(truth, names=NAMES, detect=240, K=300, seed=0, **kw):
-    """Healthy one-step errors = a per-phase offset (cancels in the loop reference) +
-    noise; after `detect` the data move by DELTA[truth]; mode m predicts DELTA[m]."""
+def _series(truth, names=NAMES, detect=240, K=300, seed=0, scale=1.0):
+    """One-step errors: a small per-phase offset + noise; after `detect` the data move by
+    scale x DELTA[truth] and the arm is on the fault's trajectory: the truth's modes in
+    their domain (level 1), every other mode out of it (0.2, healthy too).  Mode m
+    predicts DELTA[m]."""
     rng = np.random.default_rng(seed)
-    offset = rng.normal(0, 5, (120, 3))
-    steps = np.arange(K)
+    offset = rng.normal(0, 0.3, (120, 3))
     R = np.empty((K, len(names), 3))
-    for k in steps:
+    D = np.empty((K, len(names)))
+    for k in range(K):
         x = offset[k % 120] + rng.normal(0, 1 / np.sqrt(2), 3)
-        if k > detect and truth in DELTA:
-            x = x + DELTA[truth]
+        on = k > detect and truth in DELTA
+        if on:
+            x = x + scale * DELTA[truth]
         for j, m in enumerate(names):
             R[k, j] = x - DELTA.get(m, 0.0)
+            mine = I.mode_kind(m) == I.mode_kind(truth) if on else m == "healthy"
+            D[k, j] = 1.0 if mine else 0.2
+    return R, D
+
+
+def _run(truth, names=NAMES, detect=240, K=300, seed=0, scale=1.0, with_domain=True, **kw):
+    R, D = _series(truth, names, detect, K, seed, scale)
     iso = I.Isolator(names, np.zeros(3), np.eye(3), **kw)
-    return [s for s in I.isolate_series(iso, steps, R, detect) if s is not None]
+    return [s for s in I.isolate_series(iso, np.arange(K), R, detect,
+                                        D if with_domain else None) if s is not None]
 
 
 @pytest.mark.parametrize("truth", ["a", "b"])
-def test_isolator_names_the_mode_that_explains_the_deviation(truth):
-    s = _run(truth)
+@pytest.mark.parametrize("with_domain", [True, False])
+def test_isolator_names_the_mode_that_explains_the_deviation(truth, with_domain):
+    s = _run(truth, with_domain=with_domain)
     final = next(x for x in s if x.final)
-    assert final.decision == truth
-    assert final.confidence > 0.99
+    assert final.decision == truth and final.mode == truth and final.lasting
+    assert final.confidence > 0.95
     assert final.decided_step <= 240 + 16
 
 
@@ -50,7 +63,35 @@ def test_fault_outside_the_bank_is_unknown_not_a_wrong_name():
 
 def test_alarm_without_lasting_change_is_healthy():
     final = next(x for x in _run("none") if x.final)
-    assert final.decision == "healthy"
+    assert final.decision == "healthy" and not final.lasting
+
+
+def test_lasting_change_is_never_healthy():
+    """The healthy mode fits the moved data best (the only fault mode fits worse) and the
+    arm stays in the healthy domain, but the change lasts: unknown, not healthy."""
+    R, D = _series("b", names=("healthy", "a"))
+    D[:] = [1.0, 0.2]
+    final = I.isolate_series(I.Isolator(("healthy", "a"), np.zeros(3), np.eye(3)),
+                             np.arange(300), R, 240, D)[-1]
+    assert final.final and final.lasting and final.decision == I.UNKNOWN
+
+
+def test_a_mode_out_of_its_domain_is_not_decided():
+    """The data fit mode a, but the states are outside a's domain: not 'a'."""
+    R, D = _series("a")
+    D[241:, 1] = 0.0
+    final = I.isolate_series(I.Isolator(NAMES, np.zeros(3), np.eye(3)), np.arange(300),
+                             R, 240, D)[-1]
+    assert final.decision == I.UNKNOWN
+
+
+def test_two_modes_of_one_kind_decide_the_kind():
+    """Data at twice the learned magnitude: the mode a__big fits, the decision is kind a
+    (a and a__big do not compete against each other)."""
+    names = ("healthy", "a", "a__big", "b")
+    final = next(x for x in _run("a", names=names, scale=2.0) if x.final)
+    assert (final.decision, final.mode) == ("a", "a__big")
+    assert I.mode_kind("weight__light") == "weight" and I.mode_kind("band") == "band"
 
 
 def test_decision_is_kept_once_final():
@@ -73,7 +114,9 @@ def test_chi2_bound_close_to_the_exact_quantile():
 
 
 @pytest.mark.parametrize("kw, msg", [({"margin": 0}, "margin"),
-                                     ({"explained_fraction": 1.5}, "explained_fraction"),
+                                     ({"domain_share": 1.5}, "domain_share"),
+                                     ({"residual_scale": 0}, "residual_scale"),
+                                     ({"domain_penalty": -1}, "domain_penalty"),
                                      ({"healthy_index": 7}, "healthy_index")])
 def test_isolator_rejects_bad_parameters(kw, msg):
     with pytest.raises(ValueError, match=msg):
@@ -133,40 +176,18 @@ def test_train_mode_without_onset_is_one_line_error(model, tmp_path):
 @pytest.mark.parametrize("lag", [0, 1, 7, 25, 99])
 def test_late_detection_event_gives_the_offline_result(lag):
     """Live, str/fault arrives after `lag` more samples: same decision at the same step."""
-    rng = np.random.default_rng(3)
-    offset = rng.normal(0, 5, (120, 3))
     K, d = 400, 250
-    R = np.empty((K, 3, 3))
-    for k in range(K):
-        x = offset[k % 120] + rng.normal(0, 0.7, 3) + (DELTA["a"] if k > d - 3 else 0)
-        R[k] = [x, x - DELTA["a"], x - DELTA["b"]]
-    off = I.isolate_series(I.Isolator(NAMES, np.zeros(3), np.eye(3)), range(K), R, d)
+    R, D = _series("a", detect=d - 3, K=K, seed=3)
+    off = I.isolate_series(I.Isolator(NAMES, np.zeros(3), np.eye(3)), range(K), R, d, D)
     iso = I.Isolator(NAMES, np.zeros(3), np.eye(3))
     live = []
     for k in range(K):
-        live.append(iso.update(k, R[k]))
+        live.append(iso.update(k, R[k], D[k]))
         if k == d + lag:
             iso.detect(d)
             live[-1] = iso.state()
     a, b = off[-1], live[-1]
+    assert a.decision == "a"
     assert (a.decision, a.decided_step, a.samples) == (b.decision, b.decided_step, b.samples)
     np.testing.assert_allclose(a.scores, b.scores, rtol=0, atol=1e-9)
 
-
-def test_scale_range_fits_another_magnitude_of_the_learned_fault():
-    """Data move by 2.5 x DELTA['a']: the fixed mode explains too little of it in the
-    first samples, the scaled one (a in [0.2, 5]) explains it all."""
-    rng = np.random.default_rng(5)
-    offset = rng.normal(0, 5, (120, 3))
-    K, d = 300, 240
-    R = np.empty((K, 3, 3))
-    for k in range(K):
-        x = offset[k % 120] + rng.normal(0, 0.7, 3) + (2.5 * DELTA["a"] if k > d else 0)
-        R[k] = [x, x - DELTA["a"], x - DELTA["b"]]
-    fixed = I.isolate_series(I.Isolator(NAMES, np.zeros(3), np.eye(3)), range(K), R, d)[-1]
-    fit = I.isolate_series(I.Isolator(NAMES, np.zeros(3), np.eye(3), scale_range=(0.2, 5)),
-                           range(K), R, d)[-1]
-    assert fit.decision == "a"
-    assert fit.normalised[1] < fixed.normalised[1]
-    with pytest.raises(ValueError, match="scale_range"):
-        I.Isolator(NAMES, np.zeros(3), np.eye(3), scale_range=(2, 1))
