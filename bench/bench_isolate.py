@@ -220,10 +220,15 @@ def cost_times(mode_paths, samples: int = 720, bag=BAGS / "motor_trial1") -> dic
     single.reset()
     t1 = per_sample(lambda k: single.update(X[k]))
 
+    level = getattr(bank, "domain_level", None)     # absent in an older install
+
     def step5(k):
         out = bank.update(X[k])
-        iso.update(k, out.one_step_error[:, 2:5] if out.one_step_valid else np.full((5, 3),
-                                                                                     np.nan))
+        r = out.one_step_error[:, 2:5] if out.one_step_valid else np.full((5, 3), np.nan)
+        if level is None:
+            iso.update(k, r)
+        else:
+            iso.update(k, r, level())
         if k == 400:
             iso.detect(k)
     bank.reset()
@@ -287,6 +292,8 @@ def cost(mode_paths, runs: int = 3, compare: str | None = None) -> str:
     lines.append(f"TARGET <= 0.15 ms per sample with five modes ({t5:.3f}) and memory <= 1.5 x "
                  f"five separate sets ({mem:.2f}) -> "
                  f"{'PASS' if t5 <= 0.15 and mem <= 1.5 else 'FAIL'}")
+    lines.append(f"TARGET <= 0.1 ms per mode per sample ({t5 / len(MODES):.3f}; one Estimator "
+                 f"{t1:.3f}) -> {'PASS' if t5 / len(MODES) <= 0.1 else 'FAIL'}")
     return "\n".join(lines)
 
 
