@@ -1,26 +1,30 @@
 """Isolation benchmark: the isolator and the plain smallest-residual bank on
 random fault scenarios, and the cost of a bank of five modes beside a single mode.
 
-    python bench/bench_isolate.py [--scenarios 40] [--jobs 2] [--cost-only]
-                                  [--cost-runs 3] [--compare-install DIR]
+    python bench/bench_isolate.py [--scenarios 40] [--sets 1,2,3] [--seeds judging|tuning]
+                                  [--healthy 10] [--jobs 2] [--cost-only | --no-cost]
+                                  [--cost-runs 3] [--compare-install DIR] [--margin M]
 
 Model as a user makes it: `train` on bags/healthy_train, `calibrate` (healthy-only, the
 `fast` profile), the four fault modes learned (train --mode) from the post-onset part of
 the committed trials (weight 50 g at the tip, band 15 N/m at sphere 4, tie at sphere 3,
-motor 3 shutdown).  Scenarios: bench_detect.py's random ones (trial seeds >= 20000, never in
-the dataset; +-2 % trial spread): kind uniform, random magnitude AND location (a motor
-1..4, a band at sphere 3..6, ...), onset at a random phase.  So most scenarios are not the
-fault the mode was learned from: `unknown` is an honest answer there, a wrong name is not.
-Two more sets of the same size: the bank's own conditions (default location and magnitude)
-on new seeds and onset phases, and the bank's locations at magnitude x U[0.5, 1.5].
-Per fault: detected, correct, unknown, wrong name, and the time from detection to the
-isolator's decision (final after 1.92 s); the plain bank's final answer beside it.
+motor 3 shutdown), three trials each, all with the onset at step 360.  Scenario sets
+(+-2 % trial spread, onset at a random phase): 1 = bench_detect's random kind, magnitude AND
+location; 2 = the bank's own conditions (default location and magnitude) on new seeds;
+3 = the bank's locations at magnitude x U[0.5, 1.5].  Per set: right, unknown, wrong name,
+the time from detection to the decision, the confusion matrix and the time distribution;
+then each kind left out of the bank over its scenarios of sets 2 and 3 (the same samples,
+its mode's columns removed), and healthy runs with the isolator forced to start.
+
+Seeds (``SEEDS``): ``judging`` (default) are the held-out sets the stated numbers are
+measured on; ``tuning`` the sets the isolator's parameters were chosen on.  Both are apart
+from the dataset's and from bench_detect's seeds.
 
 Cost (child processes, same samples, 12^5 lattice): per sample, EstimatorBank with the five
-modes + Isolator.update, against Estimator with the healthy mode alone; memory of the
-bank's dense lookup against five single-mode estimators; with ``--compare-install DIR``
-the same table for that install, its processes alternating with this one's.  BLAS pinned
-to one thread.
+modes + its domain levels + Isolator.update, against Estimator with the healthy mode alone;
+memory of the bank's dense lookup against five single-mode estimators; with
+``--compare-install DIR`` the same table for that install, its processes alternating with
+this one's.  BLAS pinned to one thread.
 """
 
 from __future__ import annotations

@@ -179,6 +179,20 @@ def test_bank_equals_separate_estimators(small):
             assert out.in_domain[j] == o.in_domain
     res = estimate_series([w0, w1], X)
     assert res.estimate.shape == (len(X), 2, 3)
+    # domain level: each set's trained mass over its training median; in_domain at >= 0.5
+    bank.reset()
+    with pytest.raises(ValueError, match="no sample"):
+        bank.domain_level()
+    lv = []
+    for k, x in enumerate(X):
+        out = bank.update(x)
+        lv.append(bank.domain_level())
+        np.testing.assert_allclose(lv[-1], res.mass[k] / [w0.domain_reference,
+                                                          w1.domain_reference], rtol=1e-12)
+        assert np.array_equal(out.in_domain, lv[-1] >= bank.domain_fraction)
+    lv = np.array(lv)
+    assert np.median(lv[:, 0]) == pytest.approx(1.0, abs=0.3)   # w0 on its own samples
+    assert np.median(lv[:, 1]) < np.median(lv[:, 0])           # w1 was trained elsewhere
     other = Lattice.from_data(X, m=5)
     with pytest.raises(ValueError, match="same lattice"):
         EstimatorBank([w0, weights_from_result(train(X, 0.12, lattice=other))])
