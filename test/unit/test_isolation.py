@@ -173,7 +173,7 @@ def test_train_mode_without_onset_is_one_line_error(model, tmp_path):
     assert p.stderr.strip().count("\n") == 0 and "--from-step" in p.stderr
 
 
-@pytest.mark.parametrize("lag", [0, 1, 7, 25, 99])
+@pytest.mark.parametrize("lag", [0, 1, 7, 15, 16, 25, 99])
 def test_late_detection_event_gives_the_offline_result(lag):
     """Live, str/fault arrives after `lag` more samples: same decision at the same step."""
     K, d = 400, 250
@@ -187,7 +187,10 @@ def test_late_detection_event_gives_the_offline_result(lag):
             iso.detect(d)
             live[-1] = iso.state()
     a, b = off[-1], live[-1]
+    first = next(x for x in off if x is not None and x.final)
     assert a.decision == "a"
+    # final: nothing changes after it, however late the event came (lag > final_samples)
+    np.testing.assert_array_equal(first.scores, a.scores)
     assert (a.decision, a.decided_step, a.samples) == (b.decision, b.decided_step, b.samples)
     np.testing.assert_allclose(a.scores, b.scores, rtol=0, atol=1e-9)
 

@@ -34,7 +34,8 @@ one fault's magnitudes or places):
 * at ``final_samples`` with nothing decided: ``healthy`` if the change did not last, else
   ``unknown``.  A lasting change is never called healthy.
 
-A decision, once taken, is kept; it is ``final`` after ``final_samples``.
+A decision, once taken, is kept; it is ``final`` after ``final_samples``, and from then on
+the state (scores included) no longer changes.
 
 Baseline ``PlainBank``: the mode with the smallest mean ||r_m||² (un-referenced one-step
 residual) since the detection -- the ACC 2023 bank, reported beside it.
@@ -266,6 +267,8 @@ class Isolator:
         return self.state()
 
     def _evidence(self, step: int, r, level) -> None:
+        if self._final:              # final: the scores stay those of the final sample, so
+            return                   # a late str/fault (replayed at once) says the same
         phase = step % self.loop_length
         if step > self.detection_step and np.all(np.isfinite(r)) and phase in self._ref \
                 and np.all(np.isfinite(level)):

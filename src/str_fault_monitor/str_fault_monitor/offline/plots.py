@@ -237,15 +237,20 @@ def plot_isolation(names, R, steps, detection_step, mean, A, ts, path, title="",
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     iso = isolation.Isolator(tuple(names), mean, A, healthy_index=healthy_index)
+    decided = isolation.isolate_series(iso, steps, R, detection_step, D)
+    # the curves go on past the final sample (the decision's state stops there)
+    longer = isolation.Isolator(tuple(names), mean, A, healthy_index=healthy_index,
+                                final_samples=len(steps) + 1)
     states = [(st, s) for st, s in zip(np.asarray(steps).tolist(),
-                                       isolation.isolate_series(iso, steps, R, detection_step, D))
+                                       isolation.isolate_series(longer, steps, R,
+                                                                detection_step, D))
               if s is not None and s.samples > 0]
     fig, ax = plt.subplots(figsize=(7, 3.6))
     t = np.array([(st - detection_step) * ts for st, _ in states])
     Q = np.array([s.normalised for _, s in states])
     for j, n in enumerate(names):
         ax.semilogy(t, np.maximum(Q[:, j], 1e-3), label=n, lw=2 if j == healthy_index else 1.3)
-    last = states[-1][1] if states else None
+    last = next((s for s in reversed(decided) if s is not None), None)
     if last is not None and last.decided_step >= 0:
         ax.axvline((last.decided_step - detection_step) * ts, color="k", ls="--",
                    label=f"decision: {last.decision}")
