@@ -62,3 +62,33 @@ def test_report_draws_the_modes_residuals_around_the_decision(bank, model, tmp_p
     assert p.returncode == 0, p.stderr
     png = tmp_path / "fig" / "tie_trial2_isolation.png"
     assert str(png) in p.stdout and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_two_modes_of_one_kind_decide_the_kind_over_bags(bank, model, tmp_path):
+    """A bank with tie (tie_trial1) and tie__b (tie_trial3, `train --mode tie__b`): the
+    decision on tie_trial2 is the kind tie, the JSON names the mode behind it, and the
+    confusion matrix has one column per kind."""
+    import json
+    import shutil
+    d, weights = bank
+    _, thresholds = model
+    for f in d.iterdir():
+        shutil.copy(f, tmp_path / f.name)
+    p = subprocess.run([str(executable("str_dl_estimator", "train")), str(BAGS / "tie_trial3"),
+                        "--mode", "tie__b", "--lattice-from", str(weights), "--bank",
+                        str(tmp_path / "bank.json"), "-o", str(tmp_path / "tie__b.npz")],
+                       capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert modes.load_bank(tmp_path / "bank.json").names == ("healthy", "tie", "tie__b")
+    args = ["--weights", str(weights), "--thresholds", str(thresholds)]
+    p = subprocess.run([str(executable("str_fault_monitor", "isolate")), *args, "--bank",
+                        str(tmp_path / "bank.json"), str(BAGS / "tie_trial2"), "--json"],
+                       capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    row = json.loads(p.stdout)[0]
+    assert row["decision"] == "tie" and row["mode"] in ("tie", "tie__b") and row["lasting"]
+    p = subprocess.run([str(executable("str_fault_monitor", "evaluate")), *args, "--modes",
+                        str(tmp_path / "bank.json"), str(BAGS / "tie_trial2")],
+                       capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert "| truth \\ decision | healthy | tie | unknown | none |" in p.stdout

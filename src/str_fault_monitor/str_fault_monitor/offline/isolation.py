@@ -209,7 +209,8 @@ def bank_report(bank_path, bags, w: DLWeights, thresholds, as_json: bool = False
                  f"{fmt_seconds(r.get('from_detection_s'))} | {r['confidence']:.3f} | {ok} | "
                  f"{r['plain_final'] or '-'} |")
     truths = sorted({r["truth"] for r in rows})
-    cols = list(bank.names) + [modes.UNKNOWN, "none"]
+    kinds = list(dict.fromkeys(isolation.mode_kind(n) for n in bank.names))
+    cols = kinds + [modes.UNKNOWN, "none"]          # decisions are kinds
     L += ["", "Confusion matrix (rows = truth, columns = decision; none = not detected):", "",
           "| truth \\ decision | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
     for t in truths:
