@@ -55,14 +55,19 @@ MODES = ("healthy", "weight", "band", "tie", "motor")
 _CTX = {}
 
 
-def _init(w_path, th_path, mode_paths, iso_kw=None, names=MODES):
-    from str_dl_estimator.weights import load_weights
+def _init(w_path, th_path, bank_path, iso_kw=None, names=MODES):
+    from str_dl_estimator import modes
     from str_fault_monitor.core.isolation import healthy_whitening
     from str_fault_monitor.core.thresholds import load_thresholds
+    from str_fault_monitor.offline.isolation import residual_kw
     BD.init_worker(w_path, th_path)
-    _CTX["w"] = [load_weights(p) for p in mode_paths]
+    bank = modes.load_bank(bank_path)
+    order = [bank.index(n) for n in names]          # the bank index sorts its modes
+    bank = modes.ModeBank(tuple(names), tuple(bank.weights[j] for j in order), bank.path,
+                          tuple(bank.residuals[j] for j in order))
+    _CTX["w"] = list(bank.weights)
     _CTX["white"] = healthy_whitening(load_thresholds(th_path))
-    _CTX["kw"] = iso_kw or {}
+    _CTX["kw"] = {**(iso_kw or {}), **residual_kw(bank)}
     _CTX["names"] = list(names)
 
 
@@ -204,7 +209,12 @@ def cost_times(mode_paths, samples: int = 720, bag=BAGS / "motor_trial1") -> dic
         from str_fault_monitor import isolation
     ws = [load_weights(p) for p in mode_paths]
     X = bagio.read_states(bag).X[:samples]
-    iso = isolation.Isolator(MODES, np.zeros(3), np.eye(3))
+    M = len(MODES)
+    try:                                 # with the winner's consistency test
+        iso = isolation.Isolator(MODES, np.zeros(3), np.eye(3), residual_mean=np.zeros((M, 3)),
+                                 residual_whitening=np.tile(np.eye(3), (M, 1, 1)))
+    except TypeError:                    # an older install's isolator has none
+        iso = isolation.Isolator(MODES, np.zeros(3), np.eye(3))
     tracemalloc.start()
     single = Estimator(ws[0])
     m1 = tracemalloc.get_traced_memory()[0]
@@ -364,13 +374,15 @@ def main(argv=None) -> int:
         w, th = f"{tmp}/healthy.npz", f"{tmp}/thresholds.yaml"
         subprocess.run([str(train), str(BAGS / "healthy_train"), "-o", w], check=True,
                        capture_output=True)
-        paths = [w]
+        paths, bank = [w], f"{tmp}/bank.json"
         for f in MODES[1:]:
             out = f"{tmp}/{f}.npz"
             subprocess.run([str(train), *(str(BAGS / f"{f}_trial{u}") for u in (1, 2, 3)),
-                            "--mode", f, "--lattice-from", w, "-o", out], check=True,
-                           capture_output=True)
+                            "--mode", f, "--lattice-from", w, "--bank", bank, "-o", out],
+                           check=True, capture_output=True)
             paths.append(out)
+        from str_dl_estimator import modes
+        modes.add_mode(bank, modes.HEALTHY, w)
         if not a.no_cost:
             print(cost(paths, a.cost_runs, a.compare_install), flush=True)
         if a.cost_only:
@@ -382,7 +394,7 @@ def main(argv=None) -> int:
         kw = {} if a.margin is None else {"margin": a.margin}
         everything = []
         with mp.get_context("fork").Pool(a.jobs, initializer=_init,
-                                         initargs=(w, th, paths, kw)) as pool:
+                                         initargs=(w, th, bank, kw)) as pool:
             for i in chosen:
                 rows = pool.map(scenario_task, [x + (0.02, False) for x in sets[i - 1]],
                                 chunksize=2)

@@ -9,9 +9,14 @@ sample, modes differ only in W̄).
 Bank file: a small JSON index next to one weights file (``weights.py`` format) per mode::
 
     {"format": "str_mode_bank", "version": 1,
-     "modes": [{"name": "healthy", "weights": "healthy.npz", "sha256": "..."}, ...]}
+     "modes": [{"name": "healthy", "weights": "healthy.npz", "sha256": "..."},
+               {"name": "tie", "weights": "tie.npz", "sha256": "...",
+                "residual": {"mean": [3], "cov": [[3 x 3]], "samples": n}}, ...]}
 
-Paths are relative to the index.  ``load_bank`` checks the format, the names
+Paths are relative to the index.  ``residual`` (written by ``train --mode NAME --bank``):
+the mean and covariance of the mode's one-step prediction error (tip axes x y z, metres)
+on its own training samples, the isolator's test that a named mode explains the data.
+``load_bank`` checks the format, the names
 (``[a-z][a-z0-9_]*``, unique, ``unknown`` reserved), each file's SHA-256, each file with
 ``weights.load_weights`` and that all modes share one lattice and one Ts; any problem is
 one ``ModeBankError`` line naming the file and the field.
@@ -36,6 +41,8 @@ BANK_FORMAT = "str_mode_bank"
 BANK_VERSION = 1
 UNKNOWN = "unknown"          # the isolator's decision when no mode explains the data
 HEALTHY = "healthy"
+RESIDUAL_AXES = slice(2, 5)  # the tip axes x y z of the state u1 u2 x y z
+MIN_RESIDUAL_SAMPLES = 10
 NAME_RE = re.compile(r"^[a-z][a-z0-9_]{0,31}$")
 DEFAULT_WINDOW_LEN = 120     # Eq. 5 averages the last loop, as for the healthy model
 
@@ -49,6 +56,7 @@ class ModeBank:
     names: tuple            # (M,) mode names, healthy first when present
     weights: tuple          # (M,) DLWeights on one lattice
     path: str = ""
+    residuals: tuple = ()   # (M,) per mode (mean (3,), cov (3, 3)) or None
 
     @property
     def lattice(self) -> Lattice:
@@ -56,6 +64,22 @@ class ModeBank:
 
     def index(self, name: str) -> int:
         return self.names.index(name)
+
+    def residual_model(self, needed=()) -> tuple[np.ndarray, np.ndarray]:
+        """(mean (M, 3), whitening (M, 3, 3)) of every mode's training residual; NaN for
+        a mode without one.  A mode named in ``needed`` without one is a ModeBankError."""
+        M = len(self.names)
+        mean, white = np.full((M, 3), np.nan), np.full((M, 3, 3), np.nan)
+        for j, (name, res) in enumerate(zip(self.names, self.residuals or (None,) * M)):
+            if res is None:
+                if name in needed:
+                    raise ModeBankError(f"{self.path}: mode {name!r}: no field 'residual' (its "
+                                        f"training residual statistics); re-add it with "
+                                        f"train --mode {name} --bank")
+                continue
+            mean[j] = res[0]
+            white[j] = np.linalg.inv(np.linalg.cholesky(res[1]))
+        return mean, white
 
 
 def check_name(name: str) -> str:
@@ -98,6 +122,49 @@ def train_mode(X, ts: float, lattice: Lattice, segments, window=None, **kw):
     return learning.train(X, ts, lattice=lattice, segments=segments, window=window, **kw)
 
 
+def residual_statistics(w, parts) -> dict:
+    """Mean and covariance of the one-step prediction error (tip axes) of weights ``w`` over
+    ``parts`` (state arrays (n_k, 5), each gap-free; a fresh estimator per part), as stored
+    in a bank entry's ``residual``."""
+    from .estimator import EstimatorBank
+    rows = []
+    for X in parts:
+        bank = EstimatorBank([w])
+        for x in np.asarray(X, dtype=np.float64):
+            out = bank.update(x)
+            if out.one_step_valid:
+                rows.append(out.one_step_error[0, RESIDUAL_AXES])
+    R = np.asarray(rows).reshape(-1, 3)
+    R = R[np.all(np.isfinite(R), axis=1)]
+    if R.shape[0] < MIN_RESIDUAL_SAMPLES:
+        raise ModeBankError(f"a mode's residual statistics need at least "
+                            f"{MIN_RESIDUAL_SAMPLES} samples, got {R.shape[0]}")
+    return {"mean": R.mean(axis=0).tolist(), "cov": np.cov(R, rowvar=False).tolist(),
+            "samples": int(R.shape[0])}
+
+
+def _check_residual(res, where: str):
+    """(mean (3,), cov (3, 3)) of a bank entry's ``residual``, or ModeBankError."""
+    try:
+        mean = np.asarray(res["mean"], dtype=np.float64)
+        cov = np.asarray(res["cov"], dtype=np.float64)
+        n = res["samples"]
+    except (TypeError, KeyError, ValueError):
+        raise ModeBankError(f"{where}: field 'residual' needs 'mean' [3], 'cov' [3][3] and "
+                            f"'samples'") from None
+    if mean.shape != (3,) or cov.shape != (3, 3) or not (np.all(np.isfinite(mean))
+                                                         and np.all(np.isfinite(cov))):
+        raise ModeBankError(f"{where}: field 'residual': 'mean' must be 3 and 'cov' 3 x 3 "
+                            f"finite numbers")
+    if not isinstance(n, int) or isinstance(n, bool) or n < MIN_RESIDUAL_SAMPLES:
+        raise ModeBankError(f"{where}: field 'residual': 'samples' must be an integer >= "
+                            f"{MIN_RESIDUAL_SAMPLES}")
+    if not np.allclose(cov, cov.T) or np.linalg.eigvalsh(cov).min() <= 0:
+        raise ModeBankError(f"{where}: field 'residual': 'cov' is not symmetric positive "
+                            f"definite")
+    return mean, cov
+
+
 def _read_index(path: Path) -> dict:
     try:
         text = path.read_text()
@@ -121,7 +188,7 @@ def load_bank(path) -> ModeBank:
     """Read and validate a bank index and its weights files."""
     path = Path(path)
     data = _read_index(path)
-    names, weights = [], []
+    names, weights, residuals = [], [], []
     for i, e in enumerate(data["modes"]):
         if not isinstance(e, dict) or not {"name", "weights"} <= set(e):
             raise ModeBankError(f"{path}: modes[{i}] needs 'name' and 'weights'")
@@ -146,19 +213,24 @@ def load_bank(path) -> ModeBank:
             raise ModeBankError(f"{path}: mode {name!r}: ts {w.ts} differs from {weights[0].ts}")
         names.append(name)
         weights.append(w)
+        residuals.append(_check_residual(e["residual"], f"{path}: mode {name!r}")
+                         if "residual" in e else None)
     if not names:
         raise ModeBankError(f"{path}: field 'modes' is empty")
-    return ModeBank(tuple(names), tuple(weights), str(path))
+    return ModeBank(tuple(names), tuple(weights), str(path), tuple(residuals))
 
 
-def add_mode(bank_path, name: str, weights_path) -> None:
-    """Add (or replace) mode `name` -> weights_path in the index (created when missing)."""
+def add_mode(bank_path, name: str, weights_path, residual: dict | None = None) -> None:
+    """Add (or replace) mode `name` -> weights_path in the index (created when missing);
+    ``residual``: its training residual statistics (:func:`residual_statistics`)."""
     bank_path, weights_path = Path(bank_path), Path(weights_path)
     check_name(name)
     data = (_read_index(bank_path) if bank_path.exists()
             else {"format": BANK_FORMAT, "version": BANK_VERSION, "modes": []})
     rel = os.path.relpath(weights_path.resolve(), bank_path.resolve().parent)
     entry = {"name": name, "weights": rel, "sha256": sha256_path(weights_path)}
+    if residual is not None:
+        entry["residual"] = residual
     modes = [m for m in data["modes"] if m.get("name") != name]
     modes.append(entry)
     modes.sort(key=lambda m: (m["name"] != HEALTHY, m["name"]))
@@ -214,6 +286,9 @@ def prepare_mode_training(args, series):
     return cut, lattice
 
 
-def finish_mode_training(args, out_path) -> None:
+def finish_mode_training(args, out_path, w=None, parts=()) -> None:
+    """With --bank: add the trained mode ``w`` (written to out_path) with its residual
+    statistics on its training parts (the gap-free post-onset samples it learned from)."""
     if args.mode is not None and args.bank is not None:
-        add_mode(args.bank, args.mode, out_path)
+        add_mode(args.bank, args.mode, out_path,
+                 residual_statistics(w, parts) if w is not None else None)

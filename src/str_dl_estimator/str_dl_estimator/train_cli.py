@@ -376,7 +376,7 @@ def run(args, bar: Progress) -> dict:
     except OSError as exc:
         raise TrainError(f'{out}: cannot write the weights file ({exc.strerror or exc})') from None
 
-    modes.finish_mode_training(args, out)
+    modes.finish_mode_training(args, out, w, [X[a:b] for a, b in segments])
     est_err, est_dom = check.result()
     bar.done()
     last = slice(max(0, K - LOOP_LEN), K)

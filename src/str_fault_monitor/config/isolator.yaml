@@ -15,6 +15,9 @@
     domain_penalty: 3.0       # (start) score of a sample outside a mode's trained domain
     domain_level: 0.5         # (start) in domain from this share of the training mass on
     domain_share: 0.5         # (start) share of samples the decided mode was in its domain
+    consistency_alpha: 0.001  # (start) chi2(3) tail: a sample the named mode explains
+    consistency_scale: 3.5    # (start) factor on that bound (another trial than the training)
+    consistency_share: 0.7    # (start) share of the samples the named mode must explain
     healthy_alpha: 0.001      # (start) chi2 tail: the change did not last (healthy, final)
     min_samples: 3            # (start) samples of evidence before a decision
     final_samples: 16         # (start) final after 16 samples (1.92 s at Ts = 0.12 s)

@@ -57,6 +57,9 @@ DEFAULT_RESIDUAL_SCALE = 30.0    # c of Eq. 1 (whitened squared error): where th
 DEFAULT_DOMAIN_PENALTY = 3.0     # β of Eq. 1: score of a sample outside the mode's domain
 DEFAULT_DOMAIN_LEVEL = 0.5       # τ: in domain from half the training activation mass on
 DEFAULT_DOMAIN_SHARE = 0.5       # the decided mode was in its domain on >= half the samples
+DEFAULT_CONSISTENCY_ALPHA = 1e-3  # per-sample chi2(3) tail of the winner's own residual model
+DEFAULT_CONSISTENCY_SHARE = 0.7   # the decided mode explains >= this share of the samples
+DEFAULT_CONSISTENCY_SCALE = 3.5   # allowance for another trial than the training ones
 KIND_SEPARATOR = "__"            # mode weight__light is of kind weight
 DEFAULT_MIN_SAMPLES = 3
 DEFAULT_FINAL_SAMPLES = 16       # 1.92 s at Ts = 0.12 s: final within 2 s of detection
@@ -128,6 +131,19 @@ def chi2_mean_bound(dof: int, alpha: float) -> float:
     return (1.0 - c + zq * math.sqrt(c)) ** 3
 
 
+def chi2_3_quantile(alpha: float) -> float:
+    """Upper (1 - alpha) quantile of chi2(3), exact (CDF erf(√(x/2)) - √(2x/π) e^(-x/2))."""
+    lo, hi = 0.0, 200.0
+    for _ in range(100):
+        x = 0.5 * (lo + hi)
+        cdf = math.erf(math.sqrt(x / 2)) - math.sqrt(2 * x / math.pi) * math.exp(-x / 2)
+        if 1.0 - cdf > alpha:
+            lo = x
+        else:
+            hi = x
+    return 0.5 * (lo + hi)
+
+
 def _posterior(scores: np.ndarray) -> np.ndarray:
     s = -(scores - scores.min())
     p = np.exp(s)
@@ -158,6 +174,11 @@ class Isolator:
     final_samples: int = DEFAULT_FINAL_SAMPLES
     reference_delay: int = DEFAULT_REFERENCE_DELAY
     replay_samples: int = DEFAULT_REPLAY_SAMPLES
+    residual_mean: np.ndarray | None = None
+    residual_whitening: np.ndarray | None = None
+    consistency_alpha: float = DEFAULT_CONSISTENCY_ALPHA
+    consistency_share: float = DEFAULT_CONSISTENCY_SHARE
+    consistency_scale: float = DEFAULT_CONSISTENCY_SCALE
 
     def __post_init__(self):
         self.names = tuple(self.names)
@@ -169,7 +190,7 @@ class Isolator:
             raise ValueError(f"isolator: healthy_index {self.healthy_index} out of 0..{M - 1}")
         self.mean = np.asarray(self.mean, dtype=np.float64).reshape(3)
         self.whitening = np.asarray(self.whitening, dtype=np.float64).reshape(3, 3)
-        for name in ("margin", "residual_scale", "domain_level"):
+        for name in ("margin", "residual_scale", "domain_level", "consistency_scale"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"isolator: {name} must be > 0, got {v!r}")
@@ -190,6 +211,22 @@ class Isolator:
                 raise ValueError(f"isolator: {name} must be >= 1")
         if self.final_samples < self.min_samples:
             raise ValueError("isolator: final_samples must be >= min_samples")
+        if (self.residual_mean is None) != (self.residual_whitening is None):
+            raise ValueError("isolator: residual_mean and residual_whitening go together")
+        if self.residual_mean is not None:
+            self.residual_mean = np.asarray(self.residual_mean, dtype=np.float64).reshape(M, 3)
+            self.residual_whitening = np.asarray(self.residual_whitening,
+                                                 dtype=np.float64).reshape(M, 3, 3)
+        if not 0.0 < self.consistency_alpha < 0.5:
+            raise ValueError(f"isolator: consistency_alpha must be in (0, 0.5), got "
+                             f"{self.consistency_alpha!r}")
+        if not 0.0 <= self.consistency_share <= 1.0:
+            raise ValueError(f"isolator: consistency_share must be in [0, 1], got "
+                             f"{self.consistency_share!r}")
+        # a sample is explained by mode m when its residual, whitened by m's own training
+        # residual statistics, lies within the chi2(3) (1 - alpha) ellipsoid
+        self._consistency_bound = self.consistency_scale * chi2_3_quantile(
+            self.consistency_alpha)
         h = self.healthy_index
         self.kinds = tuple(mode_kind(n) for n in self.names)
         self._faults = np.array([j for j in range(M) if j != h], dtype=int)
@@ -209,6 +246,7 @@ class Isolator:
         M = len(self.names)
         self._scores = np.zeros(M)
         self._in_domain = np.zeros(M)
+        self._consistent = np.zeros(M)
         self._sdd = 0.0
         self._n = 0
         self._decision, self._conf, self._decided_step, self._final = "", 0.0, -1, False
@@ -278,6 +316,9 @@ class Isolator:
             dom = np.minimum(np.maximum(level, 0.0) / self.domain_level, 1.0)
             self._scores += np.log1p(e2 / self.residual_scale) + self.domain_penalty * (1 - dom)
             self._in_domain += level >= self.domain_level
+            if self.residual_mean is not None:
+                zc = np.einsum("mij,mj->mi", self.residual_whitening, r - self.residual_mean)
+                self._consistent += np.einsum("mi,mi->m", zc, zc) <= self._consistency_bound
             zd = self.whitening @ (r[h] - self._ref[phase][-1][1] - self.mean)  # loop-referenced
             self._sdd += float(zd @ zd)
             self._n += 1
@@ -298,7 +339,9 @@ class Isolator:
         b = int(self._faults[i])
         ok = (self._lasting() and lead >= self.margin
               and self._scores[b] <= self._scores[self.healthy_index]
-              and self._in_domain[b] >= self.domain_share * self._n)
+              and self._in_domain[b] >= self.domain_share * self._n
+              and (self.residual_mean is None
+                   or self._consistent[b] >= self.consistency_share * self._n))
         return b, ok
 
     def _decide(self, step: int) -> None:
@@ -360,11 +403,14 @@ class PlainBank:
 def isolate_series(iso: Isolator, steps, R, detection_step: int | None, D=None):
     """Run the isolator over a run: steps (K,), R (K, M, 3), D (K, M) the modes' domain
     levels (None: all in domain).  Returns the list of states (None before the
-    detection), one per sample."""
+    detection), one per sample.  The detection is given once, at the first row with its
+    step (a step repeated after a restart is not a second detection), as live."""
     iso.reset()
     out = []
+    detected = False             # the live isolator gets the detection once, so does a run
     for k, step in enumerate(np.asarray(steps).tolist()):
-        if detection_step is not None and step == detection_step:
+        if detection_step is not None and step == detection_step and not detected:
             iso.detect(step)
+            detected = True
         out.append(iso.update(step, R[k], None if D is None else D[k]))
     return out

@@ -68,6 +68,19 @@ class IsolatorNode(Node):
             domain_share=declare_number(self, 'domain_share', isolation.DEFAULT_DOMAIN_SHARE,
                                         'share of the samples the decided mode must have been '
                                         'in its domain', min_value=0.0, max_value=1.0),
+            consistency_alpha=declare_number(self, 'consistency_alpha',
+                                             isolation.DEFAULT_CONSISTENCY_ALPHA, 'chi2(3) '
+                                             'tail of a sample the named mode explains (its '
+                                             'own training residual model)',
+                                             min_value=1e-12, max_value=0.49),
+            consistency_scale=declare_number(self, 'consistency_scale',
+                                             isolation.DEFAULT_CONSISTENCY_SCALE, 'factor on '
+                                             'that chi2(3) bound: another trial than the '
+                                             'training ones', min_value=0.01, max_value=1e6),
+            consistency_share=declare_number(self, 'consistency_share',
+                                             isolation.DEFAULT_CONSISTENCY_SHARE, 'share of '
+                                             'the samples the named mode must explain',
+                                             min_value=0.0, max_value=1.0),
             healthy_alpha=declare_number(self, 'healthy_alpha', isolation.DEFAULT_HEALTHY_ALPHA,
                                          'chi2 tail probability for "healthy explains it"',
                                          min_value=1e-9, max_value=0.49),
@@ -100,8 +113,11 @@ class IsolatorNode(Node):
             raise ParameterError(f'{bank_path}: no mode {modes.HEALTHY!r} (the reference)')
         mean, A = healthy_whitening(load_thresholds(th_path), prof)
         try:
+            rm, rw = self.bank.residual_model([n for n in self.bank.names
+                                               if n != modes.HEALTHY])
             self.iso = isolation.Isolator(self.bank.names, mean, A,
-                                          healthy_index=self.bank.index(modes.HEALTHY), **kw)
+                                          healthy_index=self.bank.index(modes.HEALTHY),
+                                          residual_mean=rm, residual_whitening=rw, **kw)
         except ValueError as exc:
             raise ParameterError(str(exc)) from None
         self.est = EstimatorBank(list(self.bank.weights))

@@ -109,15 +109,24 @@ def _post_onset(bag):
     return s.X[i:]
 
 
-def learn_mode(bags, healthy: DLWeights) -> DLWeights:
-    """A fault mode from the post-onset parts of bags, on the healthy lattice."""
+def learn_mode(bags, healthy: DLWeights) -> tuple[DLWeights, dict]:
+    """A fault mode from the post-onset parts of bags, on the healthy lattice, and its
+    training residual statistics (as ``train --mode --bank`` stores them)."""
     Xs = [_post_onset(b) for b in bags]
     segs, start = [], 0
     for x in Xs:
         segs.append((start, start + len(x)))
         start += len(x)
     r = modes.train_mode(np.concatenate(Xs), healthy.ts, healthy.lattice, segs)
-    return weights_from_result(r, bag_paths=bags, B=healthy.B)
+    w = weights_from_result(r, bag_paths=bags, B=healthy.B)
+    return w, modes.residual_statistics(w, Xs)
+
+
+def residual_kw(bank: modes.ModeBank) -> dict:
+    """The isolator's arguments for the modes' own training residual model (its test that
+    the named mode explains the data); every fault mode of the bank must have one."""
+    mean, white = bank.residual_model([n for n in bank.names if n != modes.HEALTHY])
+    return {"residual_mean": mean, "residual_whitening": white}
 
 
 def leave_one_out(dataset, w: DLWeights, thresholds, faults=FAULTS, trials=(1, 2, 3),
@@ -138,6 +147,13 @@ def leave_one_out(dataset, w: DLWeights, thresholds, faults=FAULTS, trials=(1, 2
     def trial(f, t):
         return f"{f}_trial{t}"
 
+    def bank_of(names, learned):
+        """healthy + learned (weights, residual) modes as a ModeBank, its isolator kw."""
+        b = modes.ModeBank(tuple(names), tuple([w] + [m[0] for m in learned]), dataset,
+                           tuple([None] + [(np.array(m[1]["mean"]), np.array(m[1]["cov"]))
+                                           for m in learned]))
+        return list(b.weights), {**iso_kw, **residual_kw(b)}
+
     out = {"in_bank": [], "left_out": [], "healthy": []}
     onsets = []
     for f in faults:
@@ -148,28 +164,29 @@ def leave_one_out(dataset, w: DLWeights, thresholds, faults=FAULTS, trials=(1, 2
             onsets.append(onset)
             det, prof = first_detection(bag, w, thresholds)
             names = [modes.HEALTHY] + list(faults)
-            ws = [w] + [mode([trial(g, u) for u in trials if not (g == f and u == t)])
-                        for g in faults]
+            ws, kw = bank_of(names, [mode([trial(g, u) for u in trials
+                                           if not (g == f and u == t)]) for g in faults])
             R, D = bank_evidence(s.X, s.step, ws)
-            r = isolate_run(names, R, s.step, det, mean, A, w.ts, onset, D, **iso_kw)
+            r = isolate_run(names, R, s.step, det, mean, A, w.ts, onset, D, **kw)
             r.update(bag=trial(f, t), truth=f, detected_by=prof)
             out["in_bank"].append(r)
             names2 = [modes.HEALTHY] + [g for g in faults if g != f]
-            ws2 = [w] + [mode([trial(g, u) for u in trials]) for g in faults if g != f]
+            ws2, kw2 = bank_of(names2, [mode([trial(g, u) for u in trials])
+                                        for g in faults if g != f])
             R2, D2 = bank_evidence(s.X, s.step, ws2)
-            r2 = isolate_run(names2, R2, s.step, det, mean, A, w.ts, onset, D2, **iso_kw)
+            r2 = isolate_run(names2, R2, s.step, det, mean, A, w.ts, onset, D2, **kw2)
             r2.update(bag=trial(f, t), truth=f, left_out=f, detected_by=prof)
             out["left_out"].append(r2)
     names = [modes.HEALTHY] + list(faults)
-    ws = [w] + [mode([trial(g, u) for u in trials]) for g in faults]
+    ws, kw = bank_of(names, [mode([trial(g, u) for u in trials]) for g in faults])
     forced = int(np.median(onsets))
     for h in healthy_runs:
         bag = os.path.join(dataset, h)
         s = bagio.read_states(bag)
         det, prof = first_detection(bag, w, thresholds)
         R, D = bank_evidence(s.X, s.step, ws)
-        r = isolate_run(names, R, s.step, det, mean, A, w.ts, None, D, **iso_kw)
-        rf = isolate_run(names, R, s.step, forced, mean, A, w.ts, None, D, **iso_kw)
+        r = isolate_run(names, R, s.step, det, mean, A, w.ts, None, D, **kw)
+        rf = isolate_run(names, R, s.step, forced, mean, A, w.ts, None, D, **kw)
         out["healthy"].append({"bag": h, "detected_by": prof, "decision": r["decision"],
                                "forced_step": forced, "forced_decision": rf["decision"],
                                "forced_plain": rf["plain_final"]})
@@ -227,13 +244,14 @@ def isolate_bags(bank, bags, w: DLWeights, thresholds, plot_dir=None,
     residuals around the decision as ``<bag>_isolation.png`` (row key ``plot``); with
     ``with_truth`` the bag's str/fault_injection kind as ``truth`` and ``correct``."""
     mean, A = healthy_whitening(thresholds)
+    kw = residual_kw(bank)
     rows = []
     for bag in bags:
         s = bagio.read_states(bag)
         onset, kind = bagio.fault_onset(bagio.read_fault_injections(bag))
         det, prof = first_detection(bag, w, thresholds)
         R, D = bank_evidence(s.X, s.step, bank.weights)
-        r = isolate_run(list(bank.names), R, s.step, det, mean, A, w.ts, onset, D)
+        r = isolate_run(list(bank.names), R, s.step, det, mean, A, w.ts, onset, D, **kw)
         r.update(bag=str(bag) if with_truth else bag, detected_by=prof)
         if with_truth:
             truth = fault_name(kind).lower() if onset is not None else modes.HEALTHY
@@ -247,7 +265,7 @@ def isolate_bags(bank, bags, w: DLWeights, thresholds, plot_dir=None,
             plots.plot_isolation(list(bank.names), R, s.step, det, mean, A, w.ts, out, D=D,
                            title=f"{name}: {r['decision'] or '-'}",
                            healthy_index=bank.index(modes.HEALTHY)
-                           if modes.HEALTHY in bank.names else 0)
+                           if modes.HEALTHY in bank.names else 0, **kw)
             r["plot"] = out
     return rows
 

@@ -229,18 +229,18 @@ def plot_norm_errors(evals, thresholds, window: int, path: str, dpi: int) -> Non
 
 
 def plot_isolation(names, R, steps, detection_step, mean, A, ts, path, title="",
-                   healthy_index=0, dpi=110, D=None) -> None:
+                   healthy_index=0, dpi=110, D=None, **iso_kw) -> None:
     """The modes' mean score Λ_m / n since the detection (Eq. 1 of core.isolation; R, D as
     offline.isolation.bank_evidence) around the decision, one line per mode, the decision
-    and the final instant marked."""
+    and the final instant marked; iso_kw: the Isolator's other arguments."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    iso = isolation.Isolator(tuple(names), mean, A, healthy_index=healthy_index)
+    iso = isolation.Isolator(tuple(names), mean, A, healthy_index=healthy_index, **iso_kw)
     decided = isolation.isolate_series(iso, steps, R, detection_step, D)
     # the curves go on past the final sample (the decision's state stops there)
     longer = isolation.Isolator(tuple(names), mean, A, healthy_index=healthy_index,
-                                final_samples=len(steps) + 1)
+                                **{**iso_kw, "final_samples": len(steps) + 1})
     states = [(st, s) for st, s in zip(np.asarray(steps).tolist(),
                                        isolation.isolate_series(longer, steps, R,
                                                                 detection_step, D))
