@@ -74,9 +74,12 @@ def _init(w_path, th_path, bank_path, iso_kw=None, names=MODES):
 def _isolate(R, D, steps, det, onset, names, keep=None):
     from str_fault_monitor.offline.isolation import isolate_run
     mean, A = _CTX["white"]
+    kw = dict(_CTX["kw"])
     if keep is not None:
         R, D, names = R[:, keep], D[:, keep], [names[j] for j in keep]
-    return isolate_run(list(names), R, steps, det, mean, A, BD.W.ts, onset, D, **_CTX["kw"])
+        kw.update(residual_mean=kw["residual_mean"][keep],
+                  residual_whitening=kw["residual_whitening"][keep])
+    return isolate_run(list(names), R, steps, det, mean, A, BD.W.ts, onset, D, **kw)
 
 
 def scenario_task(args):

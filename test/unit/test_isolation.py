@@ -194,3 +194,79 @@ def test_late_detection_event_gives_the_offline_result(lag):
     assert (a.decision, a.decided_step, a.samples) == (b.decision, b.decided_step, b.samples)
     np.testing.assert_allclose(a.scores, b.scores, rtol=0, atol=1e-9)
 
+
+
+# ------------------------------------------------------- the named mode explains the data
+def _own_residuals(names):
+    """Each mode's training residual model as the bank stores it: noise sd ~1 per axis."""
+    M = len(names)
+    return {"residual_mean": np.zeros((M, 3)), "residual_whitening": np.tile(np.eye(3), (M, 1, 1))}
+
+
+@pytest.mark.parametrize("scale, expected", [(1.0, "a"), (4.0, I.UNKNOWN)])
+def test_the_named_mode_must_explain_the_data(scale, expected):
+    """Mode a leads every other kind and is in its domain in both runs; at 4 x its learned
+    deviation it still misses every sample by ~12 noise units, beyond its own training
+    residual model: unknown (without that model it would be named)."""
+    final = next(x for x in _run("a", scale=scale, **_own_residuals(NAMES)) if x.final)
+    assert final.decision == expected and final.lasting
+    assert next(x for x in _run("a", scale=scale) if x.final).decision == "a"
+
+
+def test_consistency_parameters_are_checked():
+    for kw in ({"consistency_alpha": 0.0}, {"consistency_share": 1.5},
+               {"consistency_scale": -1.0},
+               {"residual_mean": np.zeros((3, 3))}):
+        with pytest.raises(ValueError, match="consistency_|go together"):
+            I.Isolator(NAMES, np.zeros(3), np.eye(3), **kw)
+    assert I.chi2_3_quantile(0.05) == pytest.approx(7.8147, abs=1e-3)
+    assert I.chi2_3_quantile(1e-3) == pytest.approx(16.266, abs=1e-3)
+
+
+def test_a_repeated_detection_step_after_a_restart_is_not_a_second_detection():
+    """Steps 0..299, then a restart at 200..299 (the detection step 250 comes again): the
+    live isolator got str/fault once, so the run after the restart has no detection; the
+    offline series gives the same states."""
+    R, D = _series("a", detect=250, K=300, seed=4)
+    steps = list(range(300)) + list(range(200, 300))
+    R2, D2 = np.concatenate([R, R[200:]]), np.concatenate([D, D[200:]])
+    off = I.isolate_series(I.Isolator(NAMES, np.zeros(3), np.eye(3)), steps, R2, 250, D2)
+    iso = I.Isolator(NAMES, np.zeros(3), np.eye(3))
+    live, told = [], False
+    for k, st in enumerate(steps):
+        if st == 250 and not told:
+            iso.detect(st)
+            told = True
+        live.append(iso.update(st, R2[k], D2[k]))
+    assert off[299].decision == "a"
+    assert all(s is None for s in off[300:]) and all(s is None for s in live[300:])
+    assert [s is None for s in off] == [s is None for s in live]
+
+
+def test_train_mode_stores_its_residual_statistics(bank, tmp_path):
+    """train --mode --bank stores the mode's training residual model; the loader checks it
+    and the isolator's consumers refuse a fault mode without one, in one line."""
+    d, weights = bank
+    data = json.loads((d / "bank.json").read_text())
+    res = next(m for m in data["modes"] if m["name"] == "tie")["residual"]
+    assert res["samples"] >= 300 and np.all(np.isfinite(res["mean"]))
+    assert np.all(np.linalg.eigvalsh(np.array(res["cov"])) > 0)
+    b = modes.load_bank(d / "bank.json")
+    mean, white = b.residual_model(["tie"])
+    j = b.index("tie")
+    cov = np.array(res["cov"])
+    np.testing.assert_allclose(white[j] @ cov @ white[j].T, np.eye(3), atol=1e-9)
+    bad = tmp_path / "bank.json"
+    for m in data["modes"]:
+        m["weights"] = str(d / m["weights"])
+    t = next(m for m in data["modes"] if m["name"] == "tie")
+    t["residual"] = {"mean": [0, 0, 0], "cov": [[1, 0, 0], [0, -1, 0], [0, 0, 1]],
+                     "samples": 100}
+    bad.write_text(json.dumps(data))
+    with pytest.raises(modes.ModeBankError, match="mode 'tie': field 'residual': 'cov' is "
+                                                  "not symmetric positive definite"):
+        modes.load_bank(bad)
+    t.pop("residual")
+    bad.write_text(json.dumps(data))
+    with pytest.raises(modes.ModeBankError, match="mode 'tie': no field 'residual'"):
+        modes.load_bank(bad).residual_model(["tie"])

@@ -14,11 +14,14 @@ def test_leave_one_trial_out_on_the_committed_bags(model):
     ok = [r for r in res["in_bank"] if r["decision"] == r["truth"]
           and r["from_detection_s"] <= 2.0]
     assert len(ok) == 12, [(r["bag"], r["decision"]) for r in res["in_bank"]]
-    # a left-out fault is a lasting change: never called healthy (docs/isolation.md gives
-    # how often it is unknown and how often another fault's name)
+    # a fault whose kind was never recorded: mostly unknown, never another fault's name,
+    # never healthy (the change lasts)
+    for f in ("weight", "band", "tie", "motor"):
+        rs = [r for r in res["left_out"] if r["truth"] == f]
+        assert sum(r["decision"] == "unknown" for r in rs) >= 2, (f, rs)
+        assert not any(r["decision"] not in ("unknown", "healthy") for r in rs), (f, rs)
     for r in res["left_out"]:
         assert r["decision"] != "healthy" and r["lasting"], (r["bag"], r["decision"])
-    assert all(r["decision"] == "unknown" for r in res["left_out"] if r["truth"] == "motor")
     for h in res["healthy"]:
         assert h["decision"] in ("", "healthy", "unknown")
         assert h["forced_decision"] in ("healthy", "unknown")
