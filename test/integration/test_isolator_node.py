@@ -46,7 +46,8 @@ def _offline(bank, weights, thresholds, bag):
     from str_dl_estimator.weights import load_weights
     from str_driver import bagio
     from str_fault_monitor.core.isolation import healthy_whitening
-    from str_fault_monitor.offline.isolation import bank_evidence, first_detection, isolate_run
+    from str_fault_monitor.offline.isolation import (bank_evidence, first_detection,
+                                                     isolate_run, residual_kw)
     from str_fault_monitor.core.thresholds import load_thresholds
 
     b, w, th = modes.load_bank(bank), load_weights(weights), load_thresholds(thresholds)
@@ -54,7 +55,8 @@ def _offline(bank, weights, thresholds, bag):
     det, _ = first_detection(bag, w, th)
     mean, A = healthy_whitening(th)
     R, D = bank_evidence(s.X, s.step, b.weights)
-    return isolate_run(list(b.names), R, s.step, det, mean, A, w.ts, D=D), b.names
+    return isolate_run(list(b.names), R, s.step, det, mean, A, w.ts, D=D,
+                       **residual_kw(b)), b.names
 
 
 DEFAULT_TRIALS = ('motor_trial1', 'band_trial2')

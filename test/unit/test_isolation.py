@@ -215,7 +215,7 @@ def test_the_named_mode_must_explain_the_data(scale, expected):
 
 def test_consistency_parameters_are_checked():
     for kw in ({"consistency_alpha": 0.0}, {"consistency_share": 1.5},
-               {"consistency_scale": -1.0},
+               {"consistency_scale": -1.0}, {"consistency_window": -1},
                {"residual_mean": np.zeros((3, 3))}):
         with pytest.raises(ValueError, match="consistency_|go together"):
             I.Isolator(NAMES, np.zeros(3), np.eye(3), **kw)

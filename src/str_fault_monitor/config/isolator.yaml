@@ -18,6 +18,7 @@
     consistency_alpha: 0.001  # (start) chi2(3) tail: a sample the named mode explains
     consistency_scale: 3.5    # (start) factor on that bound (another trial than the training)
     consistency_share: 0.7    # (start) share of the samples the named mode must explain
+    consistency_window: 8     # (start) ... of the last 8 samples (0: all since the detection)
     healthy_alpha: 0.001      # (start) chi2 tail: the change did not last (healthy, final)
     min_samples: 3            # (start) samples of evidence before a decision
     final_samples: 16         # (start) final after 16 samples (1.92 s at Ts = 0.12 s)

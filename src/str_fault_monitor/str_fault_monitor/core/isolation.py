@@ -30,7 +30,15 @@ one fault's magnitudes or places):
 
 * a fault kind when the change lasts, its best mode b leads every mode of another fault
   kind by ``margin`` (Λ difference), fits at least as well as the healthy mode (Λ_b <=
-  Λ_healthy) and was in its domain (d_b >= τ) on at least ``domain_share`` of the samples;
+  Λ_healthy), was in its domain (d_b >= τ) on at least ``domain_share`` of the samples,
+  and **explains the data in absolute terms**: with μ_b, Σ_b the mean and covariance of
+  b's one-step error on its own training samples (stored in the bank by ``train --mode
+  --bank``), ||Σ_b^(-1/2) (r_b[k] - μ_b)||² <= ``consistency_scale`` x the chi2(3)
+  (1 - ``consistency_alpha``) quantile on at least ``consistency_share`` of the last
+  ``consistency_window`` samples.  A lead over the other modes alone is not enough: with
+  the fault's own kind missing from the bank, another mode may lead while missing every
+  sample by far more than it ever did on its own fault (the scale allows for another
+  trial than the training ones);
 * at ``final_samples`` with nothing decided: ``healthy`` if the change did not last, else
   ``unknown``.  A lasting change is never called healthy.
 
@@ -59,6 +67,7 @@ DEFAULT_DOMAIN_LEVEL = 0.5       # τ: in domain from half the training activati
 DEFAULT_DOMAIN_SHARE = 0.5       # the decided mode was in its domain on >= half the samples
 DEFAULT_CONSISTENCY_ALPHA = 1e-3  # per-sample chi2(3) tail of the winner's own residual model
 DEFAULT_CONSISTENCY_SHARE = 0.7   # the decided mode explains >= this share of the samples
+DEFAULT_CONSISTENCY_WINDOW = 8    # ... of the last 8 samples (0: of all since the detection)
 DEFAULT_CONSISTENCY_SCALE = 3.5   # allowance for another trial than the training ones
 KIND_SEPARATOR = "__"            # mode weight__light is of kind weight
 DEFAULT_MIN_SAMPLES = 3
@@ -179,6 +188,7 @@ class Isolator:
     consistency_alpha: float = DEFAULT_CONSISTENCY_ALPHA
     consistency_share: float = DEFAULT_CONSISTENCY_SHARE
     consistency_scale: float = DEFAULT_CONSISTENCY_SCALE
+    consistency_window: int = DEFAULT_CONSISTENCY_WINDOW
 
     def __post_init__(self):
         self.names = tuple(self.names)
@@ -220,6 +230,9 @@ class Isolator:
         if not 0.0 < self.consistency_alpha < 0.5:
             raise ValueError(f"isolator: consistency_alpha must be in (0, 0.5), got "
                              f"{self.consistency_alpha!r}")
+        if int(self.consistency_window) < 0:
+            raise ValueError(f"isolator: consistency_window must be >= 0, got "
+                             f"{self.consistency_window!r}")
         if not 0.0 <= self.consistency_share <= 1.0:
             raise ValueError(f"isolator: consistency_share must be in [0, 1], got "
                              f"{self.consistency_share!r}")
@@ -247,6 +260,7 @@ class Isolator:
         self._scores = np.zeros(M)
         self._in_domain = np.zeros(M)
         self._consistent = np.zeros(M)
+        self._recent_ok = deque(maxlen=self.consistency_window or None)
         self._sdd = 0.0
         self._n = 0
         self._decision, self._conf, self._decided_step, self._final = "", 0.0, -1, False
@@ -318,7 +332,9 @@ class Isolator:
             self._in_domain += level >= self.domain_level
             if self.residual_mean is not None:
                 zc = np.einsum("mij,mj->mi", self.residual_whitening, r - self.residual_mean)
-                self._consistent += np.einsum("mi,mi->m", zc, zc) <= self._consistency_bound
+                ok = np.einsum("mi,mi->m", zc, zc) <= self._consistency_bound
+                self._consistent += ok
+                self._recent_ok.append(ok)
             zd = self.whitening @ (r[h] - self._ref[phase][-1][1] - self.mean)  # loop-referenced
             self._sdd += float(zd @ zd)
             self._n += 1
@@ -340,9 +356,16 @@ class Isolator:
         ok = (self._lasting() and lead >= self.margin
               and self._scores[b] <= self._scores[self.healthy_index]
               and self._in_domain[b] >= self.domain_share * self._n
-              and (self.residual_mean is None
-                   or self._consistent[b] >= self.consistency_share * self._n))
+              and (self.residual_mean is None or self._explains(b)))
         return b, ok
+
+    def _explains(self, b: int) -> bool:
+        """Mode b's own residual model holds on >= consistency_share of the samples (all
+        since the detection, or the last consistency_window)."""
+        if self.consistency_window:
+            n = len(self._recent_ok)
+            return sum(ok[b] for ok in self._recent_ok) >= self.consistency_share * n
+        return self._consistent[b] >= self.consistency_share * self._n
 
     def _decide(self, step: int) -> None:
         if self._final:

@@ -81,6 +81,10 @@ class IsolatorNode(Node):
                                              isolation.DEFAULT_CONSISTENCY_SHARE, 'share of '
                                              'the samples the named mode must explain',
                                              min_value=0.0, max_value=1.0),
+            consistency_window=declare(self, 'consistency_window',
+                                       isolation.DEFAULT_CONSISTENCY_WINDOW, 'the share is '
+                                       'over the last this many samples (0: all since the '
+                                       'detection)', min_value=0, max_value=10000),
             healthy_alpha=declare_number(self, 'healthy_alpha', isolation.DEFAULT_HEALTHY_ALPHA,
                                          'chi2 tail probability for "healthy explains it"',
                                          min_value=1e-9, max_value=0.49),
