@@ -13,11 +13,15 @@ def test_leave_one_trial_out_on_the_committed_bags(model):
     res = leave_one_out(str(BAGS), load_weights(weights), load_thresholds(thresholds))
     ok = [r for r in res["in_bank"] if r["decision"] == r["truth"]
           and r["from_detection_s"] <= 2.0]
-    assert len(ok) >= 11, [(r["bag"], r["decision"]) for r in res["in_bank"]]
+    assert len(ok) == 12, [(r["bag"], r["decision"]) for r in res["in_bank"]]
+    # a fault whose kind was never recorded: mostly unknown, never another fault's name,
+    # never healthy (the change lasts)
     for f in ("weight", "band", "tie", "motor"):
         rs = [r for r in res["left_out"] if r["truth"] == f]
         assert sum(r["decision"] == "unknown" for r in rs) >= 2, (f, rs)
-        assert not any(r["decision"] not in ("unknown", "healthy") for r in rs)
+        assert not any(r["decision"] not in ("unknown", "healthy") for r in rs), (f, rs)
+    for r in res["left_out"]:
+        assert r["decision"] != "healthy" and r["lasting"], (r["bag"], r["decision"])
     for h in res["healthy"]:
         assert h["decision"] in ("", "healthy", "unknown")
         assert h["forced_decision"] in ("healthy", "unknown")

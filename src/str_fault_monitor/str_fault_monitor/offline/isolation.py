@@ -29,18 +29,26 @@ from .runs import fault_name, run_estimator
 FAULTS = ("weight", "band", "tie", "motor")
 
 
-def bank_residuals(X, steps, weights) -> np.ndarray:
-    """One-step prediction errors of every mode, tip axes: (K, M, 3); NaN rows where the
-    estimator (re)starts (first sample of each gap-free segment).  One S(x) per sample."""
+def bank_evidence(X, steps, weights) -> tuple[np.ndarray, np.ndarray]:
+    """What the isolator reads per sample, for every mode: the one-step prediction errors
+    (tip axes) R (K, M, 3), NaN rows where the estimator (re)starts (first sample of each
+    gap-free segment), and the domain levels D (K, M).  One S(x) per sample."""
     K = X.shape[0]
     R = np.full((K, len(weights), 3), np.nan)
+    D = np.zeros((K, len(weights)))
     for a, b in segments(steps) or [(0, K)]:
         bank = EstimatorBank(list(weights))
         for k in range(a, b):
             out = bank.update(X[k])
+            D[k] = bank.domain_level()
             if out.one_step_valid:
                 R[k] = out.one_step_error[:, isolation.TIP]
-    return R
+    return R, D
+
+
+def bank_residuals(X, steps, weights) -> np.ndarray:
+    """The one-step prediction errors R (K, M, 3) of :func:`bank_evidence`."""
+    return bank_evidence(X, steps, weights)[0]
 
 
 def first_detection(bag, w: DLWeights, thresholds):
@@ -51,12 +59,14 @@ def first_detection(bag, w: DLWeights, thresholds):
     return (int(det[0].step), det[0].profile) if det else (None, None)
 
 
-def isolate_run(names, R, steps, detection_step, mean, A, ts, onset_step=None, **iso_kw):
-    """Isolator + plain bank over one run; a JSON-able dict."""
+def isolate_run(names, R, steps, detection_step, mean, A, ts, onset_step=None, D=None,
+                **iso_kw):
+    """Isolator + plain bank over one run (R, D as :func:`bank_evidence`); a JSON-able
+    dict.  The plain bank names modes; the isolator, kinds (``mode`` = its best mode)."""
     iso = isolation.Isolator(tuple(names), mean, A, healthy_index=names.index(modes.HEALTHY)
                              if modes.HEALTHY in names else 0, **iso_kw)
     plain = isolation.PlainBank(names)
-    states = isolation.isolate_series(iso, steps, R, detection_step)
+    states = isolation.isolate_series(iso, steps, R, detection_step, D)
     res = {"detection_step": detection_step, "onset_step": onset_step, "decision": "",
            "decided_step": None, "confidence": 0.0, "final": False, "plain_early": "",
            "plain_final": ""}
@@ -67,6 +77,7 @@ def isolate_run(names, R, steps, detection_step, mean, A, ts, onset_step=None, *
     s = final or last
     res.update(decision=s.decision, decided_step=s.decided_step if s.decided_step >= 0 else None,
                confidence=round(float(s.confidence), 4), final=bool(s.final),
+               mode=s.mode, lasting=s.lasting,
                scores=dict(zip(names, np.round(s.scores, 2).tolist())),
                normalised=dict(zip(names, np.round(s.normalised, 3).tolist())))
     if res["decided_step"] is not None:
@@ -98,15 +109,24 @@ def _post_onset(bag):
     return s.X[i:]
 
 
-def learn_mode(bags, healthy: DLWeights) -> DLWeights:
-    """A fault mode from the post-onset parts of bags, on the healthy lattice."""
+def learn_mode(bags, healthy: DLWeights) -> tuple[DLWeights, dict]:
+    """A fault mode from the post-onset parts of bags, on the healthy lattice, and its
+    training residual statistics (as ``train --mode --bank`` stores them)."""
     Xs = [_post_onset(b) for b in bags]
     segs, start = [], 0
     for x in Xs:
         segs.append((start, start + len(x)))
         start += len(x)
     r = modes.train_mode(np.concatenate(Xs), healthy.ts, healthy.lattice, segs)
-    return weights_from_result(r, bag_paths=bags, B=healthy.B)
+    w = weights_from_result(r, bag_paths=bags, B=healthy.B)
+    return w, modes.residual_statistics(w, Xs)
+
+
+def residual_kw(bank: modes.ModeBank) -> dict:
+    """The isolator's arguments for the modes' own training residual model (its test that
+    the named mode explains the data); every fault mode of the bank must have one."""
+    mean, white = bank.residual_model([n for n in bank.names if n != modes.HEALTHY])
+    return {"residual_mean": mean, "residual_whitening": white}
 
 
 def leave_one_out(dataset, w: DLWeights, thresholds, faults=FAULTS, trials=(1, 2, 3),
@@ -127,6 +147,13 @@ def leave_one_out(dataset, w: DLWeights, thresholds, faults=FAULTS, trials=(1, 2
     def trial(f, t):
         return f"{f}_trial{t}"
 
+    def bank_of(names, learned):
+        """healthy + learned (weights, residual) modes as a ModeBank, its isolator kw."""
+        b = modes.ModeBank(tuple(names), tuple([w] + [m[0] for m in learned]), dataset,
+                           tuple([None] + [(np.array(m[1]["mean"]), np.array(m[1]["cov"]))
+                                           for m in learned]))
+        return list(b.weights), {**iso_kw, **residual_kw(b)}
+
     out = {"in_bank": [], "left_out": [], "healthy": []}
     onsets = []
     for f in faults:
@@ -137,28 +164,29 @@ def leave_one_out(dataset, w: DLWeights, thresholds, faults=FAULTS, trials=(1, 2
             onsets.append(onset)
             det, prof = first_detection(bag, w, thresholds)
             names = [modes.HEALTHY] + list(faults)
-            ws = [w] + [mode([trial(g, u) for u in trials if not (g == f and u == t)])
-                        for g in faults]
-            R = bank_residuals(s.X, s.step, ws)
-            r = isolate_run(names, R, s.step, det, mean, A, w.ts, onset, **iso_kw)
+            ws, kw = bank_of(names, [mode([trial(g, u) for u in trials
+                                           if not (g == f and u == t)]) for g in faults])
+            R, D = bank_evidence(s.X, s.step, ws)
+            r = isolate_run(names, R, s.step, det, mean, A, w.ts, onset, D, **kw)
             r.update(bag=trial(f, t), truth=f, detected_by=prof)
             out["in_bank"].append(r)
             names2 = [modes.HEALTHY] + [g for g in faults if g != f]
-            ws2 = [w] + [mode([trial(g, u) for u in trials]) for g in faults if g != f]
-            R2 = bank_residuals(s.X, s.step, ws2)
-            r2 = isolate_run(names2, R2, s.step, det, mean, A, w.ts, onset, **iso_kw)
+            ws2, kw2 = bank_of(names2, [mode([trial(g, u) for u in trials])
+                                        for g in faults if g != f])
+            R2, D2 = bank_evidence(s.X, s.step, ws2)
+            r2 = isolate_run(names2, R2, s.step, det, mean, A, w.ts, onset, D2, **kw2)
             r2.update(bag=trial(f, t), truth=f, left_out=f, detected_by=prof)
             out["left_out"].append(r2)
     names = [modes.HEALTHY] + list(faults)
-    ws = [w] + [mode([trial(g, u) for u in trials]) for g in faults]
+    ws, kw = bank_of(names, [mode([trial(g, u) for u in trials]) for g in faults])
     forced = int(np.median(onsets))
     for h in healthy_runs:
         bag = os.path.join(dataset, h)
         s = bagio.read_states(bag)
         det, prof = first_detection(bag, w, thresholds)
-        R = bank_residuals(s.X, s.step, ws)
-        r = isolate_run(names, R, s.step, det, mean, A, w.ts, None, **iso_kw)
-        rf = isolate_run(names, R, s.step, forced, mean, A, w.ts, None, **iso_kw)
+        R, D = bank_evidence(s.X, s.step, ws)
+        r = isolate_run(names, R, s.step, det, mean, A, w.ts, None, D, **kw)
+        rf = isolate_run(names, R, s.step, forced, mean, A, w.ts, None, D, **kw)
         out["healthy"].append({"bag": h, "detected_by": prof, "decision": r["decision"],
                                "forced_step": forced, "forced_decision": rf["decision"],
                                "forced_plain": rf["plain_final"]})
@@ -198,7 +226,8 @@ def bank_report(bank_path, bags, w: DLWeights, thresholds, as_json: bool = False
                  f"{fmt_seconds(r.get('from_detection_s'))} | {r['confidence']:.3f} | {ok} | "
                  f"{r['plain_final'] or '-'} |")
     truths = sorted({r["truth"] for r in rows})
-    cols = list(bank.names) + [modes.UNKNOWN, "none"]
+    kinds = list(dict.fromkeys(isolation.mode_kind(n) for n in bank.names))
+    cols = kinds + [modes.UNKNOWN, "none"]          # decisions are kinds
     L += ["", "Confusion matrix (rows = truth, columns = decision; none = not detected):", "",
           "| truth \\ decision | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
     for t in truths:
@@ -215,26 +244,28 @@ def isolate_bags(bank, bags, w: DLWeights, thresholds, plot_dir=None,
     residuals around the decision as ``<bag>_isolation.png`` (row key ``plot``); with
     ``with_truth`` the bag's str/fault_injection kind as ``truth`` and ``correct``."""
     mean, A = healthy_whitening(thresholds)
+    kw = residual_kw(bank)
     rows = []
     for bag in bags:
         s = bagio.read_states(bag)
         onset, kind = bagio.fault_onset(bagio.read_fault_injections(bag))
         det, prof = first_detection(bag, w, thresholds)
-        R = bank_residuals(s.X, s.step, bank.weights)
-        r = isolate_run(list(bank.names), R, s.step, det, mean, A, w.ts, onset)
+        R, D = bank_evidence(s.X, s.step, bank.weights)
+        r = isolate_run(list(bank.names), R, s.step, det, mean, A, w.ts, onset, D, **kw)
         r.update(bag=str(bag) if with_truth else bag, detected_by=prof)
         if with_truth:
             truth = fault_name(kind).lower() if onset is not None else modes.HEALTHY
-            r.update(truth=truth, correct=(r["decision"] == truth) if r["decision"] else None)
+            r.update(truth=truth, correct=(r["decision"] == isolation.mode_kind(truth))
+                     if r["decision"] else None)
         rows.append(r)
         if plot_dir and det is not None:
             os.makedirs(plot_dir, exist_ok=True)
             name = os.path.basename(os.path.normpath(bag))
             out = os.path.join(plot_dir, f"{name}_isolation.png")
-            plots.plot_isolation(list(bank.names), R, s.step, det, mean, A, w.ts, out,
+            plots.plot_isolation(list(bank.names), R, s.step, det, mean, A, w.ts, out, D=D,
                            title=f"{name}: {r['decision'] or '-'}",
                            healthy_index=bank.index(modes.HEALTHY)
-                           if modes.HEALTHY in bank.names else 0)
+                           if modes.HEALTHY in bank.names else 0, **kw)
             r["plot"] = out
     return rows
 
