@@ -6,7 +6,8 @@ any profile but input_stale, is the detection instant) in; str/fault_isolation
 i.e. the final decision) out on every sample of evidence until final, and /diagnostics
 (1 Hz) saying the decision.  The bank's modes run together on one S(x) per sample
 (str_dl_estimator.estimator.EstimatorBank); the decision logic is
-str_fault_monitor.core.isolation.Isolator, the same object `isolate` runs offline.
+str_fault_monitor.core.isolation.Isolator (fed each mode's one-step error and domain level),
+the same object `isolate` runs offline.
 
 Managed node (str_driver.managed): configure loads and checks the bank and the thresholds
 and creates the topics; activate starts isolating; deactivate pauses it (str/state and
@@ -56,14 +57,41 @@ class IsolatorNode(ManagedNode):
                                          'sequential profile whose healthy mean/whitening '
                                          'normalise the evidence')
         self.iso_kw = kw = dict(
-            margin=declare_number(self, 'margin', isolation.DEFAULT_MARGIN, 'log-likelihood '
-                                  'ratio the best mode must lead the second by',
+            margin=declare_number(self, 'margin', isolation.DEFAULT_MARGIN, 'score lead the '
+                                  'best fault kind must have over every other fault kind',
                                   min_value=0.1, max_value=1e6),
-            explained_fraction=declare_number(self, 'explained_fraction',
-                                              isolation.DEFAULT_EXPLAINED_FRACTION,
-                                              'share of the healthy mode\'s deviation a '
-                                              'fault mode must remove', min_value=0.01,
-                                              max_value=0.99),
+            residual_scale=declare_number(self, 'residual_scale',
+                                          isolation.DEFAULT_RESIDUAL_SCALE, 'whitened squared '
+                                          'one-step error where the score bends to a log',
+                                          min_value=1e-3, max_value=1e6),
+            domain_penalty=declare_number(self, 'domain_penalty',
+                                          isolation.DEFAULT_DOMAIN_PENALTY, 'score of a sample '
+                                          'outside a mode\'s trained domain', min_value=0.0,
+                                          max_value=1e3),
+            domain_level=declare_number(self, 'domain_level', isolation.DEFAULT_DOMAIN_LEVEL,
+                                        'share of the training activation mass from which a '
+                                        'state is in a mode\'s domain', min_value=0.01,
+                                        max_value=10.0),
+            domain_share=declare_number(self, 'domain_share', isolation.DEFAULT_DOMAIN_SHARE,
+                                        'share of the samples the decided mode must have been '
+                                        'in its domain', min_value=0.0, max_value=1.0),
+            consistency_alpha=declare_number(self, 'consistency_alpha',
+                                             isolation.DEFAULT_CONSISTENCY_ALPHA, 'chi2(3) '
+                                             'tail of a sample the named mode explains (its '
+                                             'own training residual model)',
+                                             min_value=1e-12, max_value=0.49),
+            consistency_scale=declare_number(self, 'consistency_scale',
+                                             isolation.DEFAULT_CONSISTENCY_SCALE, 'factor on '
+                                             'that chi2(3) bound: another trial than the '
+                                             'training ones', min_value=0.01, max_value=1e6),
+            consistency_share=declare_number(self, 'consistency_share',
+                                             isolation.DEFAULT_CONSISTENCY_SHARE, 'share of '
+                                             'the samples the named mode must explain',
+                                             min_value=0.0, max_value=1.0),
+            consistency_window=declare(self, 'consistency_window',
+                                       isolation.DEFAULT_CONSISTENCY_WINDOW, 'the share is '
+                                       'over the last this many samples (0: all since the '
+                                       'detection)', min_value=0, max_value=10000),
             healthy_alpha=declare_number(self, 'healthy_alpha', isolation.DEFAULT_HEALTHY_ALPHA,
                                          'chi2 tail probability for "healthy explains it"',
                                          min_value=1e-9, max_value=0.49),
@@ -110,8 +138,11 @@ class IsolatorNode(ManagedNode):
             raise ParameterError(f'{bank_path}: no mode {modes.HEALTHY!r} (the reference)')
         mean, A = healthy_whitening(load_thresholds(th_path), self.whitening_profile)
         try:
+            rm, rw = self.bank.residual_model([n for n in self.bank.names
+                                               if n != modes.HEALTHY])
             self.iso = isolation.Isolator(self.bank.names, mean, A,
-                                          healthy_index=self.bank.index(modes.HEALTHY), **kw)
+                                          healthy_index=self.bank.index(modes.HEALTHY),
+                                          residual_mean=rm, residual_whitening=rw, **kw)
         except ValueError as exc:
             raise ParameterError(str(exc)) from None
         self.event_file = (bank_path, '')
@@ -155,7 +186,7 @@ class IsolatorNode(ManagedNode):
         self.samples += 1
         R = out.one_step_error[:, TIP] if out.one_step_valid else np.full((self.bank_m, 3),
                                                                            np.nan)
-        st = self.iso.update(step, R)
+        st = self.iso.update(step, R, self.est.domain_level())
         if st is not None:
             self._publish(st, msg.header)
 
