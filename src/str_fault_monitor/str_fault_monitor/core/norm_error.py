@@ -30,9 +30,23 @@ import numbers
 import numpy as np
 
 from str_driver.segments import segments
+from str_driver.timebase import samples_of
 
 DEFAULT_WINDOW = 120
 """Window length W in samples (the paper's "maximum of 120 steps")."""
+
+
+def window_samples(window=None, window_s=None, ts=None, *, name: str = "window",
+                   seconds_name: str = "window_s") -> int:
+    """The norm-error window W in samples, given in samples (``window``) or in seconds
+    (``window_s`` at sample period ``ts``), never both; neither: the paper's 120 samples
+    at Ts 0.12 s, i.e. 14.4 s (:func:`str_driver.timebase.samples_of`)."""
+    w = samples_of(window, window_s, ts, name=name, seconds_name=seconds_name,
+                   default_samples=DEFAULT_WINDOW)
+    try:
+        return validate_window(w)
+    except ValueError:
+        raise ValueError(f"{name} must be an integer >= 1 (samples), got {w!r}") from None
 
 
 def validate_window(window) -> int:

@@ -50,6 +50,7 @@ from typing import NamedTuple
 import numpy as np
 
 from str_driver.segments import segments
+from str_driver.timebase import check_ts, samples_of
 
 from .checks import check_int, check_real
 from .norm_error import check_errors
@@ -154,37 +155,71 @@ class RunInputs:
 
 @dataclass(frozen=True)
 class ResidualSpec:
-    """Which residual a profile tests (module docstring), validated and defaulted."""
+    """Which residual a profile tests (module docstring), validated and defaulted.
+
+    The loop's time constants are given in samples (``loop_length``, ``warmup``,
+    ``reference_delay``) or in seconds (``loop_period_s``, ``warmup_s``,
+    ``reference_delay_s``, with the sample period ``ts``), never both
+    (:mod:`str_driver.timebase`).  After construction the spec holds samples only: the
+    seconds fields and ``ts`` are None, so two specs of the same counts are equal."""
 
     kind: str = "estimate"
     base: str | None = None                  # loop only: one_step | estimate | tip
-    loop_length: int = DEFAULT_LOOP_LENGTH   # loop only, samples
+    loop_length: int | None = None           # loop only, samples (None: default)
     input_tolerance: float = DEFAULT_INPUT_TOLERANCE   # loop only, motor steps
-    warmup: int = DEFAULT_WARMUP             # loop only, samples
+    warmup: int | None = None                # loop only, samples (None: default)
     reference_delay: int | None = None       # loop only, samples (None: min(10, L // 2))
+    loop_period_s: float | None = None       # loop only: loop_length in seconds
+    warmup_s: float | None = None
+    reference_delay_s: float | None = None
+    ts: float | None = None                  # s: the sample period the seconds refer to
 
     def __post_init__(self):
         if self.kind not in RESIDUAL_KINDS:
             raise ValueError(f"residual.kind must be one of {list(RESIDUAL_KINDS)}, "
                              f"got {self.kind!r}")
+        ts = None if self.ts is None else check_ts(self.ts, "residual.ts")
         if self.kind == "loop":
             base = "one_step" if self.base is None else self.base
             if base not in LOOP_BASES:
                 raise ValueError(f"residual.base must be one of {list(LOOP_BASES)}, "
                                  f"got {base!r}")
             object.__setattr__(self, "base", base)
+            L = samples_of(self.loop_length, self.loop_period_s, ts,
+                           name="residual.loop_length", seconds_name="residual.loop_period_s",
+                           default_samples=DEFAULT_LOOP_LENGTH, lo=2, hi=MAX_LOOP_LENGTH)
             object.__setattr__(self, "loop_length", check_int(
-                self.loop_length, "residual.loop_length", 2, MAX_LOOP_LENGTH))
+                L, "residual.loop_length", 2, MAX_LOOP_LENGTH))
             object.__setattr__(self, "input_tolerance", check_real(
                 self.input_tolerance, "residual.input_tolerance", 0.0))
-            object.__setattr__(self, "warmup", check_int(self.warmup, "residual.warmup", 0,
+            wu = samples_of(self.warmup, self.warmup_s, ts, name="residual.warmup",
+                            seconds_name="residual.warmup_s",
+                            default_samples=DEFAULT_WARMUP, lo=0, hi=MAX_LOOP_LENGTH)
+            object.__setattr__(self, "warmup", check_int(wu, "residual.warmup", 0,
                                                          MAX_LOOP_LENGTH))
-            d = self.reference_delay
-            d = min(DEFAULT_REFERENCE_DELAY, self.loop_length // 2) if d is None else d
+            d = samples_of(self.reference_delay, self.reference_delay_s, ts,
+                           name="residual.reference_delay",
+                           seconds_name="residual.reference_delay_s",
+                           default_samples=DEFAULT_REFERENCE_DELAY, lo=0,
+                           hi=self.loop_length - 1)
+            d = min(d, self.loop_length // 2) if self.reference_delay is None and \
+                self.reference_delay_s is None else d
             object.__setattr__(self, "reference_delay", check_int(
                 d, "residual.reference_delay", 0, self.loop_length - 1))
-        elif self.base is not None:
-            raise ValueError(f"residual.base only applies to kind loop, not {self.kind!r}")
+        else:
+            if self.base is not None:
+                raise ValueError(f"residual.base only applies to kind loop, not "
+                                 f"{self.kind!r}")
+            for f in ("loop_period_s", "warmup_s", "reference_delay_s"):
+                if getattr(self, f) is not None:
+                    raise ValueError(f"residual.{f} only applies to kind loop, not "
+                                     f"{self.kind!r}")
+            object.__setattr__(self, "loop_length", DEFAULT_LOOP_LENGTH
+                               if self.loop_length is None else self.loop_length)
+            object.__setattr__(self, "warmup", DEFAULT_WARMUP if self.warmup is None
+                               else self.warmup)
+        for f in ("loop_period_s", "warmup_s", "reference_delay_s", "ts"):
+            object.__setattr__(self, f, None)
 
     @property
     def label(self) -> str:

@@ -46,6 +46,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from str_driver.segments import segments
+from str_driver.timebase import check_ts, samples_of
 
 from .checks import check_int, check_real
 from .norm_error import DEFAULT_WINDOW, NormErrorWindow
@@ -69,23 +70,33 @@ class StatisticSpec:
     """Which statistic a profile computes and its healthy normalisation (validated)."""
 
     kind: str = "norm_error"
-    window: int = DEFAULT_WINDOW      # norm_error: W; glr: M (samples)
-    min_window: int = 1               # glr only: m0 (samples)
+    window: int | None = None         # norm_error: W; glr: M (samples; None: default)
+    min_window: int | None = None     # glr only: m0 (samples; None: 1)
     drift: float = DEFAULT_CUSUM_DRIFT    # cusum only
     mean: tuple = (0.0, 0.0, 0.0)     # glr / cusum: healthy residual mean mu (m)
     whitening: tuple = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))   # A (1/m)
+    window_s: float | None = None     # window in seconds (with ts)
+    min_window_s: float | None = None  # min_window in seconds (with ts)
+    ts: float | None = None           # s: the sample period the seconds refer to
 
     def __post_init__(self):
         if self.kind not in STATISTIC_KINDS:
             raise ValueError(f"statistic.kind must be one of {list(STATISTIC_KINDS)}, "
                              f"got {self.kind!r}")
-        object.__setattr__(self, "window", check_int(
-            self.window, "statistic.window", 1,
-            MAX_GLR_WINDOW if self.kind == "glr" else MAX_STAT_WINDOW))
+        ts = None if self.ts is None else check_ts(self.ts, "statistic.ts")
+        hi = MAX_GLR_WINDOW if self.kind == "glr" else MAX_STAT_WINDOW
+        w = samples_of(self.window, self.window_s, ts, name="statistic.window",
+                       seconds_name="statistic.window_s", default_samples=DEFAULT_WINDOW,
+                       hi=hi)
+        object.__setattr__(self, "window", check_int(w, "statistic.window", 1, hi))
         object.__setattr__(self, "drift", check_real(self.drift, "statistic.drift", 0.0))
-        object.__setattr__(self, "min_window", check_int(self.min_window,
+        m0 = samples_of(self.min_window, self.min_window_s, ts, name="statistic.min_window",
+                        seconds_name="statistic.min_window_s", hi=self.window)
+        object.__setattr__(self, "min_window", check_int(1 if m0 is None else m0,
                                                          "statistic.min_window",
                                                          1, self.window))
+        for f in ("window_s", "min_window_s", "ts"):
+            object.__setattr__(self, f, None)
         mu = np.asarray(self.mean, dtype=float)
         if mu.shape != (3,) or not np.all(np.isfinite(mu)):
             raise ValueError(f"statistic.mean must be 3 finite numbers, got {self.mean!r}")

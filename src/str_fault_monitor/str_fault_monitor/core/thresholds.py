@@ -3,7 +3,10 @@
 File format (lengths in metres, like the residuals; format_version 1 or 2)::
 
     format_version: 2
-    window: 120                 # the paper's norm-error window W in samples (required)
+    ts: 0.12                    # the sample period (s) it was calibrated at (optional;
+                                # checked against the weights' ts when both are known)
+    window: 120                 # the paper's norm-error window W in samples (required;
+                                # or window_s: 14.4, in seconds)
     out_of_domain:              # optional (v1: out_of_domain_samples: 5)
       samples: 5                # consecutive out-of-domain samples that make a fault
       clear_samples: 120        # consecutive in-domain samples before it clears (>= 1 loop)
@@ -40,6 +43,15 @@ Rules (statistic s against threshold t, strict >):
 The profile name ``out_of_domain`` is reserved: the detector reports out-of-domain faults
 under it, so a file may not define it.  ``input_stale`` is reserved for the monitor node.
 
+Time constants in seconds: every count in samples may be given in seconds instead, never
+both (:mod:`str_driver.timebase`: round(seconds / ts)): ``window`` / ``window_s``,
+``out_of_domain.samples`` / ``persist_s``, ``clear_samples`` / ``clear_s`` (a profile's
+and ``out_of_domain``'s), ``residual.loop_length`` / ``loop_period_s``, ``warmup`` /
+``warmup_s``, ``reference_delay`` / ``reference_delay_s``, ``statistic.window`` /
+``window_s``, ``min_window`` / ``min_window_s``.  Seconds need ts: the file's ``ts``, or
+the weights' when the file has none (:func:`load_thresholds`).  A loaded file holds
+samples only; it is saved in samples, with its ts.
+
 Unknown keys are rejected (a typo such as ``treshold`` must not silently fall back to a
 default), and so are duplicate keys (YAML would otherwise keep the last one silently).
 Sizes are bounded before anything is allocated (window, profile count, file size).  Every
@@ -59,6 +71,7 @@ import yaml
 
 from str_driver.fsutil import atomic_write
 from str_driver.nesting import DepthLimitedYamlMixin, NestingError
+from str_driver.timebase import check_ts, samples_of
 
 from .norm_error import DEFAULT_WINDOW
 from .residuals import ResidualSpec
@@ -78,15 +91,17 @@ DEFAULT_OUT_OF_DOMAIN_CLEAR = 120      # one loop of in-domain samples before it
 MAX_PROFILES = 64
 MAX_FILE_BYTES = 1024 * 1024          # a calibrated file is ~6 KB
 
-_TOP_KEYS = {"format_version", "window", "out_of_domain_samples", "out_of_domain",
-             "profiles", "provenance"}
+_TOP_KEYS = {"format_version", "ts", "window", "window_s", "out_of_domain_samples",
+             "out_of_domain", "profiles", "provenance"}
 _PROFILE_KEYS = {"threshold", "rule", "description", "detection_time_s", "residual",
-                 "statistic", "clear_samples", "false_alarm"}
-_OOD_KEYS = {"samples", "clear_samples", "level", "events"}
+                 "statistic", "clear_samples", "clear_s", "false_alarm"}
+_OOD_KEYS = {"samples", "persist_s", "clear_samples", "clear_s", "level", "events"}
 OOD_EVENTS = ("warning", "fault")
 _RESIDUAL_KEYS = {"kind", "base", "loop_length", "input_tolerance", "warmup",
-                  "reference_delay"}
-_STATISTIC_KEYS = {"kind", "window", "min_window", "drift", "mean", "whitening"}
+                  "reference_delay", "loop_period_s", "warmup_s", "reference_delay_s"}
+_STATISTIC_KEYS = {"kind", "window", "min_window", "drift", "mean", "whitening",
+                   "window_s", "min_window_s"}
+TS_TOLERANCE = 1e-6            # relative: two sample periods closer than this are equal
 
 
 class ThresholdsError(ValueError):
@@ -232,8 +247,14 @@ class Thresholds:
     out_of_domain_clear_samples: int | None = None   # None: the monitor's clear_samples
     out_of_domain_level: float | None = None          # None: the estimator's in_domain
     out_of_domain_events: str = "fault"               # warning | fault (OOD_EVENTS)
+    ts: float | None = None                           # s: the sample period calibrated at
 
     def __post_init__(self):
+        if self.ts is not None:
+            try:
+                self.ts = check_ts(self.ts)
+            except ValueError as exc:
+                raise ThresholdsError(str(exc)) from None
         if not isinstance(self.profiles, dict) or not self.profiles:
             raise ThresholdsError("profiles: must be a non-empty mapping name -> profile")
         for key, prof in self.profiles.items():
@@ -289,12 +310,39 @@ class Thresholds:
 
 
 # ----------------------------------------------------------------------------- loading
-def thresholds_from_dict(data, source: str = "<dict>") -> Thresholds:
-    """Validate a parsed YAML document; errors are prefixed with ``source``."""
+def thresholds_from_dict(data, source: str = "<dict>", ts: float | None = None
+                         ) -> Thresholds:
+    """Validate a parsed YAML document; errors are prefixed with ``source``.  ``ts``: the
+    sample period of the data it will be used on (the weights' ts; None: unknown); a
+    file that records another ts is refused, one without ts takes this one for its
+    time constants in seconds."""
     try:
-        return _from_dict(data)
+        return _from_dict(data, ts)
     except ThresholdsError as exc:
         raise ThresholdsError(f"{source}: {exc}") from None
+
+
+def check_same_ts(file_ts, ts, what: str = "the weights' ts") -> None:
+    """One-line ThresholdsError when a file's ts and the data's differ (both known)."""
+    if file_ts is None or ts is None:
+        return
+    if abs(float(file_ts) - float(ts)) > TS_TOLERANCE * max(abs(float(ts)), 1e-12):
+        raise ThresholdsError(f"ts: calibrated at a sample period of {float(file_ts):g} s "
+                              f"but {what} is {float(ts):g} s (calibrate again on data of "
+                              f"this sample period)")
+
+
+def _count(body: dict, key: str, key_s: str, ts, where: str, default: int | None,
+           maximum: int = MAX_STAT_WINDOW):
+    """A count given as ``key`` (samples) or ``key_s`` (seconds), never both; None when
+    neither and no default."""
+    try:
+        n = samples_of(body.get(key), body.get(key_s), ts, name=f"{where}{key}",
+                       seconds_name=f"{where}{key_s}", default_samples=default,
+                       hi=maximum)
+    except ValueError as exc:
+        raise ThresholdsError(str(exc)) from None
+    return None if n is None else _check_count(n, f"{where}{key}", maximum)
 
 
 def _mapping(value, where: str, allowed: set) -> dict:
@@ -306,19 +354,20 @@ def _mapping(value, where: str, allowed: set) -> dict:
     return value
 
 
-def _spec(cls, body, where: str, allowed: set):
+def _spec(cls, body, where: str, allowed: set, ts=None):
     body = _mapping(body, where, allowed)
     if "kind" not in body:
         raise ThresholdsError(f"{where}.kind: missing")
     try:
         return cls(**{str(k): (tuple(tuple(r) if isinstance(r, list) else r for r in v)
-                               if isinstance(v, list) else v) for k, v in body.items()})
+                               if isinstance(v, list) else v) for k, v in body.items()},
+                   ts=ts)
     except (TypeError, ValueError) as exc:
         raise ThresholdsError(f"{where}: {exc}".replace("residual.", "").replace(
             "statistic.", "")) from None
 
 
-def _profile(name, body) -> Profile:
+def _profile(name, body, ts=None) -> Profile:
     if not isinstance(name, str) or not name:
         raise ThresholdsError(f"profiles: profile name must be a non-empty string, "
                               f"got {name!r}")
@@ -330,21 +379,24 @@ def _profile(name, body) -> Profile:
         raise ThresholdsError(f"{where}.threshold: missing")
     residual = statistic = None
     if "residual" in body:
-        residual = _spec(ResidualSpec, body["residual"], f"{where}.residual", _RESIDUAL_KEYS)
+        residual = _spec(ResidualSpec, body["residual"], f"{where}.residual", _RESIDUAL_KEYS,
+                         ts)
     if "statistic" in body:
         statistic = _spec(StatisticSpec, body["statistic"], f"{where}.statistic",
-                          _STATISTIC_KEYS)
+                          _STATISTIC_KEYS, ts)
     if (residual is None) != (statistic is None):
         raise ThresholdsError(f"{where}: give both residual and statistic, or neither "
                               f"(the paper's profile)")
     return Profile(name=name, threshold=body["threshold"], rule=body.get("rule", "any"),
                    description=body.get("description", ""),
                    detection_time_s=body.get("detection_time_s"), residual=residual,
-                   statistic=statistic, clear_samples=body.get("clear_samples"),
+                   statistic=statistic,
+                   clear_samples=_count(body, "clear_samples", "clear_s", ts, f"{where}.",
+                                        None),
                    false_alarm=body.get("false_alarm"))
 
 
-def _from_dict(data) -> Thresholds:
+def _from_dict(data, given_ts=None) -> Thresholds:
     if not isinstance(data, dict):
         raise ThresholdsError(f"top level must be a mapping, got {type(data).__name__}")
     unknown = sorted(set(map(str, data)) - _TOP_KEYS)
@@ -356,10 +408,18 @@ def _from_dict(data) -> Thresholds:
     if isinstance(version, bool) or version not in FORMAT_VERSIONS:
         raise ThresholdsError(f"format_version: unsupported value {version!r} (expected one "
                               f"of {list(FORMAT_VERSIONS)})")
-    if "window" not in data:
+    ts = data.get("ts")
+    if ts is not None:
+        try:
+            ts = check_ts(ts)
+        except ValueError as exc:
+            raise ThresholdsError(str(exc)) from None
+        check_same_ts(ts, given_ts)
+    ts_used = ts if ts is not None else given_ts
+    if "window" not in data and "window_s" not in data:
         raise ThresholdsError("window: missing (norm-error window in samples the "
-                              "thresholds were calibrated for)")
-    window = _check_count(data["window"], "window")
+                              "thresholds were calibrated for, or window_s in seconds)")
+    window = _count(data, "window", "window_s", ts_used, "", None)
     ood = _check_count(data.get("out_of_domain_samples", DEFAULT_OUT_OF_DOMAIN_SAMPLES),
                        "out_of_domain_samples")
     ood_clear = ood_level = None
@@ -369,9 +429,17 @@ def _from_dict(data) -> Thresholds:
             raise ThresholdsError("out_of_domain_samples: give it as out_of_domain.samples "
                                   "only (both are present)")
         block = _mapping(data["out_of_domain"], "out_of_domain", _OOD_KEYS)
-        ood = _check_count(block.get("samples", DEFAULT_OUT_OF_DOMAIN_SAMPLES),
-                           "out_of_domain.samples")
-        ood_clear = block.get("clear_samples")
+        try:
+            ood = samples_of(block.get("samples"), block.get("persist_s"), ts_used,
+                             name="out_of_domain.samples",
+                             seconds_name="out_of_domain.persist_s",
+                             default_samples=DEFAULT_OUT_OF_DOMAIN_SAMPLES,
+                             hi=MAX_STAT_WINDOW)
+        except ValueError as exc:
+            raise ThresholdsError(str(exc)) from None
+        ood = _check_count(ood, "out_of_domain.samples")
+        ood_clear = _count(block, "clear_samples", "clear_s", ts_used, "out_of_domain.",
+                           None)
         ood_level = block.get("level")
         ood_events = block.get("events", "fault")
     if "profiles" not in data:
@@ -388,7 +456,7 @@ def _from_dict(data) -> Thresholds:
                                   f"its own events), cannot be defined")
     if DEFAULT_PROFILE not in raw:
         raise ThresholdsError(f"profiles.{DEFAULT_PROFILE}: required profile is missing")
-    profiles = {name: _profile(name, body) for name, body in raw.items()}
+    profiles = {name: _profile(name, body, ts_used) for name, body in raw.items()}
     if not profiles[DEFAULT_PROFILE].norm_error_profile:
         raise ThresholdsError(f"profiles.{DEFAULT_PROFILE}: must be the paper's profile "
                               f"(no residual/statistic keys)")
@@ -399,7 +467,8 @@ def _from_dict(data) -> Thresholds:
         raise ThresholdsError(f"provenance: must be a mapping, got {type(prov).__name__}")
     return Thresholds(profiles=profiles, window=window, out_of_domain_samples=ood,
                       provenance=prov, out_of_domain_clear_samples=ood_clear,
-                      out_of_domain_level=ood_level, out_of_domain_events=ood_events)
+                      out_of_domain_level=ood_level, out_of_domain_events=ood_events,
+                      ts=ts)
 
 
 class _UniqueKeyLoader(DepthLimitedYamlMixin, yaml.SafeLoader):
@@ -426,8 +495,10 @@ _UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG,
                                  _construct_mapping)
 
 
-def load_thresholds(path) -> Thresholds:
-    """Load and validate a thresholds YAML file (raises :class:`ThresholdsError`)."""
+def load_thresholds(path, ts: float | None = None) -> Thresholds:
+    """Load and validate a thresholds YAML file (raises :class:`ThresholdsError`).
+    ``ts``: the sample period of the data it is for (the weights' ts; None: unknown),
+    checked against the file's (:func:`thresholds_from_dict`)."""
     p = Path(path)
     if not p.is_file():
         raise ThresholdsError(f"{p}: thresholds file not found")
@@ -447,7 +518,7 @@ def load_thresholds(path) -> Thresholds:
         raise ThresholdsError(f"{p}: not valid YAML ({exc})".replace("\n", " ")) from None
     if data is None:
         raise ThresholdsError(f"{p}: file is empty")
-    return thresholds_from_dict(data, source=str(p))
+    return thresholds_from_dict(data, source=str(p), ts=ts)
 
 
 # ----------------------------------------------------------------------------- saving
@@ -485,7 +556,8 @@ _HEADER = """\
 #   `window` samples); rule: any = one axis over its threshold, all = every axis.
 # Sequential profiles: residual (estimate | one_step | loop), statistic (norm_error | glr |
 #   cusum) and ONE dimensionless threshold for the whitened glr / cusum statistic.
-# window, samples, clear_samples in samples; detection_time_s in seconds.
+# window, samples, clear_samples in samples (or window_s, persist_s, clear_s in seconds);
+#   ts: the sample period (s) it was calibrated at; detection_time_s in seconds.
 # The profile names 'out_of_domain' and 'input_stale' are reserved for the monitor.
 """
 
@@ -524,8 +596,10 @@ def thresholds_to_dict(th: Thresholds) -> dict:
     if th.out_of_domain_level is not None:
         ood["level"] = float(th.out_of_domain_level)
     ood["events"] = th.out_of_domain_events
-    out = {"format_version": FORMAT_VERSION, "window": int(th.window),
-           "out_of_domain": ood, "profiles": profiles}
+    out = {"format_version": FORMAT_VERSION}
+    if th.ts is not None:
+        out["ts"] = float(th.ts)
+    out.update({"window": int(th.window), "out_of_domain": ood, "profiles": profiles})
     if th.provenance:
         out["provenance"] = _plain(th.provenance)
     return out
