@@ -55,7 +55,7 @@ def test_whitening_of_correlated_gaussian_samples():
 
 def test_whitening_errors():
     rng = np.random.default_rng(2)
-    with pytest.raises(ValueError, match="29 active healthy residual samples"):
+    with pytest.raises(ValueError, match="residual samples to estimate their covariance, got 29"):
         whitening([rng.normal(size=(29, 3))])
     R = rng.normal(size=(100, 3))
     R[:, 2] = 0.5                                    # constant axis
@@ -93,9 +93,9 @@ def test_tail_fit_recovers_the_exponential_quantile():
 
 
 def test_tail_fit_errors():
-    with pytest.raises(ValueError, match="99 healthy statistic samples"):
+    with pytest.raises(ValueError, match=">= 100 active healthy statistic samples, got 99"):
         tail_fit_threshold(np.arange(99.0), 1e-3)
-    with pytest.raises(ValueError, match="too few"):
+    with pytest.raises(ValueError, match="above the 0.99 quantile, got 0 of 1000"):
         tail_fit_threshold(np.ones(1000), 1e-3)       # nothing above the quantile
 
 

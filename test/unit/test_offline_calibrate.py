@@ -22,7 +22,7 @@ def _held_out(wfile, healthy, trials=(), **kw):
     w = weights.load_weights(wfile)
     opts = dict(weights_path=wfile, window=120, margin=0.3, skip=None, default_rule="any",
                 rule="all", rise_fraction=None, sequential=["fast"], rate=0.01,
-                loop_length=120, ood_samples=5, ood_factor=0.5, ood_events="warning")
+                loop_length=None, ood_samples=5, ood_factor=0.5, ood_events="warning")
     opts.update(kw)
     return cal.calibrate_held_out(healthy, list(trials), w, gain_matrix(w), **opts)
 

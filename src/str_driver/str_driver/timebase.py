@@ -71,6 +71,13 @@ def samples_of(samples, seconds, ts, *, name: str, seconds_name: str,
     return samples                 # given in samples: the caller's own bounds check
 
 
+def default_count(samples_at_shipped_ts: int, ts, lo: int = 1, hi: int | None = None) -> int:
+    """A default time constant counted at ``ts``: ``samples_at_shipped_ts`` samples at
+    :data:`SHIPPED_TS` (the same seconds), within [lo, hi]; unchanged when ts is None."""
+    return samples_of(None, None, ts, name="", seconds_name="",
+                      default_samples=samples_at_shipped_ts, lo=lo, hi=hi)
+
+
 def _bounds(n: int, lo: int, hi: int | None, what: str) -> None:
     if n < lo or (hi is not None and n > hi):
         bound = f"in [{lo}, {hi}]" if hi is not None else f">= {lo}"

@@ -1,10 +1,26 @@
 """``calibrate``: threshold profiles from healthy (and optionally faulty) bags.
 
     calibrate --weights W.npz HEALTHY_BAG... -o THRESHOLDS.yaml [--margin 0.3]
-              [--window 120] [--skip K] [--B 0.5] [--default-rule any|all]
-              [--sequential fast,baseline,...|none] [--false-alarm-rate 1/100h]
-              [--loop-length 120] [--fault-trials BAG... [--rule all|any]
-              [--rise-fraction 0.25]] [--ood-samples 5] [--ood-factor 0.5]
+              [--window 120 | --window-s 14.4] [--skip K] [--B 0.5]
+              [--default-rule any|all] [--sequential auto|fast,baseline,...|none]
+              [--false-alarm-rate 1/100h] [--loop-length L | --loop-period-s T]
+              [--fault-trials BAG... [--rule all|any] [--rise-fraction 0.25]]
+              [--ood-samples 5 | --ood-persist-s 0.6] [--ood-factor 0.5] ...
+
+Every time constant is given in samples or in seconds (``--X`` / ``--X-s``, never both),
+the count being round(seconds / ts) with ts the weights' sample period (the bags' is
+checked against it); without either, the default is the same time as the shipped
+count at Ts 0.12 s (window 14.4 s = 120 samples, GLR window 1.2 s = 10, warmup 2.4 s =
+20, reference delay 1.2 s = 10, out-of-domain persistence 0.6 s = 5).  The file
+records ts.
+
+Valid healthy data are never refused: the period of the input is found from the healthy
+runs' inputs (:func:`..core.period.find_period`, unless ``--loop-length`` /
+``--loop-period-s`` gives it); ``--sequential auto`` (the default) calibrates ``fast``
+where the input repeats and ``one_step`` (no repeat needed) otherwise, and each profile
+that cannot be calibrated on these runs is one line saying why and what data would
+enable it.  What share of each healthy run lies in the learned domain is printed, with a
+warning when a run leaves it (retrain with more coverage).
     calibrate --weights W.npz --paper-protocol FAULT_BAG... -o PAPER.yaml
 
 Two protocols, kept apart (README "Detection"):
@@ -53,9 +69,12 @@ import sys
 
 import numpy as np
 
+from str_driver.timebase import samples_of
+
 from ..core.calibration import DEFAULT_MARGIN, DEFAULT_RISE_FRACTION, parse_rate
-from ..core.norm_error import DEFAULT_WINDOW, validate_window
-from ..core.residuals import DEFAULT_LOOP_LENGTH
+from ..core.norm_error import DEFAULT_WINDOW, window_samples
+from ..core.residuals import MAX_LOOP_LENGTH
+from ..core.statistics import MAX_GLR_WINDOW
 from ..core.thresholds import DEFAULT_OUT_OF_DOMAIN_SAMPLES, RULES, save_thresholds
 from ..offline.calibrate import (DEFAULT_FALSE_ALARM_RATE, DEFAULT_OOD_FACTOR,
                                  PAPER_RISE_FRACTION, SEQUENTIAL_PRESETS,
@@ -82,8 +101,11 @@ def build_parser() -> CliParser:
                    help="thresholds file to write")
     p.add_argument("--margin", type=float, default=DEFAULT_MARGIN,
                    help="default threshold = (1 + margin) x healthy max (default %(default)s)")
-    p.add_argument("--window", type=int, default=DEFAULT_WINDOW,
-                   help="norm-error window W in samples (default %(default)s)")
+    p.add_argument("--window", type=int, default=None,
+                   help=f"norm-error window W in samples (default {DEFAULT_WINDOW} at Ts "
+                        f"0.12 s: 14.4 s)")
+    p.add_argument("--window-s", type=float, default=None, metavar="SECONDS",
+                   help="the norm-error window in seconds instead")
     p.add_argument("--skip", type=int, default=None,
                    help="ignore healthy samples k < skip (default window - 1)")
     p.add_argument("--default-rule", choices=RULES, default="any",
@@ -98,24 +120,45 @@ def build_parser() -> CliParser:
                    help="fault threshold = onset level + this fraction of the post-fault "
                         f"rise (default {DEFAULT_RISE_FRACTION}; with --paper-protocol "
                         f"{PAPER_RISE_FRACTION})")
-    p.add_argument("--ood-samples", type=int, default=DEFAULT_OUT_OF_DOMAIN_SAMPLES,
+    p.add_argument("--ood-samples", type=int, default=None,
                    help="consecutive out-of-domain samples that make a fault "
-                        "(default %(default)s)")
+                        f"(default {DEFAULT_OUT_OF_DOMAIN_SAMPLES} at Ts 0.12 s: 0.6 s)")
+    p.add_argument("--ood-persist-s", type=float, default=None, metavar="SECONDS",
+                   help="the same in seconds instead")
+    p.add_argument("--ood-clear", type=int, default=None,
+                   help="consecutive in-domain samples before out_of_domain clears "
+                        "(default: one loop, or 14.4 s when the input does not repeat)")
+    p.add_argument("--ood-clear-s", type=float, default=None, metavar="SECONDS",
+                   help="the same in seconds instead")
     p.add_argument("--ood-factor", type=float, default=DEFAULT_OOD_FACTOR,
                    help="out-of-domain level = this x the lowest activation mass that "
                         "persists --ood-samples in a healthy run (default %(default)s)")
     p.add_argument("--ood-events", choices=("warning", "fault"), default="warning",
                    help="out_of_domain episodes as a /diagnostics warning only, or also as "
                         "FaultEvents on str/fault (default %(default)s; docs/detection.md)")
-    p.add_argument("--sequential", default="fast",
+    p.add_argument("--sequential", default="auto",
                    help="comma-separated sequential profiles to calibrate: "
-                        f"{', '.join(SEQUENTIAL_PRESETS)}, or none (default %(default)s)")
+                        f"{', '.join(SEQUENTIAL_PRESETS)}, none, or auto (fast where the "
+                        "input repeats, one_step otherwise; default %(default)s)")
     p.add_argument("--false-alarm-rate", default=DEFAULT_FALSE_ALARM_RATE,
                    help="false-alarm budget of the sequential profiles, e.g. 1/100h or "
                         "0.01/h (default %(default)s)")
-    p.add_argument("--loop-length", type=int, default=DEFAULT_LOOP_LENGTH,
+    p.add_argument("--loop-length", type=int, default=None,
                    help="samples per loop of the reference trajectory, for the loop "
-                        "residual (default %(default)s)")
+                        "residual (default: the period found in the healthy inputs)")
+    p.add_argument("--loop-period-s", type=float, default=None, metavar="SECONDS",
+                   help="the loop period in seconds instead")
+    for opt, what, dflt in (("glr-window", "GLR window M", "10 at Ts 0.12 s: 1.2 s"),
+                            ("glr-min-window", "GLR shortest shift m0",
+                             "2, or 0.24 s when that is more"),
+                            ("warmup", "loop residual: first samples never a reference",
+                             "20 at Ts 0.12 s: 2.4 s"),
+                            ("reference-delay", "loop residual: samples before a sample "
+                             "becomes the reference", "10 at Ts 0.12 s: 1.2 s")):
+        p.add_argument(f"--{opt}", type=int, default=None, help=f"{what} in samples "
+                       f"(default {dflt})")
+        p.add_argument(f"--{opt}-s", type=float, default=None, metavar="SECONDS",
+                       help="the same in seconds instead")
     p.add_argument("--paper-protocol", nargs="+", action="extend", default=[],
                    metavar="FAULT_BAG",
                    help="the paper's protocol instead: per-fault thresholds from these "
@@ -128,16 +171,46 @@ def _mm(v) -> str:
 
 
 
+def _counts(args, ts: float) -> dict:
+    """The time constants in samples at the weights' ts (samples or seconds, never both;
+    None: the calibration's default), each refusal one line naming the option."""
+    def count(opt, lo=1, hi=None, default=None, seconds=None):
+        dest = opt.replace("-", "_")
+        sec = f"{opt}-s" if seconds is None else seconds
+        return samples_of(getattr(args, dest), getattr(args, sec.replace("-", "_")), ts,
+                          name=f"--{opt}", seconds_name=f"--{sec}", default_samples=default,
+                          lo=lo, hi=hi)
+    out = {"window": window_samples(args.window, args.window_s, ts, name="--window",
+                                    seconds_name="--window-s"),
+           "loop_length": count("loop-length", 2, MAX_LOOP_LENGTH, seconds="loop-period-s"),
+           "ood_samples": count("ood-samples", default=DEFAULT_OUT_OF_DOMAIN_SAMPLES,
+                                seconds="ood-persist-s"),
+           "ood_clear": count("ood-clear"),
+           "glr_window": count("glr-window", hi=MAX_GLR_WINDOW),
+           "glr_min_window": count("glr-min-window"),
+           "warmup": count("warmup", 0),
+           "reference_delay": count("reference-delay", 0)}
+    for opt, lo, hi in (("loop_length", 2, MAX_LOOP_LENGTH), ("ood_samples", 1, None),
+                        ("ood_clear", 1, None), ("glr_window", 1, MAX_GLR_WINDOW),
+                        ("glr_min_window", 1, MAX_GLR_WINDOW), ("warmup", 0, None),
+                        ("reference_delay", 0, None)):
+        v = out[opt]
+        if v is not None and not (v >= lo and (hi is None or v <= hi)):
+            bound = f"[{lo}, {hi}]" if hi is not None else f">= {lo}"
+            raise OfflineError(f"--{opt.replace('_', '-')} must be {bound}, got {v}")
+    if out["glr_min_window"] is not None and out["glr_window"] is not None and \
+            out["glr_min_window"] > out["glr_window"]:
+        raise OfflineError(f"--glr-min-window ({out['glr_min_window']}) must not exceed "
+                           f"--glr-window ({out['glr_window']})")
+    return out
+
+
 def _check_options(args) -> None:
     """The numeric options, before any bag is read."""
-    if not (2 <= args.loop_length <= 100000):
-        raise OfflineError(f"--loop-length must be in [2, 100000], got {args.loop_length}")
     if not (np.isfinite(args.ood_factor) and 0 < args.ood_factor <= 1):
         raise OfflineError(f"--ood-factor must be in (0, 1], got {args.ood_factor}")
     if not (np.isfinite(args.margin) and args.margin >= 0):
         raise OfflineError(f"--margin must be a finite number >= 0, got {args.margin}")
-    if args.ood_samples < 1:
-        raise OfflineError(f"--ood-samples must be >= 1, got {args.ood_samples}")
     if args.skip is not None and args.skip < 0:
         raise OfflineError(f"--skip must be >= 0, got {args.skip}")
     out_dir = os.path.dirname(os.path.abspath(args.output))
@@ -152,23 +225,23 @@ def _body(argv) -> int:
     if not args.healthy:
         raise OfflineError("give the healthy bags to calibrate from (or --paper-protocol "
                            "FAULT_BAG... for the paper's hindsight protocol)")
-    window = validate_window(args.window)
     seq_names = parse_sequential(args.sequential)
     rate = parse_rate(args.false_alarm_rate)
     _check_options(args)
     healthy = expand_bags(args.healthy)
     trials = expand_bags(args.fault_trials)
     w = load_checked_weights(args.weights)
+    counts = _counts(args, float(w.ts))
+    window = counts.pop("window")
     B = gain_matrix(w, parse_B(args.B))
     cal = calibrate_held_out(
         healthy, trials, w, B, weights_path=args.weights, window=window, margin=args.margin,
         skip=args.skip, default_rule=args.default_rule, rule=args.rule,
         rise_fraction=args.rise_fraction, sequential=seq_names, rate=rate,
-        loop_length=args.loop_length, ood_samples=args.ood_samples,
-        ood_factor=args.ood_factor, ood_events=args.ood_events)
+        ood_factor=args.ood_factor, ood_events=args.ood_events, **counts)
     save_thresholds(cal.thresholds, args.output)
     _print_default(cal, args, window)
-    _print_profiles(cal, args, seq_names, rate)
+    _print_profiles(cal, args, rate)
     print(f"wrote {args.output}")
     return 0
 
@@ -178,8 +251,13 @@ def _print_default(cal, args, window: int) -> None:
     dc = cal.default
     runs, owners, rep = dc.runs, dc.owners, dc.report
     names = [os.path.basename(os.path.normpath(r.bag)) for r in runs]
-    print(f"calibrate: {len(runs)} healthy run(s), window {window}, samples k >= {rep.skip} "
-          f"({rep.n_samples_used} samples)")
+    ts = float(cal.thresholds.ts)
+    print(f"calibrate: {len(runs)} healthy run(s) at Ts {ts:g} s, window {window} "
+          f"({window * ts:g} s), samples k >= {rep.skip} ({rep.n_samples_used} samples)")
+    print("  in the learned domain: " + ", ".join(
+        f"{os.path.basename(os.path.normpath(b))} {c:.1%}" for b, c in cal.coverage))
+    for line in cal.coverage_warnings:
+        print(f"  {line}", file=sys.stderr)
     print("  healthy max norm error (mm): " + _mm(rep.healthy_max) + "   at " + ", ".join(
         f"{a}: {names[owners[r][0]]} step {int(runs[owners[r][0]].steps[owners[r][1] + k])}"
         for a, r, k in zip("xyz", rep.argmax_run, rep.argmax_sample)))
@@ -195,10 +273,20 @@ def _print_default(cal, args, window: int) -> None:
         print("  no detection on the healthy runs with these thresholds")
 
 
-def _print_profiles(cal, args, seq_names, rate: float) -> None:
-    """Summary of the sequential, out-of-domain and per-fault profiles."""
+def _print_profiles(cal, args, rate: float) -> None:
+    """Summary of the input period, the sequential (calibrated and skipped),
+    out-of-domain and per-fault profiles."""
     th = cal.thresholds
-    for name in seq_names:
+    ts = float(th.ts)
+    per = cal.period
+    if per is not None:
+        print(f"  input repeats every {per.samples} samples ({per.samples * ts:g} s; "
+              f"autocorrelation {per.correlation:.2f}, {per.match:.0%} of the samples match "
+              f"one period earlier): loop profiles use that period" if per.samples else
+              f"  input does not repeat ({per.reason}): profiles that need no repeat only")
+    for name, why in cal.skipped:
+        print(f"  profile {name}: skipped -- {why}")
+    for name in cal.sequential:
         p = th.profiles[name]
         fa = p.false_alarm
         print(f"  profile {name:<6} {p.kind}: threshold {p.threshold:.3f} for "
@@ -206,9 +294,9 @@ def _print_profiles(cal, args, seq_names, rate: float) -> None:
               f"{fa['measured_false_alarms']} alarm(s) in {cal.hours:.2f} h of calibration "
               f"runs")
     print(f"  out_of_domain: level {cal.ood_level:.3g} of the training activation "
-          f"mass (x{args.ood_factor:g} the lowest healthy level held {args.ood_samples} "
-          f"samples, {cal.ood_lowest:.3g}); clears after {args.loop_length} samples in "
-          f"domain; episodes as "
+          f"mass (x{args.ood_factor:g} the lowest healthy level held {th.out_of_domain_samples} "
+          f"samples, {cal.ood_lowest:.3g}); clears after "
+          f"{th.out_of_domain_clear_samples} samples in domain; episodes as "
           f"{'FaultEvents' if args.ood_events == 'fault' else 'diagnostics warnings only'}")
     for name, (group, fr) in cal.faults.items():
         times = ", ".join("missed" if t is None else f"{t:.2f}" for t in fr.detection_times)
@@ -226,13 +314,14 @@ def _paper_protocol(args) -> int:
     if args.healthy:
         raise OfflineError("--paper-protocol uses the faulty trials only; give no healthy "
                            "bags (calibrate them into another file)")
-    window = validate_window(args.window)
     trials = expand_bags(args.paper_protocol)
     w = load_checked_weights(args.weights)
+    counts = _counts(args, float(w.ts))
+    window = counts["window"]
     B = gain_matrix(w, parse_B(args.B))
     th, reports = calibrate_paper_protocol(
         trials, w, B, weights_path=args.weights, window=window,
-        rise_fraction=args.rise_fraction, rule=args.rule, ood_samples=args.ood_samples)
+        rise_fraction=args.rise_fraction, rule=args.rule, ood_samples=counts["ood_samples"])
     save_thresholds(th, args.output)
     print(f"calibrate (paper protocol, hindsight): {len(trials)} faulty trial(s), window "
           f"{window}")

@@ -235,11 +235,12 @@ def _body(argv) -> int:
     if args.clear_samples < 1:
         raise ValueError(f"--clear-samples must be >= 1, got {args.clear_samples}")
     bags = expand_bags(args.bags)
-    th = load_thresholds(args.thresholds)
     w = load_checked_weights(args.weights)
+    th = load_thresholds(args.thresholds, ts=float(w.ts))
     warn_if_other_weights(PROG, th, args.weights, args.thresholds, w)
     B = parse_B(args.B)
-    paper_th = load_thresholds(args.paper_thresholds) if args.paper_thresholds else None
+    paper_th = load_thresholds(args.paper_thresholds, ts=float(w.ts)) \
+        if args.paper_thresholds else None
     if args.modes:                              # a bad bank fails before any work
         from str_dl_estimator.modes import load_bank
         load_bank(args.modes)

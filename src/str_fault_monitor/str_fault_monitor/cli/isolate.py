@@ -105,7 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _body(argv) -> int:
     args = build_parser().parse_args(argv)
     w = load_checked_weights(args.weights)
-    th = load_thresholds(args.thresholds)
+    th = load_thresholds(args.thresholds, ts=float(w.ts))
     if args.leave_one_out:
         res = leave_one_out(args.leave_one_out, w, th)
         print(json.dumps(res, indent=2) if args.json else format_report(res))

@@ -32,7 +32,7 @@ import re
 import sys
 
 from ..core.norm_error import DEFAULT_WINDOW, validate_window
-from ..core.thresholds import load_thresholds
+from ..core.thresholds import ThresholdsError, check_same_ts, load_thresholds
 from ..offline.evaluation import evaluate_run
 from ..offline.plots import plot_estimation, plot_fault_figure, plot_norm_errors
 from ..offline.runs import OfflineError, fault_name, load_checked_weights, run_estimator
@@ -96,6 +96,11 @@ def _body(argv) -> int:
     window = th.window if th is not None else validate_window(
         DEFAULT_WINDOW if args.window is None else args.window)
     w = load_checked_weights(args.weights)
+    if th is not None:
+        try:
+            check_same_ts(th.ts, float(w.ts))
+        except ThresholdsError as exc:
+            raise ThresholdsError(f"{args.thresholds}: {exc}") from None
     warn_if_other_weights(PROG, th, args.weights, args.thresholds, w)
     B = parse_B(args.B)
     evals = [evaluate_run(run_estimator(b, w, B), th, window=window) for b in bags]

@@ -525,6 +525,19 @@ def format_table_i(profiles, include_default: bool = True) -> str:
 # the calibration runs per hour) and the hours it rests on are written beside the design.
 TAIL_QUANTILE = 0.99
 SEQUENTIAL_MARGIN = 0.05
+MIN_WHITENING_SAMPLES = 30     # active residual samples for a 3x3 covariance
+MIN_TAIL_SAMPLES = 100         # statistic samples for a tail fit at all
+MIN_TAIL_EXCEEDANCES = 5       # samples above the quantile u for the mean excess beta
+
+
+class NotEnoughData(ValueError):
+    """Too few healthy samples for one step of a calibration: ``needed`` samples of
+    ``what`` (active residual / statistic samples), ``got`` of them; the message says
+    which step and why."""
+
+    def __init__(self, message: str, needed: int, got: int, what: str):
+        super().__init__(message)
+        self.needed, self.got, self.what = int(needed), int(got), what
 
 
 def parse_rate(text) -> float:
@@ -563,9 +576,11 @@ def whitening(residuals) -> tuple[np.ndarray, np.ndarray, int]:
     rows = [np.asarray(r, dtype=float) for r in _series_list(residuals)]
     R = np.vstack([r[np.all(np.isfinite(r), axis=1)] for r in rows]) if rows else \
         np.zeros((0, 3))
-    if R.shape[0] < 30:
-        raise ValueError(f"{R.shape[0]} active healthy residual samples; need at least 30 "
-                         f"to estimate their covariance (longer healthy runs?)")
+    if R.shape[0] < MIN_WHITENING_SAMPLES:
+        raise NotEnoughData(f"whitening needs >= {MIN_WHITENING_SAMPLES} active healthy "
+                            f"residual samples to estimate their covariance, got "
+                            f"{R.shape[0]}", MIN_WHITENING_SAMPLES, R.shape[0],
+                            "active residual samples")
     mu = R.mean(axis=0)
     C = np.cov(R.T)
     try:
@@ -596,13 +611,20 @@ def tail_fit_threshold(values, rate_per_sample: float, quantile: float = TAIL_QU
     """Exponential peaks-over-threshold fit (comment block above): (h, details)."""
     v = np.asarray(values, dtype=float)
     v = v[np.isfinite(v)]
-    if v.size < 100:
-        raise ValueError(f"{v.size} healthy statistic samples; need at least 100 for a "
-                         f"tail fit")
+    need = int(math.ceil(MIN_TAIL_EXCEEDANCES / (1.0 - quantile)))    # ~ samples for 5
+    if v.size < MIN_TAIL_SAMPLES:
+        raise NotEnoughData(f"tail fit needs >= {MIN_TAIL_SAMPLES} active healthy statistic "
+                            f"samples, got {v.size}", max(MIN_TAIL_SAMPLES, need), v.size,
+                            "active statistic samples")
     u = float(np.quantile(v, quantile))
     exc = v[v > u] - u
-    if exc.size < 5:
-        raise ValueError("too few healthy samples above the tail quantile to fit a tail")
+    if exc.size < MIN_TAIL_EXCEEDANCES:
+        # few samples, or ties at the quantile: more data of the same kind helps in
+        # proportion
+        more = max(need, int(math.ceil(v.size * MIN_TAIL_EXCEEDANCES / max(exc.size, 1))))
+        raise NotEnoughData(f"tail fit needs >= {MIN_TAIL_EXCEEDANCES} healthy statistic "
+                            f"samples above the {quantile:g} quantile, got {exc.size} of "
+                            f"{v.size}", more, v.size, "active statistic samples")
     beta = float(exc.mean())
     q_u = exc.size / v.size
     h = u + beta * math.log(q_u / rate_per_sample) if q_u > rate_per_sample else u
@@ -660,21 +682,38 @@ def calibrate_sequential_threshold(stat_series, kind: str, window: int, ts: floa
         hours=float(allv.size * ts / 3600.0))
 
 
-def ood_level(domain_mass_series, samples: int, factor: float = 0.5) -> tuple[float, float]:
-    """Out-of-domain level from healthy runs: ``factor`` x the lowest relative activation
-    mass that persists ``samples`` samples in a row in any healthy run (so a healthy run
-    never stays below the level that long).  Returns (level, that lowest mass)."""
+OOD_LEVEL_FLOOR = 1e-6   # the level must be > 0; below this the model does not cover the run
+
+
+def lowest_persistent_mass(domain_mass_series, samples: int) -> tuple[float, int, int]:
+    """(the lowest relative activation mass that persists ``samples`` samples in a row in
+    any run, that run's index, the row where that stretch starts); (inf, -1, -1) when no
+    run is that long."""
     n = validate_window(samples)
-    low = math.inf
-    for s in _series_list(domain_mass_series) if not isinstance(domain_mass_series, np.ndarray) \
-            else [domain_mass_series]:
+    low, where = math.inf, (-1, -1)
+    for i, s in enumerate(_series_list(domain_mass_series)
+                          if not isinstance(domain_mass_series, np.ndarray)
+                          else [domain_mass_series]):
         m = np.asarray(s, dtype=float)
         if m.size < n:
             continue
         # max over each window of n consecutive samples; the lowest such max persists n
         win = np.lib.stride_tricks.sliding_window_view(m, n).max(axis=1)
-        low = min(low, float(win.min()))
+        k = int(np.argmin(win))
+        if float(win[k]) < low:
+            low, where = float(win[k]), (i, k)
+    return low, where[0], where[1]
+
+
+def ood_level(domain_mass_series, samples: int, factor: float = 0.5) -> tuple[float, float]:
+    """Out-of-domain level from healthy runs: ``factor`` x the lowest relative activation
+    mass that persists ``samples`` samples in a row in any healthy run (so a healthy run
+    never stays below the level that long), never below :data:`OOD_LEVEL_FLOOR` (a
+    level must be > 0; a caller reports when the floor applies, see
+    :func:`lowest_persistent_mass`).  Returns (level, that lowest mass)."""
+    n = validate_window(samples)
+    low, _, _ = lowest_persistent_mass(domain_mass_series, n)
     if not math.isfinite(low):
         raise ValueError(f"no healthy run has {n} samples to calibrate the out-of-domain "
                          f"level")
-    return float(min(1.0, max(1e-6, factor * low))), low
+    return float(min(1.0, max(OOD_LEVEL_FLOOR, factor * low))), low

@@ -80,7 +80,9 @@ class MonitorNode(Node):
                                  '`calibrate` (e.g. -p thresholds:=out/thresholds.yaml)')
         if not os.path.isfile(path):
             raise ParameterError(f'thresholds file {path} does not exist')
-        self.th = load_thresholds(path)  # ThresholdsError (a ValueError) names the field
+        # ThresholdsError (a ValueError) names the field; a file calibrated at another
+        # sample period than this graph's is refused
+        self.th = load_thresholds(path, ts=self.ts)
         if self.norm_profile not in self.th.profiles:
             raise ParameterError(f'norm_error_profile {self.norm_profile!r} is not in {path} '
                                  f'(profiles: {", ".join(self.th.names())})')

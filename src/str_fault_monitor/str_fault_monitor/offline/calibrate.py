@@ -21,19 +21,28 @@ monitor restart at every break, so each segment is a piece of its own
 from __future__ import annotations
 
 import dataclasses
+import math
+import os
 import sys
 from typing import Callable
 
 import numpy as np
 
-from ..core.calibration import (DEFAULT_RISE_FRACTION, analyze_fault_trials,
-                                calibrate_default, calibrate_sequential_threshold, ood_level,
-                                whitening)
+from str_driver.timebase import default_count
+
+from ..core.calibration import (DEFAULT_RISE_FRACTION, OOD_LEVEL_FLOOR, NotEnoughData,
+                                analyze_fault_trials, calibrate_default,
+                                calibrate_sequential_threshold, lowest_persistent_mass,
+                                ood_level, whitening)
 from ..core.detector import DETECTED, FaultDetector
 from ..core.norm_error import norm_error_series
-from ..core.residuals import ResidualSpec, RunInputs, residual_series
-from ..core.statistics import DEFAULT_GLR_WINDOW, StatisticSpec, statistic_series
-from ..core.thresholds import DEFAULT_PROFILE, Profile, Thresholds
+from ..core.period import Period, find_period
+from ..core.residuals import (DEFAULT_INPUT_TOLERANCE, ResidualSpec, RunInputs,
+                              residual_series)
+from ..core.statistics import (DEFAULT_GLR_WINDOW, MAX_GLR_WINDOW, StatisticSpec,
+                               statistic_series)
+from ..core.thresholds import (DEFAULT_OUT_OF_DOMAIN_CLEAR, DEFAULT_PROFILE, Profile,
+                               Thresholds)
 from . import provenance
 from .evaluation import norm_of_run
 from .runs import (FAULT_LABELS, MAX_OUT_OF_DOMAIN_FRACTION, BagRun, OfflineError, fault_name,
@@ -60,8 +69,21 @@ def _to_stderr(text: str) -> None:
     print(text, file=sys.stderr)
 
 
-def parse_sequential(text: str) -> list[str]:
-    """--sequential: comma-separated preset names, or none."""
+AUTO = "auto"
+AUTO_REPEATING = ["fast"]          # what ``auto`` calibrates when the input repeats
+AUTO_FREE = ["one_step"]           # ... and when it does not (no loop residual)
+COVERAGE_WARN = 0.95               # warn below this share of samples in the learned domain
+
+
+def is_loop_preset(name: str) -> bool:
+    return SEQUENTIAL_PRESETS[name][0] == "loop"
+
+
+def parse_sequential(text: str) -> list[str] | None:
+    """--sequential: comma-separated preset names, none, or auto (None: the presets
+    follow from whether the input repeats, :func:`auto_sequential`)."""
+    if text.strip().lower() == AUTO:
+        return None
     names = [] if text.strip().lower() == "none" else [t.strip() for t in text.split(",")
                                                         if t.strip()]
     for n in names:
@@ -76,17 +98,28 @@ def run_inputs(run) -> RunInputs:
     return RunInputs.of(run.tip_error, **run.detector_inputs())
 
 
+def auto_sequential(period: Period) -> list[str]:
+    """The presets ``--sequential auto`` calibrates: the loop profile where the input
+    repeats, otherwise the one-step profile (it needs no repeat)."""
+    return list(AUTO_REPEATING if period.samples is not None else AUTO_FREE)
+
+
 def sequential_profile(name: str, runs, ts: float, rate: float, loop_length: int,
-                       glr_window: int = DEFAULT_GLR_WINDOW) -> Profile:
+                       glr_window: int = DEFAULT_GLR_WINDOW, *,
+                       min_window: int = GLR_MIN_WINDOW, warmup: int | None = None,
+                       reference_delay: int | None = None) -> Profile:
     """A preset's profile calibrated on healthy BagRuns: the residual whitened with its
     healthy mean and covariance, the threshold from the false-alarm budget ``rate`` (per
-    hour); the rate it was designed for goes into the profile's ``false_alarm``."""
+    hour); the rate it was designed for goes into the profile's ``false_alarm``.
+    :class:`~..core.calibration.NotEnoughData` when the runs are too short for it."""
     rkind, base, skind, text = SEQUENTIAL_PRESETS[name]
-    rspec = ResidualSpec(rkind, base, loop_length) if rkind == "loop" else ResidualSpec(rkind)
+    rspec = ResidualSpec(rkind, base, loop_length, warmup=warmup,
+                         reference_delay=reference_delay, ts=ts) if rkind == "loop" \
+        else ResidualSpec(rkind)
     inputs = [run_inputs(r) for r in runs]
     res = [residual_series(rspec, inp) for inp in inputs]
     mu, A, used = whitening([np.where(act[:, None], R, np.nan) for R, act in res])
-    m0 = GLR_MIN_WINDOW if skind == "glr" else 1
+    m0 = min(min_window, glr_window) if skind == "glr" else 1
     sspec = StatisticSpec(skind, window=glr_window, min_window=m0, mean=tuple(mu),
                           whitening=tuple(map(tuple, A)))
     active = [statistic_series(sspec, R, act, inp.steps)[act]
@@ -104,7 +137,9 @@ def sequential_profile(name: str, runs, ts: float, rate: float, loop_length: int
 
 # ------------------------------------------------------------------ held out
 def healthy_run(bag, w, B, window: int, weights_path) -> BagRun:
-    """A calibration run: no fault onset, mostly in the trained domain, one window long."""
+    """A calibration run: no fault onset, mostly in the trained domain (a run shorter
+    than the window is kept: :func:`segment_norms` leaves it out of the default
+    profile with a note, the sequential profiles still use it)."""
     run = run_estimator(bag, w, B)
     if run.onset_step is not None:
         raise OfflineError(f"{bag}: has a fault onset ({fault_name(run.fault_kind)} from "
@@ -115,9 +150,6 @@ def healthy_run(bag, w, B, window: int, weights_path) -> BagRun:
         raise OfflineError(f"{bag}: {ood:.0%} of the samples lie outside the trained "
                            f"domain of {weights_path} (weights of another lattice or "
                            f"another trajectory?)")
-    if len(run.steps) < window:
-        raise OfflineError(f"{bag}: {len(run.steps)} samples, fewer than the window "
-                           f"({window})")
     return run
 
 
@@ -163,7 +195,11 @@ def default_from_healthy(bags, w, B, *, window: int, margin: float, skip, rule: 
             norms.append(nm)
             owners.append((len(runs) - 1, a))
     if not norms:
-        raise OfflineError("no healthy segment is as long as the window")
+        longest = max((b - a for r in runs for a, b in run_segments(r)), default=0)
+        raise OfflineError(f"no healthy run segment is as long as the norm-error window "
+                           f"({window} samples = {window * runs[0].ts:g} s; the longest has "
+                           f"{longest}): record longer healthy runs or give a shorter "
+                           f"--window-s")
     thr, rep = calibrate_default(norms, window=window, margin=margin, skip=skip)
     prof = Profile(DEFAULT_PROFILE, thr, rule=rule,
                    description=f"(1 + {margin:g}) x max healthy norm error over {len(runs)} "
@@ -242,29 +278,121 @@ class HeldOutCalibration:
     hours: float                   # hours of healthy data
     ood_level: float               # the out-of-domain level of the thresholds
     ood_lowest: float              # lowest persistent healthy activation mass
+    period: Period | None = None   # the input's period (None: --loop-length given)
+    sequential: list = dataclasses.field(default_factory=list)   # calibrated presets
+    skipped: list = dataclasses.field(default_factory=list)      # [(preset, why)]
+    coverage: list = dataclasses.field(default_factory=list)     # [(bag, in-domain share)]
+    coverage_warnings: list = dataclasses.field(default_factory=list)   # lines
+
+
+def coverage_of(run) -> float:
+    """Share of the run's samples in the learned domain (the estimator's in_domain:
+    trained-node activation mass >= its domain fraction of the training median)."""
+    return float(np.mean(run.in_domain)) if run.samples else 1.0
+
+
+def _minutes(samples: int, ts: float) -> str:
+    return f"{max(0.1, math.ceil(samples * ts / 6.0) / 10.0):g}"
+
+
+def skip_reason(name: str, exc: NotEnoughData, runs, ts: float, loop_length) -> str:
+    """One clause: why a preset could not be calibrated and what data would enable it."""
+    more = max(1, exc.needed - exc.got)
+    where = ""
+    if is_loop_preset(name):
+        where = (f" (in runs of at least two loops of {loop_length} samples: the first "
+                 f"loop of a run is its reference)")
+    return (f"{exc}; record {_minutes(more, ts)} more minutes of healthy data{where}")
+
+
+def no_repeat_reason(period: Period) -> str:
+    return (f"needs an input that repeats (loop residual): {period.reason}; record "
+            f"healthy runs of a repeating program at least two loops long, or give "
+            f"--loop-length / --loop-period-s")
+
+
+def coverage_warnings(runs, lowest: float, where: tuple, ood_samples: int, level: float,
+                      weights_path) -> list[str]:
+    """The lines calibrate prints when healthy data leave the learned domain."""
+    out = []
+    for r in runs:
+        c = coverage_of(r)
+        if c < COVERAGE_WARN:
+            out.append(f"warning: {r.bag}: only {c:.1%} of the samples lie in the learned "
+                       f"domain of {weights_path} (healthy data the model did not cover): "
+                       f"retrain with more coverage (train on runs that visit these states)")
+    i, k = where
+    if i >= 0 and level <= OOD_LEVEL_FLOOR:
+        r = runs[i]
+        out.append(f"warning: out_of_domain: {r.bag} held {lowest:.3g} of the training "
+                   f"activation mass for {ood_samples} samples from step "
+                   f"{int(r.steps[k])}: the model does not cover that healthy run, so the "
+                   f"level is floored at {OOD_LEVEL_FLOOR:g} and out_of_domain says little; "
+                   f"retrain with more coverage")
+    return out
 
 
 def calibrate_held_out(healthy_bags, fault_bags, w, B, *, weights_path, window: int,
                        margin: float, skip, default_rule: str, rule: str, rise_fraction,
-                       sequential, rate: float, loop_length: int, ood_samples: int,
-                       ood_factor: float, ood_events: str,
+                       sequential, rate: float, loop_length: int | None, ood_samples: int,
+                       ood_factor: float, ood_events: str, glr_window: int | None = None,
+                       glr_min_window: int | None = None, warmup: int | None = None,
+                       reference_delay: int | None = None, ood_clear: int | None = None,
                        note: Callable[[str], None] = _to_stderr) -> HeldOutCalibration:
     """The held-out protocol: every threshold from the healthy bags, plus one profile per
-    fault kind of ``fault_bags``; B is the (n, n) Eq. 6 gain."""
+    fault kind of ``fault_bags``; B is the (n, n) Eq. 6 gain.
+
+    ``sequential`` None: the presets follow from the input (:func:`auto_sequential`);
+    ``loop_length`` None: the period found in the healthy runs' inputs
+    (:func:`~..core.period.find_period`).  A preset that cannot be calibrated on these
+    runs is skipped (``skipped``: why, and what data would enable it), never an error.
+    The time constants in samples (None: the defaults, counted at the weights' ts)."""
+    ts = float(w.ts)
     dc = default_from_healthy(healthy_bags, w, B, window=window, margin=margin, skip=skip,
                               rule=default_rule, weights_path=weights_path, note=note)
     runs = dc.runs
+    period = None
+    if loop_length is None:
+        period = find_period([r.u[a:b] for r in runs for a, b in run_segments(r)],
+                             DEFAULT_INPUT_TOLERANCE)
+        loop_length = period.samples
+    names = auto_sequential(period) if sequential is None else list(sequential)
+    if glr_window is None:
+        glr_window = default_count(DEFAULT_GLR_WINDOW, ts, hi=MAX_GLR_WINDOW)
+    if glr_min_window is None:
+        # a shift must last two samples whatever the sample period (one-sample glitches)
+        glr_min_window = max(GLR_MIN_WINDOW, default_count(GLR_MIN_WINDOW, ts))
     groups = fault_trial_groups(fault_bags, w, B)
     faults = fault_profiles(groups, dc.threshold, window=window, rise_fraction=rise_fraction,
                             rule=rule)
     profiles = {DEFAULT_PROFILE: dc.profile, **{n: fr.profile for n, (_, fr) in faults.items()}}
-    for name in sequential:
-        profiles[name] = sequential_profile(name, runs, runs[0].ts, rate, loop_length)
+    done, skipped = [], []
+    for name in names:
+        if is_loop_preset(name) and loop_length is None:
+            skipped.append((name, no_repeat_reason(period)))
+            continue
+        try:
+            profiles[name] = sequential_profile(       # the bags' own Ts (stamps)
+                name, runs, runs[0].ts, rate, loop_length, glr_window, min_window=glr_min_window,
+                warmup=warmup,
+                reference_delay=reference_delay)
+        except NotEnoughData as exc:
+            skipped.append((name, skip_reason(name, exc, runs, ts, loop_length)))
+            continue
+        done.append(name)
+    clear = ood_clear
+    if clear is None:             # one loop in domain, or its default time without loops
+        clear = loop_length if loop_length is not None else \
+            default_count(DEFAULT_OUT_OF_DOMAIN_CLEAR, ts)
     level, lowest = ood_level([r.domain_mass for r in runs], ood_samples, ood_factor)
+    _, at_run, at_row = lowest_persistent_mass([r.domain_mass for r in runs], ood_samples)
     th = Thresholds(profiles=profiles, window=window, out_of_domain_samples=ood_samples,
-                    out_of_domain_clear_samples=loop_length, out_of_domain_level=level,
-                    out_of_domain_events=ood_events)
-    alarms, hours = measure_false_alarms(th, runs, sequential)
+                    out_of_domain_clear_samples=clear, out_of_domain_level=level,
+                    out_of_domain_events=ood_events, ts=ts)
+    alarms, hours = measure_false_alarms(th, runs, done)
+    cover = [(r.bag, coverage_of(r)) for r in runs]
+    warns = coverage_warnings(runs, lowest, (at_run, at_row), ood_samples, level,
+                              weights_path)
     th.provenance = {
         "tool": TOOL,
         "created_utc": provenance.now_utc(),
@@ -281,8 +409,14 @@ def calibrate_held_out(healthy_bags, fault_bags, w, B, *, weights_path, window: 
                                       lowest, "level": level},
         "default_calibration": dc.report.as_dict(),
         "fault_calibration": {n: fr.as_dict() for n, (_, fr) in faults.items()},
+        "input_period": period.as_dict() if period is not None else
+        {"samples": loop_length, "reason": "given (--loop-length)"},
+        "skipped_profiles": {n: why for n, why in skipped},
+        "in_domain_share": {os.path.basename(os.path.normpath(b)): round(c, 6)
+                            for b, c in cover},
     }
-    return HeldOutCalibration(th, dc, faults, alarms, hours, level, lowest)
+    return HeldOutCalibration(th, dc, faults, alarms, hours, level, lowest, period, done,
+                              skipped, cover, warns)
 
 
 # ------------------------------------------------------------------ paper protocol
@@ -315,7 +449,8 @@ def calibrate_paper_protocol(trial_bags, w, B, *, weights_path, window: int, ris
     profiles = {DEFAULT_PROFILE: Profile(DEFAULT_PROFILE, low, rule="any",
                                          description="paper protocol: lowest fault "
                                                      "threshold per axis"), **profiles}
-    th = Thresholds(profiles=profiles, window=window, out_of_domain_samples=ood_samples)
+    th = Thresholds(profiles=profiles, window=window, out_of_domain_samples=ood_samples,
+                    ts=float(w.ts))
     th.provenance = {
         "tool": TOOL, "protocol": "paper (hindsight: thresholds from the faulty trials)",
         "created_utc": provenance.now_utc(),
