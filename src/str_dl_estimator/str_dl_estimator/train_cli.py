@@ -16,8 +16,9 @@ weights What carry over), but the identifier state restarts at each bag's first 
 (xhat = x there, e = 0, and Eq. 4 skips that sample because it needs S(x[k-1]) of the
 same run), so the jump from the last sample of one bag to the first of the next is never
 learned.  The Eq. 5 window ``--window KA:KB`` (1-based, inclusive, as the paper's 481-600)
-refers to that concatenated index; the default is the last 120 samples of the training
-data (481:600 for one 600-sample bag).
+refers to that concatenated index; ``--window-s T`` averages the last T seconds instead
+(round(T / Ts) samples, never with ``--window``); the default is the last 14.4 s of the
+training data, 120 samples at Ts 0.12 s (481:600 for one 600-sample bag).
 
 Gaps.  A bag whose ``step`` numbers are not consecutive (a sample was lost) is refused,
 listing the gaps.  With ``--allow-gaps`` the bag is split into its gap-free segments and
@@ -59,6 +60,7 @@ from pathlib import Path
 
 import numpy as np
 from str_driver.fsutil import atomic_write
+from str_driver.timebase import samples_of
 from str_driver.topics import TOPIC_STATE
 
 from . import learning, modes
@@ -177,7 +179,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help='sample period, s (default: from the bags\' stamps)')
     g.add_argument('--window', type=_window, default=None, metavar='KA:KB',
                    help=f'Eq. 5 averaging range, 1-based inclusive over the concatenated '
-                        f'samples (default: the last {DEFAULT_WINDOW_LEN}, 481:600 for 600)')
+                        f'samples (default: the last 14.4 s, i.e. {DEFAULT_WINDOW_LEN} at Ts '
+                        f'0.12 s, 481:600 for 600)')
+    g.add_argument('--window-s', type=float, default=None, metavar='SECONDS',
+                   help='Eq. 5 averaging over the last SECONDS of the training data instead')
     g.add_argument('--iota', type=float, default=DEFAULT_IOTA,
                    help=f'trained-node threshold on the activation (default {DEFAULT_IOTA})')
     g = p.add_argument_group('behaviour')
@@ -318,12 +323,22 @@ def run(args, bar: Progress) -> dict:
     pos_in_bag = np.concatenate(pos_in_bag)
     K = X.shape[0]
 
+    if args.window is not None and args.window_s is not None:
+        raise TrainError('--window and --window-s: give one of them (samples or seconds), '
+                         'not both')
     if args.window is None:
-        if K < DEFAULT_WINDOW_LEN:
-            raise TrainError(f'the training data has {K} samples, fewer than the default '
-                             f'Eq. 5 window of the last {DEFAULT_WINDOW_LEN}; record more or '
-                             f'pass a shorter --window KA:KB')
-        window = (K - DEFAULT_WINDOW_LEN, K - 1)
+        try:
+            length = samples_of(None, args.window_s, ts, name='--window',
+                                seconds_name='--window-s', default_samples=DEFAULT_WINDOW_LEN)
+        except ValueError as exc:
+            raise TrainError(str(exc)) from None
+        what = (f'--window-s {args.window_s:g} s' if args.window_s is not None
+                else 'the default Eq. 5 window of the last 14.4 s')
+        if K < length:
+            raise TrainError(f'the training data has {K} samples, fewer than {what} '
+                             f'({length} samples at Ts {ts:g} s); record more or pass a '
+                             f'shorter --window-s or --window KA:KB')
+        window = (K - length, K - 1)
     else:
         ka1, kb1 = args.window
         if kb1 > K:

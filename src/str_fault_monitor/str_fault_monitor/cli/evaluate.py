@@ -31,6 +31,7 @@ from str_driver.segments import segments
 from ..core.calibration import PAPER_TABLE_I
 from ..core.thresholds import load_thresholds
 from ..offline import parallel
+from ..offline.calibrate import COVERAGE_WARN
 from ..offline.evaluation import BagEvaluation, fault_profile
 from ..offline.runs import (FAULT_LABELS, FAULT_NAMES, TABLE_I_ORDER, fault_name,
                            load_checked_weights)
@@ -229,6 +230,21 @@ def format_table(evals: list[BagEvaluation], thresholds, source: str = "") -> st
     return "\n".join(lines)
 
 
+def format_coverage(evals) -> str:
+    """One line: the share of each run in the learned domain (estimator in_domain)."""
+    return ("In the learned domain (share of samples with the estimator's in_domain; "
+            "faulty runs: before the onset / after): " +
+            ", ".join(f"{os.path.basename(os.path.normpath(e.bag))} "
+                      f"{e.healthy_in_domain_share:.1%}" + (
+                          f" / {_after_onset_share(e):.1%}" if e.faulty and
+                          e.onset_index is not None else "") for e in evals))
+
+
+def _after_onset_share(e) -> float:
+    tail = e.in_domain[e.onset_index:]
+    return float(tail.mean()) if tail.size else 1.0
+
+
 # ----------------------------------------------------------------------------- main
 def _body(argv) -> int:
     args = build_parser().parse_args(argv)
@@ -269,6 +285,13 @@ def _body(argv) -> int:
             sys.stderr.write(f"{PROG}: warning: {r.bag}: fault kind {r.fault_kind} is none of "
                              f"{', '.join(f'{k} ({n})' for k, n in FAULT_NAMES.items())}: "
                              f"its rows are labelled {r.fault}\n")
+        if r.healthy_in_domain_share < COVERAGE_WARN:
+            sys.stderr.write(f"{PROG}: warning: {r.bag}: only "
+                             f"{r.healthy_in_domain_share:.1%} of the "
+                             f"{'samples before the onset' if r.faulty else 'samples'} lie in "
+                             f"the learned domain of {args.weights}: the model did not cover "
+                             f"this run, so what the DL residuals say there means little; "
+                             f"retrain with more coverage\n")
         if len(segs) > 1:
             sys.stderr.write(f"{PROG}: note: {r.bag}: {len(segs)} run segments (breaks in the "
                              f"steps at {', '.join(str(int(r.steps[a])) for a, _ in segs[1:])});"
@@ -281,6 +304,8 @@ def _body(argv) -> int:
         print(format_table(evals, th, os.fspath(args.thresholds)))
         print()
         print(format_profiles(evals, th))
+        print()
+        print(format_coverage(evals))
         if any(e.faulty for e in evals):
             seq = th.sequential_names()
             fast = "fast" if "fast" in seq else (seq[0] if seq else None)

@@ -33,6 +33,7 @@ import sys
 
 from ..core.norm_error import DEFAULT_WINDOW, validate_window
 from ..core.thresholds import ThresholdsError, check_same_ts, load_thresholds
+from ..offline.calibrate import COVERAGE_WARN
 from ..offline.evaluation import evaluate_run
 from ..offline.plots import plot_estimation, plot_fault_figure, plot_norm_errors
 from ..offline.runs import OfflineError, fault_name, load_checked_weights, run_estimator
@@ -104,6 +105,15 @@ def _body(argv) -> int:
     warn_if_other_weights(PROG, th, args.weights, args.thresholds, w)
     B = parse_B(args.B)
     evals = [evaluate_run(run_estimator(b, w, B), th, window=window) for b in bags]
+    # stdout lists the figures written; the coverage of each run goes to stderr
+    for e in evals:
+        share = e.healthy_in_domain_share          # before the onset of a faulty run
+        low = share < COVERAGE_WARN
+        sys.stderr.write(f"{PROG}: {'warning: ' if low else ''}{e.bag}: {share:.1%} of the "
+                         f"{'samples before the onset' if e.faulty else 'samples'} in the "
+                         f"learned domain" + (
+                             " (the model did not cover this run: retrain with more "
+                             "coverage)" if low else "") + "\n")
     try:
         os.makedirs(args.outdir, exist_ok=True)
     except OSError as exc:

@@ -98,10 +98,10 @@ def run_inputs(run) -> RunInputs:
     return RunInputs.of(run.tip_error, **run.detector_inputs())
 
 
-def auto_sequential(period: Period) -> list[str]:
+def auto_sequential(repeats: bool) -> list[str]:
     """The presets ``--sequential auto`` calibrates: the loop profile where the input
     repeats, otherwise the one-step profile (it needs no repeat)."""
-    return list(AUTO_REPEATING if period.samples is not None else AUTO_FREE)
+    return list(AUTO_REPEATING if repeats else AUTO_FREE)
 
 
 def sequential_profile(name: str, runs, ts: float, rate: float, loop_length: int,
@@ -189,9 +189,10 @@ def default_from_healthy(bags, w, B, *, window: int, margin: float, skip, rule: 
                          ) -> DefaultCalibration:
     """The ``default`` profile from healthy bags (each checked by :func:`healthy_run`)."""
     runs, norms, owners = [], [], []          # owners[i] = (run index, first row) of norms[i]
+    notes: list[str] = []                     # said only when the calibration goes on
     for bag in bags:
         runs.append(healthy_run(bag, w, B, window, weights_path))
-        for a, nm in segment_norms(runs[-1], window, note):
+        for a, nm in segment_norms(runs[-1], window, notes.append):
             norms.append(nm)
             owners.append((len(runs) - 1, a))
     if not norms:
@@ -200,6 +201,8 @@ def default_from_healthy(bags, w, B, *, window: int, margin: float, skip, rule: 
                            f"({window} samples = {window * runs[0].ts:g} s; the longest has "
                            f"{longest}): record longer healthy runs or give a shorter "
                            f"--window-s")
+    for line in notes:
+        note(line)
     thr, rep = calibrate_default(norms, window=window, margin=margin, skip=skip)
     prof = Profile(DEFAULT_PROFILE, thr, rule=rule,
                    description=f"(1 + {margin:g}) x max healthy norm error over {len(runs)} "
@@ -356,7 +359,8 @@ def calibrate_held_out(healthy_bags, fault_bags, w, B, *, weights_path, window: 
         period = find_period([r.u[a:b] for r in runs for a, b in run_segments(r)],
                              DEFAULT_INPUT_TOLERANCE)
         loop_length = period.samples
-    names = auto_sequential(period) if sequential is None else list(sequential)
+    names = auto_sequential(loop_length is not None) if sequential is None \
+        else list(sequential)
     if glr_window is None:
         glr_window = default_count(DEFAULT_GLR_WINDOW, ts, hi=MAX_GLR_WINDOW)
     if glr_min_window is None:

@@ -116,6 +116,14 @@ class BagEvaluation(BagRun):
     def out_of_domain_fraction(self) -> float:
         return float(1.0 - self.in_domain.mean()) if self.samples else 0.0
 
+    @property
+    def healthy_in_domain_share(self) -> float:
+        """Share of the samples before the fault onset (all of a healthy run) in the
+        learned domain: what says whether the model covers the run (a fault may take the
+        arm out of it, which is no coverage gap)."""
+        k = self.samples if not self.faulty or self.onset_index is None else self.onset_index
+        return float(self.in_domain[:k].mean()) if k else 1.0
+
     def detected_events(self) -> list:
         return [e for e in self.events if e.code == DETECTED]
 
