@@ -270,6 +270,20 @@ def test_diagnostics_error_while_faulty(run, model):
     assert all(lvl == 2 and first.profile in f for lvl, _, f in during), during
 
 
+def test_diagnostics_say_the_share_in_the_learned_domain(run, model):
+    """/diagnostics carries in_domain_share = the share of the samples taken so far that
+    the estimator said in domain (what calibrate and evaluate print), over DDS."""
+    off, _, _ = _offline(*model, clear_samples=CLEAR_SAMPLES)
+    seen = [(int(v['samples']), v['in_domain_share'], int(v['out_of_domain_samples']))
+            for name, _, _, v in run.diag if name == MONITOR and int(v['samples']) > 0]
+    assert seen, run.diag
+    for n, share, ood in seen:
+        assert ood == int(np.count_nonzero(~off.in_domain[:n])), (n, ood)
+        assert share == f'{float(off.in_domain[:n].mean()):.4f}', (n, share)
+    # this faulty bag leaves the domain: the figure is not a constant 1
+    assert seen[-1][2] > 0 and float(seen[-1][1]) < 1.0, seen[-1]
+
+
 def test_latch_holds_until_reset(run, model):
     from str_msgs.msg import FaultEvent
 

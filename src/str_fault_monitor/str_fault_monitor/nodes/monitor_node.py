@@ -90,6 +90,7 @@ class MonitorNode(Node):
                                  warn_fraction=self.warn_fraction)
         self.last = None
         self.samples = 0
+        self.out_of_domain = 0           # accepted samples the estimator said out of domain
         self.rejected = 0
         self._rejected_period = 0
         self.events = 0
@@ -159,6 +160,8 @@ class MonitorNode(Node):
                               domain_mass=float(msg.domain_mass)
                               if np.isfinite(msg.domain_mass) else None)
         self.samples += 1
+        if not msg.in_domain:
+            self.out_of_domain += 1          # coverage: the estimator's in_domain flag
         self.last = out
         self._last_stamp = msg.header.stamp
         nm = NormError()
@@ -319,6 +322,10 @@ class MonitorNode(Node):
         sw = self.state_watch
         publish_status(self, self.pub_diag, TASK_MONITOR, self.hardware_id, level, text, (
             ('samples', self.samples), ('active_faults', ','.join(faults) or 'none'),
+            # the share of this run in the learned domain, as calibrate and evaluate say it
+            ('in_domain_share', f'{1.0 - self.out_of_domain / self.samples:.4f}'
+             if self.samples else ''),
+            ('out_of_domain_samples', self.out_of_domain),
             ('norm_error_mm', ' '.join(f'{v * 1e3:.3f}' for v in norm)),
             ('threshold_mm', ' '.join(f'{v * 1e3:.3f}' for v in thr)),
             ('gaps', self.watch.gaps), ('lost', self.watch.lost), ('rejected', self.rejected),
