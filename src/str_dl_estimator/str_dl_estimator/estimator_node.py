@@ -118,6 +118,7 @@ class EstimatorNode(Node):
         self.estimate_hook = None
 
         self.pub = self.create_publisher(StateEstimate, TOPIC_ESTIMATE, QOS_STREAM)
+        self._msg = StateEstimate()
         self.pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS,
                                               QOS_DIAGNOSTICS)
         self.create_subscription(TrunkState, TOPIC_STATE, self.on_state, QOS_STREAM)
@@ -125,7 +126,7 @@ class EstimatorNode(Node):
         self.watch = InputWatch(self.ts, stale_periods, grace, time.monotonic())
         steady = steady_clock()
         # the fleet host replaces these two by one shared timer (fleet.SharedTimers)
-        self.check_timer = self.create_timer(min(0.05, self.watch.limit / 10),
+        self.check_timer = self.create_timer(self.watch.check_period,
                                              self.check_input, clock=steady)
         self.diag_timer = self.create_timer(1.0, self.publish_diagnostics, clock=steady)
         p = self.w.provenance
@@ -185,7 +186,9 @@ class EstimatorNode(Node):
         self._t_max = max(self._t_max, dt)
         self._t_max_period = max(self._t_max_period, dt)
 
-        m = StateEstimate()
+        # one message, refilled per sample (publish serialises it at once; an in-process
+        # estimate_hook reads it before the next sample)
+        m = self._msg
         m.header = msg.header
         m.step = msg.step
         m.estimate = out.estimate            # float64[5] fields: numpy copies, same values

@@ -39,6 +39,10 @@ class StaleChange:
     last_step: int | None  # last step received before the silence (None: never any)
 
 
+CHECK_PERIOD_MAX = 0.05   # s: the stale event is out within limit + this
+CHECK_PERIOD_MIN = 0.025  # s
+
+
 class InputWatch:
     """Is one input late? ``period`` and ``grace`` in s, ``now`` from a monotonic clock."""
 
@@ -60,6 +64,14 @@ class InputWatch:
         self.stale = False
         self.samples = self.gaps = self.lost = self.new_runs = self.stale_events = 0
         self._period_gaps = self._period_lost = 0
+
+    @property
+    def check_period(self) -> float:
+        """s: how often a node's timer polls this watch: a tenth of the limit, within
+        [CHECK_PERIOD_MIN, CHECK_PERIOD_MAX].  The floor bounds the wake-ups a fast input
+        costs (each wake of an rclpy executor costs about what a sample does): at 100 Hz
+        the limit is 0.07 s, and a tenth of it would wake the node 143 times a second."""
+        return min(CHECK_PERIOD_MAX, max(self.limit / 10.0, CHECK_PERIOD_MIN))
 
     # ------------------------------------------------------------------ queries
     def silent_for(self, now: float) -> float:

@@ -4,6 +4,10 @@
           [--namespaces /a,/b,...] [--params-file graph.yaml] [--pipeline direct|dds]
           [--processes K] [--executor events|single] [--ros-args ...]
 
+``--namespaces /`` runs one robot in the root namespace: the topics of the separate
+``estimator`` and ``monitor`` executables, in one process (what keeps a 100 Hz robot
+within a quarter of a core, ``bench/bench_keepup.py``).
+
 Robot i gets the namespace ``/<prefix><i>`` (``robot_00``, ``robot_01``, ...; or the
 names given by ``--namespaces``); in it run one :class:`str_dl_estimator.estimator_node.
 EstimatorNode` and one :class:`.monitor_node.MonitorNode` -- the same classes as the
@@ -55,7 +59,11 @@ MAX_PROCESSES = 16
 
 
 def robot_namespaces(robots: int, prefix: str = "robot_", names: str | None = None):
-    """['/robot_00', ...] (zero-padded to the width of robots - 1) or the given names."""
+    """['/robot_00', ...] (zero-padded to the width of robots - 1) or the given names;
+    ``/`` alone is the root namespace: one robot on the plain topics (str/state, ...), the
+    graph of the separate executables in one process."""
+    if names is not None and names.strip() == "/":
+        return ["/"]
     if names:
         out = ["/" + n.strip().strip("/") for n in names.split(",") if n.strip().strip("/")]
         if len(set(out)) != len(out):
@@ -233,6 +241,11 @@ def main(argv=None) -> int:
     except ValueError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
+    if namespaces == ["/"] and args.processes != 1:
+        print(f"{PROG}: error: --namespaces / is one robot in the root namespace: it runs "
+              f"in one process (--processes 1), got --processes {args.processes}",
+              file=sys.stderr)
+        return 2
     if not 1 <= args.processes <= MAX_PROCESSES:
         print(f"{PROG}: error: --processes must be in 1..{MAX_PROCESSES}, got "
               f"{args.processes}", file=sys.stderr)
@@ -271,13 +284,14 @@ def main(argv=None) -> int:
         executor = SingleThreadedExecutor()
     try:
         for ns in namespaces:
-            hw = Parameter("hardware_id", value=ns.strip("/"))
+            # the root namespace keeps the nodes' own hardware_id (as the executables do)
+            hw = [] if ns == "/" else [Parameter("hardware_id", value=ns.strip("/"))]
             direct = args.pipeline == "direct"
             est = EstimatorNode(namespace=ns, parameter_overrides=[
-                Parameter("weights", value=args.weights), hw])
+                Parameter("weights", value=args.weights), *hw])
             nodes.append(est)
             mon = MonitorNode(direct=direct, namespace=ns, parameter_overrides=[
-                Parameter("thresholds", value=args.thresholds), hw])
+                Parameter("thresholds", value=args.thresholds), *hw])
             nodes.append(mon)
             if direct:
                 est.state_hook, est.estimate_hook = mon.state_arrived, mon.on_estimate

@@ -108,6 +108,14 @@ class MonitorNode(Node):
         self._stat_thresholds = [1.0 if not self.th.profiles[n].scalar
                                  else float(self.th.profiles[n].threshold)
                                  for n in self._stat_names]
+        self._stat_profiles = [(n, self.th.profiles[n]) for n in self._stat_names]
+        self._nm = NormError()
+        self._nm.threshold = self._norm_threshold
+        self._nm.profile = self.norm_profile
+        self._st = ProfileStatistics()
+        self._st.profile = self._stat_names
+        self._st.kind = self._stat_kinds
+        self._st.threshold = self._stat_thresholds
         self.pub_fault = self.create_publisher(FaultEvent, TOPIC_FAULT, QOS_FAULT)
         self.pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS,
                                               QOS_DIAGNOSTICS)
@@ -117,7 +125,7 @@ class MonitorNode(Node):
         self.create_service(Trigger, SRV_RESET, self.on_reset)
         steady = steady_clock()          # keeps running under use_sim_time when /clock stops
         # the fleet host replaces these two by one shared timer (fleet.SharedTimers)
-        self.check_timer = self.create_timer(min(0.05, self.watch.limit / 10),
+        self.check_timer = self.create_timer(self.watch.check_period,
                                              self.check_input, clock=steady)
         self.diag_timer = self.create_timer(1.0, self.publish_diagnostics, clock=steady)
         self.get_logger().info(f'thresholds {path}: profiles {", ".join(self.th.names())}, '
@@ -164,23 +172,20 @@ class MonitorNode(Node):
             self.out_of_domain += 1          # coverage: the estimator's in_domain flag
         self.last = out
         self._last_stamp = msg.header.stamp
-        nm = NormError()
+        # one message of each kind, refilled per sample: publish serialises at once, and
+        # the constant fields (threshold, profile names, kinds) are set once
+        nm = self._nm
         nm.header = msg.header
         nm.step = msg.step
         nm.norm_error = out.norm_error              # float64[3]: a numpy copy
-        nm.threshold = self._norm_threshold
-        nm.exceeded = [bool(v) for v in out.exceeded[self.norm_profile]]
-        nm.profile = self.norm_profile
+        nm.exceeded = out.exceeded[self.norm_profile].tolist()
         self.pub_norm.publish(nm)
-        st = ProfileStatistics()
+        st = self._st
         st.header = msg.header
         st.step = msg.step
-        st.profile = self._stat_names
-        st.kind = self._stat_kinds
-        profs = self.th.profiles
-        st.statistic = [profs[n].score(out.statistics.get(n)) if not profs[n].scalar
-                        else float(out.statistics.get(n) or 0.0) for n in self._stat_names]
-        st.threshold = self._stat_thresholds
+        stats = out.statistics
+        st.statistic = [p.score(stats.get(n)) if not p.scalar else float(stats.get(n) or 0.0)
+                        for n, p in self._stat_profiles]
         st.active = [n not in out.inactive for n in self._stat_names]
         st.fault = [self.det.in_fault(n) for n in self._stat_names]
         self.pub_stats.publish(st)

@@ -1,0 +1,122 @@
+"""Time constants in samples or seconds (str_driver.timebase) and where the specs use it:
+the thresholds file's *_s keys, its ts, and the specs in core/."""
+
+import pytest
+
+from str_driver.timebase import default_count, samples_of
+from str_fault_monitor.core.residuals import ResidualSpec
+from str_fault_monitor.core.statistics import StatisticSpec
+from str_fault_monitor.core.thresholds import (ThresholdsError, thresholds_from_dict,
+                                               thresholds_to_dict)
+
+
+def test_samples_or_seconds_never_both():
+    kw = dict(name="window", seconds_name="window_s")
+    assert samples_of(None, 14.4, 0.12, **kw) == 120
+    assert samples_of(None, 14.4, 0.01, **kw) == 1440
+    assert samples_of(None, 14.4, 0.25, **kw) == 58            # round(57.6)
+    assert samples_of(7, None, 0.12, **kw) == 7               # samples pass through
+    with pytest.raises(ValueError, match="window and window_s: give one of them"):
+        samples_of(120, 14.4, 0.12, **kw)
+    with pytest.raises(ValueError, match="window_s is in seconds but the sample period ts "
+                                         "is not known"):
+        samples_of(None, 14.4, None, **kw)
+    with pytest.raises(ValueError, match=r"window_s = 0.001 s at ts 0.12 s is 0 sample"):
+        samples_of(None, 0.001, 0.12, **kw)
+    with pytest.raises(ValueError, match="finite number of seconds"):
+        samples_of(None, float("nan"), 0.12, **kw)
+
+
+def test_defaults_are_the_shipped_seconds():
+    """Neither given: the shipped count at 0.12 s, the same seconds at another ts, the
+    count itself when ts is unknown (files written before ts was recorded)."""
+    assert default_count(120, 0.12) == 120 and default_count(120, None) == 120
+    assert default_count(10, 0.01) == 120 and default_count(10, 0.25) == 5
+    assert default_count(10, 0.01, hi=50) == 50 and default_count(1, 1.0) == 1
+    assert ResidualSpec("loop").warmup == 20
+    assert ResidualSpec("loop", ts=0.01).warmup == 240
+    assert ResidualSpec("loop", ts=0.01).reference_delay == 120
+    assert StatisticSpec("glr", ts=0.25).window == 58
+
+
+def test_specs_hold_samples_only():
+    a = ResidualSpec("loop", "tip", loop_period_s=14.4, warmup_s=2.4, reference_delay_s=1.2,
+                     ts=0.12)
+    assert a == ResidualSpec("loop", "tip", 120, warmup=20, reference_delay=10)
+    assert a.as_dict()["loop_length"] == 120 and "ts" not in a.as_dict()
+    assert StatisticSpec("glr", window_s=1.2, min_window_s=0.24, ts=0.12) == \
+        StatisticSpec("glr", window=10, min_window=2)
+    with pytest.raises(ValueError, match="residual.warmup and residual.warmup_s"):
+        ResidualSpec("loop", warmup=20, warmup_s=2.4, ts=0.12)
+    with pytest.raises(ValueError, match="residual.loop_period_s only applies to kind loop"):
+        ResidualSpec("one_step", loop_period_s=14.4, ts=0.12)
+
+
+def _file(**top):
+    d = {"format_version": 2, "window": 120,
+         "out_of_domain": {"samples": 5, "clear_samples": 120, "level": 0.3,
+                           "events": "warning"},
+         "profiles": {"default": {"threshold": [0.002, 0.003, 0.001]},
+                      "fast": {"residual": {"kind": "loop", "base": "one_step",
+                                            "loop_length": 120, "warmup": 20,
+                                            "reference_delay": 10},
+                               "statistic": {"kind": "glr", "window": 10, "min_window": 2},
+                               "threshold": 18.7, "clear_samples": 120}}}
+    d.update(top)
+    return d
+
+
+def _seconds_file(**top):
+    d = _file(**top)
+    d.pop("window")
+    d["window_s"] = 14.4
+    d["out_of_domain"] = {"persist_s": 0.6, "clear_s": 14.4, "level": 0.3,
+                          "events": "warning"}
+    d["profiles"]["fast"] = {
+        "residual": {"kind": "loop", "base": "one_step", "loop_period_s": 14.4,
+                     "warmup_s": 2.4, "reference_delay_s": 1.2},
+        "statistic": {"kind": "glr", "window_s": 1.2, "min_window_s": 0.24},
+        "threshold": 18.7, "clear_s": 14.4}
+    return d
+
+
+def test_a_file_in_seconds_is_the_file_in_samples():
+    samples = thresholds_from_dict(_file(ts=0.12))
+    seconds = thresholds_from_dict(_seconds_file(ts=0.12))
+    assert thresholds_to_dict(samples) == thresholds_to_dict(seconds)
+    assert thresholds_to_dict(seconds)["ts"] == 0.12
+    # without ts in the file, the data's ts (the weights') counts the seconds
+    given = thresholds_to_dict(thresholds_from_dict(_seconds_file(), ts=0.12))
+    assert given == {k: v for k, v in thresholds_to_dict(samples).items() if k != "ts"}
+    at_100hz = thresholds_from_dict(_seconds_file(), ts=0.01)
+    assert at_100hz.window == 1440 and at_100hz.out_of_domain_samples == 60
+    assert at_100hz.profiles["fast"].residual.loop_length == 1440
+    assert at_100hz.profiles["fast"].statistic.window == 120
+    assert at_100hz.profiles["fast"].clear_samples == 1440
+
+
+@pytest.mark.parametrize("edit, says", [
+    (lambda d: d.update(window_s=14.4), "window and window_s: give one of them"),
+    (lambda d: d["profiles"]["fast"]["residual"].update(warmup_s=2.4),
+     "profiles.fast.residual: warmup and warmup_s: give one of them"),
+    (lambda d: d["profiles"]["fast"].update(clear_s=14.4),
+     "profiles.fast.clear_samples and profiles.fast.clear_s: give one of them"),
+    (lambda d: d["out_of_domain"].update(persist_s=0.6),
+     "out_of_domain.samples and out_of_domain.persist_s: give one of them"),
+    (lambda d: d.update(ts=-1), "ts must be a positive finite sample period"),
+])
+def test_bad_time_constants_in_a_file_are_one_line(edit, says):
+    d = _file(ts=0.12)
+    edit(d)
+    with pytest.raises(ThresholdsError, match=says.replace("(", r"\(")) as e:
+        thresholds_from_dict(d, source="th.yaml")
+    assert str(e.value).startswith("th.yaml: ") and "\n" not in str(e.value)
+
+
+def test_seconds_without_any_ts_and_a_ts_mismatch():
+    with pytest.raises(ThresholdsError, match="window_s is in seconds but the sample period"):
+        thresholds_from_dict(_seconds_file())
+    with pytest.raises(ThresholdsError, match="ts: calibrated at a sample period of 0.12 s "
+                                              "but the weights' ts is 0.01 s"):
+        thresholds_from_dict(_file(ts=0.12), ts=0.01)
+    assert thresholds_from_dict(_file(), ts=0.01).ts is None    # a file without ts: as is
