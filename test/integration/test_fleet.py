@@ -261,3 +261,47 @@ def test_fleet_processes_split_the_robots(launch, ros_node, model, tmp_path):
     assert bad.wait(30) == 2
     assert bad.output().strip().splitlines()[-1] == \
         'fleet: error: --processes must be in 1..16, got 0'
+
+
+def test_root_namespace_is_the_plain_graph_in_one_process(launch, ros_node, model, tmp_path):
+    """`fleet --namespaces /`: one robot on the plain topics (str/state in, str/norm_error
+    and str/fault out), the fault at the offline step, in one process; --processes > 1
+    with it is one line."""
+    from str_driver.rosutil import QOS_FAULT, QOS_STREAM
+    from str_msgs.msg import FaultEvent, NormError, TrunkState
+
+    weights, thresholds = model
+    bad = launch('str_fault_monitor', 'fleet', '--namespaces', '/', '--processes', '2',
+                 '--weights', str(weights), '--thresholds', str(thresholds))
+    assert bad.wait(30) == 2
+    assert bad.output().strip().splitlines()[-1].startswith(
+        'fleet: error: --namespaces / is one robot in the root namespace')
+    params = tmp_path / 'fleet.yaml'
+    params.write_text('/**:\n  ros__parameters:\n    startup_grace: 3600.0\n'
+                      '    stale_periods: 100000\n')
+    host = launch('str_fault_monitor', 'fleet', '--namespaces', '/', '--weights',
+                  str(weights), '--thresholds', str(thresholds), '--params-file', str(params))
+    s = _states(BAGS / 'motor_trial1')
+    pub = ros_node.create_publisher(TrunkState, '/str/state', QOS_STREAM)
+    events, norms = [], []
+    ros_node.create_subscription(FaultEvent, '/str/fault', events.append, QOS_FAULT)
+    sub = ros_node.create_subscription(NormError, '/str/norm_error',
+                                       lambda m: norms.append(m.step), QOS_STREAM)
+    assert spin_until(ros_node, lambda: pub.get_subscription_count() >= 1 and
+                      sub.get_publisher_count() >= 1, 60, [host]), host.output()[-2000:]
+    ex = ros_node.executor_for_test
+    for k in range(STEPS):
+        m = TrunkState()
+        m.header.stamp.sec, m.header.stamp.nanosec = divmod(int(round(s.stamp[k] * 1e9)),
+                                                            1_000_000_000)
+        m.step = int(s.step[k])
+        m.u1, m.u2 = float(s.X[k, 0]), float(s.X[k, 1])
+        m.tip.x, m.tip.y, m.tip.z = (float(v) for v in s.X[k, 2:5])
+        pub.publish(m)
+        ex.spin_once(timeout_sec=0.002)
+    assert spin_until(ros_node, lambda: len(norms) >= STEPS, 120, [host]), len(norms)
+    spin_until(ros_node, lambda: False, 1.0)
+    assert norms == list(range(STEPS))
+    ref = offline_detection(weights, thresholds, BAGS / 'motor_trial1')
+    got = [e for e in events if e.kind == 1]
+    assert got and (got[0].step, got[0].profile) == (ref.step, ref.profile), host.output()
