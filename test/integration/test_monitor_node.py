@@ -339,6 +339,9 @@ def test_bad_parameters_exit_2_with_one_clear_line(launch, model, tmp_path):
     corrupt = tmp_path / 'corrupt.yaml'
     corrupt.write_text('format_version: 1\nwindow: 120\nprofiles:\n  default:\n'
                        '    threshold: [0.001, 0.002]\n')
+    other_ts = tmp_path / 'other_ts.yaml'
+    other_ts.write_text('format_version: 2\nts: 0.25\nwindow: 120\nprofiles:\n  default:\n'
+                        '    threshold: [0.001, 0.002, 0.003]\n')
     cases = [
         (launch('str_fault_monitor', 'monitor', name='no_thresholds'), ['thresholds']),
         (launch('str_fault_monitor', 'monitor', params={'thresholds': str(missing)}),
@@ -348,6 +351,10 @@ def test_bad_parameters_exit_2_with_one_clear_line(launch, model, tmp_path):
         (launch('str_fault_monitor', 'monitor', name='clear0',
                 params={'thresholds': str(thresholds), 'clear_samples': 0}),
          ['clear_samples', 'out of range']),
+        # calibrated at another sample period than this graph's (sample_period 0.12 s)
+        (launch('str_fault_monitor', 'monitor', name='other_ts',
+                params={'thresholds': str(other_ts)}),
+         [str(other_ts), 'calibrated at a sample period of 0.25 s', '0.12 s']),
     ]
     problems = []
     for p, words in cases:
