@@ -32,7 +32,8 @@ import re
 import sys
 
 from ..core.norm_error import DEFAULT_WINDOW, validate_window
-from ..core.thresholds import load_thresholds
+from ..core.thresholds import ThresholdsError, check_same_ts, load_thresholds
+from ..offline.calibrate import COVERAGE_WARN
 from ..offline.evaluation import evaluate_run
 from ..offline.plots import plot_estimation, plot_fault_figure, plot_norm_errors
 from ..offline.runs import OfflineError, fault_name, load_checked_weights, run_estimator
@@ -96,9 +97,23 @@ def _body(argv) -> int:
     window = th.window if th is not None else validate_window(
         DEFAULT_WINDOW if args.window is None else args.window)
     w = load_checked_weights(args.weights)
+    if th is not None:
+        try:
+            check_same_ts(th.ts, float(w.ts))
+        except ThresholdsError as exc:
+            raise ThresholdsError(f"{args.thresholds}: {exc}") from None
     warn_if_other_weights(PROG, th, args.weights, args.thresholds, w)
     B = parse_B(args.B)
     evals = [evaluate_run(run_estimator(b, w, B), th, window=window) for b in bags]
+    # stdout lists the figures written; the coverage of each run goes to stderr
+    for e in evals:
+        share = e.healthy_in_domain_share          # before the onset of a faulty run
+        low = share < COVERAGE_WARN
+        sys.stderr.write(f"{PROG}: {'warning: ' if low else ''}{e.bag}: {share:.1%} of the "
+                         f"{'samples before the onset' if e.faulty else 'samples'} in the "
+                         f"learned domain" + (
+                             " (the model did not cover this run: retrain with more "
+                             "coverage)" if low else "") + "\n")
     try:
         os.makedirs(args.outdir, exist_ok=True)
     except OSError as exc:

@@ -46,7 +46,7 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from std_srvs.srv import Trigger
 from str_driver.limits import TIP_BOUND_M, state_problem
-from str_driver.liveness import InputWatch, StaleChange
+from str_driver.liveness import InputWatch, StaleChange, check_period_of
 from str_driver.managed import ACTIVE, PAUSED_TEXT, ManagedNode, one_line
 from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_FAULT, QOS_LIVENESS, QOS_STREAM,
                                 TASK_MONITOR, ParameterError, declare, declare_hardware_id,
@@ -103,6 +103,7 @@ class MonitorNode(ManagedNode):
         self.thresholds_sha = ''
         self.last = None
         self.samples = 0
+        self.out_of_domain = 0               # accepted samples the estimator said out of domain
         self.rejected = 0
         self._rejected_period = 0
         self.paused_samples = 0              # estimates dropped while inactive
@@ -120,7 +121,7 @@ class MonitorNode(ManagedNode):
         steady = steady_clock()          # keeps running under use_sim_time when /clock stops
         # the fleet host replaces these two by one shared timer (fleet.SharedTimers)
         limit = self._stale_periods * self.ts
-        self.check_timer = self.create_timer(min(0.05, limit / 10), self.check_input,
+        self.check_timer = self.create_timer(check_period_of(limit), self.check_input,
                                              clock=steady)
         self.diag_timer = self.create_timer(1.0, self.publish_diagnostics, clock=steady)
 
@@ -134,7 +135,9 @@ class MonitorNode(ManagedNode):
         if not os.path.isfile(path):
             raise ParameterError(f'thresholds file {path} does not exist')
         sha = sha256_path(path)[:16]
-        th = load_thresholds(path)  # ThresholdsError (a ValueError) names the field
+        # ThresholdsError (a ValueError) names the field; a file calibrated at another
+        # sample period than this graph's is refused
+        th = load_thresholds(path, ts=self.ts)
         if self.norm_profile not in th.profiles:
             raise ParameterError(f'norm_error_profile {self.norm_profile!r} is not in {path} '
                                  f'(profiles: {", ".join(th.names())})')
@@ -155,6 +158,15 @@ class MonitorNode(ManagedNode):
         self._stat_thresholds = [1.0 if not th.profiles[n].scalar
                                  else float(th.profiles[n].threshold)
                                  for n in self._stat_names]
+        self._stat_profiles = [(n, th.profiles[n]) for n in self._stat_names]
+        # str/norm_error and str/statistics filled in place for every sample
+        self._nm = NormError()
+        self._nm.threshold = self._norm_threshold
+        self._nm.profile = self.norm_profile
+        self._st = ProfileStatistics()
+        self._st.profile = self._stat_names
+        self._st.kind = self._stat_kinds
+        self._st.threshold = self._stat_thresholds
 
     def configure_node(self):
         path = self.thresholds_param
@@ -285,25 +297,24 @@ class MonitorNode(ManagedNode):
                               domain_mass=float(msg.domain_mass)
                               if np.isfinite(msg.domain_mass) else None)
         self.samples += 1
+        if not msg.in_domain:
+            self.out_of_domain += 1          # coverage: the estimator's in_domain flag
         self.last = out
         self._last_stamp = msg.header.stamp
-        nm = NormError()
+        # one message of each kind, refilled per sample: publish serialises at once, and
+        # the constant fields (threshold, profile names, kinds) are set once
+        nm = self._nm
         nm.header = msg.header
         nm.step = msg.step
         nm.norm_error = out.norm_error              # float64[3]: a numpy copy
-        nm.threshold = self._norm_threshold
-        nm.exceeded = [bool(v) for v in out.exceeded[self.norm_profile]]
-        nm.profile = self.norm_profile
+        nm.exceeded = out.exceeded[self.norm_profile].tolist()
         self.pub_norm.publish(nm)
-        st = ProfileStatistics()
+        st = self._st
         st.header = msg.header
         st.step = msg.step
-        st.profile = self._stat_names
-        st.kind = self._stat_kinds
-        profs = self.th.profiles
-        st.statistic = [profs[n].score(out.statistics.get(n)) if not profs[n].scalar
-                        else float(out.statistics.get(n) or 0.0) for n in self._stat_names]
-        st.threshold = self._stat_thresholds
+        stats = out.statistics
+        st.statistic = [p.score(stats.get(n)) if not p.scalar else float(stats.get(n) or 0.0)
+                        for n, p in self._stat_profiles]
         st.active = [n not in out.inactive for n in self._stat_names]
         st.fault = [self.det.in_fault(n) for n in self._stat_names]
         self.pub_stats.publish(st)
@@ -482,6 +493,10 @@ class MonitorNode(ManagedNode):
         publish_status(self, self.pub_diag, TASK_MONITOR, self.hardware_id, level, text, (
             ('lifecycle_state', self.lifecycle_state), ('samples', self.samples),
             ('active_faults', ','.join(faults) or 'none'),
+            # the share of this run in the learned domain, as calibrate and evaluate say it
+            ('in_domain_share', f'{1.0 - self.out_of_domain / self.samples:.4f}'
+             if self.samples else ''),
+            ('out_of_domain_samples', self.out_of_domain),
             ('norm_error_mm', ' '.join(f'{v * 1e3:.3f}' for v in norm)),
             ('threshold_mm', ' '.join(f'{v * 1e3:.3f}' for v in thr)),
             ('gaps', self.watch.gaps), ('lost', self.watch.lost), ('rejected', self.rejected),
