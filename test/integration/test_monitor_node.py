@@ -270,6 +270,20 @@ def test_diagnostics_error_while_faulty(run, model):
     assert all(lvl == 2 and first.profile in f for lvl, _, f in during), during
 
 
+def test_diagnostics_say_the_share_in_the_learned_domain(run, model):
+    """/diagnostics carries in_domain_share = the share of the samples taken so far that
+    the estimator said in domain (what calibrate and evaluate print), over DDS."""
+    off, _, _ = _offline(*model, clear_samples=CLEAR_SAMPLES)
+    seen = [(int(v['samples']), v['in_domain_share'], int(v['out_of_domain_samples']))
+            for name, _, _, v in run.diag if name == MONITOR and int(v['samples']) > 0]
+    assert seen, run.diag
+    for n, share, ood in seen:
+        assert ood == int(np.count_nonzero(~off.in_domain[:n])), (n, ood)
+        assert share == f'{float(off.in_domain[:n].mean()):.4f}', (n, share)
+    # this faulty bag leaves the domain: the figure is not a constant 1
+    assert seen[-1][2] > 0 and float(seen[-1][1]) < 1.0, seen[-1]
+
+
 def test_latch_holds_until_reset(run, model):
     from str_msgs.msg import FaultEvent
 
@@ -325,6 +339,9 @@ def test_bad_parameters_exit_2_with_one_clear_line(launch, model, tmp_path):
     corrupt = tmp_path / 'corrupt.yaml'
     corrupt.write_text('format_version: 1\nwindow: 120\nprofiles:\n  default:\n'
                        '    threshold: [0.001, 0.002]\n')
+    other_ts = tmp_path / 'other_ts.yaml'
+    other_ts.write_text('format_version: 2\nts: 0.25\nwindow: 120\nprofiles:\n  default:\n'
+                        '    threshold: [0.001, 0.002, 0.003]\n')
     cases = [
         (launch('str_fault_monitor', 'monitor', name='no_thresholds'), ['thresholds']),
         (launch('str_fault_monitor', 'monitor', params={'thresholds': str(missing)}),
@@ -334,6 +351,10 @@ def test_bad_parameters_exit_2_with_one_clear_line(launch, model, tmp_path):
         (launch('str_fault_monitor', 'monitor', name='clear0',
                 params={'thresholds': str(thresholds), 'clear_samples': 0}),
          ['clear_samples', 'out of range']),
+        # calibrated at another sample period than this graph's (sample_period 0.12 s)
+        (launch('str_fault_monitor', 'monitor', name='other_ts',
+                params={'thresholds': str(other_ts)}),
+         [str(other_ts), 'calibrated at a sample period of 0.25 s', '0.12 s']),
     ]
     problems = []
     for p, words in cases:

@@ -63,7 +63,7 @@ import time
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from str_driver.limits import state_problem
-from str_driver.liveness import InputWatch
+from str_driver.liveness import InputWatch, check_period_of
 from str_driver.managed import ACTIVE, PAUSED_TEXT, ManagedNode
 from str_driver.segments import break_kind
 from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_STREAM, TASK_ESTIMATOR, ParameterError,
@@ -152,8 +152,9 @@ class EstimatorNode(ManagedNode):
         self._reset_counters()
         if self.check_timer is not None:     # Ts of these weights sets the check period
             limit = self._stale_periods * self.ts
-            self.check_timer.timer_period_ns = int(min(0.05, limit / 10) * 1e9)
+            self.check_timer.timer_period_ns = int(check_period_of(limit) * 1e9)
         self.pub = self.create_publisher(StateEstimate, TOPIC_ESTIMATE, QOS_STREAM)
+        self._msg = StateEstimate()          # filled in place for every sample
         self.sub = self.create_subscription(TrunkState, TOPIC_STATE, self.on_state,
                                             QOS_STREAM)
         p = self.w.provenance
@@ -235,7 +236,9 @@ class EstimatorNode(ManagedNode):
         self._t_max = max(self._t_max, dt)
         self._t_max_period = max(self._t_max_period, dt)
 
-        m = StateEstimate()
+        # one message, refilled per sample (publish serialises it at once; an in-process
+        # estimate_hook reads it before the next sample)
+        m = self._msg
         m.header = msg.header
         m.step = msg.step
         m.estimate = out.estimate            # float64[5] fields: numpy copies, same values
