@@ -7,11 +7,14 @@ processes and listen with an in-test rclpy node, all on loopback.
 
 from __future__ import annotations
 
+import atexit
 import os
 import pathlib
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 
 import pytest
@@ -26,6 +29,10 @@ if 'STR_TEST_DOMAIN_ID' in os.environ:
 else:
     # 80..99: inside 0..101, where Fast DDS ports stay below Linux's ephemeral range
     os.environ['ROS_DOMAIN_ID'] = str(80 + os.getpid() % 20)
+# ROS_HOME of this session: the nodes' defaults under it (the fault manager's database and
+# black box started by bringup, the ROS logs) never touch the user's ~/.ros.
+os.environ['ROS_HOME'] = tempfile.mkdtemp(prefix='str_test_ros_home_')
+atexit.register(shutil.rmtree, os.environ['ROS_HOME'], ignore_errors=True)
 
 
 def executable(pkg: str, exe: str) -> pathlib.Path:

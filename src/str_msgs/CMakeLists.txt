@@ -14,8 +14,10 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/FaultInjection.msg"
   "msg/ProfileStatistics.msg"
   "msg/FaultIsolation.msg"
+  "msg/FaultRecord.msg"
   "msg/NodeEvent.msg"
   "srv/InjectFault.srv"
+  "srv/AcknowledgeFault.srv"
   "srv/ReloadThresholds.srv"
   DEPENDENCIES std_msgs geometry_msgs
 )

@@ -97,7 +97,8 @@ def _bringup_graph(cli: list[str]):
     for name, pkg, exe in bringup.graph_nodes(record=bool(args.record),
                                               no_driver=args.no_driver,
                                               isolator=bool(args.isolator),
-                                              live_view=args.live_view):
+                                              live_view=args.live_view,
+                                              fault_manager=args.fault_manager):
         argv = graph.argv(name, pkg, exe)
         ns, params, over = '', None, {}
         i = argv.index('--ros-args') + 1
@@ -148,6 +149,8 @@ CASES = [
                  'monitor:latch:=true')),
     (['--start-state', 'inactive', '--isolator', '/bank.json', '--record', '/bags/r'],
      dict(start_state='inactive', isolator_bank='/bank.json', record='/bags/r')),
+    (['--fault-db', '/data/faults.sqlite'], dict(fault_db='/data/faults.sqlite')),
+    (['--no-fault-manager'], dict(fault_manager='false')),
 ]
 
 
@@ -180,7 +183,7 @@ def test_sim_time_never_on_the_driver_and_options_exist(launch_file):
                 'respawn_delay', 'weights', 'thresholds', 'backend'):
         assert arg in declared
     by_name = _launch_graph(nodes)
-    assert set(by_name) == {'driver', 'estimator', 'monitor', 'record'}
+    assert set(by_name) == {'driver', 'estimator', 'monitor', 'record', 'fault_manager'}
     assert 'use_sim_time' not in by_name['driver'][4]
     assert all(by_name[n][4].get('use_sim_time') is True
                for n in ('estimator', 'monitor', 'record'))
@@ -188,7 +191,7 @@ def test_sim_time_never_on_the_driver_and_options_exist(launch_file):
     # the default parameters file is the installed graph.yaml, as for bringup
     assert by_name['driver'][3].endswith('share/str_fault_monitor/config/graph.yaml')
     _, nodes, _ = _perform(module, classes, no_driver='true')
-    assert {n.kwargs['name'] for n in nodes} == {'estimator', 'monitor'}
+    assert {n.kwargs['name'] for n in nodes} == {'estimator', 'monitor', 'fault_manager'}
 
 
 def test_managed_nodes_are_lifecycle_nodes_and_take_the_start_state(launch_file):
@@ -199,7 +202,8 @@ def test_managed_nodes_are_lifecycle_nodes_and_take_the_start_state(launch_file)
     _, nodes, _ = _perform(module, classes, isolator_bank='/bank.json', record='/b')
     kinds = {n.kwargs['name']: type(n).__name__ for n in nodes}
     assert kinds == {'record': 'Node', 'driver': 'Node', 'estimator': 'LifecycleNode',
-                     'monitor': 'LifecycleNode', 'isolator': 'LifecycleNode'}
+                     'monitor': 'LifecycleNode', 'isolator': 'LifecycleNode',
+                     'fault_manager': 'Node'}
     assert all('start_state' not in _launch_graph(nodes)[n][4] for n in kinds)
     _, nodes, _ = _perform(module, classes, isolator_bank='/bank.json',
                            start_state='unconfigured')

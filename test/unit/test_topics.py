@@ -14,6 +14,8 @@ def test_names_of_the_graph():
         'str/fault_injection', 'str/fault_isolation', '/diagnostics')
     assert (topics.SRV_INJECT_FAULT, topics.SRV_RESET, topics.SRV_RELOAD_THRESHOLDS) == (
         'str/inject_fault', 'str/reset', 'str/reload_thresholds')
+    assert (topics.TOPIC_FAULTS, topics.SRV_ACKNOWLEDGE_FAULT) == ('str/faults',
+                                                                   'str/acknowledge_fault')
     assert topics.TOPIC_NODE_EVENTS == 'str/node_events'
     assert topics.LATCHED_TOPICS == {'str/fault', 'str/fault_injection'}
     assert list(topics.TOPIC_TYPES.items()) == [
@@ -31,5 +33,5 @@ def test_every_type_is_known_to_the_bags():
     from str_driver import bagio
     known = bagio.typestore().fielddefs
     types = [v for k, v in vars(topics).items() if k.startswith('T_')]
-    assert len(types) == 9 and all(t in known for t in types)
+    assert len(types) == 10 and all(t in known for t in types)
     assert all(t in known for t in topics.TOPIC_TYPES.values())

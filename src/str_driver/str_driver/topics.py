@@ -19,10 +19,12 @@ TOPIC_FAULT_INJECTION = 'str/fault_injection'   # driver: the fault it simulates
 TOPIC_FAULT_ISOLATION = 'str/fault_isolation'   # isolator: which fault it is
 TOPIC_DIAGNOSTICS = '/diagnostics'              # every node, 1 Hz
 TOPIC_NODE_EVENTS = 'str/node_events'           # managed nodes: transitions, reloads
+TOPIC_FAULTS = 'str/faults'                     # fault_manager: every change of a record
 
 # ------------------------------------------------------------------ services
 SRV_INJECT_FAULT = 'str/inject_fault'           # driver (simulator only)
 SRV_RESET = 'str/reset'                         # monitor: std_srvs/srv/Trigger
+SRV_ACKNOWLEDGE_FAULT = 'str/acknowledge_fault'  # fault_manager: str_msgs/srv/AcknowledgeFault
 SRV_RELOAD_THRESHOLDS = 'str/reload_thresholds'  # monitor: str_msgs/srv/ReloadThresholds
 
 # ------------------------------------------------------------------ message types
@@ -35,6 +37,7 @@ T_FAULT_INJECTION = 'str_msgs/msg/FaultInjection'
 T_FAULT_ISOLATION = 'str_msgs/msg/FaultIsolation'
 T_DIAGNOSTICS = 'diagnostic_msgs/msg/DiagnosticArray'
 T_NODE_EVENT = 'str_msgs/msg/NodeEvent'
+T_FAULT_RECORD = 'str_msgs/msg/FaultRecord'
 
 # The topics a robot's graph publishes and records, with their types, in the order the
 # live view advertises them (str/fault_isolation is the isolator's decision, not part of
