@@ -252,8 +252,9 @@ def test_fault_record_freeze_frame_bag_ack_kill9_restart(launch, ros_node, tmp_p
     assert after[0] == before[0]                            # the earlier record unchanged
     events = stored(tmp_path, 'show', 1)['events']
     assert len(events) == 6                                 # 3 DETECTED + 3 CLEARED, once
-    (node_event,) = stored(tmp_path, 'nodes')
-    assert node_event['node'] == '/monitor' and node_event['success'] is False
+    # (the managers' own transitions are in the history too, as /fault_manager*)
+    (node_event,) = [e for e in stored(tmp_path, 'nodes') if e['node'] == '/monitor']
+    assert node_event['success'] is False
 
     # an acknowledgement written offline (the `faults` command) is published by the node
     faults_cli(tmp_path, 'acknowledge', '2', '--who', 'cli', '--why', 'from the shell')
@@ -279,6 +280,78 @@ def test_fault_record_freeze_frame_bag_ack_kill9_restart(launch, ros_node, tmp_p
                       10, [fm3])
     rec2 = stored(tmp_path, 'show', 2)
     assert rec2['bag_state'].startswith('interrupted') and rec2['ack_by'] == 'cli'
+
+
+def test_lifecycle_a_fault_sent_while_inactive_is_recorded_once_after_activate(
+        launch, ros_node, tmp_path):
+    """The manager driven over lifecycle_msgs: deactivate pauses recording (WARN with
+    lifecycle_state on /diagnostics, a NodeEvent); a fault published meanwhile on the
+    latched str/fault is no record until activate, then exactly one (the event stored
+    once, the one from before the pause not again); cleanup closes the database."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from lifecycle_msgs.srv import ChangeState
+    from str_driver.rosutil import QOS_DIAGNOSTICS, QOS_EVENTS
+    from str_msgs.msg import NodeEvent
+
+    got, diag, nev = [], [], []
+    records_topic(ros_node, got)
+    ros_node.create_subscription(DiagnosticArray, '/diagnostics', lambda a: diag.extend(
+        s for s in a.status if s.name == 'fault_manager: Fault manager'), QOS_DIAGNOSTICS)
+    ros_node.create_subscription(NodeEvent, 'str/node_events', nev.append, QOS_EVENTS)
+    robot = Robot(ros_node)
+    fm = manager(launch, tmp_path, confirm_samples=2)
+    change = ros_node.create_client(ChangeState, '/fault_manager/change_state')
+
+    def transition(label):
+        assert spin_until(ros_node, change.service_is_ready, 20, [fm])
+        req = ChangeState.Request()
+        req.transition.label = label
+        fut = change.call_async(req)        # once: a transition is not safe to repeat
+        assert spin_until(ros_node, fut.done, 20, [fm]), f'no reply to {label}'
+        return fut.result().success
+
+    wait_matched(ros_node, 1, 'str/fault', procs=[fm])
+    spin_until(ros_node, lambda: False, 0.5, [fm])
+    run_samples(ros_node, [robot], range(0, 20), {5: [(robot, 'fast', True)],
+                                                   8: [(robot, 'fast', False)]}, procs=[fm])
+    assert spin_until(ros_node, lambda: any(m.id == 1 and m.state == 'cleared' for m in got),
+                      10, [fm])
+    assert transition('deactivate')
+    t_pause = time.monotonic()
+    run_samples(ros_node, [robot], range(20, 40), {25: [(robot, 'default', True)]},
+                procs=[fm])
+    spin_until(ros_node, lambda: False, 2.5, [fm])     # a diagnostics period, and more
+    assert {m.id for m in got} == {1} and [r['id'] for r in stored(tmp_path)] == [1]
+    paused = [s for s in diag if {kv.key: kv.value for kv in s.values}.get(
+        'lifecycle_state') == 'inactive']
+    assert paused and all(s.level == b'\x01' and 'not recording' in s.message
+                          for s in paused), [(s.level, s.message) for s in diag[-3:]]
+    assert any(e.node == '/fault_manager' and e.transition == 'deactivate' and e.success
+               and 'not recording' in e.message for e in nev)
+    assert time.monotonic() - t_pause > 2.0
+
+    assert transition('activate')
+    run_samples(ros_node, [robot], range(40, 60), procs=[fm])
+    assert spin_until(ros_node, lambda: any(m.id == 2 for m in got), 10, [fm]), \
+        fm.output()[-2000:]
+    spin_until(ros_node, lambda: False, 1.0, [fm])
+    recs = stored(tmp_path)
+    assert [r['id'] for r in recs] == [1, 2]                # exactly one new record
+    assert recs[1]['first_step'] == 25 and recs[1]['profiles'] == ['default']
+    assert len(stored(tmp_path, 'show', 1)['events']) == 2    # not stored again
+    assert len(stored(tmp_path, 'show', 2)['events']) == 1
+    mine = [(e['transition'], e['state']) for e in stored(tmp_path, 'nodes')
+            if e['node'] == '/fault_manager']
+    assert ('deactivate', 'inactive') in mine and mine[-1] == ('activate', 'active'), mine
+
+    # cleanup closes the database: its last connection gone, SQLite removes the WAL file
+    wal = tmp_path / 'faults.sqlite-wal'
+    assert wal.exists()
+    assert transition('deactivate') and transition('cleanup')
+    assert spin_until(ros_node, lambda: any(
+        {kv.key: kv.value for kv in s.values}.get('lifecycle_state') == 'unconfigured'
+        for s in diag), 5, [fm])
+    assert not wal.exists() and fm.alive()
 
 
 def test_storm_of_100_faults_in_10_s(launch, ros_node, tmp_path):

@@ -69,8 +69,8 @@ def test_dds_profile_env_only_under_localhost_and_never_over_the_users(tmp_path)
 
 
 def test_start_state_goes_to_the_managed_nodes_only():
-    assert bringup.MANAGED == {'estimator', 'monitor', 'isolator'}
-    for name in ('estimator', 'monitor', 'isolator'):
+    assert bringup.MANAGED == {'estimator', 'monitor', 'isolator', 'fault_manager'}
+    for name in ('estimator', 'monitor', 'isolator', 'fault_manager'):
         assert bringup.node_overrides(name, start_state='inactive') == \
             {'start_state': 'inactive'}
     for name in ('driver', 'record', 'live_view'):

@@ -195,21 +195,21 @@ def test_sim_time_never_on_the_driver_and_options_exist(launch_file):
 
 
 def test_managed_nodes_are_lifecycle_nodes_and_take_the_start_state(launch_file):
-    """estimator, monitor and isolator start as LifecycleNode actions (launch follows
-    their transitions); start_state goes to them only, and by default to none of them
+    """estimator, monitor, isolator, fault_manager start as LifecycleNode actions (launch
+    follows their transitions); start_state goes to them only, and by default to none of them
     (their own default: active)."""
     module, classes = launch_file
     _, nodes, _ = _perform(module, classes, isolator_bank='/bank.json', record='/b')
     kinds = {n.kwargs['name']: type(n).__name__ for n in nodes}
     assert kinds == {'record': 'Node', 'driver': 'Node', 'estimator': 'LifecycleNode',
                      'monitor': 'LifecycleNode', 'isolator': 'LifecycleNode',
-                     'fault_manager': 'Node'}
+                     'fault_manager': 'LifecycleNode'}
     assert all('start_state' not in _launch_graph(nodes)[n][4] for n in kinds)
     _, nodes, _ = _perform(module, classes, isolator_bank='/bank.json',
                            start_state='unconfigured')
     over = _launch_graph(nodes)
     assert {n for n in over if over[n][4].get('start_state') == 'unconfigured'} == \
-        {'estimator', 'monitor', 'isolator'}
+        {'estimator', 'monitor', 'isolator', 'fault_manager'}
     assert 'start_state' not in over['driver'][4]
 
 

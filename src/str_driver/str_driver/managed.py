@@ -69,6 +69,9 @@ class ManagedNode(LifecycleNode):
     docstring). ``publish_diagnostics`` (if any) is called after every transition and
     ``event_step()`` gives the step a NodeEvent carries."""
 
+    # what a pause means for this node: the deactivate log line and NodeEvent say it
+    pause_note = 'input samples are dropped until activate'
+
     def __init__(self, node_name: str, **node_kwargs):
         super().__init__(node_name, **node_kwargs)
         self.judging = False                 # the per-sample gate: True only while active
@@ -193,7 +196,7 @@ class ManagedNode(LifecycleNode):
             self.deactivate_node()
         except Exception as exc:  # noqa: BLE001 - paused all the same
             self.get_logger().error(f'deactivate: {one_line(exc)}')
-        message = f'{PAUSED_TEXT[INACTIVE]}: input samples are dropped until activate'
+        message = f'{PAUSED_TEXT[INACTIVE]}: {self.pause_note}'
         self.get_logger().warn(message)
         return self._done('deactivate', True, message)
 

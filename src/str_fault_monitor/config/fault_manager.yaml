@@ -1,6 +1,6 @@
 # Parameters of the `fault_manager` node (str_fault_monitor): fault records of str/fault and
 # str/fault_isolation in one SQLite database, a black-box bag per new fault
-# (docs/fault_management.md). All are read at start-up.
+# (docs/fault_management.md). All are read at start-up. A managed (lifecycle) node.
 # Use: install/str_fault_monitor/lib/str_fault_monitor/fault_manager --ros-args
 #   --params-file install/str_fault_monitor/share/str_fault_monitor/config/fault_manager.yaml
 #   -p database:=out/faults.sqlite [-r __ns:=/str_a]
@@ -18,3 +18,6 @@
     confirm_samples: 8        # a detection still active 8 samples later is confirmed
     stale_after: 3.0          # s without str/state: the robot's status is STALE
     flush_period: 1.0         # s between flushes of the open bags
+    # lifecycle state at start: active = recording at once; inactive / unconfigured = for a
+    # lifecycle manager (<node>/change_state) to bring up (docs/fault_management.md)
+    start_state: active

@@ -20,8 +20,8 @@ into the same folder would exit 2 and stop the graph): the recorder is started a
 its exit handler instead of by respawn. test/unit/test_launch_file.py checks this against
 bringup.
 
-The estimator, monitor and isolator are managed (lifecycle) nodes, started as launch_ros
-LifecycleNode actions: launch follows their transition events, and a ChangeState event
+The estimator, monitor, isolator and fault_manager are managed (lifecycle) nodes, started
+as launch_ros LifecycleNode actions: launch follows their transition events, and a ChangeState event
 (or `ros2 lifecycle set`) drives them. Each takes itself to its start_state when it starts
 (start_state:=, bringup --start-state; default active), so the graph comes up judging,
 and a respawned node comes back in the same state, with no transition to replay.
@@ -59,8 +59,9 @@ ARGUMENTS = (  # (name, default, description)
     ('fault_manager', 'true', 'start the fault manager (records, history, black box)'),
     ('fault_db', '', "the fault manager's SQLite database ('' = its parameter, "
                      '$ROS_HOME/str_faults.sqlite)'),
-    ('start_state', '', "lifecycle state of estimator, monitor and isolator at start: "
-                        "active | inactive | unconfigured ('' = active, their default)"),
+    ('start_state', '', "lifecycle state of estimator, monitor, isolator and fault_manager "
+                        "at start: active | inactive | unconfigured ('' = active, their "
+                        'default)'),
     ('params', '', "extra parameters, 'NODE:NAME:=VALUE' separated by ';' "
                    '(bringup -p NODE:NAME:=VALUE)'),
 )

@@ -19,11 +19,11 @@ publishes input_stale on str/fault, /diagnostics goes ERROR) and:
     parameter) and would fail the same way again: bringup stops the graph (exit 1);
   - the driver exiting 0 has finished its run: bringup stops the graph (exit 0).
 
-The estimator, monitor and isolator are managed (lifecycle) nodes (str_driver.managed):
-each takes itself to its start_state when it starts, active by default, so the graph
-comes up judging (and a respawned node comes back judging) with nobody driving
-transitions; --start-state inactive | unconfigured starts them configured-but-paused or
-unconfigured, for a lifecycle manager (`ros2 lifecycle set /monitor activate`, the
+The estimator, monitor, isolator and fault_manager are managed (lifecycle) nodes
+(str_driver.managed): each takes itself to its start_state when it starts, active by
+default, so the graph comes up judging and recording (and a respawned node comes back
+so) with nobody driving transitions; --start-state inactive | unconfigured starts them
+configured-but-paused or unconfigured, for a lifecycle manager (`ros2 lifecycle set /monitor activate`, the
 change_state services) to bring up.
 
     bringup --params config/graph.yaml --namespace /str_a --backend sim --fault motor
@@ -50,7 +50,7 @@ LIVE_VIEW = ('live_view', 'str_fault_monitor', 'live_view')
 FAULT_MANAGER = ('fault_manager', 'str_fault_monitor', 'fault_manager')
 EXIT_CONFIG = 2          # a node that refused its parameters (rosutil.run_node): no respawn
 # the managed (lifecycle) nodes: they take the start_state parameter (str_driver.managed)
-MANAGED = frozenset({'estimator', 'monitor', 'isolator'})
+MANAGED = frozenset({'estimator', 'monitor', 'isolator', 'fault_manager'})
 START_STATES = ('active', 'inactive', 'unconfigured')     # str_driver.managed.START_STATES
 RESPAWN_DELAY = 1.0      # s, default --respawn-delay (launch: respawn_delay)
 
@@ -199,7 +199,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--live-view', action='store_true',
                    help='also start live_view (Foxglove WebSocket, docs/live_view.md)')
     p.add_argument('--start-state', choices=START_STATES, default=None,
-                   help='lifecycle state the estimator, monitor and isolator take at start '
+                   help='lifecycle state the estimator, monitor, isolator and fault manager '
+                        'take at start '
                         '(default: active, judging at once; inactive / unconfigured: for a '
                         'lifecycle manager to activate them)')
     p.add_argument('--fault-db', default=None, metavar='FILE',

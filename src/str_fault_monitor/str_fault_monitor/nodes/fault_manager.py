@@ -19,6 +19,17 @@ stale_after s: the records of a robot nobody hears are not current) and one summ
 the diagnostic aggregator's rule (STALE only if every robot is stale; some stale -> ERROR).
 Changes written to the database by another process (the `faults` command) are noticed
 within a second and published.
+
+Managed node (str_driver.managed): configure opens and checks the database (its schema;
+a bad path or another schema fails it in one line, exit 2 at start-up) and creates
+str/faults and the acknowledge service; activate starts recording (the subscriptions
+above); deactivate pauses it: the subscriptions go and the open bags close, while the
+database, str/faults, the acknowledge service and /diagnostics (WARN, lifecycle_state)
+stay. str/fault, str/fault_isolation and str/node_events are latched, so the new
+subscriptions of the next activate receive what was published meanwhile (up to their
+depth) and the store, which keeps each event once, records exactly what it had missed;
+the streams of the pause are not recorded (such a fault's freeze-frame has no
+state/estimate). cleanup closes the bags and the database.
 """
 
 from __future__ import annotations
@@ -30,9 +41,9 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 from str_driver import bagio
+from str_driver.managed import ACTIVE, PAUSED_TEXT, ManagedNode
 from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_EVENTS, QOS_FAULT, QOS_STREAM,
                                 ParameterError,
                                 declare, declare_number, declared_all, publish_status,
@@ -94,23 +105,28 @@ def stamp_s(stamp) -> float:
     return stamp.sec + stamp.nanosec * 1e-9
 
 
-class FaultManagerNode(Node):
+class FaultManagerNode(ManagedNode):
+    # what a pause does here (the deactivate log line and NodeEvent)
+    pause_note = ('not recording: str/fault, str/fault_isolation and str/node_events sent '
+                  'meanwhile are taken at activate (latched), the streams are not recorded')
+
     def __init__(self, **node_kwargs):
         super().__init__('fault_manager', **node_kwargs)
         ro = dict(read_only=True)
-        db = declare(self, 'database', '', "SQLite fault database, shared by robots and "
-                     "managers; '' = $ROS_HOME/str_faults.sqlite (~/.ros)", **ro)
-        bb_dir = declare(self, 'blackbox_dir', '', "folder of the black-box bags; '' = "
-                         '<database>_blackbox beside the database', **ro)
+        self.db_param = declare(self, 'database', '', "SQLite fault database, shared by "
+                                "robots and managers; '' = $ROS_HOME/str_faults.sqlite "
+                                '(~/.ros)', **ro)
+        self.bb_param = declare(self, 'blackbox_dir', '', "folder of the black-box bags; '' "
+                                '= <database>_blackbox beside the database', **ro)
         robots = declare(self, 'robots', [''], "robot namespaces watched ('/str_a', ...); "
                          "'' = this node's namespace", **ro)
-        window = declare_number(self, 'window', blackbox.DEFAULT_WINDOW_S, 'seconds of sample '
-                                'time kept in the ring buffer and written before a fault',
-                                min_value=0.5, max_value=600.0, **ro)
-        post = declare_number(self, 'post_window', blackbox.DEFAULT_POST_S, 'seconds of '
-                              'sample time written after a fault', min_value=0.0,
-                              max_value=600.0, **ro)
-        policy = blackbox.StormPolicy(
+        self.window = declare_number(self, 'window', blackbox.DEFAULT_WINDOW_S, 'seconds of '
+                                     'sample time kept in the ring buffer and written before '
+                                     'a fault', min_value=0.5, max_value=600.0, **ro)
+        self.post = declare_number(self, 'post_window', blackbox.DEFAULT_POST_S, 'seconds of '
+                                   'sample time written after a fault', min_value=0.0,
+                                   max_value=600.0, **ro)
+        self.policy = blackbox.StormPolicy(
             max_open=declare(self, 'max_open_captures', 2, 'bags written at once (all '
                              'robots); a fault beyond gets none (storm policy)', min_value=1,
                              max_value=64, **ro),
@@ -120,27 +136,20 @@ class FaultManagerNode(Node):
             disk_budget_bytes=int(declare_number(self, 'disk_budget_mb', 500.0, 'MB the '
                                                  'black-box folder may hold; then no new bag',
                                                  min_value=1.0, max_value=1e7, **ro) * MB))
-        max_messages = declare(self, 'ring_max_messages', blackbox.DEFAULT_MAX_MESSAGES,
-                               'messages per robot the ring keeps at most', min_value=10,
-                               max_value=10_000_000, **ro)
-        confirm = declare(self, 'confirm_samples', faults.DEFAULT_CONFIRM_SAMPLES, 'samples '
-                          'a detection must stay active to be confirmed', min_value=1,
-                          max_value=100000, **ro)
+        self.max_messages = declare(self, 'ring_max_messages', blackbox.DEFAULT_MAX_MESSAGES,
+                                    'messages per robot the ring keeps at most', min_value=10,
+                                    max_value=10_000_000, **ro)
+        self.confirm = declare(self, 'confirm_samples', faults.DEFAULT_CONFIRM_SAMPLES,
+                               'samples a detection must stay active to be confirmed',
+                               min_value=1, max_value=100000, **ro)
         self.stale_after = declare_number(self, 'stale_after', 3.0, 'seconds (steady clock) '
                                           'without str/state after which a robot\'s status '
                                           'is STALE', min_value=0.1, max_value=3600.0, **ro)
-        flush = declare_number(self, 'flush_period', 1.0, 'seconds between flushes of the '
-                               'open bags (what a kill -9 may lose of them)', min_value=0.05,
-                               max_value=60.0, **ro)
+        self.flush_period = declare_number(self, 'flush_period', 1.0, 'seconds between '
+                                           'flushes of the open bags (what a kill -9 may '
+                                           'lose of them)', min_value=0.05, max_value=60.0,
+                                           **ro)
         declared_all(self)
-        self.db_path = os.path.abspath(db or default_database())
-        bb_dir = os.path.abspath(bb_dir or default_blackbox(self.db_path))
-        if not db:
-            os.makedirs(os.path.dirname(self.db_path), exist_ok=True)
-        try:
-            self.store = FaultStore(self.db_path)
-        except StoreError as exc:
-            raise ParameterError(str(exc)) from None
         ns = self.get_namespace()
         self.robots: dict[str, str] = {}          # robot name -> namespace prefix
         for r in robots:
@@ -149,51 +158,121 @@ class FaultManagerNode(Node):
             if name in self.robots:
                 raise ParameterError(f'robots: {r!r} names robot {name!r} twice')
             self.robots[name] = prefix
-        self.book = faults.FaultBook(confirm)
-        self._load_book()
-        self.bb = blackbox.BlackBox(bb_dir, BAG_TOPICS, open_bag, window_s=window,
-                                    pre_s=window, post_s=post, policy=policy,
-                                    max_messages=max_messages)
+        # built by configure, released by cleanup (the database open between them)
+        self.db_path = ''
+        self.store: FaultStore | None = None
+        self.book: faults.FaultBook | None = None
+        self.bb: blackbox.BlackBox | None = None
+        self.pub = self.srv = self.flush_timer = None
+        self._subs: list = []                      # the recording subscriptions (active)
         self.pending: dict[str, tuple[faults.FaultRecord, int]] = {}   # robot -> (rec, step)
         self.last_state: dict[str, float] = {}     # robot -> monotonic arrival
-        self.seen_seq = self.store.last_history_seq()
-        self.pub = self.create_publisher(FaultRecord, TOPIC_FAULTS, QOS_RECORDS)
+        self.seen_seq = 0
+        self.started = time.monotonic()
         self.pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS,
                                               QOS_DIAGNOSTICS)
+        self.create_timer(1.0, self.publish_diagnostics, clock=steady_clock())
+
+    # ------------------------------------------------------------------ lifecycle
+    def configure_node(self):
+        """Open and check the database (schema), load the open records, build the black
+        box, create str/faults and the acknowledge service; publish the open records."""
+        db = self.db_param
+        self.db_path = os.path.abspath(db or default_database())
+        bb_dir = os.path.abspath(self.bb_param or default_blackbox(self.db_path))
+        if not db:
+            os.makedirs(os.path.dirname(self.db_path), exist_ok=True)
+        try:
+            self.store = FaultStore(self.db_path)
+        except StoreError as exc:
+            raise ParameterError(str(exc)) from None
+        self.event_file = (self.db_path, '')
+        self.book = faults.FaultBook(self.confirm)
+        self._load_book()
+        self.bb = blackbox.BlackBox(bb_dir, BAG_TOPICS, open_bag, window_s=self.window,
+                                    pre_s=self.window, post_s=self.post, policy=self.policy,
+                                    max_messages=self.max_messages)
+        self.pending, self.last_state = {}, {}
+        self.seen_seq = self.store.last_history_seq()
+        self.pub = self.create_publisher(FaultRecord, TOPIC_FAULTS, QOS_RECORDS)
         self._interrupted()
         for rec in self.store.records(open_only=True):
             if rec.robot in self.robots:
                 self._publish(rec, 'restored', 'open at start-up')
+        self.srv = self.create_service(AcknowledgeFault, SRV_ACKNOWLEDGE_FAULT,
+                                       self.on_acknowledge)
+        self.flush_timer = self.create_timer(self.flush_period, self.bb.flush,
+                                             clock=steady_clock())
+        policy = self.policy
+        self.get_logger().info(
+            f'database {self.db_path} (schema {self.store.schema_version()}); black box '
+            f'{bb_dir}: {self.window:g} s before and {self.post:g} s after each fault, at '
+            f'most {policy.max_open} open, {policy.max_per_minute} per minute, '
+            f'{policy.disk_budget_bytes // MB} MB; robots {", ".join(self.robots)}')
+
+    def activate_node(self):
+        """Start recording: (re)create the subscriptions. The latched topics (str/fault,
+        str/fault_isolation, str/node_events) deliver their history again to a new
+        subscription; the database keeps each event once, so what came while inactive is
+        recorded now and what was stored already is not stored twice."""
+        self.started = time.monotonic()            # the STALE watch starts afresh
+        self.last_state = {}
         for name, prefix in self.robots.items():
             def t(topic, prefix=prefix):
                 return f'{prefix}/{topic}' if prefix else topic
-            self.create_subscription(FaultEvent, t(TOPIC_FAULT),
-                                     lambda m, n=name: self.on_fault(n, m), QOS_FAULT)
-            self.create_subscription(FaultIsolation, t(TOPIC_FAULT_ISOLATION),
-                                     lambda m, n=name: self.on_isolation(n, m), QOS_ISOLATION)
-            self.create_subscription(TrunkState, t(TOPIC_STATE),
-                                     lambda b, n=name: self.on_state(n, b), QOS_STREAM,
-                                     raw=True)
-            self.create_subscription(StateEstimate, t(TOPIC_ESTIMATE),
-                                     lambda b, n=name: self.on_estimate(n, b), QOS_STREAM,
-                                     raw=True)
-            self.create_subscription(NodeEvent, t(TOPIC_NODE_EVENTS),
-                                     lambda m, n=name: self.on_node_event(n, m), QOS_EVENTS)
-            self.create_subscription(NormError, t(TOPIC_NORM_ERROR),
-                                     lambda b, n=name: self.on_stream(n, TOPIC_NORM_ERROR, b),
-                                     QOS_STREAM, raw=True)
-        self.create_subscription(DiagnosticArray, TOPIC_DIAGNOSTICS, self.on_diagnostics,
-                                 QOS_DIAGNOSTICS, raw=True)
-        self.create_service(AcknowledgeFault, SRV_ACKNOWLEDGE_FAULT, self.on_acknowledge)
-        steady = steady_clock()
-        self.create_timer(1.0, self.publish_diagnostics, clock=steady)
-        self.create_timer(flush, self.bb.flush, clock=steady)
-        self.started = time.monotonic()
-        self.get_logger().info(
-            f'database {self.db_path} (schema {self.store.schema_version()}); black box '
-            f'{bb_dir}: {window:g} s before and {post:g} s after each fault, at most '
-            f'{policy.max_open} open, {policy.max_per_minute} per minute, '
-            f'{policy.disk_budget_bytes // MB} MB; robots {", ".join(self.robots)}')
+            self._subs += [
+                self.create_subscription(FaultEvent, t(TOPIC_FAULT),
+                                         lambda m, n=name: self.on_fault(n, m), QOS_FAULT),
+                self.create_subscription(FaultIsolation, t(TOPIC_FAULT_ISOLATION),
+                                         lambda m, n=name: self.on_isolation(n, m),
+                                         QOS_ISOLATION),
+                self.create_subscription(TrunkState, t(TOPIC_STATE),
+                                         lambda b, n=name: self.on_state(n, b), QOS_STREAM,
+                                         raw=True),
+                self.create_subscription(StateEstimate, t(TOPIC_ESTIMATE),
+                                         lambda b, n=name: self.on_estimate(n, b),
+                                         QOS_STREAM, raw=True),
+                self.create_subscription(NodeEvent, t(TOPIC_NODE_EVENTS),
+                                         lambda m, n=name: self.on_node_event(n, m),
+                                         QOS_EVENTS),
+                self.create_subscription(NormError, t(TOPIC_NORM_ERROR),
+                                         lambda b, n=name: self.on_stream(
+                                             n, TOPIC_NORM_ERROR, b), QOS_STREAM, raw=True)]
+        self._subs.append(self.create_subscription(DiagnosticArray, TOPIC_DIAGNOSTICS,
+                                                   self.on_diagnostics, QOS_DIAGNOSTICS,
+                                                   raw=True))
+
+    def deactivate_node(self):
+        """Pause recording: drop the subscriptions, close the open bags (their post window
+        ends here, the record says so); the database, str/faults and the acknowledge
+        service stay."""
+        self._drop_subscriptions()
+        self.pending = {}
+        self._close_captures('the fault manager was deactivated')
+
+    def cleanup_node(self):
+        """Release what configure built: subscriptions, bags, service, topic, database."""
+        self._drop_subscriptions()
+        self.close()
+        for destroy, ent in ((self.destroy_service, self.srv),
+                             (self.destroy_publisher, self.pub),
+                             (self.destroy_timer, self.flush_timer)):
+            if ent is not None:
+                destroy(ent)
+        self.pub = self.srv = self.flush_timer = None
+        self.book = self.bb = None
+        self.pending, self.last_state = {}, {}
+
+    def _drop_subscriptions(self):
+        for sub in self._subs:
+            self.destroy_subscription(sub)
+        self._subs = []
+
+    def _close_captures(self, why: str):
+        if self.bb is not None:
+            closed = self.bb.close_all(why)
+            if closed and self.store is not None:
+                self._captures_closed(closed)
 
     # ------------------------------------------------------------------ persisting
     def _commit(self, changes) -> None:
@@ -353,7 +432,10 @@ class FaultManagerNode(Node):
         closed = self.bb.add(robot, TOPIC_ESTIMATE, payload)
         if self.pending:
             waiting = self.pending.get(robot)
-            if waiting is not None and step_of(payload) == waiting[1]:
+            step = None if waiting is None else step_of(payload)
+            if step is not None and step > waiting[1]:
+                del self.pending[robot]          # its estimate was never heard (a pause)
+            elif step is not None and step == waiting[1]:
                 del self.pending[robot]
                 ctx = estimate_context(deserialize_message(payload, StateEstimate))
                 self._commit(self.book.fill_freeze(waiting[0], ctx, time.time()))
@@ -448,35 +530,53 @@ class FaultManagerNode(Node):
                                    f'{rec.state}')
 
     def publish_diagnostics(self):
-        self._external_changes()
+        """One status per robot and the summary. Not active, every status is at least WARN
+        with ``lifecycle_state`` and says it is not recording (never STALE: a paused
+        manager is not a silent robot), and an open unacknowledged fault stays ERROR."""
+        if self.store is not None:
+            self._external_changes()
+        active = self.lifecycle_state == ACTIVE
+        paused = '' if active else f'{PAUSED_TEXT[self.lifecycle_state]}: not recording'
+        if paused and self.configure_error and self.store is None:
+            paused += f'; configure failed: {self.configure_error}'
         now = time.monotonic()
         levels = []
         for robot in self.robots:
             last = self.last_state.get(robot)
             silent = now - (self.started if last is None else last)
-            stale = last is None or silent > self.stale_after
-            recs = [r for r in self.book.records(robot) if r.open]
+            stale = active and (last is None or silent > self.stale_after)
+            recs = [] if self.book is None else [r for r in self.book.records(robot) if r.open]
             level, text = faults.robot_status(recs, stale, f'no {TOPIC_STATE} for '
                                               f'{silent:.1f} s' if last is not None else
                                               f'no {TOPIC_STATE} yet')
+            if paused:
+                level, text = max(level, faults.WARN), f'{paused}; {text}'
             levels.append(level)
             publish_status(self, self.pub_diag, f'{TASK_MANAGER} {robot}', robot, level, text, (
                 ('open', ','.join(str(r.id) for r in recs) or 'none'),
                 ('unacknowledged', ','.join(str(r.id) for r in recs if not r.acknowledged)
                  or 'none'),
-                ('stale', str(stale).lower()), ('database', self.db_path)))
+                ('stale', str(stale).lower()), ('database', self.db_path),
+                ('lifecycle_state', self.lifecycle_state)))
         level, text = faults.summary_status(dict(zip(self.robots, levels)))
+        if paused:
+            level, text = max(level, faults.WARN), f'{paused}; {text}'
+        bb = self.bb
         publish_status(self, self.pub_diag, TASK_MANAGER, 'fault_manager', level, text, (
-            ('robots', ','.join(self.robots)), ('captures_open', len(self.bb.captures)),
-            ('captures_skipped', self.bb.skipped), ('blackbox_bytes', self.bb.used_bytes),
-            ('database', self.db_path)))
+            ('robots', ','.join(self.robots)),
+            ('captures_open', 0 if bb is None else len(bb.captures)),
+            ('captures_skipped', 0 if bb is None else bb.skipped),
+            ('blackbox_bytes', 0 if bb is None else bb.used_bytes),
+            ('database', self.db_path), ('lifecycle_state', self.lifecycle_state),
+            ('configure_error', self.configure_error)))
 
     def close(self):
-        """Shutdown (run_node): close the open bags (complete MCAP), then the database."""
-        closed = self.bb.close_all()
-        if closed:
-            self._captures_closed(closed)
-        self.store.close()
+        """Cleanup and shutdown (run_node): close the open bags (complete MCAP), then the
+        database; nothing when it is closed already."""
+        self._close_captures('the fault manager stopped')
+        if self.store is not None:
+            self.store.close()
+            self.store = None
 
 
 def fault_manager():
