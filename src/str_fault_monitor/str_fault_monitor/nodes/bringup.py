@@ -21,10 +21,10 @@ publishes input_stale on str/fault, /diagnostics goes ERROR) and:
 
 The estimator, monitor, isolator and fault_manager are managed (lifecycle) nodes
 (str_driver.managed): each takes itself to its start_state when it starts, active by
-default, so the graph comes up judging and recording (and a respawned node comes back
-so) with nobody driving transitions; --start-state inactive | unconfigured starts them
-configured-but-paused or unconfigured, for a lifecycle manager (`ros2 lifecycle set /monitor activate`, the
-change_state services) to bring up.
+default, so the graph comes up judging and recording (and a respawned node comes back so)
+with nobody driving transitions; --start-state inactive | unconfigured starts them
+configured-but-paused or unconfigured, for a lifecycle manager (`ros2 lifecycle set
+/monitor activate`, the change_state services) to bring up.
 
     bringup --params config/graph.yaml --namespace /str_a --backend sim --fault motor
 """
