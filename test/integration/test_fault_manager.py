@@ -338,6 +338,9 @@ def test_lifecycle_a_fault_sent_while_inactive_is_recorded_once_after_activate(
     recs = stored(tmp_path)
     assert [r['id'] for r in recs] == [1, 2]                # exactly one new record
     assert recs[1]['first_step'] == 25 and recs[1]['profiles'] == ['default']
+    assert 'state' not in recs[1]['freeze'] and recs[1]['freeze']['profile'] == 'default'
+    assert recs[0]['bag_state'].startswith('truncated') and 'deactivated' in \
+        recs[0]['bag_state']                                # closed at the pause
     assert len(stored(tmp_path, 'show', 1)['events']) == 2    # not stored again
     assert len(stored(tmp_path, 'show', 2)['events']) == 1
     mine = [(e['transition'], e['state']) for e in stored(tmp_path, 'nodes')
@@ -352,6 +355,39 @@ def test_lifecycle_a_fault_sent_while_inactive_is_recorded_once_after_activate(
         {kv.key: kv.value for kv in s.values}.get('lifecycle_state') == 'unconfigured'
         for s in diag), 5, [fm])
     assert not wal.exists() and fm.alive()
+
+
+def test_a_bad_database_fails_configure_in_one_line_then_configures(launch, ros_node,
+                                                                    tmp_path):
+    """Started unconfigured, a database in a missing folder: configure over
+    lifecycle_msgs answers false with one log line naming the file; the folder made, the
+    next configure opens it and activate records."""
+    from lifecycle_msgs.srv import ChangeState, GetState
+    db = tmp_path / 'later' / 'faults.sqlite'
+    fm = launch('str_fault_monitor', 'fault_manager', params={
+        'database': str(db), 'start_state': 'unconfigured'})
+    change = ros_node.create_client(ChangeState, '/fault_manager/change_state')
+    get = ros_node.create_client(GetState, '/fault_manager/get_state')
+
+    def transition(label):
+        assert spin_until(ros_node, change.service_is_ready, 20, [fm])
+        req = ChangeState.Request()
+        req.transition.label = label
+        fut = change.call_async(req)
+        assert spin_until(ros_node, fut.done, 20, [fm]), f'no reply to {label}'
+        return fut.result().success
+
+    assert call_service(ros_node, get, GetState.Request(), [fm]).current_state.label == \
+        'unconfigured'
+    assert transition('configure') is False
+    lines = [ln for ln in fm.output().splitlines() if 'configure failed' in ln]
+    assert len(lines) == 1 and str(db) in lines[0], fm.output()
+    assert not db.exists()
+    db.parent.mkdir()
+    assert transition('configure') and transition('activate')
+    assert call_service(ros_node, get, GetState.Request(), [fm]).current_state.label == \
+        'active'
+    assert db.exists() and fm.alive()
 
 
 def test_storm_of_100_faults_in_10_s(launch, ros_node, tmp_path):
