@@ -47,8 +47,13 @@ def test_speedup_run_on_sim_time_records_and_replays_completely(launch, ros_node
     rec = launch('str_driver', 'record', params={'output': str(bag), 'use_sim_time': True})
     # a message before any /clock exists: stamped 0 by a sim-time recorder unless held
     diag = ros_node.create_publisher(DiagnosticArray, '/diagnostics', QOS_DIAGNOSTICS)
-    assert spin_until(ros_node, lambda: diag.get_subscription_count() >= 1, 20, [rec]), \
-        rec.output()
+    # the recorder's own reader matched (not just any /diagnostics subscriber of the domain,
+    # e.g. a process of an earlier test still leaving): then the ack below is the recorder's
+    def recorder_matched():
+        subs = ros_node.get_subscriptions_info_by_topic('/diagnostics')
+        return (any(i.node_name == 'record' for i in subs)
+                and diag.get_subscription_count() >= len(subs))
+    assert spin_until(ros_node, recorder_matched, 20, [rec]), rec.output()
     early = DiagnosticArray(status=[DiagnosticStatus(name='test: before clock', message='x')])
     diag.publish(early)
     assert diag.wait_for_all_acked(Duration(seconds=5))
