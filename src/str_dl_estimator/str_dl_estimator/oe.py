@@ -37,11 +37,8 @@ File (.npz, allow_pickle=False): ``model_kind`` 'oe', ``format_version`` 1,
 
 from __future__ import annotations
 
-import datetime as _dt
-import hashlib
 import math
 import os
-import zipfile
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -49,7 +46,8 @@ from typing import Sequence
 import numpy as np
 
 from .estimator import EstimatorOutput, SeriesResult
-from .weights import STATE_NAMES, Provenance, WeightsError
+from .modelfile import failer, provenance_arrays, provenance_of, read_checked
+from .weights import Provenance, STATE_NAMES, digest
 
 MODEL_KIND = "oe"
 FORMAT_VERSION = 1
@@ -229,7 +227,6 @@ class OEEstimator:
 # ------------------------------------------------------------------------------ file
 
 def _file_arrays(m: OEModel) -> dict:
-    p = m.provenance
     return dict(
         model_kind=np.array(MODEL_KIND), format_version=np.int64(FORMAT_VERSION),
         state_names=np.array(m.state_names, dtype=str), ts=np.float64(m.ts),
@@ -239,23 +236,12 @@ def _file_arrays(m: OEModel) -> dict:
         theta=np.asarray(m.theta, np.float64),
         train_rms=np.asarray(m.train_rms if m.train_rms is not None
                              else np.full(len(m.outputs), np.nan), np.float64),
-        prov_bag_paths=np.array(p.bag_paths, dtype=str).reshape(-1),
-        prov_bag_sha256=np.array(p.bag_sha256, dtype=str).reshape(-1),
-        prov_created_utc=np.array(p.created_utc or _dt.datetime.now(_dt.timezone.utc)
-                                  .isoformat(timespec="seconds"), dtype=str),
-        prov_n_samples=np.int64(p.n_samples))
+        **provenance_arrays(m.provenance))
 
 
 def model_sha256(m: OEModel) -> str:
     """SHA-256 of what the residual is computed with (provenance left out)."""
-    h = hashlib.sha256()
-    for key, a in _file_arrays(m).items():
-        if key.startswith("prov_"):
-            continue
-        a = np.ascontiguousarray(a)
-        h.update(f"{key}:{a.dtype.str}{a.shape};".encode())
-        h.update(a.tobytes())
-    return h.hexdigest()
+    return digest(_file_arrays(m))
 
 
 def save_oe(path, m: OEModel) -> None:
@@ -265,36 +251,15 @@ def save_oe(path, m: OEModel) -> None:
 def load_oe(path) -> OEModel:
     """Read and validate an OE model file; any problem -> WeightsError naming the file."""
     path = os.fspath(path)
-
-    def fail(msg):
-        raise WeightsError(f"model file {path!r}: {msg}")
-
-    try:
-        with zipfile.ZipFile(path) as zf:
-            infos = zf.infolist()
-        keys = {i.filename.removesuffix(".npy") for i in infos}
-        if keys != _KEYS:
-            fail(f"OE keys {sorted(keys ^ _KEYS)} missing or unknown")
-        if sum(i.file_size for i in infos) > MAX_FILE_BYTES:
-            fail(f"members exceed {MAX_FILE_BYTES} bytes; not an OE model of the stated bounds")
-        with np.load(path, allow_pickle=False) as z:
-            d = {k: z[k] for k in z.files}
-    except (OSError, zipfile.BadZipFile, ValueError, EOFError) as exc:
-        fail(f"cannot be read ({exc})")
+    fail = failer(path)
     kinds = dict(model_kind="U", state_names="U", prov_bag_paths="U", prov_bag_sha256="U",
                  prov_created_utc="U", format_version="iu", delays="iu", spacing="iu",
                  quadratic="iu", inputs="iu", outputs="iu", prov_n_samples="iu", ts="f",
                  ridge="f", theta="f", train_rms="f")
-    bad = [k for k, kind in kinds.items() if d[k].dtype.kind not in kind]
-    if bad:
-        fail(f"key(s) {bad} of the wrong type (expected {[kinds[k] for k in bad]} dtypes)")
     scalars = ("model_kind", "format_version", "ts", "delays", "spacing", "quadratic",
                "ridge", "prov_created_utc", "prov_n_samples")
-    if any(d[k].shape != () for k in scalars):
-        fail(f"{[k for k in scalars if d[k].shape != ()]} must be scalars")
-    if str(d["model_kind"]) != MODEL_KIND or int(d["format_version"]) != FORMAT_VERSION:
-        fail(f"model_kind {d['model_kind']!s} version {d['format_version']!s}: expected "
-             f"{MODEL_KIND} version {FORMAT_VERSION}")
+    d = read_checked(path, label="OE", kind=MODEL_KIND, version=FORMAT_VERSION,
+                     keys=_KEYS, kinds=kinds, scalars=scalars, max_bytes=MAX_FILE_BYTES)
     names = tuple(str(s) for s in d["state_names"].reshape(-1))
     p, sp, quad = int(d["delays"]), int(d["spacing"]), int(d["quadratic"])
     inputs = tuple(int(i) for i in d["inputs"].reshape(-1))
@@ -312,9 +277,6 @@ def load_oe(path) -> OEModel:
              f"({p * q + 1}, {len(outputs)}) / ({len(outputs)},)")
     if not (np.isfinite(theta).all() and math.isfinite(ts) and ts > 0):
         fail("theta and ts must be finite (ts > 0)")
-    prov = Provenance(bag_paths=tuple(str(s) for s in d["prov_bag_paths"].reshape(-1)),
-                      bag_sha256=tuple(str(s) for s in d["prov_bag_sha256"].reshape(-1)),
-                      created_utc=str(d["prov_created_utc"]),
-                      n_samples=int(d["prov_n_samples"]))
+    prov = provenance_of(d)
     return OEModel(theta.astype(np.float64), p, sp, bool(quad), ts, float(d["ridge"]),
                    d["train_rms"].astype(np.float64), inputs, outputs, names, prov)

@@ -221,8 +221,13 @@ def model_sha256(w: DLWeights) -> str:
     Provenance (bag paths, creation time) is left out, so a deterministic retraining on
     the same bags gives the same digest although the file's bytes differ.
     """
+    return digest(_file_arrays(w))
+
+
+def digest(arrays: dict) -> str:
+    """SHA-256 of a model file's arrays (any kind of model), the ``prov_*`` keys left out."""
     h = hashlib.sha256()
-    for key, a in _file_arrays(w).items():
+    for key, a in arrays.items():
         if key.startswith("prov_"):
             continue
         a = np.ascontiguousarray(a)
