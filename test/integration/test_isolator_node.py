@@ -188,6 +188,31 @@ def test_bad_bank_is_one_line(model, tmp_path):
     assert "field 'modes' is empty" in p.stderr
 
 
+def test_final_in_seconds_counted_with_the_bank_ts(model, launch, tmp_path):
+    """final_s is counted with the bank's ts (1.2 s at 0.12 s: 10 samples, said at
+    configure); final_samples and final_s together: exit 2, one line naming both."""
+    import time
+
+    from str_dl_estimator import modes
+    weights, thresholds = model
+    bank = tmp_path / 'bank.json'
+    modes.add_mode(bank, 'healthy', weights)
+    files = {'bank': str(bank), 'thresholds': str(thresholds)}
+    both = launch('str_fault_monitor', 'isolator', name='both',
+                  params={**files, 'final_samples': 5, 'final_s': 0.6})
+    seconds = launch('str_fault_monitor', 'isolator', name='seconds',
+                     params={**files, 'final_s': 1.2})
+    assert both.wait(30) == 2, both.output()
+    lines = [ln for ln in both.output().splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith(
+        '[isolator] error: final_samples and final_s: give one of them'), lines
+    end = time.monotonic() + 30
+    while time.monotonic() < end and seconds.alive() \
+            and 'after the detection' not in seconds.output():
+        time.sleep(0.1)
+    assert 'final 10 samples after the detection' in seconds.output(), seconds.output()
+
+
 def test_help_lists_every_parameter_and_the_config_yaml_ships_them(tmp_path):
     import re
 

@@ -1,7 +1,7 @@
 """`monitor` (with `estimator`, both use_sim_time) on a replayed faulty bag over real DDS.
 
 One graph run (module fixture `run`): `replay` plays bags/band_trial1 at x10 with /clock into
-`estimator` and two monitors, /monitor (latch false, clear_samples 3) and /L/monitor
+`estimator` and two monitors, /monitor (latch false, clear_s 0.36 = 3 samples) and /L/monitor
 (latch true, remapped onto the same /str/estimate). The in-test node listens and, once the
 latched monitor has passed every step at which the unlatched one clears something, calls
 /L/str/reset. The tests then check, against the pure offline pipeline on the same bag:
@@ -154,8 +154,9 @@ def run(model, tmp_path_factory):
 
     th = f'thresholds:={thresholds}'
     procs = [proc('str_dl_estimator', 'estimator', 'estimator', '-p', f'weights:={weights}'),
+             # the hysteresis in seconds: clear_s / sample_period = CLEAR_SAMPLES samples
              proc('str_fault_monitor', 'monitor', 'monitor', '-p', th,
-                  '-p', f'clear_samples:={CLEAR_SAMPLES}'),
+                  '-p', f'clear_s:={CLEAR_SAMPLES * 0.12:g}'),
              proc('str_fault_monitor', 'monitor', 'monitor_latched', '-p', th,
                   '-p', 'latch:=true', '-r', '__ns:=/L', '-r', 'str/estimate:=/str/estimate')]
     try:
@@ -348,9 +349,15 @@ def test_bad_parameters_exit_2_with_one_clear_line(launch, model, tmp_path):
          [str(missing), 'does not exist']),
         (launch('str_fault_monitor', 'monitor', params={'thresholds': str(corrupt)}),
          [str(corrupt), 'profiles.default.threshold', '3']),
-        (launch('str_fault_monitor', 'monitor', name='clear0',
-                params={'thresholds': str(thresholds), 'clear_samples': 0}),
+        (launch('str_fault_monitor', 'monitor', name='clear_neg',
+                params={'thresholds': str(thresholds), 'clear_samples': -1}),
          ['clear_samples', 'out of range']),
+        (launch('str_fault_monitor', 'monitor', name='clear_both',
+                params={'thresholds': str(thresholds), 'clear_samples': 3, 'clear_s': 0.36}),
+         ['clear_samples and clear_s: give one of them']),
+        (launch('str_fault_monitor', 'monitor', name='clear_short',
+                params={'thresholds': str(thresholds), 'clear_s': 0.05}),
+         ['clear_s = 0.05 s at ts 0.12 s is 0 sample']),
         # calibrated at another sample period than this graph's (sample_period 0.12 s)
         (launch('str_fault_monitor', 'monitor', name='other_ts',
                 params={'thresholds': str(other_ts)}),

@@ -120,3 +120,35 @@ def test_seconds_without_any_ts_and_a_ts_mismatch():
                                               "but the weights' ts is 0.01 s"):
         thresholds_from_dict(_file(ts=0.12), ts=0.01)
     assert thresholds_from_dict(_file(), ts=0.01).ts is None    # a file without ts: as is
+
+
+def test_isolator_final_in_samples_or_seconds():
+    """The isolator's final_samples / final_s (nodes/isolator_node.py counts it with the
+    bank's ts): the default is 16 samples at 0.12 s, the same 1.92 s at another ts."""
+    from str_fault_monitor.core.isolation import DEFAULT_FINAL_SAMPLES, final_samples_of
+    assert final_samples_of(None, None, 0.12) == DEFAULT_FINAL_SAMPLES == 16
+    assert final_samples_of(None, None, 0.01) == 192
+    assert final_samples_of(None, 1.2, 0.12) == 10 and final_samples_of(None, 1.2, 0.25) == 5
+    assert final_samples_of(7, None, 0.01) == 7
+    with pytest.raises(ValueError, match="final_samples and final_s: give one of them"):
+        final_samples_of(16, 1.92, 0.12)
+    with pytest.raises(ValueError, match=r"final_s = 0.01 s at ts 0.12 s is 0 sample"):
+        final_samples_of(None, 0.01, 0.12)
+
+
+def test_mode_window_in_seconds():
+    """`train --mode` reads train's own --window / --window-s (train_cli); modes.train_mode,
+    which the offline isolation builds its banks with, takes the window in seconds too."""
+    import numpy as np
+
+    from str_dl_estimator.lattice import Lattice
+    from str_dl_estimator.modes import ModeBankError, train_mode
+    rng = np.random.default_rng(0)
+    X = np.cumsum(rng.normal(scale=0.01, size=(150, 5)), axis=0)
+    lat = Lattice.from_data(X, m=3)
+    assert train_mode(X, 0.12, lat, [(0, 150)], window_s=1.2).window == (140, 149)
+    assert train_mode(X, 0.12, lat, [(0, 150)]).window == (30, 149)      # 14.4 s: 120
+    with pytest.raises(ModeBankError, match="needs at least 1440 samples"):
+        train_mode(X, 0.01, lat, [(0, 150)])                              # 14.4 s at 0.01 s
+    with pytest.raises(ModeBankError, match="window and window_s: give one of them"):
+        train_mode(X, 0.12, lat, [(0, 150)], window=(140, 149), window_s=1.2)

@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 from str_driver.nesting import NestingError, check_json_nesting
 from str_driver.segments import first_row_from
+from str_driver.timebase import samples_of
 
 from . import learning
 from .lattice import Lattice
@@ -109,17 +110,27 @@ def post_onset_start(steps, onset_step: int | None, from_step: int | None, where
     return i
 
 
-def train_mode(X, ts: float, lattice: Lattice, segments, window=None, **kw):
+def train_mode(X, ts: float, lattice: Lattice, segments, window=None, window_s=None, **kw):
     """Eqs. 3-5 on the post-onset samples X (n_samples, n) on the healthy lattice.
 
     segments: [(s0, s1)] one per bag/gap-free part; window: Eq. 5 range (0-based
-    inclusive), default the last 120 samples.  Returns a learning.TrainResult."""
+    inclusive), or window_s: the last window_s seconds (round(window_s / ts) samples),
+    never both; neither: the last 14.4 s (120 samples at Ts 0.12 s, as ``train``'s
+    default).  Returns a learning.TrainResult."""
     X = np.asarray(X, dtype=np.float64)
+    if window is not None and window_s is not None:
+        raise ModeBankError("window and window_s: give one of them (samples or seconds), "
+                            "not both")
     if window is None:
-        if X.shape[0] < DEFAULT_WINDOW_LEN:
-            raise ModeBankError(f"a mode needs at least {DEFAULT_WINDOW_LEN} samples after "
-                                f"the onset (one loop), got {X.shape[0]}")
-        window = (X.shape[0] - DEFAULT_WINDOW_LEN, X.shape[0] - 1)
+        try:
+            n = samples_of(None, window_s, ts, name="window", seconds_name="window_s",
+                           default_samples=DEFAULT_WINDOW_LEN)
+        except ValueError as exc:
+            raise ModeBankError(str(exc)) from None
+        if X.shape[0] < n:
+            raise ModeBankError(f"a mode needs at least {n} samples after the onset (its "
+                                f"Eq. 5 window at Ts {ts:g} s), got {X.shape[0]}")
+        window = (X.shape[0] - n, X.shape[0] - 1)
     return learning.train(X, ts, lattice=lattice, segments=segments, window=window, **kw)
 
 
@@ -249,7 +260,9 @@ def add_train_arguments(p) -> None:
     g.add_argument('--mode', metavar='NAME', default=None,
                    help='learn mode NAME (e.g. weight, band, tie, motor, or your own) from the '
                         'part of each bag after the fault onset (str/fault_injection, else '
-                        '--from-step); needs --lattice-from; with --bank, add it to that index')
+                        '--from-step); needs --lattice-from; with --bank, add it to that index; '
+                        'its Eq. 5 window is --window or --window-s over those post-onset '
+                        'samples (default the last 14.4 s)')
     g.add_argument('--from-step', type=int, default=None, metavar='K',
                    help='first step of the mode in every bag (overrides str/fault_injection)')
     g.add_argument('--lattice-from', metavar='HEALTHY.npz', default=None,

@@ -20,7 +20,8 @@
 /**/monitor:
   ros__parameters:
     thresholds: ''          # YAML written by `calibrate` (bringup --thresholds overrides)
-    clear_samples: 10
+    clear_samples: 0        # 0: not given; clear_s: the same in s; neither: 1.2 s (10 at Ts 0.12 s)
+    clear_s: 0.0
     latch: false
     warn_fraction: 0.8
     sample_period: 0.12     # Ts of str/estimate (= driver sample_period), s

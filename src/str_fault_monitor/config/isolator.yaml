@@ -21,7 +21,8 @@
     consistency_window: 8     # (start) ... of the last 8 samples (0: all since the detection)
     healthy_alpha: 0.001      # (start) chi2 tail: the change did not last (healthy, final)
     min_samples: 3            # (start) samples of evidence before a decision
-    final_samples: 16         # (start) final after 16 samples (1.92 s at Ts = 0.12 s)
+    final_samples: 0          # (start) final after this many samples (0: not given)
+    final_s: 0.0              # (start) the same in s (bank ts), never both; neither: 1.92 s (16 at 0.12 s)
     loop_length: 120          # (start) samples per reference loop
     reference_delay: 10       # (start) samples before a healthy sample is a reference
     replay_samples: 100       # (start) samples replayed when str/fault arrives late

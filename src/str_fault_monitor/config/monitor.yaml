@@ -6,7 +6,8 @@
 /**/monitor:
   ros__parameters:
     thresholds: ''            # (start) YAML written by `calibrate` (required)
-    clear_samples: 10         # (start) samples back under threshold before CLEARED
+    clear_samples: 0          # (start) samples back under threshold before CLEARED (0: not given)
+    clear_s: 0.0              # (start) the same in s, never with clear_samples; neither: 1.2 s (10 at 0.12 s)
     latch: false              # (start) keep a DETECTED fault until the str/reset service
     warn_fraction: 0.8        # diagnostics WARN above this fraction of a threshold
     norm_error_profile: default   # (start) profile whose thresholds str/norm_error carries

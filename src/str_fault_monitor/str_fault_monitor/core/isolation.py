@@ -56,6 +56,7 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
+from str_driver.timebase import samples_of
 
 UNKNOWN = "unknown"
 DEFAULT_LOOP_LENGTH = 120
@@ -72,6 +73,16 @@ DEFAULT_CONSISTENCY_SCALE = 3.5   # allowance for another trial than the trainin
 KIND_SEPARATOR = "__"            # mode weight__light is of kind weight
 DEFAULT_MIN_SAMPLES = 3
 DEFAULT_FINAL_SAMPLES = 16       # 1.92 s at Ts = 0.12 s: final within 2 s of detection
+MAX_FINAL_SAMPLES = 10000
+
+
+def final_samples_of(final_samples, final_s, ts) -> int:
+    """The isolator's ``final_samples`` given in samples or in seconds (``final_s``, round(
+    final_s / ts) with ts the bank's sample period), never both; neither given (None):
+    :data:`DEFAULT_FINAL_SAMPLES` at Ts 0.12 s, i.e. the same 1.92 s at ``ts``
+    (:func:`str_driver.timebase.samples_of`; one-line ValueError naming the field)."""
+    return samples_of(final_samples, final_s, ts, name="final_samples", seconds_name="final_s",
+                      default_samples=DEFAULT_FINAL_SAMPLES, lo=1, hi=MAX_FINAL_SAMPLES)
 DEFAULT_REFERENCE_DELAY = 10
 DEFAULT_REPLAY_SAMPLES = 100    # live: a str/fault up to 12 s late still gives the offline result
 # The sequential profile whose healthy whitening (μ, A) normalises the evidence: the

@@ -98,9 +98,6 @@ class IsolatorNode(ManagedNode):
             min_samples=declare(self, 'min_samples', isolation.DEFAULT_MIN_SAMPLES,
                                 'samples of evidence before any decision', min_value=1,
                                 max_value=10000),
-            final_samples=declare(self, 'final_samples', isolation.DEFAULT_FINAL_SAMPLES,
-                                  'samples after which the decision is final (16 x 0.12 s '
-                                  '= 1.92 s)', min_value=1, max_value=10000),
             loop_length=declare(self, 'loop_length', isolation.DEFAULT_LOOP_LENGTH,
                                 'samples per reference loop', min_value=2, max_value=100000),
             reference_delay=declare(self, 'reference_delay', isolation.DEFAULT_REFERENCE_DELAY,
@@ -109,10 +106,18 @@ class IsolatorNode(ManagedNode):
             replay_samples=declare(self, 'replay_samples', isolation.DEFAULT_REPLAY_SAMPLES,
                                    'samples kept to replay when str/fault arrives late',
                                    min_value=0, max_value=100000))
+        # final_samples / final_s: counted at configure with the bank's ts (0: not given)
+        self.final_given = (
+            declare(self, 'final_samples', 0, 'samples after which the decision is final '
+                    '(0: not given: final_s, else 1.92 s, 16 samples at Ts 0.12 s)',
+                    min_value=0, max_value=isolation.MAX_FINAL_SAMPLES),
+            declare_number(self, 'final_s', 0.0, 'the same in seconds, round(final_s / the '
+                           "bank's ts) samples (0: not given); never with final_samples",
+                           min_value=0.0, max_value=3600.0))
         self.hardware_id = declare_hardware_id(self)
         declared_all(self)
         refuse_changes_of(self, {'bank', 'thresholds', 'whitening_profile', 'hardware_id',
-                                 *kw})
+                                 'final_samples', 'final_s', *kw})
         self.bank = self.iso = self.est = None        # set by configure
         self.last_step = None
         self.state = None
@@ -138,11 +143,15 @@ class IsolatorNode(ManagedNode):
             raise ParameterError(f'{bank_path}: no mode {modes.HEALTHY!r} (the reference)')
         mean, A = healthy_whitening(load_thresholds(th_path), self.whitening_profile)
         try:
+            n_final, s_final = self.final_given
+            final = isolation.final_samples_of(n_final or None, s_final or None,
+                                               float(self.bank.weights[0].ts))
             rm, rw = self.bank.residual_model([n for n in self.bank.names
                                                if n != modes.HEALTHY])
             self.iso = isolation.Isolator(self.bank.names, mean, A,
                                           healthy_index=self.bank.index(modes.HEALTHY),
-                                          residual_mean=rm, residual_whitening=rw, **kw)
+                                          residual_mean=rm, residual_whitening=rw,
+                                          final_samples=final, **kw)
         except ValueError as exc:
             raise ParameterError(str(exc)) from None
         self.event_file = (bank_path, '')

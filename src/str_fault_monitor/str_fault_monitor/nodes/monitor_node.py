@@ -48,6 +48,7 @@ from std_srvs.srv import Trigger
 from str_driver.limits import TIP_BOUND_M, state_problem
 from str_driver.liveness import InputWatch, StaleChange, check_period_of
 from str_driver.managed import ACTIVE, PAUSED_TEXT, ManagedNode, one_line
+from str_driver.timebase import samples_of
 from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_FAULT, QOS_LIVENESS, QOS_STREAM,
                                 TASK_MONITOR, ParameterError, declare, declare_hardware_id,
                                 declare_liveness, declare_number, publish_status,
@@ -65,6 +66,9 @@ from ..core.thresholds import DEFAULT_PROFILE, INPUT_STALE, load_thresholds
 
 STALE_PROFILE = INPUT_STALE        # a name load_thresholds refuses for a profile
 """FaultEvent profile of a stale input (no str/estimate for stale_periods x sample_period)."""
+CLEAR_SAMPLES = 10
+"""Default hysteresis when neither clear_samples nor clear_s is given: 10 samples at Ts 0.12 s
+(1.2 s), the same seconds at another sample_period."""
 OK, WARN, ERROR = 0, 1, 2       # DiagnosticStatus levels (the message constants are bytes)
 
 
@@ -81,9 +85,13 @@ class MonitorNode(ManagedNode):
         self.thresholds_param = declare(self, 'thresholds', '', 'threshold profiles YAML '
                                         '(from `calibrate`); read at configure, replaced at '
                                         f'run time through {SRV_RELOAD_THRESHOLDS}')
-        self.clear_samples = declare(self, 'clear_samples', 10, 'samples back under threshold '
-                                     'before a fault clears (hysteresis)', min_value=1,
-                                     max_value=100000)
+        clear_samples = declare(self, 'clear_samples', 0, 'samples back under threshold '
+                                'before a fault clears (hysteresis); 0: not given (clear_s, '
+                                'else 1.2 s: 10 samples at Ts 0.12 s)', min_value=0,
+                                max_value=100000)
+        clear_s = declare_number(self, 'clear_s', 0.0, 'the same in seconds, round(clear_s / '
+                                 'sample_period) samples (0: not given); never with '
+                                 'clear_samples', min_value=0.0, max_value=36000.0)
         self.latch = declare(self, 'latch', False, 'keep a detected fault until str/reset')
         self.warn_fraction = declare(self, 'warn_fraction', 0.8, 'diagnostics WARN above this '
                                      'fraction of a default threshold', min_value=0.01,
@@ -93,11 +101,17 @@ class MonitorNode(ManagedNode):
         self.ts = declare_number(self, 'sample_period', 0.12, 'Ts of str/estimate, s (the '
                                  "driver's sample_period); liveness is counted in Ts",
                                  min_value=0.001, max_value=60.0)
+        try:                             # one conversion (str_driver.timebase), one-line errors
+            self.clear_samples = samples_of(clear_samples or None, clear_s or None, self.ts,
+                                            name='clear_samples', seconds_name='clear_s',
+                                            default_samples=CLEAR_SAMPLES, lo=1, hi=100000)
+        except ValueError as exc:
+            raise ParameterError(str(exc)) from None
         self._stale_periods, self._grace = declare_liveness(self)
         self.hardware_id = declare_hardware_id(self)
-        refuse_changes_of(self, {'thresholds', 'clear_samples', 'latch', 'norm_error_profile',
-                                 'sample_period', 'stale_periods', 'startup_grace',
-                                 'hardware_id'})
+        refuse_changes_of(self, {'thresholds', 'clear_samples', 'clear_s', 'latch',
+                                 'norm_error_profile', 'sample_period', 'stale_periods',
+                                 'startup_grace', 'hardware_id'})
         self.th = self.det = None            # set by configure (and a reload)
         self.thresholds_path = ''            # the file the running thresholds came from
         self.thresholds_sha = ''
