@@ -247,3 +247,18 @@ def test_error_bad_parameters(tmp_path, capsys):
     assert code == 2 and 'alpha' in one_error_line(err)
     code, _, err = run_cli(capsys, TRAIN_BAG, '-o', tmp_path / 'w.npz', '--B', 20)
     assert code == 2 and 'unstable' in one_error_line(err)
+
+
+def test_mode_window_in_seconds(tmp_path, capsys, healthy):
+    """`train --mode` averages over train's own --window / --window-s, here on the samples
+    from --from-step on: the last round(T / Ts) of them; both given: one line."""
+    bag = write_states(tmp_path / 'short', healthy.X[:300])
+    code, _, err = run_cli(capsys, bag, '-o', tmp_path / 'h.npz', '--window-s', 2.4)
+    assert code == 0, err
+    mode = ['--mode', 'weight', '--lattice-from', tmp_path / 'h.npz', '--from-step', 100,
+            '-o', tmp_path / 'm.npz']
+    code, out, err = run_cli(capsys, bag, *mode, '--window-s', 1.2, '--json')
+    assert code == 0, err
+    assert json.loads(out)['window']['zero_based'] == [190, 199]   # 200 post-onset samples
+    code, _, err = run_cli(capsys, bag, *mode, '--window-s', 1.2, '--window', '1:10')
+    assert code == 2 and '--window and --window-s: give one of them' in one_error_line(err)
