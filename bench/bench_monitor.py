@@ -116,9 +116,19 @@ def main(argv=None) -> int:
         subprocess.run([str(inst / "str_fault_monitor/lib/str_fault_monitor/calibrate"),
                         "--weights", w, *map(str, CAL), "-o", th], check=True,
                        capture_output=True)
+        # an install from before thresholds files recorded their ts reads the same file
+        # without that key (the values are the same; ts only guards a mismatched graph)
+        th_other = f"{tmp}/thresholds_without_ts.yaml"
+        import yaml
+        with open(th) as f:
+            doc = yaml.safe_load(f)
+        doc.pop("ts", None)
+        with open(th_other, "w") as f:
+            yaml.safe_dump(doc, f, sort_keys=False)
         for _ in range(a.runs):                     # interleaved: both see the same load
             for name, other in targets.items():
-                cmd = installs.python(other, __file__, "--worker", w, th)
+                cmd = installs.python(other, __file__, "--worker", w,
+                                      th if other is None else th_other)
                 p = subprocess.run(cmd, capture_output=True, text=True)
                 if p.returncode != 0:
                     sys.exit(f"bench_monitor: worker of {name} failed: {p.stderr[-800:]}")
