@@ -99,7 +99,7 @@ def _live_equals_offline(bank, bag, model, tmp_path):
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.executors import SingleThreadedExecutor
     from str_driver.rosutil import QOS_DIAGNOSTICS
-    from str_fault_monitor.nodes.isolator_node import QOS_LATCHED_LAST
+    from str_driver.rosutil import QOS_LATCHED_LAST
     from str_msgs.msg import FaultIsolation
 
     weights, thresholds = model

@@ -33,6 +33,10 @@ QOS_STREAM = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
 QOS_EVENTS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
                         reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# str/fault_isolation: latched, the newest only (a late subscriber gets the final decision).
+QOS_LATCHED_LAST = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                              reliability=ReliabilityPolicy.RELIABLE,
+                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
 # str/fault: QOS_EVENTS plus a liveliness lease. Fast DDS asserts an AUTOMATIC writer while
 # its process runs (quiet or not); when the process dies, a subscriber that REQUESTS
 # AUTOMATIC with a lease of FAULT_LEASE_S gets its liveliness-changed callback

@@ -40,11 +40,11 @@ import sqlite3
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 from str_driver import bagio
 from str_driver.managed import ACTIVE, PAUSED_TEXT, ManagedNode
-from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_EVENTS, QOS_FAULT, QOS_STREAM,
+from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_EVENTS, QOS_FAULT, QOS_LATCHED_LAST,
+                                QOS_STREAM,
                                 ParameterError,
                                 declare, declare_number, declared_all, publish_status,
                                 run_node, steady_clock)
@@ -61,12 +61,6 @@ from ..core import blackbox, faults
 from ..core.faultstore import FaultStore, StoreError, default_database
 
 TASK_MANAGER = 'Fault manager'
-QOS_RECORDS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
-                         reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
-QOS_ISOLATION = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                           reliability=ReliabilityPolicy.RELIABLE,
-                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
 BAG_TOPICS = {TOPIC_STATE: T_TRUNK_STATE, TOPIC_ESTIMATE: T_STATE_ESTIMATE,
               TOPIC_NORM_ERROR: T_NORM_ERROR, TOPIC_DIAGNOSTICS: T_DIAGNOSTICS}
 MB = 1024 * 1024
@@ -194,7 +188,7 @@ class FaultManagerNode(ManagedNode):
                                     max_messages=self.max_messages)
         self.pending, self.last_state = {}, {}
         self.seen_seq = self.store.last_history_seq()
-        self.pub = self.create_publisher(FaultRecord, TOPIC_FAULTS, QOS_RECORDS)
+        self.pub = self.create_publisher(FaultRecord, TOPIC_FAULTS, QOS_EVENTS)
         self._interrupted()
         for rec in self.store.records(open_only=True):
             if rec.robot in self.robots:
@@ -225,7 +219,7 @@ class FaultManagerNode(ManagedNode):
                                          lambda m, n=name: self.on_fault(n, m), QOS_FAULT),
                 self.create_subscription(FaultIsolation, t(TOPIC_FAULT_ISOLATION),
                                          lambda m, n=name: self.on_isolation(n, m),
-                                         QOS_ISOLATION),
+                                         QOS_LATCHED_LAST),
                 self.create_subscription(TrunkState, t(TOPIC_STATE),
                                          lambda b, n=name: self.on_state(n, b), QOS_STREAM,
                                          raw=True),
@@ -279,15 +273,20 @@ class FaultManagerNode(ManagedNode):
         """Persist changes in one transaction, then publish them."""
         if not changes:
             return
+        done = self._in_transaction(lambda: self._save_all(changes, linked=False))
+        for ch in done or ():
+            self._publish(ch.record, ch.what, ch.why)
+
+    def _in_transaction(self, work):
+        """work() in one store transaction, its result; None after a database error, which
+        is logged and answered by reloading the open records from the database."""
         try:
             with self.store.transaction():
-                done = self._save_all(changes, linked=False)
+                return work()
         except (StoreError, sqlite3.Error) as exc:
             self.get_logger().error(f'fault database: {exc}; reloading the open records')
             self._reload()
-            return
-        for ch in done:
-            self._publish(ch.record, ch.what, ch.why)
+            return None
 
     def _save_all(self, changes, linked: bool) -> list:
         """Inside a transaction: save each change; a new trunk record opens its black-box
@@ -364,16 +363,12 @@ class FaultManagerNode(ManagedNode):
                           first_exceeded_step=int(m.first_exceeded_step), detail=m.detail)
         now = time.time()
         context = self._freeze_context(robot, ev.step) if ev.detected else None
-        done = []
-        try:
-            # the event and every change it causes: one transaction (a kill -9 leaves both
-            # or neither, and an event delivered again is recognised by its key)
-            with self.store.transaction():
-                if self.store.add_event(ev, now):
-                    done = self._save_all(self.book.event(ev, now, context), linked=True)
-        except (StoreError, sqlite3.Error) as exc:
-            self.get_logger().error(f'fault database: {exc}; reloading the open records')
-            self._reload()
+        # the event and every change it causes: one transaction (a kill -9 leaves both or
+        # neither, and an event delivered again is recognised by its key)
+        done = self._in_transaction(
+            lambda: self._save_all(self.book.event(ev, now, context), linked=True)
+            if self.store.add_event(ev, now) else [])
+        if done is None:
             return
         for ch in done:
             self._publish(ch.record, ch.what, ch.why)

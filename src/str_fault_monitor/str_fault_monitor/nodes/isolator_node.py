@@ -21,11 +21,11 @@ import os
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from str_dl_estimator import modes
 from str_dl_estimator.estimator import EstimatorBank
 from str_driver.managed import ACTIVE, PAUSED_TEXT, ManagedNode
-from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_FAULT, QOS_STREAM, ParameterError,
+from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_FAULT, QOS_LATCHED_LAST, QOS_STREAM,
+                                ParameterError,
                                 declare, declare_hardware_id, declare_number, declared_all,
                                 publish_status, refuse_changes_of, run_node, steady_clock)
 from str_driver.segments import breaks
@@ -39,9 +39,6 @@ from ..core.thresholds import INPUT_STALE, load_thresholds
 
 TASK_ISOLATOR = 'Fault isolator'
 STALE_PROFILE = INPUT_STALE
-QOS_LATCHED_LAST = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                              reliability=ReliabilityPolicy.RELIABLE,
-                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
 OK, WARN, ERROR = 0, 1, 2
 
 
