@@ -324,7 +324,9 @@ class EstimatorNode(ManagedNode):
 
 
 def main(args=None):
-    raise SystemExit(run_node(EstimatorNode, args))
+    # the per-sample node: EventsExecutor (rosutil.make_executor; STR_EXECUTOR=single
+    # falls back to the classic executor)
+    raise SystemExit(run_node(EstimatorNode, args, executor='events'))
 
 
 if __name__ == '__main__':

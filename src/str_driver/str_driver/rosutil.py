@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import importlib
+import os
 import pathlib
 import re
 import signal
@@ -379,6 +380,47 @@ def check_ros_args(argv) -> None:
         raise RosArgsError(ros_args_message(exc)) from None
 
 
+EXECUTORS = ('events', 'single')
+EXECUTOR_ENV = 'STR_EXECUTOR'
+"""Environment variable that overrides a node main's executor (events | single)."""
+
+
+def make_executor(kind: str = 'events', context=None):
+    """The rclpy executor of a node's process: ``events`` = rclpy.experimental's
+    EventsExecutor (callbacks dispatched per ready entity; the classic executor rebuilds
+    its wait set over every entity of the node -- parameter, lifecycle and user services,
+    timers, event handlers -- for each callback, which is most of a 100 Hz node's CPU), or
+    ``single`` = SingleThreadedExecutor. ``events`` falls back to ``single`` in an rclpy
+    without it. A ValueError names an unknown kind."""
+    from rclpy.executors import SingleThreadedExecutor
+    if kind not in EXECUTORS:
+        raise ValueError(f'executor {kind!r}: expected one of {", ".join(EXECUTORS)}')
+    if kind == 'events':
+        try:
+            from rclpy.experimental import EventsExecutor
+        except ImportError:
+            pass
+        else:
+            return EventsExecutor(context=context)
+    return SingleThreadedExecutor(context=context)
+
+
+def spin(node, executor) -> None:
+    """Run ``node``'s callbacks until the context shuts down.
+
+    spin_once in a loop rather than executor.spin(): EventsExecutor.spin() of this rclpy
+    does not return when a callback raises (SystemExit of a node that finished) or on
+    Ctrl-C; spin_once passes both on (KeyboardInterrupt, SystemExit, and
+    ExternalShutdownException on SIGTERM), as rclpy.spin does with the classic executor.
+    """
+    executor.add_node(node)
+    try:
+        while rclpy.ok(context=node.context):
+            executor.spin_once(timeout_sec=0.5)
+    finally:
+        executor.remove_node(node)
+
+
 def _name(node, factory) -> str:
     """The node's name for an error line, also when it failed before it existed."""
     if node is not None:
@@ -386,10 +428,14 @@ def _name(node, factory) -> str:
     return getattr(factory, '__name__', 'node').removesuffix('Node').lower()
 
 
-def run_node(factory: Callable[[], Any], args=None) -> int:
+def run_node(factory: Callable[[], Any], args=None, executor: str = 'single') -> int:
     """The Jazzy main(): init, build the node, spin, clean shutdown on Ctrl-C.
 
     A node stops itself by raising SystemExit(code) from a callback.
+
+    ``executor`` (make_executor: events | single) is the node main's choice; the environment
+    variable STR_EXECUTOR (events | single) overrides it, e.g. to compare the two or to
+    fall back to the classic executor. An unknown value there: one line, exit 2.
 
     A ParameterError or another ValueError raised while building the node is printed as
     one clear line and gives exit code 2; so are ROS arguments rcl refuses (a --params-file
@@ -405,17 +451,23 @@ def run_node(factory: Callable[[], Any], args=None) -> int:
         return 2
     if _help_requested(args):
         return _show_help(factory, args)
+    kind = os.environ.get(EXECUTOR_ENV) or executor
+    if kind not in EXECUTORS:
+        print(f'[{_name(None, factory)}] error: environment {EXECUTOR_ENV}={kind!r}: expected '
+              f'one of {", ".join(EXECUTORS)}', file=sys.stderr, flush=True)
+        return 2
     rclpy.init(args=args)
-    node = None
+    node = ex = None
     code = 0
     try:
+        ex = make_executor(kind)
         node = factory()
         # a managed node (str_driver.managed) takes itself to its start_state first; a
         # configure that fails there raises its one line as a ParameterError (exit 2)
         start = getattr(node, 'start_lifecycle', None)
         if start is not None:
             start()
-        rclpy.spin(node)
+        spin(node, ex)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except SystemExit as exc:  # a node that finished its job (e.g. the driver after N loops)
@@ -435,6 +487,8 @@ def run_node(factory: Callable[[], Any], args=None) -> int:
             if closer:
                 closer()
             node.destroy_node()
+        if ex is not None:
+            ex.shutdown()
         rclpy.try_shutdown()
     code = max(code, getattr(node, 'exit_code', 0) or 0)
     return code

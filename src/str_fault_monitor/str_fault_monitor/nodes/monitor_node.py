@@ -530,7 +530,9 @@ class MonitorNode(ManagedNode):
 
 
 def main(args=None):
-    raise SystemExit(run_node(MonitorNode, args))
+    # the per-sample node: EventsExecutor (rosutil.make_executor; STR_EXECUTOR=single
+    # falls back to the classic executor)
+    raise SystemExit(run_node(MonitorNode, args, executor='events'))
 
 
 if __name__ == '__main__':
