@@ -276,24 +276,16 @@ def main(argv=None) -> int:
 
     import rclpy
     from rclpy.exceptions import ParameterException
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.executors import ExternalShutdownException
     from rclpy.parameter import Parameter
 
     from str_dl_estimator.estimator_node import EstimatorNode
-    from str_driver.rosutil import ParameterError
+    from str_driver.rosutil import ParameterError, make_executor
     from .monitor_node import MonitorNode
 
     rclpy.init(args=["fleet"] + ros)
     nodes, code = [], 0
-    executor = None
-    if args.executor == "events":
-        try:
-            from rclpy.experimental import EventsExecutor
-            executor = EventsExecutor()
-        except ImportError:          # an rclpy without it: the classic executor
-            executor = None
-    if executor is None:
-        executor = SingleThreadedExecutor()
+    executor = make_executor(args.executor)     # events: the classic one without it
     try:
         for ns in namespaces:
             # the root namespace keeps the nodes' own hardware_id (as the executables do)
