@@ -412,11 +412,18 @@ def spin(node, executor) -> None:
     does not return when a callback raises (SystemExit of a node that finished) or on
     Ctrl-C; spin_once passes both on (KeyboardInterrupt, SystemExit, and
     ExternalShutdownException on SIGTERM), as rclpy.spin does with the classic executor.
+    Returns when the context was shut down.
     """
     executor.add_node(node)
     try:
         while rclpy.ok(context=node.context):
-            executor.spin_once(timeout_sec=0.5)
+            try:
+                executor.spin_once(timeout_sec=0.5)
+            except RuntimeError:
+                # a SIGTERM that shuts the context down between the ok() check and the
+                # classic executor's wait set ("context is not valid"): a shutdown too
+                if rclpy.ok(context=node.context):
+                    raise
     finally:
         executor.remove_node(node)
 
