@@ -213,6 +213,39 @@ def test_final_in_seconds_counted_with_the_bank_ts(model, launch, tmp_path):
     assert 'final 10 samples after the detection' in seconds.output(), seconds.output()
 
 
+def test_time_constants_in_seconds_counted_with_the_bank_ts(model, launch, tmp_path):
+    """loop_period_s, reference_delay_s, min_s, consistency_window_s, replay_s count with
+    the bank's ts (0.12 s); none given: the shipped counts (said at configure); a count and
+    its seconds together: exit 2, one line naming both."""
+    import time
+
+    from str_dl_estimator import modes
+    weights, thresholds = model
+    bank = tmp_path / 'bank.json'
+    modes.add_mode(bank, 'healthy', weights)
+    files = {'bank': str(bank), 'thresholds': str(thresholds)}
+    both = launch('str_fault_monitor', 'isolator', name='both',
+                  params={**files, 'reference_delay': 5, 'reference_delay_s': 0.6})
+    seconds = launch('str_fault_monitor', 'isolator', name='seconds',
+                     params={**files, 'loop_period_s': 7.2, 'reference_delay_s': 0.6,
+                             'min_s': 0.6, 'consistency_window_s': 1.2, 'replay_s': 2.4})
+    default = launch('str_fault_monitor', 'isolator', name='default', params=files)
+    assert both.wait(30) == 2, both.output()
+    lines = [ln for ln in both.output().splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith(
+        '[isolator] error: reference_delay and reference_delay_s: give one of them'), lines
+    end = time.monotonic() + 30
+    while time.monotonic() < end and not all(
+            'replay_samples' in p.output() or not p.alive() for p in (seconds, default)):
+        time.sleep(0.1)
+    assert ('at ts 0.12 s: loop_length 60, reference_delay 5, min_samples 5, '
+            'consistency_window 10, replay_samples 20 samples') in seconds.output(), \
+        seconds.output()
+    assert ('at ts 0.12 s: loop_length 120, reference_delay 10, min_samples 3, '
+            'consistency_window 8, replay_samples 100 samples') in default.output(), \
+        default.output()
+
+
 def test_help_lists_every_parameter_and_the_config_yaml_ships_them(tmp_path):
     import re
 

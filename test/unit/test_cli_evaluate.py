@@ -184,3 +184,32 @@ def test_detections_match_an_independent_implementation(wfile, thfile, name, cap
         assert want == {"default": None, "fast": None}
     else:
         assert want["fast"] is not None and want["fast"] > rec["onset_step"]
+
+
+def test_clear_hysteresis_in_samples_or_seconds(wfile, thfile, capsys, monkeypatch):
+    """--clear-samples or --clear-s (round(s / the weights' ts), 0.12 s here), never both;
+    neither: 10 samples (1.2 s) at Ts 0.12 s, as the monitor node's clear_samples / clear_s."""
+    from str_fault_monitor.offline import parallel
+    seen = []
+    real = parallel.evaluate_bags
+
+    def spy(*a, **kw):
+        seen.append(kw["clear_samples"])
+        return real(*a, **kw)
+
+    monkeypatch.setattr(parallel, "evaluate_bags", spy)
+    base = ["--weights", wfile, "--thresholds", thfile, bag("healthy_val_11"), "--json",
+            "--jobs", "1"]
+    for opts in ([], ["--clear-s", "1.2"], ["--clear-s", "3.6"], ["--clear-samples", "7"]):
+        assert evaluate_cli.main(base + opts) == 0
+        capsys.readouterr()
+    assert seen == [10, 10, 30, 7]
+    assert evaluate_cli.main(base + ["--clear-samples", "10", "--clear-s", "1.2"]) == 2
+    assert "--clear-samples and --clear-s: give one of them" in one_error_line(capsys,
+                                                                               "evaluate")
+    assert evaluate_cli.main(base + ["--clear-s", "0.01"]) == 2
+    assert "--clear-s = 0.01 s at ts 0.12 s is 0 sample(s)" in one_error_line(capsys,
+                                                                             "evaluate")
+    assert evaluate_cli.main(base + ["--clear-samples", "0"]) == 2
+    assert "--clear-samples must be >= 1, got 0" in one_error_line(capsys, "evaluate")
+    assert seen == [10, 10, 30, 7]              # nothing evaluated on a bad option

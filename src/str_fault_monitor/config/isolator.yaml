@@ -18,13 +18,18 @@
     consistency_alpha: 0.001  # (start) chi2(3) tail: a sample the named mode explains
     consistency_scale: 3.5    # (start) factor on that bound (another trial than the training)
     consistency_share: 0.7    # (start) share of the samples the named mode must explain
-    consistency_window: 8     # (start) ... of the last 8 samples (0: all since the detection)
+    consistency_window: -1    # (start) ... of the last this many samples (0: all since the detection; -1: not given)
+    consistency_window_s: -1.0  # (start) the same in s (bank ts), never both; neither: 0.96 s (8 at 0.12 s)
     healthy_alpha: 0.001      # (start) chi2 tail: the change did not last (healthy, final)
-    min_samples: 3            # (start) samples of evidence before a decision
+    min_samples: 0            # (start) samples of evidence before a decision (0: not given)
+    min_s: 0.0                # (start) the same in s (bank ts), never both; neither: 0.36 s (3 at 0.12 s)
     final_samples: 0          # (start) final after this many samples (0: not given)
     final_s: 0.0              # (start) the same in s (bank ts), never both; neither: 1.92 s (16 at 0.12 s)
-    loop_length: 120          # (start) samples per reference loop
-    reference_delay: 10       # (start) samples before a healthy sample is a reference
-    replay_samples: 100       # (start) samples replayed when str/fault arrives late
+    loop_length: 0            # (start) samples per reference loop (0: not given)
+    loop_period_s: 0.0        # (start) the same in s (bank ts), never both; neither: 14.4 s (120 at 0.12 s)
+    reference_delay: -1       # (start) samples before a healthy sample is a reference (-1: not given)
+    reference_delay_s: -1.0   # (start) the same in s (bank ts), never both; neither: 1.2 s (10 at 0.12 s)
+    replay_samples: -1        # (start) samples replayed when str/fault arrives late (-1: not given)
+    replay_s: -1.0            # (start) the same in s (bank ts), never both; neither: 12 s (100 at 0.12 s)
     hardware_id: ''           # (start) robot in /diagnostics; '' = the namespace, or str
     start_state: active       # (start) lifecycle state at start: active | inactive | unconfigured

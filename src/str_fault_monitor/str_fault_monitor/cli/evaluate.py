@@ -1,7 +1,7 @@
 """``evaluate``: run the estimator and the fault monitor over bags offline (no DDS).
 
     evaluate --weights W.npz --thresholds T.yaml BAG... [--json] [--B 0.5]
-             [--clear-samples 10] [--latch] [--jobs N] [--progress]
+             [--clear-samples 10 | --clear-s 1.2] [--latch] [--jobs N] [--progress]
 
 Per bag (definitions in :mod:`..offline.evaluation`): the fault onset from ``str/fault_injection``
 (ground truth), the monitor's events, detection (first DETECTED event of any profile at
@@ -17,6 +17,10 @@ paper's order) beside the paper's values, and a line for the healthy runs.
 the order of the bags and identical to ``--jobs 1`` (:mod:`..offline.parallel`); a progress line
 on stderr for runs longer than a second when stderr is a terminal (``--progress``: always).
 
+``--clear-samples`` / ``--clear-s``: the clear hysteresis in samples or in seconds
+(round(seconds / the weights' ts)), never both, as the monitor node's ``clear_samples`` /
+``clear_s``; neither: 1.2 s, i.e. 10 samples at Ts 0.12 s.
+
 Exit status 0 when it ran (a missed fault is a result, not an error); 2 on bad input.
 """
 
@@ -27,8 +31,10 @@ import os
 import sys
 
 from str_driver.segments import segments
+from str_driver.timebase import samples_of
 
 from ..core.calibration import PAPER_TABLE_I
+from ..core.detector import DEFAULT_CLEAR_SAMPLES
 from ..core.thresholds import load_thresholds
 from ..offline import parallel
 from ..offline.calibrate import COVERAGE_WARN
@@ -52,9 +58,13 @@ def build_parser() -> CliParser:
                    help="thresholds file written by calibrate")
     p.add_argument("--json", action="store_true",
                    help="one JSON object per bag per line instead of the table")
-    p.add_argument("--clear-samples", type=int, default=10,
+    p.add_argument("--clear-samples", type=int, default=None, metavar="N",
                    help="samples back under threshold before a fault clears, as the "
-                        "monitor node's clear_samples (default %(default)s)")
+                        "monitor node's clear_samples (default: 1.2 s, "
+                        f"{DEFAULT_CLEAR_SAMPLES} samples at Ts 0.12 s)")
+    p.add_argument("--clear-s", type=float, default=None, metavar="SECONDS",
+                   help="the same in seconds, round(SECONDS / the weights' ts) samples, as "
+                        "the monitor node's clear_s; never with --clear-samples")
     p.add_argument("--latch", action="store_true",
                    help="keep a detected fault (as the monitor node's latch)")
     p.add_argument("--paper-thresholds", metavar="PAPER.yaml", default=None,
@@ -248,10 +258,17 @@ def _after_onset_share(e) -> float:
 # ----------------------------------------------------------------------------- main
 def _body(argv) -> int:
     args = build_parser().parse_args(argv)
-    if args.clear_samples < 1:
+    if args.clear_samples is not None and args.clear_samples < 1:
         raise ValueError(f"--clear-samples must be >= 1, got {args.clear_samples}")
+    if args.clear_samples is not None and args.clear_s is not None:
+        raise ValueError("--clear-samples and --clear-s: give one of them (samples or "
+                         "seconds), not both")
     bags = expand_bags(args.bags)
     w = load_checked_weights(args.weights)
+    # the monitor node's one conversion (str_driver.timebase) at the weights' ts
+    clear = samples_of(args.clear_samples, args.clear_s, float(w.ts), name="--clear-samples",
+                       seconds_name="--clear-s", default_samples=DEFAULT_CLEAR_SAMPLES,
+                       lo=1, hi=100000)
     th = load_thresholds(args.thresholds, ts=float(w.ts))
     warn_if_other_weights(PROG, th, args.weights, args.thresholds, w)
     B = parse_B(args.B)
@@ -267,7 +284,7 @@ def _body(argv) -> int:
         warn_if_other_weights(PROG, paper_th, args.weights, args.paper_thresholds, w)
     progress = parallel.Progress(PROG, len(bags), args.progress or sys.stderr.isatty())
     results = parallel.evaluate_bags(bags, w, B, th, paper_th,
-                                     clear_samples=args.clear_samples, latch=args.latch,
+                                     clear_samples=clear, latch=args.latch,
                                      jobs=jobs, progress=progress)
     evals = [e for e, _ in results]
     short = max(th.window, LOOP_HINT)

@@ -360,6 +360,11 @@ class ProfileDetector:
         return values, active, holds, streak, exc, trans
 
 
+DEFAULT_CLEAR_SAMPLES = 10
+"""Consecutive clearing samples before a fault clears when none is given: 1.2 s at Ts
+0.12 s (the monitor node and ``evaluate`` count the same seconds at another Ts)."""
+
+
 class FaultDetector:
     """The detector (module docstring): :meth:`update` per sample, :meth:`run` per run.
 
@@ -370,7 +375,8 @@ class FaultDetector:
     warn_fraction * threshold (:mod:`.status`).
     """
 
-    def __init__(self, thresholds: Thresholds, clear_samples: int = 10, latch: bool = False,
+    def __init__(self, thresholds: Thresholds, clear_samples: int = DEFAULT_CLEAR_SAMPLES,
+                 latch: bool = False,
                  warn_fraction: float = 0.8):
         if not isinstance(thresholds, Thresholds):
             raise TypeError(f"thresholds must be a Thresholds, got {type(thresholds).__name__}")

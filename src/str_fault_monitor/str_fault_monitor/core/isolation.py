@@ -85,6 +85,31 @@ def final_samples_of(final_samples, final_s, ts) -> int:
                       default_samples=DEFAULT_FINAL_SAMPLES, lo=1, hi=MAX_FINAL_SAMPLES)
 DEFAULT_REFERENCE_DELAY = 10
 DEFAULT_REPLAY_SAMPLES = 100    # live: a str/fault up to 12 s late still gives the offline result
+# The isolator's other time constants, each in samples or in seconds (the isolator node's
+# parameters): (samples name, seconds name, default samples at Ts 0.12 s, lo, hi).
+TIME_CONSTANTS = (
+    ("loop_length", "loop_period_s", DEFAULT_LOOP_LENGTH, 2, 100000),
+    ("reference_delay", "reference_delay_s", DEFAULT_REFERENCE_DELAY, 0, 10000),
+    ("min_samples", "min_s", DEFAULT_MIN_SAMPLES, 1, 10000),
+    ("consistency_window", "consistency_window_s", DEFAULT_CONSISTENCY_WINDOW, 0, 10000),
+    ("replay_samples", "replay_s", DEFAULT_REPLAY_SAMPLES, 0, 100000),
+)
+
+
+def time_constants_of(given: dict, ts) -> dict:
+    """{samples name: count} of :data:`TIME_CONSTANTS`.  ``given`` maps samples and seconds
+    names to a value or None (not given); seconds count round(s / ts) with ts the bank's
+    sample period; samples OR seconds, never both; neither: the default at Ts 0.12 s, i.e.
+    the same seconds at ``ts`` (:func:`str_driver.timebase.samples_of`; one-line
+    ValueError naming the field)."""
+    out = {}
+    for name, seconds_name, default, lo, hi in TIME_CONSTANTS:
+        n = samples_of(given.get(name), given.get(seconds_name), ts, name=name,
+                       seconds_name=seconds_name, default_samples=default, lo=lo, hi=hi)
+        if isinstance(n, bool) or not isinstance(n, int) or not lo <= n <= hi:
+            raise ValueError(f"{name} must be an integer in [{lo}, {hi}] (samples), got {n!r}")
+        out[name] = n
+    return out
 # The sequential profile whose healthy whitening (μ, A) normalises the evidence: the
 # healthy loop(one_step) residual, so the isolator and the monitor share one noise model.
 WHITENING_PROFILE = "fast"

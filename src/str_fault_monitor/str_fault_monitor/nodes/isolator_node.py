@@ -29,6 +29,7 @@ from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_FAULT, QOS_LATCHED_LAST, QO
                                 declare, declare_hardware_id, declare_number, declared_all,
                                 publish_status, refuse_changes_of, run_node, steady_clock)
 from str_driver.segments import breaks
+from str_driver.timebase import SHIPPED_TS
 from str_driver.topics import TOPIC_DIAGNOSTICS, TOPIC_FAULT, TOPIC_STATE
 from str_driver.topics import TOPIC_FAULT_ISOLATION as TOPIC_ISOLATION
 from str_msgs.msg import FaultEvent, FaultIsolation, TrunkState
@@ -38,6 +39,14 @@ from ..core.isolation import TIP, WHITENING_PROFILE, healthy_whitening
 from ..core.thresholds import INPUT_STALE, load_thresholds
 
 TASK_ISOLATOR = 'Fault isolator'
+TIME_TEXT = {  # what each of isolation.TIME_CONSTANTS counts (parameter descriptions)
+    'loop_length': 'samples per reference loop',
+    'reference_delay': 'samples before a healthy sample becomes a reference',
+    'min_samples': 'samples of evidence before any decision',
+    'consistency_window': 'the consistency share is over the last this many samples (0: '
+                          'all since the detection)',
+    'replay_samples': 'samples kept to replay when str/fault arrives late',
+}
 STALE_PROFILE = INPUT_STALE
 OK, WARN, ERROR = 0, 1, 2
 
@@ -85,24 +94,24 @@ class IsolatorNode(ManagedNode):
                                              isolation.DEFAULT_CONSISTENCY_SHARE, 'share of '
                                              'the samples the named mode must explain',
                                              min_value=0.0, max_value=1.0),
-            consistency_window=declare(self, 'consistency_window',
-                                       isolation.DEFAULT_CONSISTENCY_WINDOW, 'the share is '
-                                       'over the last this many samples (0: all since the '
-                                       'detection)', min_value=0, max_value=10000),
             healthy_alpha=declare_number(self, 'healthy_alpha', isolation.DEFAULT_HEALTHY_ALPHA,
                                          'chi2 tail probability for "healthy explains it"',
-                                         min_value=1e-9, max_value=0.49),
-            min_samples=declare(self, 'min_samples', isolation.DEFAULT_MIN_SAMPLES,
-                                'samples of evidence before any decision', min_value=1,
-                                max_value=10000),
-            loop_length=declare(self, 'loop_length', isolation.DEFAULT_LOOP_LENGTH,
-                                'samples per reference loop', min_value=2, max_value=100000),
-            reference_delay=declare(self, 'reference_delay', isolation.DEFAULT_REFERENCE_DELAY,
-                                    'samples before a healthy sample becomes a reference',
-                                    min_value=0, max_value=10000),
-            replay_samples=declare(self, 'replay_samples', isolation.DEFAULT_REPLAY_SAMPLES,
-                                   'samples kept to replay when str/fault arrives late',
-                                   min_value=0, max_value=100000))
+                                         min_value=1e-9, max_value=0.49))
+        # the time constants (isolation.TIME_CONSTANTS), in samples or in seconds, counted at
+        # configure with the bank's ts; the "not given" value is 0 where 0 samples is not a
+        # valid count, -1 where it is
+        self.time_given = {}
+        for name, seconds_name, default, lo, hi in isolation.TIME_CONSTANTS:
+            unset = 0 if lo >= 1 else -1
+            n = declare(self, name, unset, f'{TIME_TEXT[name]} ({unset}: not given: '
+                        f'{seconds_name}, else {default * SHIPPED_TS:g} s, {default} samples '
+                        'at Ts 0.12 s)', min_value=unset, max_value=hi)
+            sec = declare_number(self, seconds_name, float(unset), 'the same in seconds, '
+                                 f"round({seconds_name} / the bank's ts) samples ({unset}: "
+                                 f'not given); never with {name}', min_value=float(unset),
+                                 max_value=36000.0)
+            self.time_given[name] = None if n == unset else n
+            self.time_given[seconds_name] = None if sec == unset else sec
         # final_samples / final_s: counted at configure with the bank's ts (0: not given)
         self.final_given = (
             declare(self, 'final_samples', 0, 'samples after which the decision is final '
@@ -114,7 +123,7 @@ class IsolatorNode(ManagedNode):
         self.hardware_id = declare_hardware_id(self)
         declared_all(self)
         refuse_changes_of(self, {'bank', 'thresholds', 'whitening_profile', 'hardware_id',
-                                 'final_samples', 'final_s', *kw})
+                                 'final_samples', 'final_s', *kw, *self.time_given})
         self.bank = self.iso = self.est = None        # set by configure
         self.last_step = None
         self.state = None
@@ -140,15 +149,16 @@ class IsolatorNode(ManagedNode):
             raise ParameterError(f'{bank_path}: no mode {modes.HEALTHY!r} (the reference)')
         mean, A = healthy_whitening(load_thresholds(th_path), self.whitening_profile)
         try:
+            ts = float(self.bank.weights[0].ts)
             n_final, s_final = self.final_given
-            final = isolation.final_samples_of(n_final or None, s_final or None,
-                                               float(self.bank.weights[0].ts))
+            final = isolation.final_samples_of(n_final or None, s_final or None, ts)
+            counts = isolation.time_constants_of(self.time_given, ts)
             rm, rw = self.bank.residual_model([n for n in self.bank.names
                                                if n != modes.HEALTHY])
             self.iso = isolation.Isolator(self.bank.names, mean, A,
                                           healthy_index=self.bank.index(modes.HEALTHY),
                                           residual_mean=rm, residual_whitening=rw,
-                                          final_samples=final, **kw)
+                                          final_samples=final, **counts, **kw)
         except ValueError as exc:
             raise ParameterError(str(exc)) from None
         self.event_file = (bank_path, '')
@@ -160,8 +170,14 @@ class IsolatorNode(ManagedNode):
         self._subs = [
             self.create_subscription(TrunkState, TOPIC_STATE, self.on_state, QOS_STREAM),
             self.create_subscription(FaultEvent, TOPIC_FAULT, self.on_fault, QOS_FAULT)]
+        iso = self.iso
         self.get_logger().info(f'bank {bank_path}: modes {", ".join(self.bank.names)}; '
-                               f'final {self.iso.final_samples} samples after the detection')
+                               f'final {iso.final_samples} samples after the detection; '
+                               f'at ts {ts:g} s: loop_length {iso.loop_length}, '
+                               f'reference_delay {iso.reference_delay}, min_samples '
+                               f'{iso.min_samples}, consistency_window '
+                               f'{iso.consistency_window}, replay_samples '
+                               f'{iso.replay_samples} samples')
 
     def cleanup_node(self):
         if self.pub is not None:

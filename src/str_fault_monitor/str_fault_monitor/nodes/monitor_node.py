@@ -61,12 +61,12 @@ from str_msgs.msg import (FaultEvent, NodeEvent, NormError, ProfileStatistics, S
                           TrunkState)
 from str_msgs.srv import ReloadThresholds
 
-from ..core.detector import FaultDetector
+from ..core.detector import DEFAULT_CLEAR_SAMPLES, FaultDetector
 from ..core.thresholds import DEFAULT_PROFILE, INPUT_STALE, load_thresholds
 
 STALE_PROFILE = INPUT_STALE        # a name load_thresholds refuses for a profile
 """FaultEvent profile of a stale input (no str/estimate for stale_periods x sample_period)."""
-CLEAR_SAMPLES = 10
+CLEAR_SAMPLES = DEFAULT_CLEAR_SAMPLES
 """Default hysteresis when neither clear_samples nor clear_s is given: 10 samples at Ts 0.12 s
 (1.2 s), the same seconds at another sample_period."""
 OK, WARN, ERROR = 0, 1, 2       # DiagnosticStatus levels (the message constants are bytes)
