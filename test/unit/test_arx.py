@@ -121,3 +121,24 @@ def test_train_model_arx_feeds_the_offline_pipeline(tmp_path, capsys):
                            '--arx-delays', '0'])
     _, err = capsys.readouterr()
     assert code == 2 and 'delays 0' in err and not (tmp_path / 'x.npz').exists()
+
+
+def test_profiles_calibrated_on_an_arx_model_describe_the_models_residual(tmp_path, capsys):
+    """The sequential presets test whichever model the weights file holds: the profile
+    descriptions `calibrate` writes say "the model's one-step residual", not DL's."""
+    from str_fault_monitor.cli import calibrate as calibrate_cli
+    from str_fault_monitor.core.thresholds import load_thresholds
+    from str_fault_monitor.offline.calibrate import SEQUENTIAL_PRESETS
+
+    model, th = tmp_path / 'arx.npz', tmp_path / 'th.yaml'
+    assert train_cli.main([str(TRAIN_BAG), '-o', str(model), '--model', 'arx']) == 0
+    val = [str(TRAIN_BAG.parent / f'healthy_val_{i:02d}') for i in (1, 2)]
+    assert calibrate_cli.main(['--weights', str(model), *val, '--sequential',
+                               'fast,one_step,baseline', '-o', str(th)]) == 0
+    capsys.readouterr()
+    p = load_thresholds(th).profiles
+    for name in ('fast', 'one_step'):
+        assert p[name].description.startswith("the model's one-step residual"), \
+            p[name].description
+    assert p['baseline'].description.startswith('model-free baseline')
+    assert not [n for n, (*_, text) in SEQUENTIAL_PRESETS.items() if 'DL' in text.split()]

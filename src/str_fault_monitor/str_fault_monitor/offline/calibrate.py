@@ -53,13 +53,14 @@ DEFAULT_FALSE_ALARM_RATE = "1/100h"
 DEFAULT_OOD_FACTOR = 0.5
 GLR_MIN_WINDOW = 2   # a shift must last 2 samples (statistics.py: single-sample glitches)
 TOOL = "calibrate"
-# name -> (residual kind, loop base, statistic kind, description)
+# name -> (residual kind, loop base, statistic kind, description); "the model" is the one
+# the weights file holds (DL, ARX or OE: train --model), whose one-step residual they test
 SEQUENTIAL_PRESETS = {
-    "fast": ("loop", "one_step", "glr", "DL one-step residual minus the same residual one "
-             "loop earlier, windowed GLR"),
-    "fast_cusum": ("loop", "one_step", "cusum", "DL one-step residual minus one loop "
-                   "earlier, two-sided CUSUM"),
-    "one_step": ("one_step", None, "glr", "DL one-step residual, windowed GLR"),
+    "fast": ("loop", "one_step", "glr", "the model's one-step residual minus the same "
+             "residual one loop earlier, windowed GLR"),
+    "fast_cusum": ("loop", "one_step", "cusum", "the model's one-step residual minus one "
+                   "loop earlier, two-sided CUSUM"),
+    "one_step": ("one_step", None, "glr", "the model's one-step residual, windowed GLR"),
     "baseline": ("loop", "tip", "glr", "model-free baseline: tip position minus the tip "
                  "one loop earlier, windowed GLR"),
 }
