@@ -1,6 +1,7 @@
 """``report``: PNG figures of the estimator and the monitor, in the spirit of the paper.
 
-    report --weights W.npz [--thresholds T.yaml] BAG... -o OUTDIR [--B 0.5] [--window 120]
+    report --weights W.npz [--thresholds T.yaml] BAG... -o OUTDIR [--B 0.5]
+           [--window 120 | --window-s 14.4]
 
 Writes (matplotlib, Agg backend) and prints the paths:
 
@@ -12,7 +13,9 @@ Writes (matplotlib, Agg backend) and prints the paths:
 * ``OUTDIR/norm_errors.png`` (Figs. 8-9): the norm error of every given bag, one panel
   per axis, one line per bag, with the thresholds (default profile and, for the fault
   kinds present, their per-fault profiles) and the detection instants (o; x = false
-  alarm).  Without --thresholds only the norm errors (window --window).
+  alarm).  Without --thresholds only the norm errors (window --window in samples or
+  --window-s in seconds at the weights' ts, never both; neither: 14.4 s, 120 samples at
+  Ts 0.12 s).
 * ``OUTDIR/<bag>_isolation.png`` per detected faulty bag with ``--modes BANK``: the
   modes' residuals around the isolation decision (:mod:`..offline.isolation`).
 * ``OUTDIR/fig89_<fault>.png`` per fault kind present (with --thresholds): the paper's
@@ -31,7 +34,7 @@ import os
 import re
 import sys
 
-from ..core.norm_error import DEFAULT_WINDOW, validate_window
+from ..core.norm_error import DEFAULT_WINDOW, window_samples
 from ..core.thresholds import ThresholdsError, check_same_ts, load_thresholds
 from ..offline.calibrate import COVERAGE_WARN
 from ..offline.evaluation import evaluate_run
@@ -55,8 +58,12 @@ def build_parser() -> CliParser:
     p.add_argument("-o", "--outdir", required=True, metavar="OUTDIR",
                    help="folder for the PNG files (created if missing)")
     p.add_argument("--window", type=int, default=None,
-                   help=f"norm-error window without --thresholds (default {DEFAULT_WINDOW}; "
-                        f"with --thresholds the file's window)")
+                   help=f"norm-error window without --thresholds (default 14.4 s: "
+                        f"{DEFAULT_WINDOW} samples at Ts 0.12 s; with --thresholds the "
+                        f"file's window)")
+    p.add_argument("--window-s", type=float, default=None, metavar="SECONDS",
+                   help="the same in seconds, round(SECONDS / the weights' ts) samples; "
+                        "never with --window")
     p.add_argument("--dpi", type=int, default=120, help="resolution (default %(default)s)")
     p.add_argument("--paper-thresholds", default=None, metavar="PAPER.yaml",
                    help="thresholds from `calibrate --paper-protocol`, drawn in the per-fault "
@@ -91,12 +98,18 @@ def _body(argv) -> int:
         raise OfflineError(f"--dpi must be >= 20, got {args.dpi}")
     bags = expand_bags(args.bags)
     th = load_thresholds(args.thresholds) if args.thresholds else None
-    if th is not None and args.window is not None and args.window != th.window:
-        raise OfflineError(f"--window {args.window} differs from the window {th.window} of "
-                           f"{args.thresholds}; the thresholds are only valid for theirs")
-    window = th.window if th is not None else validate_window(
-        DEFAULT_WINDOW if args.window is None else args.window)
     w = load_checked_weights(args.weights)
+    given = None
+    if args.window is not None or args.window_s is not None:
+        given = window_samples(args.window, args.window_s, float(w.ts), name="--window",
+                               seconds_name="--window-s")
+    if th is not None and given is not None and given != th.window:
+        what = (f"--window {args.window}" if args.window is not None else
+                f"--window-s {args.window_s:g} ({given} samples)")
+        raise OfflineError(f"{what} differs from the window {th.window} of "
+                           f"{args.thresholds}; the thresholds are only valid for theirs")
+    window = th.window if th is not None else (
+        window_samples(ts=float(w.ts)) if given is None else given)
     if th is not None:
         try:
             check_same_ts(th.ts, float(w.ts))
