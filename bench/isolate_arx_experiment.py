@@ -41,6 +41,7 @@ BAGS = ROOT / "bags"
 MODES = ("healthy", "weight", "band", "tie", "motor")
 TIP = slice(2, 5)
 _CTX = {}
+DL_MARGIN = [6.0]            # the DL evidence's lead for agreeing (today's margin)
 TRIM = [1.0]                 # share of the training residuals the residual model is of
 
 
@@ -155,16 +156,20 @@ def chi2_mean(dof, alpha=1e-3):
     return chi2_mean_bound(dof, alpha)
 
 
-def dl_leaders(X, steps, det, names):
+def dl_leaders(X, steps, det, names, weights=None):
     """Per sample after the detection: today's Isolator's best fault kind by Λ when it
     leads the other kinds by the margin and scores no worse than healthy (no residual-model
     test), else ''.  One list entry per evidence sample."""
     from str_fault_monitor.core import isolation
     from str_fault_monitor.offline.isolation import bank_evidence
-    if "Rdl" not in _CTX or _CTX["Rdl"][0] is not X:
-        _CTX["Rdl"] = (X, bank_evidence(X, steps, _CTX["w"]))
-    R, D = _CTX["Rdl"][1]
-    keep = [MODES.index(m) for m in names]
+    if weights is not None:
+        R, D = bank_evidence(X, steps, weights)
+        keep = list(range(len(names)))
+    else:
+        if "Rdl" not in _CTX or _CTX["Rdl"][0] is not X:
+            _CTX["Rdl"] = (X, bank_evidence(X, steps, _CTX["w"]))
+        R, D = _CTX["Rdl"][1]
+        keep = [MODES.index(m) for m in names]
     mean, A = _CTX["white"]
     iso = isolation.Isolator(tuple(names), mean, A, healthy_index=names.index("healthy"))
     states = isolation.isolate_series(iso, steps, R[:, keep], det, D[:, keep])
@@ -178,7 +183,7 @@ def dl_leaders(X, steps, det, names):
         b = min(f, key=lambda j: L[j])
         rivals = [L[j] for j in f if j != b]
         lead = min(rivals) - L[b] if rivals else np.inf
-        out.append(names[b] if lead >= iso.margin and L[b] <= L[h] else "")
+        out.append((names[b] if lead >= DL_MARGIN[0] and L[b] <= L[h] else "", s.lasting))
     return out
 
 
@@ -223,17 +228,26 @@ def decide(R, names, gm, det_idx, v, dl=None):
         else:
             explains = np.mean([w[b] for w in win]) >= v["share"]
         lasting = S_h / (3 * n) > chi2_mean(3 * n)
-        agree = dl is None or (len(dl) >= n and dl[n - 1] == names[b])
+        agree = dl is None or v.get("alone") or (len(dl) >= n and dl[n - 1][0] == names[b])
         if lead >= v["margin"] and L[b] + v["hmargin"] <= L[h] and explains and lasting \
                 and agree:
             return names[b].split("__")[0], n
     # final: healthy when the healthy mode explains the recent samples, else unknown
-    if n and S_h / (3 * n) <= chi2_mean(3 * n):
+    # a lasting change is never healthy: neither the healthy global mode's error nor the
+    # DL healthy mode's loop-referenced error may say it lasts
+    dl_lasting = bool(dl) and dl[min(n, len(dl)) - 1][1]
+    if n and S_h / (3 * n) <= chi2_mean(3 * n) and not dl_lasting:
         return "healthy", n
     return "unknown", n
 
 
 VARIANTS = {
+    # chosen on the tuning seeds and the committed trials: ARX evidence named only where
+    # the DL evidence agrees; "arx_alone" the same without the DL evidence
+    "chosen": dict(c=None, margin=10.0, hmargin=0.0, kappa=2.0, share=0.7, window=8,
+                   min=3, final=16),
+    "arx_alone": dict(c=None, margin=10.0, hmargin=0.0, kappa=2.0, share=0.7, window=8,
+                      min=3, final=16, alone=True),
     "gauss": dict(c=None, margin=10.0, hmargin=0.0, kappa=3.5, share=0.7, window=8,
                   min=3, final=16),
     "log": dict(c=30.0, margin=6.0, hmargin=0.0, kappa=3.5, share=0.7, window=8,
@@ -296,11 +310,23 @@ def healthy_task(args):
             for vn in _CTX["cfg"]["variants"]}
 
 
-def committed(cfg):
+def committed(cfg, w_path):
     """Leave-one-trial-out and each kind left out, on the committed trials (detection =
-    the monitor's first DETECTED of each bag)."""
+    the monitor's first DETECTED of each bag); with ``combine`` the DL modes of the same
+    protocol (offline.isolation.learn_mode)."""
+    from str_dl_estimator.weights import load_weights
     from str_driver import bagio
+    from str_fault_monitor.offline.isolation import learn_mode
+    hw = load_weights(w_path)
+    cache = {}
+
+    def dl(kind, trials):
+        key = (kind, trials)
+        if key not in cache:
+            cache[key] = learn_mode([BAGS / f"{kind}_trial{u}" for u in trials], hw)[0]
+        return cache[key]
     res = {vn: {"loo": 0, "lo_unknown": 0, "lo_named": []} for vn in cfg["variants"]}
+    gall = build_modes(cfg["delays"], cfg["kind"], cfg["ridge"], extra=cfg["extra"])
     for kind in MODES[1:]:
         for t in (1, 2, 3):
             bag = BAGS / f"{kind}_trial{t}"
@@ -309,16 +335,22 @@ def committed(cfg):
             det = next((e[2] for e in events if e[0] == "DETECTED"), None)
             di = int(np.flatnonzero(s.step == det)[0])
             others = tuple(u for u in (1, 2, 3) if u != t)
-            gm = build_modes(cfg["delays"], cfg["kind"], cfg["ridge"])
+            gm = dict(gall)
             gm[kind] = build_modes(cfg["delays"], cfg["kind"], cfg["ridge"], (kind,),
-                                   others)[kind]
+                                   others, extra=cfg["extra"])[kind]
             R = {m: gm[m].one_step(s.X) for m in MODES}
-            gall = build_modes(cfg["delays"], cfg["kind"], cfg["ridge"])
             Ra = {m: gall[m].one_step(s.X) for m in MODES}
+            keep = [m for m in MODES if m != kind]
+            dla = dlk = None
+            if cfg["combine"]:
+                ws = [hw] + [dl(g, others if g == kind else (1, 2, 3)) for g in MODES[1:]]
+                dla = dl_leaders(s.X, s.step, det, list(MODES), ws)
+                dlk = dl_leaders(s.X, s.step, det, keep,
+                                 [hw] + [dl(g, (1, 2, 3)) for g in keep[1:]])
             for vn in cfg["variants"]:
-                d, _ = decide(R, list(MODES), gm, di, VARIANTS[vn])
+                d, _ = decide(R, list(MODES), gm, di, VARIANTS[vn], dla)
                 res[vn]["loo"] += d == kind
-                lo, _ = decide(Ra, [m for m in MODES if m != kind], gall, di, VARIANTS[vn])
+                lo, _ = decide(Ra, keep, gall, di, VARIANTS[vn], dlk)
                 res[vn]["lo_unknown"] += lo == "unknown"
                 if lo != "unknown":
                     res[vn]["lo_named"].append(f"{kind}{t}->{lo}")
@@ -342,19 +374,21 @@ def report(rows, vn):
 def main(argv=None):
     p = argparse.ArgumentParser()
     p.add_argument("--seeds", default="tuning", choices=("tuning", "judging"))
-    p.add_argument("--sets", default="2,3")
+    p.add_argument("--sets", default="1,2,3")
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--scenarios", type=int, default=40)
     p.add_argument("--delays", type=int, default=3)
     p.add_argument("--features", default="full", choices=("full", "full2", "pn", "lin"))
     p.add_argument("--ridge", type=float, default=1e-6)
-    p.add_argument("--variant", nargs="+", default=list(VARIANTS))
+    p.add_argument("--variant", nargs="+", default=["chosen", "arx_alone"],
+                   choices=list(VARIANTS))
     p.add_argument("--healthy", type=int, default=10)
     p.add_argument("--committed", action="store_true")
-    p.add_argument("--extra", type=int, default=0, help="extra simulated trials per "
+    p.add_argument("--extra", type=int, default=3, help="extra simulated trials per "
                    "fault kind, onsets at other phases")
-    p.add_argument("--combine", action="store_true", help="name a kind only when "
-                   "today's DL evidence (Λ, margin, no residual-model test) agrees")
+    p.add_argument("--no-combine", dest="combine", action="store_false",
+                   help="without the DL evidence (every variant then is ARX alone)")
+    p.add_argument("--dl-margin", type=float, default=6.0)
     p.add_argument("--trim", type=float, default=1.0)
     p.add_argument("--verbose", action="store_true", help="print every miss")
     p.add_argument("--grid", nargs="*", default=[], metavar="KEY=V1,V2",
@@ -373,6 +407,7 @@ def main(argv=None):
             VARIANTS[name] = v
             a.variant.append(name)
     TRIM[0] = a.trim
+    DL_MARGIN[0] = a.dl_margin
     cfg = dict(delays=a.delays, kind=a.features, ridge=a.ridge, variants=a.variant,
                extra=a.extra, combine=a.combine)
     t0 = time.time()
@@ -432,8 +467,8 @@ def main(argv=None):
                 for vn in a.variant:
                     print(f"healthy forced ({vn}): {[h[vn][0] for h in hs]}")
         if a.committed:
-            BD.init_worker(w, th)
-            for vn, r in committed(cfg).items():
+            _init(w, th, cfg, bank)
+            for vn, r in committed(cfg, w).items():
                 print(f"committed ({vn}): LOO {r['loo']}/12, kind left out unknown "
                       f"{r['lo_unknown']}/12 {r['lo_named']}")
     print(f"-- {time.time() - t0:.0f} s")

@@ -121,3 +121,65 @@ def test_train_model_arx_feeds_the_offline_pipeline(tmp_path, capsys):
                            '--arx-delays', '0'])
     _, err = capsys.readouterr()
     assert code == 2 and 'delays 0' in err and not (tmp_path / 'x.npz').exists()
+
+
+def _bent_run(K=300, seed=3):
+    """A tip whose increment has a product of input and position and a one-signed input
+    term in it (what the 'generic' features carry, the 'delays' ones cannot)."""
+    rng = np.random.default_rng(seed)
+    u = np.round(rng.normal(0, 8, (K, 2)))
+    X = np.zeros((K, 5))
+    X[:, :2] = u
+    X[0, 2:] = 0.05
+    for k in range(K - 1):
+        tip = X[k, 2:]
+        X[k + 1, 2:] = (tip + 1e-4 * np.array([u[k, 0], u[k, 1], 0.0])
+                        + 2e-3 * u[k, 0] * tip + 1e-4 * np.maximum(u[k, 1], 0) - 0.05 * (tip - 0.05))
+    return X + rng.normal(0, 1e-6, X.shape)
+
+
+@pytest.mark.parametrize('delays,spacing', [(2, 1), (3, 4)])
+def test_generic_features_update_and_series_agree(delays, spacing):
+    X = _bent_run()
+    m = arx.fit_arx([X], ts=0.12, delays=delays, spacing=spacing, ridge=1e-9,
+                    features='generic')
+    assert m.theta.shape == (arx.n_features(5, delays, 'generic'), 5)
+    est = make_estimator(m)
+    outs = [est.update(x) for x in X]
+    r = est.series(X)
+    for k, o in enumerate(outs):
+        np.testing.assert_allclose(o.one_step_error, r.one_step_error[k], rtol=1e-10,
+                                   atol=1e-15)
+        np.testing.assert_allclose(o.estimate, r.estimate[k], rtol=1e-10, atol=1e-13)
+    # the products and the one-signed part fit what plain delays cannot
+    plain = arx.ARXEstimator(arx.fit_arx([X], 0.12, delays=delays, spacing=spacing))
+    e_generic = np.abs(r.one_step_error[5:, 2:]).max()
+    e_plain = np.abs(plain.series(X).one_step_error[5:, 2:]).max()
+    assert e_generic < 0.1 * e_plain
+
+
+def test_generic_file_round_trip_and_refusals(tmp_path):
+    X = _bent_run()
+    m = arx.fit_arx([X], ts=0.12, delays=3, features='generic')
+    p = tmp_path / 'g.npz'
+    arx.save_arx(p, m)
+    back = load_model(p)
+    assert back.features == 'generic'
+    np.testing.assert_array_equal(back.feature_scale, m.feature_scale)
+    np.testing.assert_array_equal(arx.ARXEstimator(back).series(X).one_step_error,
+                                  arx.ARXEstimator(m).series(X).one_step_error)
+    assert model_digest(back) == model_digest(m)
+    d = dict(np.load(p))
+    d['feature_scale'] = -d['feature_scale']
+    np.savez(tmp_path / 'bad.npz', **d)
+    with pytest.raises(WeightsError, match='feature_scale'):
+        load_model(tmp_path / 'bad.npz')
+    d = dict(np.load(p))
+    d['format_version'] = np.int64(1)
+    np.savez(tmp_path / 'bad2.npz', **d)
+    with pytest.raises(WeightsError, match='version'):
+        load_model(tmp_path / 'bad2.npz')
+    with pytest.raises(ValueError, match="features 'generic' need delays >= 2"):
+        arx.fit_arx([X], 0.12, delays=1, features='generic')
+    with pytest.raises(ValueError, match='features'):
+        arx.fit_arx([X], 0.12, features='cubic')

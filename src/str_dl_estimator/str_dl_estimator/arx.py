@@ -24,17 +24,34 @@ It has no learned domain: every state is "in domain" with mass 1 (the out_of_dom
 profile, calibrated on it, never fires). ``ARXEstimator.update`` (one sample) and
 ``.series`` (a whole segment) are one object's two faces, tested equal.
 
+Features (``features``): ``delays`` is phi above.  ``generic`` adds, to the tip at the p
+delays, the inputs u[k] and u[k-d], their positive parts, the products of each input and
+of its magnitude with each tip coordinate, and the quadratic tip terms (with p >= 2):
+
+    phi[k] = [1, tip[k], ..., tip[k-(p-1)d], u[k], u[k-d], u[k]⁺, u[k-d]⁺,
+              u_i[k] tip_j[k], |u_i[k]| tip_j[k], tip_i[k] tip_j[k] (i <= j)]
+
+generic, because a fault of the arm is learned from its own trials with nothing known of
+its physics: a load at the tip is a constant, a spring toward a point affine in the tip, a
+change of how the inputs bend the arm a product of input and position, a slack string an
+input of one sign.  Its columns are standardised on the fit data (``feature_mean``,
+``feature_scale``; the constant left as is) before the ridge fit, so that inputs in steps
+and tip products in m² weigh alike.  A fault mode of the isolator is such a model of the
+samples after the onset (docs/isolation.md).
+
 File (.npz, allow_pickle=False): ``model_kind`` 'arx', ``format_version`` 1,
 ``state_names`` (n,), ``ts``, ``B`` (n, n), ``delays`` p, ``spacing`` d, ``ridge``,
-``theta`` (p n + 1, n), ``train_rms`` (n,) one-step rms on the fit data,
-``prov_bag_paths`` / ``prov_bag_sha256`` (n_bags,), ``prov_created_utc``,
-``prov_n_samples``.
+``theta`` (F, n) (F = p n + 1 for ``delays``), ``train_rms`` (n,) one-step rms on the fit
+data, ``prov_bag_paths`` / ``prov_bag_sha256`` (n_bags,), ``prov_created_utc``,
+``prov_n_samples``; a ``generic`` model is ``format_version`` 2 with ``features``,
+``feature_mean`` (F,) and ``feature_scale`` (F,) besides.
 """
 
 from __future__ import annotations
 
 import math
 import os
+import zipfile
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -46,7 +63,11 @@ from .modelfile import failer, provenance_arrays, provenance_of, read_checked
 from .weights import DEFAULT_B, Provenance, STATE_NAMES, as_gain_matrix, digest
 
 MODEL_KIND = "arx"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 1           # features 'delays'
+FORMAT_VERSION_FEATURES = 2  # features 'generic': the standardisation besides
+FEATURES = ("delays", "generic")
+INPUTS = slice(0, 2)         # u1 u2 of the state u1 u2 x y z
+TIP = slice(2, 5)            # x y z
 DEFAULT_DELAYS = 3
 DEFAULT_SPACING = 1
 DEFAULT_RIDGE = 1e-8
@@ -56,13 +77,14 @@ MAX_FILE_BYTES = 10_000_000
 _KEYS = {"model_kind", "format_version", "state_names", "ts", "B", "delays", "spacing",
          "ridge", "theta", "train_rms", "prov_bag_paths", "prov_bag_sha256",
          "prov_created_utc", "prov_n_samples"}
+_KEYS_FEATURES = _KEYS | {"features", "feature_mean", "feature_scale"}
 
 
 @dataclass
 class ARXModel:
     """Θ and what it was fitted with (see the module docstring)."""
 
-    theta: np.ndarray               # (p n + 1, n)
+    theta: np.ndarray               # (F, n); F = p n + 1 for features 'delays'
     delays: int                     # p
     spacing: int                    # d [samples]
     ts: float
@@ -72,8 +94,18 @@ class ARXModel:
     state_names: tuple = STATE_NAMES
     provenance: Provenance = field(default_factory=Provenance)
     domain_reference: float = 1.0   # no learned domain: the mass is always 1
+    features: str = "delays"
+    feature_mean: np.ndarray | None = None    # (F,) 'generic' only: phi standardised as
+    feature_scale: np.ndarray | None = None   # (phi - mean) / scale before Θ
 
     kind = MODEL_KIND
+
+    def regressors(self, X) -> np.ndarray:
+        """Θ's regressors of every row of one segment X (K, n), standardised: (K, F)."""
+        phi = feature_matrix(X, self.delays, self.spacing, self.features)
+        if self.feature_mean is None:
+            return phi
+        return (phi - self.feature_mean) / self.feature_scale
 
     @property
     def n(self) -> int:
@@ -96,10 +128,42 @@ def delay_matrix(X, delays: int, spacing: int) -> np.ndarray:
     return np.concatenate(cols + [np.ones((K, 1))], axis=1)
 
 
+def feature_matrix(X, delays: int, spacing: int, features: str = "delays") -> np.ndarray:
+    """phi[k] of every row of one segment X (K, n) for ``features`` (module docstring),
+    not standardised, the missing past padded with X[0]: (K, F)."""
+    if features == "delays":
+        return delay_matrix(X, delays, spacing)
+    X = np.asarray(X, dtype=np.float64)
+    K = X.shape[0]
+    h = (delays - 1) * spacing
+    padded = np.concatenate([np.repeat(X[:1], h, axis=0), X]) if h else X
+    lag = [padded[h - i * spacing: h - i * spacing + K] for i in range(delays)]
+    u, u_prev, tip = X[:, INPUTS], lag[1][:, INPUTS], X[:, TIP]
+    iu = np.triu_indices(tip.shape[1])
+    return np.concatenate(
+        [np.ones((K, 1))] + [L[:, TIP] for L in lag]
+        + [u, u_prev, np.maximum(u, 0.0), np.maximum(u_prev, 0.0),
+           (u[:, :, None] * tip[:, None, :]).reshape(K, -1),
+           (np.abs(u)[:, :, None] * tip[:, None, :]).reshape(K, -1),
+           (tip[:, :, None] * tip[:, None, :])[:, iu[0], iu[1]]], axis=1)
+
+
+def n_features(n: int, delays: int, features: str) -> int:
+    """F, the columns of :func:`feature_matrix` for n states (u1 u2 x y z for 'generic')."""
+    return delays * n + 1 if features == "delays" else 1 + 3 * delays + 8 + 12 + 6
+
+
 def fit_arx(segments: Sequence[np.ndarray], ts: float, delays: int = DEFAULT_DELAYS,
             spacing: int = DEFAULT_SPACING, ridge: float = DEFAULT_RIDGE, B=DEFAULT_B,
-            state_names=STATE_NAMES, provenance: Provenance | None = None) -> ARXModel:
-    """Ridge least squares of x[k+1] - x[k] on phi[k] over every segment (each (K, n))."""
+            state_names=STATE_NAMES, provenance: Provenance | None = None,
+            features: str = "delays") -> ARXModel:
+    """Ridge least squares of x[k+1] - x[k] on phi[k] over every segment (each (K, n));
+    for ``generic`` features phi standardised on the fit data first."""
+    if features not in FEATURES:
+        raise ValueError(f"arx: features {features!r}: expected one of {', '.join(FEATURES)}")
+    if features == "generic" and (int(delays) < 2 or tuple(state_names) != STATE_NAMES):
+        raise ValueError(f"arx: features 'generic' need delays >= 2 (got {delays}) and the "
+                         f"state {', '.join(STATE_NAMES)}")
     if not 1 <= int(delays) <= MAX_DELAYS:
         raise ValueError(f"arx: delays {delays}: expected 1..{MAX_DELAYS}")
     if not 1 <= int(spacing) <= MAX_SPACING:
@@ -110,9 +174,15 @@ def fit_arx(segments: Sequence[np.ndarray], ts: float, delays: int = DEFAULT_DEL
     if not segs:
         raise ValueError("arx: no segment with at least 2 samples to fit")
     n = segs[0].shape[1]
-    Phi = np.concatenate([delay_matrix(X, delays, spacing)[:-1] for X in segs])
+    Phi = np.concatenate([feature_matrix(X, delays, spacing, features)[:-1] for X in segs])
     Y = np.concatenate([np.diff(X, axis=0) for X in segs])
     cols = Phi.shape[1]
+    fmean = fscale = None
+    if features == "generic":
+        fmean, fscale = Phi.mean(axis=0), Phi.std(axis=0)
+        fmean[0], fscale[0] = 0.0, 1.0                     # the constant as it is
+        fscale[fscale <= 1e-12 * max(float(np.abs(fscale).max()), 1e-300)] = 1.0
+        Phi = (Phi - fmean) / fscale
     if Phi.shape[0] < cols:
         raise ValueError(f"arx: {Phi.shape[0]} transitions to fit {cols} parameters per "
                          f"state; record more samples or use fewer delays")
@@ -125,7 +195,8 @@ def fit_arx(segments: Sequence[np.ndarray], ts: float, delays: int = DEFAULT_DEL
     rms = np.sqrt(np.mean((Phi @ theta - Y) ** 2, axis=0))
     prov = provenance or Provenance(n_samples=int(sum(len(X) for X in segs)))
     return ARXModel(theta, int(delays), int(spacing), float(ts),
-                    as_gain_matrix(B, n), float(ridge), rms, tuple(state_names), prov)
+                    as_gain_matrix(B, n), float(ridge), rms, tuple(state_names), prov,
+                    features=features, feature_mean=fmean, feature_scale=fscale)
 
 
 class ARXEstimator:
@@ -150,8 +221,9 @@ class ARXEstimator:
         self._pred = None
         self.last_mass = None
 
-    def _increment(self, phi) -> np.ndarray:
-        return phi @ self.model.theta
+    def _increment(self, rows) -> np.ndarray:
+        """Θᵀ phi of the last row of ``rows`` (its history before it)."""
+        return self.model.regressors(rows)[-1] @ self.model.theta
 
     def update(self, x) -> EstimatorOutput:
         x = np.asarray(x, dtype=np.float64).reshape(-1)
@@ -164,9 +236,7 @@ class ARXEstimator:
             self._hist = deque([x] * (m.history + 1), maxlen=m.history + 1)
         else:
             self._hist.append(x)
-        phi = np.concatenate([self._hist[-1 - i * m.spacing] for i in range(m.delays)]
-                             + [np.ones(1)])
-        inc = self._increment(phi[None, :])[0]
+        inc = self._increment(np.asarray(self._hist))
         xbar = x.copy() if self._xbar is None else self._xbar
         err = xbar - x
         valid = self._pred is not None
@@ -192,7 +262,7 @@ class ARXEstimator:
             z = np.zeros((0, n))
             return SeriesResult(z, z, np.zeros(0, bool), np.zeros(0), z)
         m = self.model
-        inc = self._increment(delay_matrix(X, m.delays, m.spacing))       # (K, n)
+        inc = m.regressors(X) @ m.theta                                    # (K, n)
         pred = X + inc
         r1 = np.zeros((K, n))
         r1[1:] = pred[:-1] - X[1:]
@@ -212,8 +282,13 @@ class ARXEstimator:
 # ------------------------------------------------------------------------------ file
 
 def _file_arrays(m: ARXModel) -> dict:
+    extra = {} if m.features == "delays" else dict(
+        features=np.array(m.features), feature_mean=np.asarray(m.feature_mean, np.float64),
+        feature_scale=np.asarray(m.feature_scale, np.float64))
     return dict(
-        model_kind=np.array(MODEL_KIND), format_version=np.int64(FORMAT_VERSION),
+        model_kind=np.array(MODEL_KIND),
+        format_version=np.int64(FORMAT_VERSION if not extra else FORMAT_VERSION_FEATURES),
+        **extra,
         state_names=np.array(m.state_names, dtype=str), ts=np.float64(m.ts),
         B=np.asarray(m.B, np.float64), delays=np.int64(m.delays),
         spacing=np.int64(m.spacing), ridge=np.float64(m.ridge),
@@ -241,18 +316,42 @@ def load_arx(path) -> ARXModel:
                  prov_n_samples="iu", ts="f", B="f", ridge="f", theta="f", train_rms="f")
     scalars = ("model_kind", "format_version", "ts", "delays", "spacing", "ridge",
                "prov_created_utc", "prov_n_samples")
-    d = read_checked(path, label="ARX", kind=MODEL_KIND, version=FORMAT_VERSION,
-                     keys=_KEYS, kinds=kinds, scalars=scalars, max_bytes=MAX_FILE_BYTES)
+    try:                                  # a 'generic' model has its standardisation too
+        with zipfile.ZipFile(path) as zf:
+            generic = "features.npy" in zf.namelist()
+    except (OSError, zipfile.BadZipFile, ValueError):
+        generic = False                   # read_checked says what is wrong with the file
+    if generic:
+        kinds.update(features="U", feature_mean="f", feature_scale="f")
+        scalars += ("features",)
+    d = read_checked(path, label="ARX", kind=MODEL_KIND,
+                     version=FORMAT_VERSION_FEATURES if generic else FORMAT_VERSION,
+                     keys=_KEYS_FEATURES if generic else _KEYS, kinds=kinds,
+                     scalars=scalars, max_bytes=MAX_FILE_BYTES)
     names = tuple(str(s) for s in d["state_names"].reshape(-1))
     n, p, sp = len(names), int(d["delays"]), int(d["spacing"])
     if not (1 <= p <= MAX_DELAYS and 1 <= sp <= MAX_SPACING and n >= 1):
         fail(f"delays {p} / spacing {sp} / {n} states out of range")
+    features = str(d["features"]) if generic else "delays"
+    if features not in FEATURES or (generic and (features != "generic" or p < 2
+                                                 or names != STATE_NAMES)):
+        fail(f"features {features!r}: expected 'generic' with delays >= 2 and the state "
+             f"{', '.join(STATE_NAMES)}")
+    F = n_features(n, p, features)
     theta, B, ts = d["theta"], d["B"], float(d["ts"])
-    if theta.shape != (p * n + 1, n) or B.shape != (n, n):
-        fail(f"theta {theta.shape} / B {B.shape}: expected ({p * n + 1}, {n}) / ({n}, {n})")
+    if theta.shape != (F, n) or B.shape != (n, n):
+        fail(f"theta {theta.shape} / B {B.shape}: expected ({F}, {n}) / ({n}, {n})")
     if not (np.isfinite(theta).all() and np.isfinite(B).all() and math.isfinite(ts)
             and ts > 0):
         fail("theta, B and ts must be finite (ts > 0)")
+    fmean = fscale = None
+    if generic:
+        fmean, fscale = d["feature_mean"], d["feature_scale"]
+        if fmean.shape != (F,) or fscale.shape != (F,) or not (
+                np.isfinite(fmean).all() and np.isfinite(fscale).all() and (fscale > 0).all()):
+            fail(f"feature_mean / feature_scale must be {F} finite numbers (scale > 0)")
+        fmean, fscale = fmean.astype(np.float64), fscale.astype(np.float64)
     prov = provenance_of(d)
     return ARXModel(theta.astype(np.float64), p, sp, ts, B.astype(np.float64),
-                    float(d["ridge"]), d["train_rms"].astype(np.float64), names, prov)
+                    float(d["ridge"]), d["train_rms"].astype(np.float64), names, prov,
+                    features=features, feature_mean=fmean, feature_scale=fscale)

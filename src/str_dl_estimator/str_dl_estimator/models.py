@@ -76,7 +76,8 @@ def refit(model, segments):
     (K, n)); ValueError for DL weights (a lattice is not refitted here)."""
     if is_arx(model):
         return arx.fit_arx(segments, model.ts, model.delays, model.spacing, model.ridge,
-                           B=model.B, state_names=model.state_names)
+                           B=model.B, state_names=model.state_names,
+                           features=model.features)
     if is_oe(model):
         return oe.fit_oe(segments, model.ts, model.delays, model.spacing, model.quadratic,
                          model.ridge, state_names=model.state_names)
