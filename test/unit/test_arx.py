@@ -134,7 +134,8 @@ def _bent_run(K=300, seed=3):
     for k in range(K - 1):
         tip = X[k, 2:]
         X[k + 1, 2:] = (tip + 1e-4 * np.array([u[k, 0], u[k, 1], 0.0])
-                        + 2e-3 * u[k, 0] * tip + 1e-4 * np.maximum(u[k, 1], 0) - 0.05 * (tip - 0.05))
+                        + 2e-3 * u[k, 0] * tip + 1e-4 * np.maximum(u[k, 1], 0)
+                        - 0.05 * (tip - 0.05))
     return X + rng.normal(0, 1e-6, X.shape)
 
 
