@@ -59,34 +59,46 @@ def _init(w_path, th_path, bank_path, iso_kw=None, names=MODES):
     from str_dl_estimator import modes
     from str_fault_monitor.core.isolation import healthy_whitening
     from str_fault_monitor.core.thresholds import load_thresholds
-    from str_fault_monitor.offline.isolation import residual_kw
+    from str_fault_monitor.offline.isolation import global_kw, residual_kw
     BD.init_worker(w_path, th_path)
     bank = modes.load_bank(bank_path)
     order = [bank.index(n) for n in names]          # the bank index sorts its modes
     bank = modes.ModeBank(tuple(names), tuple(bank.weights[j] for j in order), bank.path,
-                          tuple(bank.residuals[j] for j in order))
+                          tuple(bank.residuals[j] for j in order),
+                          tuple(bank.globals[j] for j in order) if bank.globals else ())
     _CTX["w"] = list(bank.weights)
+    _CTX["global"] = bank.global_models()[0]
     _CTX["white"] = healthy_whitening(load_thresholds(th_path))
-    _CTX["kw"] = {**(iso_kw or {}), **residual_kw(bank)}
+    _CTX["kw"] = {**(iso_kw or {}), **residual_kw(bank), **global_kw(bank)}
     _CTX["names"] = list(names)
 
 
-def _isolate(R, D, steps, det, onset, names, keep=None):
+def _evidence(X, steps):
+    """R, D (the DL modes) and G (the global models, None without) of one run."""
+    from str_fault_monitor.offline.isolation import bank_evidence, global_evidence
+    R, D = bank_evidence(X, steps, _CTX["w"])
+    G = global_evidence(X, steps, _CTX["global"]) if _CTX["global"] else None
+    return R, D, G
+
+
+def _isolate(R, D, G, steps, det, onset, names, keep=None):
     from str_fault_monitor.offline.isolation import isolate_run
     mean, A = _CTX["white"]
     kw = dict(_CTX["kw"])
     if keep is not None:
         R, D, names = R[:, keep], D[:, keep], [names[j] for j in keep]
-        kw.update(residual_mean=kw["residual_mean"][keep],
-                  residual_whitening=kw["residual_whitening"][keep])
-    return isolate_run(list(names), R, steps, det, mean, A, BD.W.ts, onset, D, **kw)
+        G = None if G is None else G[:, keep]
+        for k in ("residual_mean", "residual_whitening", "global_mean", "global_whitening",
+                  "global_logdet"):
+            if k in kw:
+                kw[k] = kw[k][keep]
+    return isolate_run(list(names), R, steps, det, mean, A, BD.W.ts, onset, D, G, **kw)
 
 
 def scenario_task(args):
     """One fault scenario: the isolator with the whole bank, and with the scenario's own
     kind left out of it (the same samples, the other modes' columns)."""
     from str_fault_monitor.core.isolation import mode_kind
-    from str_fault_monitor.offline.isolation import bank_evidence
     from str_driver.simulator import Fault
     seed, kind, mag, loc, onset, spread, drift = args
     n = onset + 2 * BD.LOOP
@@ -95,11 +107,11 @@ def scenario_task(args):
     events = BD.detect(run.u, run.tip, run.step)
     det = next((e[2] for e in events if e[0] == "DETECTED"), None)
     X = np.hstack([run.u, run.tip])
-    R, D = bank_evidence(X, run.step, _CTX["w"])
+    R, D, G = _evidence(X, run.step)
     names = _CTX["names"]
-    r = _isolate(R, D, run.step, det, onset, names)
+    r = _isolate(R, D, G, run.step, det, onset, names)
     keep = [j for j, m in enumerate(names) if mode_kind(m) != kind]
-    lo = _isolate(R, D, run.step, det, onset, names, keep)
+    lo = _isolate(R, D, G, run.step, det, onset, names, keep)
     r.update(kind=kind, magnitude=mag, location=loc, left_out=lo["decision"],
              left_out_plain=lo["plain_final"])
     return r
@@ -107,14 +119,63 @@ def scenario_task(args):
 
 def healthy_task(args):
     """A healthy run with the isolator forced to start at `start` (as if a false alarm)."""
-    from str_fault_monitor.offline.isolation import bank_evidence
     seed, start, spread = args
     run = BD.simulate(seed, start + 2 * BD.LOOP, None, spread)
     X = np.hstack([run.u, run.tip])
-    R, D = bank_evidence(X, run.step, _CTX["w"])
-    r = _isolate(R, D, run.step, start, None, _CTX["names"])
+    R, D, G = _evidence(X, run.step)
+    r = _isolate(R, D, G, run.step, start, None, _CTX["names"])
     return {"seed": seed, "start": start, "decision": r["decision"],
             "plain": r["plain_final"]}
+
+
+# The extra recorded trials per fault of the global modes: seeds apart from every
+# scenario set's and the dataset's; onsets at evenly spaced phases of the loop (the
+# committed trials' onsets are all at phase 0).
+EXTRA_SEED = 900_000
+GLOBAL_DELAYS, GLOBAL_RIDGE = 3, 1e-6
+
+
+def extra_trials(kind: str, count: int) -> list:
+    """`count` more trials of the fault at its default magnitude and place, each three
+    loops from its onset (the post-onset rows (n, 5)), as a user records them."""
+    from str_driver.simulator import Fault
+    out = []
+    for i in range(count):
+        onset = 3 * BD.LOOP + (i + 1) * BD.LOOP // (count + 1)
+        run = BD.simulate(EXTRA_SEED + 100 * MODES.index(kind) + i, onset + 3 * BD.LOOP,
+                          Fault(kind, onset_step=onset), 0.02)
+        out.append(np.hstack([run.u, run.tip])[onset:])
+    return out
+
+
+def global_modes(tmp: str, bank: str, extra: int) -> list:
+    """Every mode's global model (ARX, generic features) added to the bank: healthy from
+    bags/healthy_train (train --model arx --mode healthy --from-step 0 --bank), each fault
+    from the post-onset part of its committed trials plus `extra` simulated ones."""
+    from str_dl_estimator import arx, modes
+    from str_driver import bagio
+    train = ROOT / "install/str_dl_estimator/lib/str_dl_estimator/train"
+    out = f"{tmp}/healthy_global.npz"
+    ts = modes.load_bank(bank).weights[0].ts
+    subprocess.run([str(train), str(BAGS / "healthy_train"), "--model", "arx",
+                    "--arx-features", "generic", "--arx-delays", str(GLOBAL_DELAYS),
+                    "--arx-ridge", str(GLOBAL_RIDGE), "--mode", "healthy", "--from-step", "0",
+                    "--bank", bank, "-o", out], check=True, capture_output=True)
+    paths = [out]
+    for f in MODES[1:]:
+        segs = []
+        for u in (1, 2, 3):
+            b = BAGS / f"{f}_trial{u}"
+            s = bagio.read_states(b)
+            onset, _ = bagio.fault_onset(bagio.read_fault_injections(b))
+            segs.append(s.X[modes.post_onset_start(s.step, onset, None, b):])
+        segs += extra_trials(f, extra)
+        m = arx.fit_arx(segs, ts, GLOBAL_DELAYS, 1, GLOBAL_RIDGE, features="generic")
+        p = f"{tmp}/{f}_global.npz"
+        arx.save_arx(p, m)
+        modes.add_global(bank, f, p, modes.global_residual_statistics(m, segs))
+        paths.append(p)
+    return paths
 
 
 def bank_condition_scenarios(count, seed0, rng, spread_mag: float):
@@ -197,7 +258,8 @@ def left_out(rows) -> str:
     return "\n".join(L)
 
 
-def cost_times(mode_paths, samples: int = 720, bag=BAGS / "motor_trial1") -> dict:
+def cost_times(mode_paths, samples: int = 720, bag=BAGS / "motor_trial1",
+               global_paths=()) -> dict:
     """In this process (whatever packages it imports): ms per sample, best of 3 passes, of
     Estimator.update with the healthy mode alone and of EstimatorBank.update with the
     five modes + Isolator.update; memory traced at construction."""
@@ -213,9 +275,16 @@ def cost_times(mode_paths, samples: int = 720, bag=BAGS / "motor_trial1") -> dic
     ws = [load_weights(p) for p in mode_paths]
     X = bagio.read_states(bag).X[:samples]
     M = len(MODES)
+    gkw = {}
+    gest = []
+    if global_paths:                     # the modes' global models, run beside the bank
+        from str_dl_estimator.arx import ARXEstimator, load_arx
+        gest = [ARXEstimator(load_arx(p)) for p in global_paths]
+        gkw = dict(global_mean=np.zeros((M, 3)), global_whitening=np.tile(np.eye(3), (M, 1, 1)),
+                   global_logdet=np.zeros(M))
     try:                                 # with the winner's consistency test
         iso = isolation.Isolator(MODES, np.zeros(3), np.eye(3), residual_mean=np.zeros((M, 3)),
-                                 residual_whitening=np.tile(np.eye(3), (M, 1, 1)))
+                                 residual_whitening=np.tile(np.eye(3), (M, 1, 1)), **gkw)
     except TypeError:                    # an older install's isolator has none
         iso = isolation.Isolator(MODES, np.zeros(3), np.eye(3))
     tracemalloc.start()
@@ -242,20 +311,29 @@ def cost_times(mode_paths, samples: int = 720, bag=BAGS / "motor_trial1") -> dic
     def step5(k):
         out = bank.update(X[k])
         r = out.one_step_error[:, 2:5] if out.one_step_valid else np.full((5, 3), np.nan)
-        if level is None:
+        if gest:
+            outs = [e.update(X[k]) for e in gest]
+            g = np.array([o.one_step_error[2:5] if o.one_step_valid else np.full(3, np.nan)
+                          for o in outs])
+            iso.update(k, r, level(), g)
+        elif level is None:
             iso.update(k, r)
         else:
             iso.update(k, r, level())
         if k == 400:
             iso.detect(k)
+    def restart():
+        iso.reset()
+        for e in gest:
+            e.reset()
     bank.reset()
-    t5 = per_sample(lambda k: (iso.reset() if k == 0 else None, step5(k)))
+    t5 = per_sample(lambda k: (restart() if k == 0 else None, step5(k)))
     lat = ws[0].lattice
     return {"t1": t1, "t5": t5, "m1": m1, "m5": m5, "lattice": f"{lat.m}^{lat.n} = {lat.N}",
             "samples": len(X)}
 
 
-def cost(mode_paths, runs: int = 3, compare: str | None = None) -> str:
+def cost(mode_paths, runs: int = 3, compare: str | None = None, global_paths=()) -> str:
     """The cost table: ``runs`` child processes per install, this install's alternating with
     ``compare``'s (that checkout's own scripts/env.sh), medians of their best-of-3 figures."""
     import json
@@ -267,7 +345,8 @@ def cost(mode_paths, runs: int = 3, compare: str | None = None) -> str:
     load = []
     for _ in range(runs):                          # interleaved: both see the same load
         for name, inst in targets.items():
-            cmd = installs.python(inst, __file__, "--cost-worker", *map(str, mode_paths))
+            extra = [] if inst or not global_paths else ["--cost-global", *map(str, global_paths)]
+            cmd = installs.python(inst, __file__, "--cost-worker", *map(str, mode_paths), *extra)
             load.append(os.getloadavg()[0])
             p = subprocess.run(cmd, capture_output=True, text=True)
             if p.returncode != 0:
@@ -362,12 +441,19 @@ def main(argv=None) -> int:
     p.add_argument("--compare-install", metavar="DIR",
                    help="the cost table also for this install (e.g. /work/baseline/install)")
     p.add_argument("--cost-worker", nargs=len(MODES), metavar="NPZ", help=argparse.SUPPRESS)
+    p.add_argument("--cost-global", nargs=len(MODES), metavar="NPZ", default=(),
+                   help=argparse.SUPPRESS)
     p.add_argument("--margin", type=float, default=None, help="isolator margin (default: "
                    "the isolator's)")
+    p.add_argument("--global-trials", type=int, default=3, metavar="N",
+                   help="global modes from the committed trials plus N extra simulated "
+                   "trials per fault (default 3)")
+    p.add_argument("--no-global", dest="global_trials", action="store_const", const=None,
+                   help="DL modes only (the isolator without global models)")
     a = p.parse_args(argv)
     if a.cost_worker:
         import json
-        print(json.dumps(cost_times(a.cost_worker)))
+        print(json.dumps(cost_times(a.cost_worker, global_paths=a.cost_global)))
         return 0
     t0 = time.time()
     lib = ROOT / "install"
@@ -386,8 +472,11 @@ def main(argv=None) -> int:
             paths.append(out)
         from str_dl_estimator import modes
         modes.add_mode(bank, modes.HEALTHY, w)
+        gpaths = []
+        if a.global_trials is not None:
+            gpaths = global_modes(tmp, bank, a.global_trials)
         if not a.no_cost:
-            print(cost(paths, a.cost_runs, a.compare_install), flush=True)
+            print(cost(paths, a.cost_runs, a.compare_install, gpaths), flush=True)
         if a.cost_only:
             return 0
         subprocess.run([str(cal), "--weights", w, *map(str, BD.CAL), "-o", th], check=True,

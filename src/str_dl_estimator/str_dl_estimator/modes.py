@@ -16,6 +16,13 @@ Bank file: a small JSON index next to one weights file (``weights.py`` format) p
 Paths are relative to the index.  ``residual`` (written by ``train --mode NAME --bank``):
 the mean and covariance of the mode's one-step prediction error (tip axes x y z, metres)
 on its own training samples, the isolator's test that a named mode explains the data.
+
+A mode may also carry a **global model** of the same condition, ``"global": {"model":
+"tie_global.npz", "sha256": "...", "residual": {...}}``: an ARX model with ``generic``
+features (``arx.py``) fitted on the same samples (``train --model arx --arx-features
+generic --mode NAME --bank``), which predicts off the states the DL mode was trained on,
+with its own training residual model.  The isolator uses them when every mode has one
+(``ModeBank.global_models`` names a mode without).
 ``load_bank`` checks the format, the names
 (``[a-z][a-z0-9_]*``, unique, ``unknown`` reserved), each file's SHA-256, each file with
 ``weights.load_weights`` and that all modes share one lattice and one Ts; any problem is
@@ -35,7 +42,7 @@ from str_driver.nesting import NestingError, check_json_nesting
 from str_driver.segments import first_row_from
 from str_driver.timebase import samples_of
 
-from . import learning
+from . import arx, learning
 from .lattice import Lattice
 from .weights import WeightsError, load_weights, sha256_path
 
@@ -59,6 +66,7 @@ class ModeBank:
     weights: tuple          # (M,) DLWeights on one lattice
     path: str = ""
     residuals: tuple = ()   # (M,) per mode (mean (3,), cov (3, 3)) or None
+    globals: tuple = ()     # (M,) per mode (ARXModel, (mean (3,), cov (3, 3))), or ()
 
     @property
     def lattice(self) -> Lattice:
@@ -82,6 +90,24 @@ class ModeBank:
             mean[j] = res[0]
             white[j] = np.linalg.inv(np.linalg.cholesky(res[1]))
         return mean, white
+
+
+    def global_models(self) -> tuple[list, np.ndarray, np.ndarray, np.ndarray]:
+        """(models (M,), residual mean (M, 3), whitening (M, 3, 3), log det cov (M,)) of
+        the modes' global models; () models when the bank has none."""
+        if not self.globals:
+            return [], np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0)
+        missing = [n for n, g in zip(self.names, self.globals) if g is None]
+        if missing:
+            raise ModeBankError(f"{self.path}: mode {missing[0]!r}: no field 'global' while "
+                                f"other modes have one (every mode or none); add it with "
+                                f"train --model arx --arx-features generic --mode "
+                                f"{missing[0]} --bank")
+        models = [g[0] for g in self.globals]
+        mean = np.array([g[1][0] for g in self.globals])
+        white = np.array([np.linalg.inv(np.linalg.cholesky(g[1][1])) for g in self.globals])
+        logdet = np.array([np.linalg.slogdet(g[1][1])[1] for g in self.globals])
+        return models, mean, white, logdet
 
 
 def check_name(name: str) -> str:
@@ -155,6 +181,21 @@ def residual_statistics(w, parts) -> dict:
             "samples": int(R.shape[0])}
 
 
+def global_residual_statistics(model, parts) -> dict:
+    """Mean and covariance of the one-step prediction error (tip axes) of the global
+    (ARX) model over ``parts`` (state arrays (n_k, 5), each gap-free, a fresh estimator
+    per part), as stored in a bank entry's ``global.residual``."""
+    est = arx.ARXEstimator(model)
+    R = np.concatenate([est.series(np.asarray(X, dtype=np.float64)).one_step_error[1:]
+                        for X in parts if len(X) >= 2] or [np.zeros((0, 5))])[:, RESIDUAL_AXES]
+    R = R[np.all(np.isfinite(R), axis=1)]
+    if R.shape[0] < MIN_RESIDUAL_SAMPLES:
+        raise ModeBankError(f"a global model's residual statistics need at least "
+                            f"{MIN_RESIDUAL_SAMPLES} samples, got {R.shape[0]}")
+    return {"mean": R.mean(axis=0).tolist(), "cov": np.cov(R, rowvar=False).tolist(),
+            "samples": int(R.shape[0])}
+
+
 def _check_residual(res, where: str):
     """(mean (3,), cov (3, 3)) of a bank entry's ``residual``, or ModeBankError."""
     try:
@@ -200,7 +241,7 @@ def load_bank(path) -> ModeBank:
     """Read and validate a bank index and its weights files."""
     path = Path(path)
     data = _read_index(path)
-    names, weights, residuals = [], [], []
+    names, weights, residuals, globals_ = [], [], [], []
     for i, e in enumerate(data["modes"]):
         if not isinstance(e, dict) or not {"name", "weights"} <= set(e):
             raise ModeBankError(f"{path}: modes[{i}] needs 'name' and 'weights'")
@@ -227,9 +268,35 @@ def load_bank(path) -> ModeBank:
         weights.append(w)
         residuals.append(_check_residual(e["residual"], f"{path}: mode {name!r}")
                          if "residual" in e else None)
+        globals_.append(_load_global(path, name, e["global"], w.ts) if "global" in e
+                        else None)
     if not names:
         raise ModeBankError(f"{path}: field 'modes' is empty")
-    return ModeBank(tuple(names), tuple(weights), str(path), tuple(residuals))
+    return ModeBank(tuple(names), tuple(weights), str(path), tuple(residuals),
+                    tuple(globals_) if any(g is not None for g in globals_) else ())
+
+
+def _load_global(path: Path, name: str, g, ts: float):
+    """(ARXModel, (mean, cov)) of a bank entry's ``global``, or ModeBankError."""
+    where = f"{path}: mode {name!r}: field 'global'"
+    if not isinstance(g, dict) or not {"model", "residual"} <= set(g):
+        raise ModeBankError(f"{where} needs 'model' and 'residual'")
+    mp = path.parent / str(g["model"])
+    if not mp.is_file():
+        raise ModeBankError(f"{where}: model file {mp} is missing")
+    if "sha256" in g and sha256_path(mp) != g["sha256"]:
+        raise ModeBankError(f"{where}: {mp} changed since it was added (SHA-256 differs); "
+                            f"re-add it")
+    try:
+        m = arx.load_arx(mp)
+    except WeightsError as exc:
+        raise ModeBankError(f"{where}: {exc}") from None
+    if m.features != "generic":
+        raise ModeBankError(f"{where}: {mp} has features {m.features!r}; a global mode is "
+                            f"an ARX model with --arx-features generic")
+    if abs(m.ts - ts) > 1e-9 * ts:
+        raise ModeBankError(f"{where}: ts {m.ts} differs from the mode's {ts}")
+    return m, _check_residual(g["residual"], where)
 
 
 def add_mode(bank_path, name: str, weights_path, residual: dict | None = None) -> None:
@@ -253,6 +320,23 @@ def add_mode(bank_path, name: str, weights_path, residual: dict | None = None) -
     load_bank(bank_path)                   # never leave an index the loader rejects
 
 
+def add_global(bank_path, name: str, model_path, residual: dict) -> None:
+    """Give mode `name` of the bank (already there) the global model at model_path with
+    its training residual statistics (:func:`global_residual_statistics`)."""
+    bank_path, model_path = Path(bank_path), Path(model_path)
+    check_name(name)
+    data = _read_index(bank_path) if bank_path.exists() else {"modes": []}
+    entry = next((m for m in data["modes"] if m.get("name") == name), None)
+    if entry is None:
+        raise ModeBankError(f"{bank_path}: no mode {name!r} to give a global model; add the "
+                            f"mode first (train --mode {name} --bank, or modes.add_mode)")
+    rel = os.path.relpath(model_path.resolve(), bank_path.resolve().parent)
+    entry["global"] = {"model": rel, "sha256": sha256_path(model_path), "residual": residual}
+    from str_driver.fsutil import atomic_write
+    atomic_write(bank_path, (json.dumps(data, indent=2) + "\n").encode())
+    load_bank(bank_path)                   # never leave an index the loader rejects
+
+
 # ------------------------------------------------------------------ train --mode hook
 def add_train_arguments(p) -> None:
     """train's mode options (train_cli calls this; the logic lives here)."""
@@ -272,21 +356,24 @@ def add_train_arguments(p) -> None:
                    help='mode bank index to add the trained mode to (created when missing)')
 
 
-def prepare_mode_training(args, series):
-    """(series cut to the post-onset part, lattice) for --mode, or (series, None)."""
+def prepare_mode_training(args, series, needs_lattice: bool = True):
+    """(series cut to the post-onset part, lattice) for --mode, or (series, None); a
+    global (ARX) mode needs no lattice (``needs_lattice`` False: lattice None)."""
     if args.mode is None:
         for opt in ('from_step', 'lattice_from', 'bank'):
             if getattr(args, opt) is not None:
                 raise ModeBankError(f"--{opt.replace('_', '-')} needs --mode NAME")
         return series, None
     check_name(args.mode)
-    if args.lattice_from is None:
+    lattice = None
+    if needs_lattice and args.lattice_from is None:
         raise ModeBankError("--mode needs --lattice-from HEALTHY.npz (a bank's modes share "
                             "the healthy model's lattice)")
-    try:
-        lattice = load_weights(args.lattice_from).lattice
-    except WeightsError as exc:
-        raise ModeBankError(f"--lattice-from: {exc}") from None
+    if needs_lattice:
+        try:
+            lattice = load_weights(args.lattice_from).lattice
+        except WeightsError as exc:
+            raise ModeBankError(f"--lattice-from: {exc}") from None
     from dataclasses import replace
 
     from str_driver import bagio

@@ -171,6 +171,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument('--arx-ridge', type=float, default=arx.DEFAULT_RIDGE,
                    help=f'ridge, relative to the mean diagonal of Phi^T Phi (default '
                         f'{arx.DEFAULT_RIDGE:g})')
+    g.add_argument('--arx-features', choices=arx.FEATURES, default='delays',
+                   help='delays: the states at the delays (default); generic: the tip at '
+                        'the delays, the inputs and their positive parts, input x tip '
+                        'products, quadratic tip terms (a fault mode\'s global model: with '
+                        '--mode NAME --bank it becomes mode NAME\'s "global" entry)')
     g = p.add_argument_group('OE model (--model oe)')
     g.add_argument('--oe-delays', type=int, default=oe.DEFAULT_DELAYS,
                    help=f'p: inputs at p delays in the regressor (default {oe.DEFAULT_DELAYS})')
@@ -338,11 +343,15 @@ def run(args, bar: Progress) -> dict:
     if out.exists() and out.is_dir():
         raise TrainError(f'{out}: is a directory')
 
-    if args.model != 'dl' and args.mode is not None:
-        raise TrainError('--mode trains a DL fault mode on the healthy lattice; it does not '
-                         f'apply to --model {args.model}')
+    if args.model == 'oe' and args.mode is not None:
+        raise TrainError('--mode trains a fault mode (DL on the healthy lattice, or the '
+                         'global ARX model); it does not apply to --model oe')
+    if args.model == 'arx' and args.mode is not None and args.arx_features != 'generic':
+        raise TrainError("--model arx --mode NAME trains a mode's global model: it needs "
+                         "--arx-features generic")
     series, gaps = _read_bags(args.bags, args.topic, args.allow_gaps, bar)
-    series, mode_lattice = modes.prepare_mode_training(args, series)
+    series, mode_lattice = modes.prepare_mode_training(args, series,
+                                                       needs_lattice=args.model == 'dl')
     ts, ts_source = _sample_period(series, args.ts)
     _check_B(args.B, ts, n)
     if args.model != 'dl':
@@ -481,7 +490,7 @@ def _run_linear(args, series, gaps, ts, ts_source, out, t_start) -> dict:
     try:
         if args.model == 'arx':
             m = arx.fit_arx(segs, ts, args.arx_delays, args.arx_spacing, args.arx_ridge,
-                            B=args.B, provenance=prov)
+                            B=args.B, provenance=prov, features=args.arx_features)
         else:
             m = oe.fit_oe(segs, ts, args.oe_delays, args.oe_spacing, args.oe_quadratic,
                           args.oe_ridge, provenance=prov)
@@ -500,6 +509,8 @@ def _run_linear(args, series, gaps, ts, ts_source, out, t_start) -> dict:
         atomic_write(out, data)
     except OSError as exc:
         raise TrainError(f'{out}: cannot write the model file ({exc.strerror or exc})') from None
+    if args.model == 'arx' and args.mode is not None and args.bank is not None:
+        modes.add_global(args.bank, args.mode, out, modes.global_residual_statistics(m, segs))
     summary = {
         'model': args.model,
         'bags': [{'path': str(p), 'samples': s.n, 'first_step': int(s.step[0]),

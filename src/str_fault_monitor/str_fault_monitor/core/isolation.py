@@ -42,6 +42,25 @@ one fault's magnitudes or places):
 * at ``final_samples`` with nothing decided: ``healthy`` if the change did not last, else
   ``unknown``.  A lasting change is never called healthy.
 
+**Global modes** (when the bank gives every mode a global model, ``global_mean``,
+``global_whitening``, ``global_logdet``): each mode is also a one-step predictor that holds
+off its training states (an ARX model on generic features, ``str_dl_estimator.arx``), and
+g_m[k] its one-step error (tip axes).  Whitened by the mode's own training residual model
+(μ_m, Σ_m), z_m = Σ_m^(-1/2) (g_m - μ_m), the negative log-likelihood
+
+    G_m[n] = Σ_{j<=n} ½ (||z_m[j]||² + log det Σ_m)                                  (2)
+
+ranks the modes by a generalised likelihood ratio.  A fault kind is then named when the
+DL evidence above leads with b (margin, Λ_b <= Λ_healthy) **and** the global evidence
+agrees: b leads every mode of another kind by ``global_margin`` in G and the healthy mode
+by ``global_healthy_margin``, b's global model explains the data (||z_b||² <=
+``global_scale`` x the chi2(3) (1 - ``consistency_alpha``) quantile on at least
+``consistency_share`` of the last ``consistency_window`` samples: it replaces the DL
+residual-model and domain tests, which only hold on the trained orbit), and the healthy
+global model's error says the change lasts (Σ ||z_h||² / (3 n) above the chi2(3n) (1 -
+``healthy_alpha``) bound).  At ``final_samples``: ``healthy`` only if neither the DL
+loop-referenced error nor the healthy global model says the change lasts.
+
 A decision, once taken, is kept; it is ``final`` after ``final_samples``, and from then on
 the state (scores included) no longer changes.
 
@@ -70,6 +89,9 @@ DEFAULT_CONSISTENCY_ALPHA = 1e-3  # per-sample chi2(3) tail of the winner's own 
 DEFAULT_CONSISTENCY_SHARE = 0.7   # the decided mode explains >= this share of the samples
 DEFAULT_CONSISTENCY_WINDOW = 8    # ... of the last 8 samples (0: of all since the detection)
 DEFAULT_CONSISTENCY_SCALE = 3.5   # allowance for another trial than the training ones
+DEFAULT_GLOBAL_MARGIN = 10.0      # G lead (Eq. 2) of the named kind over every other kind
+DEFAULT_GLOBAL_HEALTHY_MARGIN = 10.0  # ... and over the healthy global mode
+DEFAULT_GLOBAL_SCALE = 2.0        # the named mode's global model explains the data
 KIND_SEPARATOR = "__"            # mode weight__light is of kind weight
 DEFAULT_MIN_SAMPLES = 3
 DEFAULT_FINAL_SAMPLES = 16       # 1.92 s at Ts = 0.12 s: final within 2 s of detection
@@ -200,6 +222,12 @@ class Isolator:
     consistency_share: float = DEFAULT_CONSISTENCY_SHARE
     consistency_scale: float = DEFAULT_CONSISTENCY_SCALE
     consistency_window: int = DEFAULT_CONSISTENCY_WINDOW
+    global_mean: np.ndarray | None = None        # (M, 3) the global models' residual mean
+    global_whitening: np.ndarray | None = None   # (M, 3, 3) Σ_m^(-1/2)
+    global_logdet: np.ndarray | None = None      # (M,) log det Σ_m
+    global_margin: float = DEFAULT_GLOBAL_MARGIN
+    global_healthy_margin: float = DEFAULT_GLOBAL_HEALTHY_MARGIN
+    global_scale: float = DEFAULT_GLOBAL_SCALE
 
     def __post_init__(self):
         self.names = tuple(self.names)
@@ -247,10 +275,28 @@ class Isolator:
         if not 0.0 <= self.consistency_share <= 1.0:
             raise ValueError(f"isolator: consistency_share must be in [0, 1], got "
                              f"{self.consistency_share!r}")
+        given = [v is None for v in (self.global_mean, self.global_whitening,
+                                     self.global_logdet)]
+        if any(given) and not all(given):
+            raise ValueError("isolator: global_mean, global_whitening and global_logdet go "
+                             "together")
+        if self.has_global:
+            self.global_mean = np.asarray(self.global_mean, dtype=np.float64).reshape(M, 3)
+            self.global_whitening = np.asarray(self.global_whitening,
+                                               dtype=np.float64).reshape(M, 3, 3)
+            self.global_logdet = np.asarray(self.global_logdet, dtype=np.float64).reshape(M)
+        for name in ("global_margin", "global_scale"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"isolator: {name} must be > 0, got {v!r}")
+        if not (math.isfinite(self.global_healthy_margin) and self.global_healthy_margin >= 0):
+            raise ValueError(f"isolator: global_healthy_margin must be >= 0, got "
+                             f"{self.global_healthy_margin!r}")
         # a sample is explained by mode m when its residual, whitened by m's own training
         # residual statistics, lies within the chi2(3) (1 - alpha) ellipsoid
         self._consistency_bound = self.consistency_scale * chi2_3_quantile(
             self.consistency_alpha)
+        self._global_bound = self.global_scale * chi2_3_quantile(self.consistency_alpha)
         h = self.healthy_index
         self.kinds = tuple(mode_kind(n) for n in self.names)
         self._faults = np.array([j for j in range(M) if j != h], dtype=int)
@@ -272,6 +318,9 @@ class Isolator:
         self._in_domain = np.zeros(M)
         self._consistent = np.zeros(M)
         self._recent_ok = deque(maxlen=self.consistency_window or None)
+        self._global = np.zeros(M)                 # G_m, Eq. 2
+        self._global_ok = deque(maxlen=self.consistency_window or None)
+        self._global_sh = 0.0                      # Σ ||z_healthy||² of the global models
         self._sdd = 0.0
         self._n = 0
         self._decision, self._conf, self._decided_step, self._final = "", 0.0, -1, False
@@ -281,6 +330,11 @@ class Isolator:
     @property
     def active(self) -> bool:
         return self.detection_step >= 0
+
+    @property
+    def has_global(self) -> bool:
+        """Whether the modes' global models take part (Eq. 2)."""
+        return self.global_mean is not None
 
     def detect(self, step: int) -> None:
         """The monitor's first DETECTED at `step`; evidence starts with the sample after it.
@@ -301,24 +355,30 @@ class Isolator:
                 self._ref[ph] = keep
             else:
                 del self._ref[ph]
-        for st, R, lv in [e for e in self._recent if e[0] > d]:
-            self._evidence(st, R, lv)
+        for st, R, lv, g in [e for e in self._recent if e[0] > d]:
+            self._evidence(st, R, lv, g)
         self._recent.clear()
 
-    def update(self, step: int, r, level=None) -> IsolationState | None:
+    def update(self, step: int, r, level=None, g=None) -> IsolationState | None:
         """r: (M, 3) the modes' one-step prediction errors at `step` (tip axes; NaN rows
         for an invalid sample); level: (M,) each mode's domain level d_m at the sample
-        (``EstimatorBank.domain_level``; None = every mode in its domain).  Returns the
-        state once detection happened, else None."""
+        (``EstimatorBank.domain_level``; None = every mode in its domain); g: (M, 3) the
+        global models' one-step errors (needed when the isolator has global models).
+        Returns the state once detection happened, else None."""
         step = int(step)
         M = len(self.names)
         r = np.asarray(r, dtype=np.float64).reshape(M, 3)
         lv = np.ones(M) if level is None else np.asarray(level, dtype=np.float64).reshape(M)
+        if self.has_global:
+            if g is None:
+                raise ValueError("isolator: global models configured: update needs g, the "
+                                 "global models' one-step errors (M, 3)")
+            g = np.asarray(g, dtype=np.float64).reshape(M, 3).copy()
         if self._last_step is not None and step <= self._last_step:
             self.reset()                              # steps went backwards: a new run
         self._last_step = step
         if not self.active:
-            self._recent.append((step, r.copy(), lv.copy()))
+            self._recent.append((step, r.copy(), lv.copy(), g))
             if np.all(np.isfinite(r)):                # delayed storing of healthy references
                 self._pending.append((step, step % self.loop_length,
                                       r[self.healthy_index].copy()))
@@ -326,15 +386,21 @@ class Isolator:
                     st, ph, v = self._pending.pop(0)
                     self._ref[ph] = (self._ref.get(ph, []) + [(st, v)])[-2:]
             return None
-        self._evidence(step, r, lv)
+        self._evidence(step, r, lv, g)
         return self.state()
 
-    def _evidence(self, step: int, r, level) -> None:
+    def _evidence(self, step: int, r, level, g=None) -> None:
         if self._final:              # final: the scores stay those of the final sample, so
             return                   # a late str/fault (replayed at once) says the same
         phase = step % self.loop_length
         if step > self.detection_step and np.all(np.isfinite(r)) and phase in self._ref \
-                and np.all(np.isfinite(level)):
+                and np.all(np.isfinite(level)) and (g is None or np.all(np.isfinite(g))):
+            if g is not None:
+                zg = np.einsum("mij,mj->mi", self.global_whitening, g - self.global_mean)
+                zg2 = np.einsum("mi,mi->m", zg, zg)
+                self._global += 0.5 * (zg2 + self.global_logdet)
+                self._global_ok.append(zg2 <= self._global_bound)
+                self._global_sh += float(zg2[self.healthy_index])
             h = self.healthy_index
             z = r @ self.whitening.T                                   # (M, 3)
             e2 = np.einsum("mi,mi->m", z, z)
@@ -355,6 +421,24 @@ class Isolator:
         n = self._n
         return self._sdd / (3 * n) > chi2_mean_bound(3 * n, self.healthy_alpha)
 
+    def _global_lasting(self) -> bool:
+        """The healthy global model's error says the change lasts (Eq. 2's z_healthy)."""
+        n = self._n
+        return self._global_sh / (3 * n) > chi2_mean_bound(3 * n, self.healthy_alpha)
+
+    def _global_agrees(self, b: int) -> bool:
+        """The global evidence names fault mode b too (module docstring)."""
+        G, h = self._global, self.healthy_index
+        Gf = G[self._faults]
+        i = int(np.flatnonzero(self._faults == b)[0])
+        rivals = Gf[self._other[i]]
+        lead = float(rivals.min() - Gf[i]) if rivals.size else math.inf
+        n = len(self._global_ok)
+        explains = sum(ok[b] for ok in self._global_ok) >= self.consistency_share * n
+        return (int(np.argmin(Gf)) == i and lead >= self.global_margin
+                and G[b] + self.global_healthy_margin <= G[h] and explains
+                and self._global_lasting())
+
     def _candidate(self) -> tuple[int, bool]:
         """(best fault mode or -1, whether it is a decidable answer now)."""
         if self._faults.size == 0:
@@ -364,6 +448,10 @@ class Isolator:
         rivals = L[self._other[i]]
         lead = float(rivals.min() - L[i]) if rivals.size else math.inf
         b = int(self._faults[i])
+        if self.has_global:          # global models: their tests replace the orbit-bound ones
+            ok = (lead >= self.margin and self._scores[b] <= self._scores[self.healthy_index]
+                  and self._global_agrees(b))
+            return b, ok
         ok = (self._lasting() and lead >= self.margin
               and self._scores[b] <= self._scores[self.healthy_index]
               and self._in_domain[b] >= self.domain_share * self._n
@@ -389,7 +477,8 @@ class Isolator:
         if self._n >= self.final_samples:
             if not self._decision:
                 h = self.healthy_index
-                if self._lasting():                  # a lasting change is never healthy
+                if self._lasting() or (self.has_global and self._global_lasting()):
+                    # a lasting change is never healthy
                     self._decision, self._conf = UNKNOWN, 1.0 - self._kind_posterior(h)
                 else:
                     self._decision, self._conf = self.names[h], self._kind_posterior(h)
@@ -434,9 +523,10 @@ class PlainBank:
         return self.names[int(np.argmin(self._sq))] if self._n else ""
 
 
-def isolate_series(iso: Isolator, steps, R, detection_step: int | None, D=None):
+def isolate_series(iso: Isolator, steps, R, detection_step: int | None, D=None, G=None):
     """Run the isolator over a run: steps (K,), R (K, M, 3), D (K, M) the modes' domain
-    levels (None: all in domain).  Returns the list of states (None before the
+    levels (None: all in domain), G (K, M, 3) the global models' one-step errors (with
+    global models).  Returns the list of states (None before the
     detection), one per sample.  The detection is given once, at the first row with its
     step (a step repeated after a restart is not a second detection), as live."""
     iso.reset()
@@ -446,5 +536,6 @@ def isolate_series(iso: Isolator, steps, R, detection_step: int | None, D=None):
         if detection_step is not None and step == detection_step and not detected:
             iso.detect(step)
             detected = True
-        out.append(iso.update(step, R[k], None if D is None else D[k]))
+        out.append(iso.update(step, R[k], None if D is None else D[k],
+                              None if G is None else G[k]))
     return out

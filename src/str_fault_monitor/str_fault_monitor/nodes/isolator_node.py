@@ -22,6 +22,7 @@ import os
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from str_dl_estimator import modes
+from str_dl_estimator.arx import ARXEstimator
 from str_dl_estimator.estimator import EstimatorBank
 from str_driver.managed import ACTIVE, PAUSED_TEXT, ManagedNode
 from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_FAULT, QOS_LATCHED_LAST, QOS_STREAM,
@@ -116,6 +117,7 @@ class IsolatorNode(ManagedNode):
         refuse_changes_of(self, {'bank', 'thresholds', 'whitening_profile', 'hardware_id',
                                  'final_samples', 'final_s', *kw})
         self.bank = self.iso = self.est = None        # set by configure
+        self.gest = []
         self.last_step = None
         self.state = None
         self.samples = 0
@@ -145,14 +147,17 @@ class IsolatorNode(ManagedNode):
                                                float(self.bank.weights[0].ts))
             rm, rw = self.bank.residual_model([n for n in self.bank.names
                                                if n != modes.HEALTHY])
+            models, gm, gw, gl = self.bank.global_models()
+            gkw = dict(global_mean=gm, global_whitening=gw, global_logdet=gl) if models else {}
             self.iso = isolation.Isolator(self.bank.names, mean, A,
                                           healthy_index=self.bank.index(modes.HEALTHY),
                                           residual_mean=rm, residual_whitening=rw,
-                                          final_samples=final, **kw)
+                                          final_samples=final, **gkw, **kw)
         except ValueError as exc:
             raise ParameterError(str(exc)) from None
         self.event_file = (bank_path, '')
         self.est = EstimatorBank(list(self.bank.weights))
+        self.gest = [ARXEstimator(m) for m in models]   # the global models, per sample
         self.last_step = None
         self.state = None
         self.samples = 0
@@ -170,6 +175,7 @@ class IsolatorNode(ManagedNode):
             self.destroy_subscription(sub)
         self.pub, self._subs = None, []
         self.bank = self.iso = self.est = self.state = None
+        self.gest = []
 
     def event_step(self) -> int:
         return -1 if self.last_step is None else int(self.last_step)
@@ -182,6 +188,8 @@ class IsolatorNode(ManagedNode):
         step = int(msg.step)
         if breaks(self.last_step, step):
             self.est.reset()                 # a new segment, as the estimator node
+            for e in self.gest:
+                e.reset()
         self.last_step = step
         x = np.array([msg.u1, msg.u2, msg.tip.x, msg.tip.y, msg.tip.z], dtype=float)
         try:
@@ -192,7 +200,12 @@ class IsolatorNode(ManagedNode):
         self.samples += 1
         R = out.one_step_error[:, TIP] if out.one_step_valid else np.full((self.bank_m, 3),
                                                                            np.nan)
-        st = self.iso.update(step, R, self.est.domain_level())
+        G = None
+        if self.gest:
+            outs = [e.update(x) for e in self.gest]
+            G = np.array([o.one_step_error[TIP] if o.one_step_valid else np.full(3, np.nan)
+                          for o in outs])
+        st = self.iso.update(step, R, self.est.domain_level(), G)
         if st is not None:
             self._publish(st, msg.header)
 

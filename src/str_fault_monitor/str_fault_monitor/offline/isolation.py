@@ -14,7 +14,7 @@ import json
 import os
 
 import numpy as np
-from str_dl_estimator import modes
+from str_dl_estimator import arx, modes
 from str_dl_estimator.estimator import EstimatorBank
 from str_dl_estimator.weights import DLWeights, weights_from_result
 from str_driver import bagio
@@ -46,6 +46,27 @@ def bank_evidence(X, steps, weights) -> tuple[np.ndarray, np.ndarray]:
     return R, D
 
 
+def global_evidence(X, steps, models) -> np.ndarray:
+    """The global models' one-step prediction errors (tip axes) G (K, M, 3), NaN rows
+    where a model (re)starts (first sample of each gap-free segment), as the isolator node
+    computes them sample by sample (``ARXEstimator.series`` = ``update``)."""
+    K = X.shape[0]
+    G = np.full((K, len(models), 3), np.nan)
+    for a, b in segments(steps) or [(0, K)]:
+        for j, m in enumerate(models):
+            G[a + 1:b, j] = arx.ARXEstimator(m).series(X[a:b]).one_step_error[1:, isolation.TIP]
+    return G
+
+
+def global_kw(bank: modes.ModeBank) -> dict:
+    """The isolator's arguments for the bank's global models (Eq. 2 of core.isolation);
+    {} for a bank without them."""
+    models, mean, white, logdet = bank.global_models()
+    if not models:
+        return {}
+    return {"global_mean": mean, "global_whitening": white, "global_logdet": logdet}
+
+
 def bank_residuals(X, steps, weights) -> np.ndarray:
     """The one-step prediction errors R (K, M, 3) of :func:`bank_evidence`."""
     return bank_evidence(X, steps, weights)[0]
@@ -60,13 +81,14 @@ def first_detection(bag, w: DLWeights, thresholds):
 
 
 def isolate_run(names, R, steps, detection_step, mean, A, ts, onset_step=None, D=None,
-                **iso_kw):
-    """Isolator + plain bank over one run (R, D as :func:`bank_evidence`); a JSON-able
-    dict.  The plain bank names modes; the isolator, kinds (``mode`` = its best mode)."""
+                G=None, **iso_kw):
+    """Isolator + plain bank over one run (R, D as :func:`bank_evidence`, G as
+    :func:`global_evidence` when iso_kw has global models); a JSON-able dict.  The plain
+    bank names modes; the isolator, kinds (``mode`` = its best mode)."""
     iso = isolation.Isolator(tuple(names), mean, A, healthy_index=names.index(modes.HEALTHY)
                              if modes.HEALTHY in names else 0, **iso_kw)
     plain = isolation.PlainBank(names)
-    states = isolation.isolate_series(iso, steps, R, detection_step, D)
+    states = isolation.isolate_series(iso, steps, R, detection_step, D, G)
     res = {"detection_step": detection_step, "onset_step": onset_step, "decision": "",
            "decided_step": None, "confidence": 0.0, "final": False, "plain_early": "",
            "plain_final": ""}
@@ -244,14 +266,16 @@ def isolate_bags(bank, bags, w: DLWeights, thresholds, plot_dir=None,
     residuals around the decision as ``<bag>_isolation.png`` (row key ``plot``); with
     ``with_truth`` the bag's str/fault_injection kind as ``truth`` and ``correct``."""
     mean, A = healthy_whitening(thresholds)
-    kw = residual_kw(bank)
+    kw = {**residual_kw(bank), **global_kw(bank)}
+    models = bank.global_models()[0]
     rows = []
     for bag in bags:
         s = bagio.read_states(bag)
         onset, kind = bagio.fault_onset(bagio.read_fault_injections(bag))
         det, prof = first_detection(bag, w, thresholds)
         R, D = bank_evidence(s.X, s.step, bank.weights)
-        r = isolate_run(list(bank.names), R, s.step, det, mean, A, w.ts, onset, D, **kw)
+        G = global_evidence(s.X, s.step, models) if models else None
+        r = isolate_run(list(bank.names), R, s.step, det, mean, A, w.ts, onset, D, G, **kw)
         r.update(bag=str(bag) if with_truth else bag, detected_by=prof)
         if with_truth:
             truth = fault_name(kind).lower() if onset is not None else modes.HEALTHY
@@ -263,6 +287,7 @@ def isolate_bags(bank, bags, w: DLWeights, thresholds, plot_dir=None,
             name = os.path.basename(os.path.normpath(bag))
             out = os.path.join(plot_dir, f"{name}_isolation.png")
             plots.plot_isolation(list(bank.names), R, s.step, det, mean, A, w.ts, out, D=D,
+                                 G=G,
                            title=f"{name}: {r['decision'] or '-'}",
                            healthy_index=bank.index(modes.HEALTHY)
                            if modes.HEALTHY in bank.names else 0, **kw)

@@ -229,7 +229,7 @@ def plot_norm_errors(evals, thresholds, window: int, path: str, dpi: int) -> Non
 
 
 def plot_isolation(names, R, steps, detection_step, mean, A, ts, path, title="",
-                   healthy_index=0, dpi=110, D=None, **iso_kw) -> None:
+                   healthy_index=0, dpi=110, D=None, G=None, **iso_kw) -> None:
     """The modes' mean score Λ_m / n since the detection (Eq. 1 of core.isolation; R, D as
     offline.isolation.bank_evidence) around the decision, one line per mode, the decision
     and the final instant marked; iso_kw: the Isolator's other arguments."""
@@ -237,13 +237,13 @@ def plot_isolation(names, R, steps, detection_step, mean, A, ts, path, title="",
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     iso = isolation.Isolator(tuple(names), mean, A, healthy_index=healthy_index, **iso_kw)
-    decided = isolation.isolate_series(iso, steps, R, detection_step, D)
+    decided = isolation.isolate_series(iso, steps, R, detection_step, D, G)
     # the curves go on past the final sample (the decision's state stops there)
     longer = isolation.Isolator(tuple(names), mean, A, healthy_index=healthy_index,
                                 **{**iso_kw, "final_samples": len(steps) + 1})
     states = [(st, s) for st, s in zip(np.asarray(steps).tolist(),
                                        isolation.isolate_series(longer, steps, R,
-                                                                detection_step, D))
+                                                                detection_step, D, G))
               if s is not None and s.samples > 0]
     fig, ax = plt.subplots(figsize=(7, 3.6))
     t = np.array([(st - detection_step) * ts for st, _ in states])
