@@ -1,0 +1,148 @@
+"""Global modes (docs/isolation.md): the isolator's second evidence, each mode's global
+(ARX, generic features) one-step error -- on synthetic errors the isolator names a kind
+only where the DL and the global evidence agree and the named mode's global model explains
+the data; the bank's ``global`` entries written by ``train --model arx --arx-features
+generic --mode NAME --bank`` and checked by the loader; ``global_evidence`` over a run with
+a gap equals the per-sample face the node runs."""
+
+import json
+import subprocess
+
+import numpy as np
+import pytest
+from conftest import BAGS, executable
+from offline_data import train_tie_bank
+from str_dl_estimator import arx, modes
+from str_driver import bagio
+from str_fault_monitor.core import isolation as I
+from str_fault_monitor.offline.isolation import global_evidence
+
+from test_isolation import NAMES, _series
+
+GDELTA = {"a": np.array([3.0, 0.0, 0.0]), "b": np.array([0.0, 3.0, 0.0])}   # noise sd 1
+
+
+def _global_series(truth, detect=240, K=300, seed=1, scale=1.0):
+    """Global one-step errors: noise of sd 1 for the mode that predicts the data; after
+    `detect` the data move by scale x GDELTA[truth] (mode m predicts GDELTA[m])."""
+    rng = np.random.default_rng(seed)
+    G = np.empty((K, len(NAMES), 3))
+    for k in range(K):
+        x = rng.normal(0, 1, 3) + (scale * GDELTA[truth] if k > detect and truth in GDELTA
+                                   else 0.0)
+        for j, m in enumerate(NAMES):
+            G[k, j] = x - GDELTA.get(m, 0.0)
+    return G
+
+
+def _run(dl_truth, global_truth, detect=240, K=300, gscale=1.0, **kw):
+    R, D = _series(dl_truth, NAMES, detect, K)
+    G = _global_series(global_truth, detect, K, scale=gscale)
+    M = len(NAMES)
+    iso = I.Isolator(NAMES, np.zeros(3), np.eye(3), global_mean=np.zeros((M, 3)),
+                     global_whitening=np.tile(np.eye(3), (M, 1, 1)),
+                     global_logdet=np.zeros(M), **kw)
+    return [s for s in I.isolate_series(iso, np.arange(K), R, detect, D, G) if s is not None]
+
+
+@pytest.mark.parametrize("truth", ["a", "b"])
+def test_agreeing_evidence_names_the_kind(truth):
+    states = _run(truth, truth)
+    assert states[-1].decision == truth and states[-1].final
+
+
+def test_disagreeing_evidence_is_unknown_not_a_name():
+    assert _run("a", "b")[-1].decision == I.UNKNOWN
+
+
+def test_a_global_model_that_does_not_explain_the_data_is_unknown():
+    # the global data move 4 x as far as mode a predicts: a leads every other mode but
+    # misses each sample by more than its own residual model allows
+    assert _run("a", "a", gscale=4.0)[-1].decision == I.UNKNOWN
+    assert _run("a", "a", gscale=4.0, global_scale=20.0)[-1].decision == "a"
+
+
+def test_alarm_without_change_is_healthy_with_global_models():
+    assert _run("healthy", "healthy")[-1].decision == "healthy"
+
+
+def test_global_models_need_their_errors_and_sane_parameters():
+    M = len(NAMES)
+    kw = dict(global_mean=np.zeros((M, 3)), global_whitening=np.tile(np.eye(3), (M, 1, 1)),
+              global_logdet=np.zeros(M))
+    iso = I.Isolator(NAMES, np.zeros(3), np.eye(3), **kw)
+    with pytest.raises(ValueError, match="update needs g"):
+        iso.update(0, np.zeros((M, 3)))
+    with pytest.raises(ValueError, match="go together"):
+        I.Isolator(NAMES, np.zeros(3), np.eye(3), global_mean=np.zeros((M, 3)))
+    with pytest.raises(ValueError, match="global_margin"):
+        I.Isolator(NAMES, np.zeros(3), np.eye(3), global_margin=0.0, **kw)
+
+
+def _train(*args):
+    return subprocess.run([str(executable("str_dl_estimator", "train")), *map(str, args)],
+                          capture_output=True, text=True)
+
+
+def test_train_adds_global_models_to_the_bank_and_the_loader_checks_them(model, tmp_path):
+    weights, _ = model
+    train_tie_bank(tmp_path, weights)
+    bank = tmp_path / "bank.json"
+    modes.add_mode(bank, "healthy", weights)
+    p = _train(BAGS / "tie_trial1", "--model", "arx", "--mode", "tie", "--bank", bank,
+               "-o", tmp_path / "g.npz")
+    assert p.returncode == 2 and "--arx-features generic" in p.stderr.strip().splitlines()[-1]
+    p = _train(BAGS / "tie_trial1", "--model", "arx", "--arx-features", "generic", "--mode",
+               "tie", "--bank", bank, "-o", tmp_path / "tie_global.npz")
+    assert p.returncode == 0, p.stderr
+    b = modes.load_bank(bank)
+    g = b.globals[b.index("tie")]
+    assert g[0].features == "generic" and g[0].provenance.n_samples == 360   # post-onset
+    with pytest.raises(modes.ModeBankError, match="mode 'healthy': no field 'global'"):
+        b.global_models()
+    p = _train(BAGS / "healthy_train", "--model", "arx", "--arx-features", "generic",
+               "--mode", "healthy", "--from-step", "0", "--bank", bank, "-o",
+               tmp_path / "healthy_global.npz")
+    assert p.returncode == 0, p.stderr
+    models, mean, white, logdet = modes.load_bank(bank).global_models()
+    assert len(models) == 2 and white.shape == (2, 3, 3) and np.all(np.isfinite(logdet))
+    res = json.loads(bank.read_text())["modes"][1]["global"]["residual"]
+    np.testing.assert_allclose(white[1] @ np.array(res["cov"]) @ white[1].T, np.eye(3),
+                               atol=1e-9)
+    # a changed global model file, a global model of the wrong features: one line each
+    data = json.loads(bank.read_text())
+    for m in data["modes"]:
+        m["weights"] = str(tmp_path / m["weights"])
+        m["global"]["model"] = str(tmp_path / m["global"]["model"])
+    bad = tmp_path / "bad" / "bank.json"
+    bad.parent.mkdir()
+    data["modes"][1]["global"]["sha256"] = "0" * 64
+    bad.write_text(json.dumps(data))
+    with pytest.raises(modes.ModeBankError, match="mode 'tie': field 'global': .* changed"):
+        modes.load_bank(bad)
+    plain = tmp_path / "plain.npz"
+    arx.save_arx(plain, arx.fit_arx([bagio.read_states(BAGS / "tie_trial1").X], 0.12))
+    data["modes"][1]["global"].update(model=str(plain), sha256=None)
+    data["modes"][1]["global"].pop("sha256")
+    bad.write_text(json.dumps(data))
+    with pytest.raises(modes.ModeBankError, match="features 'delays'"):
+        modes.load_bank(bad)
+    with pytest.raises(modes.ModeBankError, match="no mode 'band'"):
+        modes.add_global(bank, "band", tmp_path / "tie_global.npz", res)
+
+
+def test_global_evidence_over_a_gap_equals_the_per_sample_face():
+    s = bagio.read_states(BAGS / "tie_trial1")
+    X = s.X[300:420]
+    steps = np.concatenate([np.arange(300, 360), np.arange(370, 430)])   # a gap
+    m = arx.fit_arx([s.X[360:]], 0.12, delays=3, ridge=1e-6, features="generic")
+    G = global_evidence(X, steps, [m, m])
+    est = arx.ARXEstimator(m)
+    for k in range(len(X)):
+        if k == 60:
+            est.reset()                            # the node resets at the gap
+        o = est.update(X[k])
+        want = o.one_step_error[2:5] if o.one_step_valid else np.full(3, np.nan)
+        np.testing.assert_allclose(G[k, 0], want, rtol=1e-10, atol=1e-15)
+        np.testing.assert_array_equal(G[k, 0], G[k, 1])
+    assert np.isnan(G[0]).all() and np.isnan(G[60]).all() and np.isfinite(G[61]).all()
