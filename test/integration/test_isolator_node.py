@@ -6,7 +6,8 @@ DETECTED): same detection step, decision, decided step and scores.  The bank is 
 leave-one-trial-out bank of the trial (each fault mode from the OTHER trials).
 Two trials by default (motor_trial1: the late detection; band_trial2); all twelve with
 STR_ISOLATION_ALL_TRIALS=1.  The same on simulated faults with the onset at other phases of
-the loop (one by default, all four with STR_ISOLATION_ALL_TRIALS=1).
+the loop (one by default, all four with STR_ISOLATION_ALL_TRIALS=1), with the DL modes
+alone and with every mode's global model.
 Bad parameters: exit 2 and one line naming the culprit."""
 
 from __future__ import annotations
@@ -25,19 +26,28 @@ FAULTS = ('weight', 'band', 'tie', 'motor')
 TASK = 'isolator: Fault isolator'
 
 
-def _bank(tmp, weights, trial):
+def _bank(tmp, weights, trial, with_global=False):
     """Each fault mode from the committed trials of that fault other than `trial` (None:
-    from all three)."""
+    from all three); with_global: every mode's global model too (train --model arx
+    --arx-features generic --mode NAME --bank, from the same bags)."""
     f, t = trial.split('_trial') if trial else ('', '')
     bank = tmp / 'bank.json'
     train = str(executable('str_dl_estimator', 'train'))
+    glob = ['--model', 'arx', '--arx-features', 'generic', '--arx-ridge', '1e-6']
     for g in FAULTS:
         bags = [str(BAGS / f'{g}_trial{u}') for u in (1, 2, 3) if not (g == f and str(u) == t)]
         subprocess.run([train, *bags, '--mode', g, '--lattice-from', str(weights), '--bank',
                         str(bank), '-o', str(tmp / f'{g}.npz')], check=True,
                        capture_output=True)
+        if with_global:
+            subprocess.run([train, *bags, *glob, '--mode', g, '--bank', str(bank), '-o',
+                            str(tmp / f'{g}_global.npz')], check=True, capture_output=True)
     from str_dl_estimator import modes
     modes.add_mode(bank, 'healthy', weights)
+    if with_global:
+        subprocess.run([train, str(BAGS / 'healthy_train'), *glob, '--mode', 'healthy',
+                        '--from-step', '0', '--bank', str(bank), '-o',
+                        str(tmp / 'healthy_global.npz')], check=True, capture_output=True)
     return bank
 
 
@@ -47,6 +57,7 @@ def _offline(bank, weights, thresholds, bag):
     from str_driver import bagio
     from str_fault_monitor.core.isolation import healthy_whitening
     from str_fault_monitor.offline.isolation import (bank_evidence, first_detection,
+                                                     global_evidence, global_kw,
                                                      isolate_run, residual_kw)
     from str_fault_monitor.core.thresholds import load_thresholds
 
@@ -55,8 +66,10 @@ def _offline(bank, weights, thresholds, bag):
     det, _ = first_detection(bag, w, th)
     mean, A = healthy_whitening(th)
     R, D = bank_evidence(s.X, s.step, b.weights)
-    return isolate_run(list(b.names), R, s.step, det, mean, A, w.ts, D=D,
-                       **residual_kw(b)), b.names
+    models = b.global_models()[0]
+    G = global_evidence(s.X, s.step, models) if models else None
+    return isolate_run(list(b.names), R, s.step, det, mean, A, w.ts, D=D, G=G,
+                       **residual_kw(b), **global_kw(b)), b.names
 
 
 DEFAULT_TRIALS = ('motor_trial1', 'band_trial2')
@@ -90,6 +103,20 @@ def test_live_isolation_equals_offline_at_other_phases(kind, seed, onset, model,
                     str(seed), '--loops', str((onset + 240 + 119) // 120), '--fault', kind,
                     '--onset', str(onset)], check=True, capture_output=True)
     _live_equals_offline(_bank(tmp_path, weights, None), bag, model, tmp_path)
+
+
+@pytest.mark.parametrize('kind, seed, onset', PHASE_SCENARIOS)
+def test_live_isolation_with_global_modes_equals_offline(kind, seed, onset, model, tmp_path):
+    """The bank with every mode's global model: the node runs them beside the DL modes."""
+    if kind != 'tie' and not os.environ.get('STR_ISOLATION_ALL_TRIALS'):
+        pytest.skip('one scenario by default; STR_ISOLATION_ALL_TRIALS=1 runs all four')
+    weights, _ = model
+    bag = tmp_path / f'{kind}_{seed}'
+    subprocess.run([str(executable('str_driver', 'simulate')), '-o', str(bag), '--seed',
+                    str(seed), '--loops', str((onset + 240 + 119) // 120), '--fault', kind,
+                    '--onset', str(onset)], check=True, capture_output=True)
+    _live_equals_offline(_bank(tmp_path, weights, None, with_global=True), bag, model,
+                         tmp_path)
 
 
 def _live_equals_offline(bank, bag, model, tmp_path):
