@@ -1,18 +1,37 @@
-"""Feasibility experiment: fault modes as GLOBAL one-step predictors (ARX on delay
-coordinates and generic nonlinear features), each mode's whitened one-step error since the
-detection as evidence, a likelihood ratio between modes, a margin and an absolute
-consistency test -- right / unknown / wrong on the bench's scenario sets (bench_isolate's
-scenario generation and detection), against today's Isolator.
+"""Feasibility experiment behind the isolator's global modes (docs/isolation.md): fault
+modes as GLOBAL one-step predictors (ARX on delay coordinates and generic nonlinear
+features), each mode's whitened one-step error since the detection as evidence, a
+likelihood ratio between modes, margins and an absolute consistency test -- right /
+unknown / wrong on the bench's scenario sets (bench_isolate's scenario generation and
+detection), alone ("arx_alone") and named only where the DL evidence (today's Λ with its
+margin, no residual-model test) agrees ("chosen", what the product's Isolator does);
+each kind left out, healthy runs with the isolator forced to start, and (--committed)
+leave-one-trial-out and each kind left out on the committed trials.
 
-    python bench/isolate_arx_experiment.py [--seeds tuning] [--sets 2,3] [--jobs 2]
-                                           [--variant NAME ...]
+    python bench/isolate_arx_experiment.py [--seeds tuning] [--sets 1,2,3] [--jobs 2]
+        [--extra 3] [--no-combine] [--committed] [--grid KEY=V1,V2 ...] [--verbose]
 
 Every mode (healthy and the four committed faults) is a ridge least-squares fit of the tip
-increment on features of the state (u1, u2, x, y, z) at p delays -- the delays, the inputs'
-positive and negative parts, products of each input with the tip position, quadratic tip
-terms, a constant -- from healthy_train (healthy) or the post-onset samples of the three
-committed trials of that fault (onset at step 360).  Residual model: the mean and
-covariance of the mode's one-step error on its own training samples.
+increment on features of the state (u1, u2, x, y, z) at p delays -- the tip at the delays,
+the inputs and their positive parts, products of each input (and of its magnitude) with
+the tip position, quadratic tip terms, a constant -- from healthy_train (healthy) or the
+post-onset samples of the three committed trials of that fault (onset at step 360) plus
+``--extra`` simulated trials at the default magnitude and place with the onsets at evenly
+spaced phases.  Residual model: the mean and covariance of the mode's one-step error on
+its own training samples.  It has its own copy of the fit (tip increments only) so that
+variants can be tried without touching the product; bench_isolate.py measures the
+product, which reproduces the "chosen" rows on the tuning seeds.
+
+What it found (tuning seeds; set 2 / set 3 right-unknown-wrong, left out unknown of 80):
+the global models alone from the committed trials only are no better than today's
+isolator (gauss GLR: set 2 22/13/5, left out 40/80); with 3 extra trials per fault at
+phases 30, 60, 90 they name far more (set 2 36/3/1, set 3 34/1/5) but name a wrong fault
+for a left-out kind often (41/80 unknown); a richer feature set (delays 5, input x
+quadratic tip) or a trimmed residual model moves along the same trade-off.  Requiring the
+DL evidence to agree ("chosen"): set 2 32/8/0, set 3 26/11/3, left out 66/80, healthy
+forced 0/60 fault names, committed LOO 12/12 and kind left out 12/12 -- better than
+today's isolator on every count (21/19/0, 21/16/3, 62/80).  5 extra trials gave no more
+than 3, 2 gave less (30/40).
 """
 
 from __future__ import annotations
@@ -244,9 +263,9 @@ def decide(R, names, gm, det_idx, v, dl=None):
 VARIANTS = {
     # chosen on the tuning seeds and the committed trials: ARX evidence named only where
     # the DL evidence agrees; "arx_alone" the same without the DL evidence
-    "chosen": dict(c=None, margin=10.0, hmargin=0.0, kappa=2.0, share=0.7, window=8,
+    "chosen": dict(c=None, margin=10.0, hmargin=10.0, kappa=2.0, share=0.7, window=8,
                    min=3, final=16),
-    "arx_alone": dict(c=None, margin=10.0, hmargin=0.0, kappa=2.0, share=0.7, window=8,
+    "arx_alone": dict(c=None, margin=10.0, hmargin=10.0, kappa=2.0, share=0.7, window=8,
                       min=3, final=16, alone=True),
     "gauss": dict(c=None, margin=10.0, hmargin=0.0, kappa=3.5, share=0.7, window=8,
                   min=3, final=16),
