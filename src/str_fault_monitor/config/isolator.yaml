@@ -19,6 +19,9 @@
     consistency_scale: 3.5    # (start) factor on that bound (another trial than the training)
     consistency_share: 0.7    # (start) share of the samples the named mode must explain
     consistency_window: 8     # (start) ... of the last 8 samples (0: all since the detection)
+    global_margin: 10.0       # (start) global models: log-likelihood lead of the named kind
+    global_healthy_margin: 10.0  # (start) ... and over the healthy global model
+    global_scale: 2.0         # (start) factor on the chi2(3) bound the global model must meet
     healthy_alpha: 0.001      # (start) chi2 tail: the change did not last (healthy, final)
     min_samples: 3            # (start) samples of evidence before a decision
     final_samples: 0          # (start) final after this many samples (0: not given)

@@ -90,6 +90,19 @@ class IsolatorNode(ManagedNode):
                                        isolation.DEFAULT_CONSISTENCY_WINDOW, 'the share is '
                                        'over the last this many samples (0: all since the '
                                        'detection)', min_value=0, max_value=10000),
+            global_margin=declare_number(self, 'global_margin',
+                                         isolation.DEFAULT_GLOBAL_MARGIN, 'global models '
+                                         '(bank entries\' global): log-likelihood lead of the '
+                                         'named kind over every other kind', min_value=0.01,
+                                         max_value=1e6),
+            global_healthy_margin=declare_number(self, 'global_healthy_margin',
+                                                 isolation.DEFAULT_GLOBAL_HEALTHY_MARGIN,
+                                                 '... and over the healthy global model',
+                                                 min_value=0.0, max_value=1e6),
+            global_scale=declare_number(self, 'global_scale', isolation.DEFAULT_GLOBAL_SCALE,
+                                        'factor on the chi2(3) bound of a sample the named '
+                                        'mode\'s global model explains', min_value=0.01,
+                                        max_value=1e6),
             healthy_alpha=declare_number(self, 'healthy_alpha', isolation.DEFAULT_HEALTHY_ALPHA,
                                          'chi2 tail probability for "healthy explains it"',
                                          min_value=1e-9, max_value=0.49),
