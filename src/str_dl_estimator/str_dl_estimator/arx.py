@@ -221,9 +221,14 @@ class ARXEstimator:
         self._pred = None
         self.last_mass = None
 
-    def _increment(self, rows) -> np.ndarray:
-        """Θᵀ phi of the last row of ``rows`` (its history before it)."""
-        return self.model.regressors(rows)[-1] @ self.model.theta
+    def _increment(self) -> np.ndarray:
+        """Θᵀ phi of the newest sample of the history."""
+        m = self.model
+        if m.features == "delays":             # phi straight from the history
+            phi = np.concatenate([self._hist[-1 - i * m.spacing] for i in range(m.delays)]
+                                 + [np.ones(1)])
+            return (phi[None, :] @ m.theta)[0]
+        return m.regressors(np.asarray(self._hist))[-1] @ m.theta
 
     def update(self, x) -> EstimatorOutput:
         x = np.asarray(x, dtype=np.float64).reshape(-1)
@@ -236,7 +241,7 @@ class ARXEstimator:
             self._hist = deque([x] * (m.history + 1), maxlen=m.history + 1)
         else:
             self._hist.append(x)
-        inc = self._increment(np.asarray(self._hist))
+        inc = self._increment()
         xbar = x.copy() if self._xbar is None else self._xbar
         err = xbar - x
         valid = self._pred is not None
