@@ -276,10 +276,10 @@ def cost_times(mode_paths, samples: int = 720, bag=BAGS / "motor_trial1",
     X = bagio.read_states(bag).X[:samples]
     M = len(MODES)
     gkw = {}
-    gest = []
+    gest = None
     if global_paths:                     # the modes' global models, run beside the bank
-        from str_dl_estimator.arx import ARXEstimator, load_arx
-        gest = [ARXEstimator(load_arx(p)) for p in global_paths]
+        from str_dl_estimator.arx import ARXBank, load_arx
+        gest = ARXBank([load_arx(p) for p in global_paths])
         gkw = dict(global_mean=np.zeros((M, 3)), global_whitening=np.tile(np.eye(3), (M, 1, 1)),
                    global_logdet=np.zeros(M))
     try:                                 # with the winner's consistency test
@@ -311,11 +311,9 @@ def cost_times(mode_paths, samples: int = 720, bag=BAGS / "motor_trial1",
     def step5(k):
         out = bank.update(X[k])
         r = out.one_step_error[:, 2:5] if out.one_step_valid else np.full((5, 3), np.nan)
-        if gest:
-            outs = [e.update(X[k]) for e in gest]
-            g = np.array([o.one_step_error[2:5] if o.one_step_valid else np.full(3, np.nan)
-                          for o in outs])
-            iso.update(k, r, level(), g)
+        if gest is not None:
+            g, valid = gest.update(X[k])
+            iso.update(k, r, level(), g[:, 2:5] if valid else np.full((5, 3), np.nan))
         elif level is None:
             iso.update(k, r)
         else:
@@ -324,8 +322,8 @@ def cost_times(mode_paths, samples: int = 720, bag=BAGS / "motor_trial1",
             iso.detect(k)
     def restart():
         iso.reset()
-        for e in gest:
-            e.reset()
+        if gest is not None:
+            gest.reset()
     bank.reset()
     t5 = per_sample(lambda k: (restart() if k == 0 else None, step5(k)))
     lat = ws[0].lattice

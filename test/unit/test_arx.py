@@ -184,3 +184,23 @@ def test_generic_file_round_trip_and_refusals(tmp_path):
         arx.fit_arx([X], 0.12, delays=1, features='generic')
     with pytest.raises(ValueError, match='features'):
         arx.fit_arx([X], 0.12, features='cubic')
+
+
+def test_bank_of_models_equals_separate_estimators_both_faces():
+    X = _bent_run()
+    ms = [arx.fit_arx([X[i * 50:]], 0.12, delays=3, spacing=2, features='generic')
+          for i in range(3)]
+    bank = arx.ARXBank(ms)
+    per_sample = []
+    for x in X:
+        r, valid = bank.update(x)
+        per_sample.append(r if valid else np.full_like(r, np.nan))
+    series = bank.series(X)
+    for j, m in enumerate(ms):
+        one = arx.ARXEstimator(m).series(X).one_step_error
+        np.testing.assert_allclose(series[1:, j], one[1:], rtol=1e-10, atol=1e-15)
+        np.testing.assert_allclose(np.array(per_sample)[1:, j], one[1:], rtol=1e-10,
+                                   atol=1e-15)
+    assert np.isnan(per_sample[0]).all()
+    with pytest.raises(ValueError, match='share delays'):
+        arx.ARXBank([ms[0], arx.fit_arx([X], 0.12, delays=2, features='generic')])

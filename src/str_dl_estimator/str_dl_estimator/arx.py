@@ -284,6 +284,82 @@ class ARXEstimator:
         return SeriesResult(xbar, xbar - X, np.ones(K, bool), np.ones(K), r1)
 
 
+class ARXBank:
+    """The one-step prediction errors of M ARX models that share their regressor (delays,
+    spacing, features), e.g. a mode bank's global models: phi evaluated once per sample
+    for all, each model's own standardisation and Θ.  ``update`` (one sample) and
+    ``series`` (a segment) are its two faces, tested equal (and equal to M separate
+    :class:`ARXEstimator` s)."""
+
+    def __init__(self, models):
+        self.models = list(models)
+        if not self.models:
+            raise ValueError("ARXBank: no model")
+        m0 = self.models[0]
+        for m in self.models[1:]:
+            if (m.delays, m.spacing, m.features, m.state_names) != (
+                    m0.delays, m0.spacing, m0.features, m0.state_names):
+                raise ValueError("ARXBank: the models must share delays, spacing, features "
+                                 "and state (one regressor for all)")
+        F = m0.theta.shape[0]
+        self.n, self.M = m0.n, len(self.models)
+        self._mean = np.array([np.zeros(F) if m.feature_mean is None else m.feature_mean
+                               for m in self.models])                  # (M, F)
+        self._scale = np.array([np.ones(F) if m.feature_scale is None else m.feature_scale
+                                for m in self.models])                 # (M, F)
+        self._theta = np.array([m.theta for m in self.models])         # (M, F, n)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the state; the next sample starts a segment."""
+        self._hist = None
+        self._pred = None                                              # (M, n)
+
+    def _increments(self, phi) -> np.ndarray:
+        """Θ_mᵀ ((phi - mean_m) / scale_m) for phi (K, F): (K, M, n)."""
+        Z = (phi[:, None, :] - self._mean) / self._scale               # (K, M, F)
+        return np.einsum("kmf,mfn->kmn", Z, self._theta)
+
+    def update(self, x) -> tuple[np.ndarray, bool]:
+        """(one-step errors (M, n) of the prediction made at the previous sample, valid);
+        zeros and False at the first sample of a segment."""
+        x = np.asarray(x, dtype=np.float64).reshape(-1)
+        if x.size != self.n or not np.isfinite(x).all():
+            raise ValueError(f"ARXBank: state must be {self.n} finite numbers, got {x.tolist()}")
+        m = self.models[0]
+        if self._hist is None:
+            self._hist = deque([x] * (m.history + 1), maxlen=m.history + 1)
+        else:
+            self._hist.append(x)
+        phi = feature_matrix(np.asarray(self._hist), m.delays, m.spacing, m.features)[-1:]
+        inc = self._increments(phi)[0]
+        valid = self._pred is not None
+        r1 = self._pred - x if valid else np.zeros((self.M, self.n))
+        self._pred = x + inc
+        return r1, valid
+
+    def series(self, X) -> np.ndarray:
+        """``update`` over one segment X (K, n) from a fresh start: the one-step errors
+        (K, M, n), row 0 zeros (no prediction yet); the state is left as after X[-1]."""
+        X = np.asarray(X, dtype=np.float64)
+        if X.ndim != 2 or X.shape[1] != self.n or not np.isfinite(X).all():
+            raise ValueError(f"ARXBank: X must be finite (n_samples, {self.n})")
+        self.reset()
+        K = X.shape[0]
+        r1 = np.zeros((K, self.M, self.n))
+        if K == 0:
+            return r1
+        m = self.models[0]
+        pred = X[:, None, :] + self._increments(
+            feature_matrix(X, m.delays, m.spacing, m.features))
+        r1[1:] = pred[:-1] - X[1:, None, :]
+        self._pred = pred[-1]
+        h = m.history + 1
+        rows = list(X[-h:])
+        self._hist = deque([X[0]] * (h - len(rows)) + rows, maxlen=h)
+        return r1
+
+
 # ------------------------------------------------------------------------------ file
 
 def _file_arrays(m: ARXModel) -> dict:

@@ -22,7 +22,7 @@ import os
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from str_dl_estimator import modes
-from str_dl_estimator.arx import ARXEstimator
+from str_dl_estimator.arx import ARXBank
 from str_dl_estimator.estimator import EstimatorBank
 from str_driver.managed import ACTIVE, PAUSED_TEXT, ManagedNode
 from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_FAULT, QOS_LATCHED_LAST, QOS_STREAM,
@@ -130,7 +130,7 @@ class IsolatorNode(ManagedNode):
         refuse_changes_of(self, {'bank', 'thresholds', 'whitening_profile', 'hardware_id',
                                  'final_samples', 'final_s', *kw})
         self.bank = self.iso = self.est = None        # set by configure
-        self.gest = []
+        self.gest = None
         self.last_step = None
         self.state = None
         self.samples = 0
@@ -170,7 +170,7 @@ class IsolatorNode(ManagedNode):
             raise ParameterError(str(exc)) from None
         self.event_file = (bank_path, '')
         self.est = EstimatorBank(list(self.bank.weights))
-        self.gest = [ARXEstimator(m) for m in models]   # the global models, per sample
+        self.gest = ARXBank(models) if models else None   # the global models, per sample
         self.last_step = None
         self.state = None
         self.samples = 0
@@ -188,7 +188,7 @@ class IsolatorNode(ManagedNode):
             self.destroy_subscription(sub)
         self.pub, self._subs = None, []
         self.bank = self.iso = self.est = self.state = None
-        self.gest = []
+        self.gest = None
 
     def event_step(self) -> int:
         return -1 if self.last_step is None else int(self.last_step)
@@ -201,8 +201,8 @@ class IsolatorNode(ManagedNode):
         step = int(msg.step)
         if breaks(self.last_step, step):
             self.est.reset()                 # a new segment, as the estimator node
-            for e in self.gest:
-                e.reset()
+            if self.gest is not None:
+                self.gest.reset()
         self.last_step = step
         x = np.array([msg.u1, msg.u2, msg.tip.x, msg.tip.y, msg.tip.z], dtype=float)
         try:
@@ -214,10 +214,9 @@ class IsolatorNode(ManagedNode):
         R = out.one_step_error[:, TIP] if out.one_step_valid else np.full((self.bank_m, 3),
                                                                            np.nan)
         G = None
-        if self.gest:
-            outs = [e.update(x) for e in self.gest]
-            G = np.array([o.one_step_error[TIP] if o.one_step_valid else np.full(3, np.nan)
-                          for o in outs])
+        if self.gest is not None:
+            g, valid = self.gest.update(x)
+            G = g[:, TIP] if valid else np.full((self.bank_m, 3), np.nan)
         st = self.iso.update(step, R, self.est.domain_level(), G)
         if st is not None:
             self._publish(st, msg.header)

@@ -49,12 +49,11 @@ def bank_evidence(X, steps, weights) -> tuple[np.ndarray, np.ndarray]:
 def global_evidence(X, steps, models) -> np.ndarray:
     """The global models' one-step prediction errors (tip axes) G (K, M, 3), NaN rows
     where a model (re)starts (first sample of each gap-free segment), as the isolator node
-    computes them sample by sample (``ARXEstimator.series`` = ``update``)."""
+    computes them sample by sample (``ARXBank.series`` = ``update``)."""
     K = X.shape[0]
     G = np.full((K, len(models), 3), np.nan)
     for a, b in segments(steps) or [(0, K)]:
-        for j, m in enumerate(models):
-            G[a + 1:b, j] = arx.ARXEstimator(m).series(X[a:b]).one_step_error[1:, isolation.TIP]
+        G[a + 1:b] = arx.ARXBank(models).series(X[a:b])[1:, :, isolation.TIP]
     return G
 
 
