@@ -102,7 +102,8 @@ class ModeBank:
             raise ModeBankError(f"{self.path}: mode {missing[0]!r}: no field 'global' while "
                                 f"other modes have one (every mode or none); add it with "
                                 f"train --model arx --arx-features generic --mode "
-                                f"{missing[0]} --bank")
+                                f"{missing[0]} --bank"
+                                + (" --from-step 0" if missing[0] == HEALTHY else ""))
         models = [g[0] for g in self.globals]
         mean = np.array([g[1][0] for g in self.globals])
         white = np.array([np.linalg.inv(np.linalg.cholesky(g[1][1])) for g in self.globals])
