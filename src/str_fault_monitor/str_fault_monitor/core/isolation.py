@@ -127,7 +127,8 @@ class IsolationState:
     final: bool
     detection_step: int
     mode: str = ""                 # the bank mode behind a fault decision ('' otherwise)
-    lasting: bool = False          # the healthy loop-referenced error says the change lasts
+    lasting: bool = False          # the change lasts (healthy loop-referenced error; with
+                                   # global models also the healthy global model's)
 
 
 def mode_kind(name: str) -> str:
@@ -421,6 +422,11 @@ class Isolator:
         n = self._n
         return self._sdd / (3 * n) > chi2_mean_bound(3 * n, self.healthy_alpha)
 
+    def _change_lasts(self) -> bool:
+        """The DL loop-referenced error, or with global models the healthy global model's
+        error, says the change lasts."""
+        return self._lasting() or (self.has_global and self._global_lasting())
+
     def _global_lasting(self) -> bool:
         """The healthy global model's error says the change lasts (Eq. 2's z_healthy)."""
         n = self._n
@@ -477,8 +483,7 @@ class Isolator:
         if self._n >= self.final_samples:
             if not self._decision:
                 h = self.healthy_index
-                if self._lasting() or (self.has_global and self._global_lasting()):
-                    # a lasting change is never healthy
+                if self._change_lasts():             # a lasting change is never healthy
                     self._decision, self._conf = UNKNOWN, 1.0 - self._kind_posterior(h)
                 else:
                     self._decision, self._conf = self.names[h], self._kind_posterior(h)
@@ -496,7 +501,7 @@ class Isolator:
         return IsolationState(self.names, self._scores.copy(), qn, self._n, self._decision,
                               self._conf, self._decided_step, self._final,
                               self.detection_step, self._mode,
-                              bool(self._n and self._lasting()))
+                              bool(self._n and self._change_lasts()))
 
 
 class PlainBank:
