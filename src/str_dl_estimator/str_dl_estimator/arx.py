@@ -68,6 +68,7 @@ FORMAT_VERSION_FEATURES = 2  # features 'generic': the standardisation besides
 FEATURES = ("delays", "generic")
 INPUTS = slice(0, 2)         # u1 u2 of the state u1 u2 x y z
 TIP = slice(2, 5)            # x y z
+_TRIU = np.triu_indices(3)   # the quadratic tip terms tip_i tip_j, i <= j
 DEFAULT_DELAYS = 3
 DEFAULT_SPACING = 1
 DEFAULT_RIDGE = 1e-8
@@ -139,13 +140,12 @@ def feature_matrix(X, delays: int, spacing: int, features: str = "delays") -> np
     padded = np.concatenate([np.repeat(X[:1], h, axis=0), X]) if h else X
     lag = [padded[h - i * spacing: h - i * spacing + K] for i in range(delays)]
     u, u_prev, tip = X[:, INPUTS], lag[1][:, INPUTS], X[:, TIP]
-    iu = np.triu_indices(tip.shape[1])
+    uu = np.concatenate([u, u_prev], axis=1)                            # (K, 4)
+    uau = np.concatenate([u, np.abs(u)], axis=1)                        # (K, 4)
     return np.concatenate(
         [np.ones((K, 1))] + [L[:, TIP] for L in lag]
-        + [u, u_prev, np.maximum(u, 0.0), np.maximum(u_prev, 0.0),
-           (u[:, :, None] * tip[:, None, :]).reshape(K, -1),
-           (np.abs(u)[:, :, None] * tip[:, None, :]).reshape(K, -1),
-           (tip[:, :, None] * tip[:, None, :])[:, iu[0], iu[1]]], axis=1)
+        + [uu, np.maximum(uu, 0.0), (uau[:, :, None] * tip[:, None, :]).reshape(K, -1),
+           tip[:, _TRIU[0]] * tip[:, _TRIU[1]]], axis=1)
 
 
 def n_features(n: int, delays: int, features: str) -> int:
