@@ -1,0 +1,414 @@
+"""Feasibility experiment: a learned fault SIGNATURE on the healthy model's one-step residual,
+its magnitude estimated online, against today's isolator (docs/isolation.md).
+
+    python bench/isosig_collect.py --seeds tuning      # once: runs, bank evidence, today's
+    python bench/bench_isosig.py [--data /tmp/isosig/tuning.pkl] [--grid]
+
+For each fault kind f, from its committed trials' post-onset samples (onset at step 360),
+a ridge least-squares map  y[k] ~ Θ_f φ[k]  with y[k] = A (r_h[k] - μ) the healthy mode's
+whitened one-step error (tip x y z; A, μ the `fast` profile's healthy whitening, as the
+isolator's) and φ[k] generic features of the previous sample: 1, u1, u2, x, y, z, the
+positive and negative parts of u1 and u2, and the last tip increment (a velocity).  At
+isolation, per kind, the gain α_f >= 0 minimising Σ ||y - α g_f||² (g_f = Θ_f φ) over the
+samples since the detection, and the whitened energy it removes, E_f = α_f Σ g_f·y.
+Decision (from min samples on, final at 16): the kind whose E leads every other kind's by
+a margin, explains a share of the energy, and leaves the last W samples consistent with a
+scaled chi2 bound; at the final sample unknown (lasting change, today's test) or healthy.
+
+It prints right / unknown / wrong on sets 1-3, each kind left out (sets 2 and 3), healthy
+runs forced, and on the committed trials leave-one-trial-out and each kind left out,
+beside today's isolator's decision on the same runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import math
+import pathlib
+import pickle
+import sys
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+FAULTS = ("weight", "band", "tie", "motor")
+TS = 0.12
+
+
+def features(t, kind="base"):
+    """φ[k] from X[k-1] and X[k-1] - X[k-2] (NaN for k < 2): (K, p); with "ph" also the
+    healthy mode's predicted increment p_h[k] = r_h[k] + x[k] - x[k-1] (known at k-1)."""
+    X = t["X"]
+    K = X.shape[0]
+    prev = np.full_like(X, np.nan)
+    prev[1:] = X[:-1]
+    dprev = np.full_like(X, np.nan)
+    dprev[2:] = X[1:-1] - X[:-2]
+    u, tip, dtip = prev[:, :2], prev[:, 2:5], dprev[:, 2:5]
+    cols = [np.ones((K, 1)), u, tip, np.maximum(u, 0), np.maximum(-u, 0)]
+    if "vel" in kind:
+        cols.append(dtip)
+    if "acc" in kind:                                # X[k-2] - X[k-3]: with vel an AR(2)
+        d2 = np.full((K, 3), np.nan)
+        d2[3:] = X[1:-2, 2:5] - X[:-3, 2:5]
+        cols.append(d2)
+    if "uxt" in kind:                                # input x position products
+        cols.append((u[:, :, None] * tip[:, None, :]).reshape(K, 6))
+    if "sq" in kind:
+        cols.append(u ** 2)
+    if "ph" in kind:
+        ph = np.full((K, 3), np.nan)
+        ph[1:] = t["R"][1:, 0, :] + X[1:, 2:5] - X[:-1, 2:5]
+        cols.append(ph)
+    return np.hstack(cols)
+
+
+class Sig:
+    """Signatures Θ_f (3, p) in whitened units, feature scaling from healthy samples."""
+
+    def __init__(self, trials, mean, A, feat="base_vel", lam=1e-3, shared=False):
+        self.mean, self.A, self.feat, self.lam = mean, A, feat, lam
+        F0 = np.vstack([features(t, feat)[:t["onset"]] for t in trials])
+        F0 = F0[np.all(np.isfinite(F0), axis=1)]
+        self.mu = F0.mean(axis=0)
+        self.sd = F0.std(axis=0)
+        self.mu[0], self.sd[0] = 0.0, 1.0
+        self.sd[self.sd == 0] = 1.0
+        self.theta = {}
+        self.base = None
+        p = F0.shape[1]
+        # columns of φ: the static part (1, u, tip, u+, u-, products) and the dynamic
+        # part (vel, acc, ph); with `shared` one dynamic map for all kinds and healthy
+        self.dyn = np.zeros(p, bool)
+        width = {"vel": 3, "acc": 3, "ph": 3}
+        names = [c for c in ("vel", "acc", "uxt", "sq", "ph") if c in feat]
+        start = 9
+        for c in names:
+            w = width.get(c, 6 if c == "uxt" else 2)
+            if c in width:
+                self.dyn[start:start + w] = True
+            start += w
+        if shared:
+            kinds = [k for k in FAULTS if any(t["kind"] == k for t in trials)]
+            ps, pd = int((~self.dyn).sum()), int(self.dyn.sum())
+            rows, Ys = [], []
+            for t in trials:
+                f, y = self._fy(t)
+                o = t["onset"]
+                Z = np.zeros((len(f), pd + ps * len(kinds)))
+                Z[:, :pd] = f[:, self.dyn]
+                j = kinds.index(t["kind"])
+                Z[o + 1:, pd + j * ps:pd + (j + 1) * ps] = f[o + 1:, ~self.dyn]
+                rows.append(Z[2:])
+                Ys.append(y[2:])
+            Th = self._ridge(np.vstack(rows), np.vstack(Ys))
+            self.base = Th[:, :pd]
+            for j, k in enumerate(kinds):
+                self.theta[k] = Th[:, pd + j * ps:pd + (j + 1) * ps]
+            return
+        for kind in FAULTS:
+            ts = [t for t in trials if t["kind"] == kind]
+            if not ts:
+                continue
+            F, Y = [], []
+            for t in ts:
+                f, y = self._fy(t)
+                F.append(f[t["onset"] + 1:])
+                Y.append(y[t["onset"] + 1:])
+            self.theta[kind] = self._ridge(np.vstack(F), np.vstack(Y))
+
+    def _fy(self, t):
+        F = (features(t, self.feat) - self.mu) / self.sd
+        y = (t["R"][:, 0, :] - self.mean) @ self.A.T
+        if self.base is not None:
+            y = y - F[:, self.dyn] @ self.base.T
+            F = F[:, ~self.dyn]
+        return F, y
+
+    def _ridge(self, F, Y):
+        ok = np.all(np.isfinite(F), axis=1) & np.all(np.isfinite(Y), axis=1)
+        F, Y = F[ok], Y[ok]
+        p = F.shape[1]
+        G = F.T @ F + self.lam * len(F) * np.eye(p)
+        return np.linalg.solve(G, F.T @ Y).T             # (3, p)
+
+    def run(self, t, kinds, lasting, margin=6.0, share=0.5, window=8, scale=4.0,
+            min_samples=3, final=16):
+        """(decision, samples since detection at the decision) for run t."""
+        from str_fault_monitor.core.isolation import chi2_mean_bound
+        det = t["det"]
+        if det is None:
+            return "", None
+        F, y = self._fy(t)
+        steps = t["steps"]
+        idx = [k for k in range(len(steps)) if steps[k] > det
+               and np.all(np.isfinite(F[k])) and np.all(np.isfinite(y[k]))][:final]
+        ks = list(kinds)
+        Sgy = np.zeros(len(ks))
+        Sgg = np.zeros(len(ks))
+        Syy = 0.0
+        G = np.zeros((len(ks), 0, 3))
+        Y = np.zeros((0, 3))
+        for n, k in enumerate(idx, 1):
+            g = np.stack([self.theta[f] @ F[k] for f in ks])      # (nk, 3)
+            Sgy += g @ y[k]
+            Sgg += np.einsum("fi,fi->f", g, g)
+            Syy += float(y[k] @ y[k])
+            G = np.concatenate([G, g[:, None, :]], axis=1)
+            Y = np.vstack([Y, y[k]])
+            alpha = np.maximum(Sgy / np.maximum(Sgg, 1e-12), 0.0)
+            E = alpha * Sgy
+            if n < min_samples:
+                continue
+            order = np.argsort(-E)
+            b = order[0]
+            lead = (E[b] - (E[order[1]] if len(ks) > 1 else 0.0)) / 2.0
+            res = Y[-window:] - alpha[b] * G[b, -window:]
+            q = float(np.sum(res ** 2)) / (3 * len(res))
+            if (lasting[n - 1] and lead >= margin and E[b] >= share * Syy
+                    and q <= scale * chi2_mean_bound(3 * len(res), 1e-3)):
+                return ks[b], n
+            if n == final:
+                return ("unknown" if lasting[n - 1] else "healthy"), n
+        return ("unknown" if (idx and lasting[len(idx) - 1]) else "healthy"), len(idx)
+
+
+def lasting_series(t, names, mean, A):
+    """Today's lasting-change flag per evidence sample (the healthy loop-referenced test)."""
+    from str_fault_monitor.core import isolation
+    if t["det"] is None:
+        return []
+    iso = isolation.Isolator(tuple(names), mean, A)
+    states = isolation.isolate_series(iso, t["steps"], t["R"], t["det"], t["D"])
+    out, last = [], 0
+    for s in states:
+        if s is not None and s.samples > last:
+            out.append(s.lasting)
+            last = s.samples
+    return out + [out[-1] if out else False] * 20
+
+
+def tally(rows):
+    right = sum(d == k for k, d, _ in rows)
+    unk = sum(d == "unknown" for k, d, _ in rows)
+    t = sorted(n * TS for k, d, n in rows if d == k and n is not None)
+    med = t[len(t) // 2] if t else None
+    return right, unk, len(rows) - right - unk, med, (max(t) if t else None)
+
+
+def evidence_idx(sig, t, final=16):
+    """The signature's inputs over the first `final` evidence samples after the detection."""
+    F, y = sig._fy(t)
+    idx = [k for k in range(len(t["steps"])) if t["steps"][k] > t["det"]
+           and np.all(np.isfinite(F[k])) and np.all(np.isfinite(y[k]))][:final]
+    return F[idx], y[idx]
+
+
+def energies(sig, F, Y, kinds):
+    """Per kind: removed energy E_f, gain α_f and the residual rows after α_f g_f."""
+    out = []
+    for f in kinds:
+        G = F @ sig.theta[f].T
+        sgy = float((G * Y).sum())
+        a = max(sgy / max(float((G * G).sum()), 1e-12), 0.0)
+        out.append((a * sgy, a, Y - a * G))
+    return out
+
+
+def ranking(sig, data):
+    """How often the kind removing the most energy is the true kind (no gates)."""
+    L = []
+    for s in ("set2", "set3", "set1"):
+        hits = {4: 0, 8: 0, 16: 0}
+        share = []
+        for t in data[s]:
+            F, Y = evidence_idx(sig, t)
+            for n in hits:
+                E = [e for e, _, _ in energies(sig, F[:n], Y[:n], FAULTS)]
+                hits[n] += FAULTS[int(np.argmax(E))] == t["kind"]
+            e = energies(sig, F, Y, (t["kind"],))[0][0]
+            share.append(e / float((Y * Y).sum()))
+        L.append(f"{s}: right kind removes the most energy after 4 / 8 / 16 samples: "
+                 f"{hits[4]} / {hits[8]} / {hits[16]} of {len(data[s])}; share of the "
+                 f"whitened energy it removes, median {np.median(share):.2f}")
+    return "\n".join(L)
+
+
+def absolute_test(sig, data, trials, window=8):
+    """Whether the residual left by the best kind tells the right kind from a left-out one:
+    q = remaining whitened energy per axis over the last `window` of 16 samples, over the
+    same q of that kind on its own training trials' first 16 post-onset samples."""
+    ref = {}
+    for f in FAULTS:
+        qs = []
+        for t in trials:
+            if t["kind"] == f:
+                tt = dict(t, det=t["onset"])
+                F, Y = evidence_idx(sig, tt)
+                qs.append(float((energies(sig, F, Y, (f,))[0][2] ** 2).sum()) / (3 * len(Y)))
+        ref[f] = float(np.mean(qs))
+    right, left = [], []
+    for s in ("set2", "set3"):
+        for t in data[s]:
+            F, Y = evidence_idx(sig, t)
+            for kinds, dest in ((FAULTS, right), ([f for f in FAULTS if f != t["kind"]], left)):
+                ev = energies(sig, F, Y, kinds)
+                b = int(np.argmax([e for e, _, _ in ev]))
+                if dest is left or kinds[b] == t["kind"]:
+                    res = ev[b][2][-window:]
+                    dest.append(float((res ** 2).sum()) / (3 * len(res)) / ref[kinds[b]])
+    right, left = np.array(right), np.array(left)
+    L = ["reference q per kind (own trials, first 16 post-onset samples, in-sample): " +
+         ", ".join(f"{k} {v:.1f}" for k, v in ref.items()),
+         f"q / reference, p10 / p25 / p50 / p75 / p90: right-kind winners ({len(right)}) "
+         + " / ".join(f"{v:.2f}" for v in np.percentile(right, [10, 25, 50, 75, 90]))
+         + f"; the winner with the true kind left out ({len(left)}) "
+         + " / ".join(f"{v:.2f}" for v in np.percentile(left, [10, 25, 50, 75, 90]))]
+    for th in (0.5, 1.0, 2.0, 3.0):
+        L.append(f"  bound {th}: right winners kept {int((right <= th).sum())}/{len(right)}, "
+                 f"left-out winners accepted (a wrong name) {int((left <= th).sum())}/"
+                 f"{len(left)}")
+    return "\n".join(L)
+
+
+def today_scores(t, names, mean, A, keep):
+    """Today's states-visited scores Λ (per evidence sample) and lasting flag, modes `keep`
+    (healthy first), without the residual-model test."""
+    from str_fault_monitor.core import isolation
+    iso = isolation.Isolator(tuple(names[j] for j in keep), mean, A)
+    out, last = [], 0
+    for st in isolation.isolate_series(iso, t["steps"], t["R"][:, keep], t["det"],
+                                       t["D"][:, keep]):
+        if st is not None and st.samples > last:
+            out.append((st.scores.copy(), st.lasting))
+            last = st.samples
+    return out
+
+
+def combined(sig, t, kinds, names, mean, A, m1, m2, share, final=16):
+    """A kind when today's states-visited evidence (best fault mode, lead m1, no worse than
+    healthy) and the signature (most energy removed, lead m2 in E/2, share of the energy)
+    name the same kind and the change lasts; at the final sample unknown / healthy."""
+    keep = [0] + [1 + FAULTS.index(f) for f in kinds]
+    tod = today_scores(t, names, mean, A, keep)
+    F, Y = evidence_idx(sig, t, final)
+    n_max = min(len(tod), len(Y))
+    for n in range(3, n_max + 1):
+        sc, lasting = tod[n - 1]
+        Lf = sc[1:]
+        i = int(np.argmin(Lf))
+        lead1 = float(np.sort(Lf)[1] - Lf[i]) if len(Lf) > 1 else math.inf
+        E = np.array([e for e, _, _ in energies(sig, F[:n], Y[:n], kinds)])
+        j = int(np.argmax(E))
+        lead2 = float(E[j] - (np.sort(E)[-2] if len(E) > 1 else 0.0)) / 2
+        if (lasting and i == j and lead1 >= m1 and Lf[i] <= sc[0] and lead2 >= m2
+                and E[j] >= share * float((Y[:n] * Y[:n]).sum())):
+            return kinds[i], n
+    return ("unknown" if tod and tod[n_max - 1][1] else "healthy"), n_max
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", default="/tmp/isosig/tuning.pkl",
+                   help="the pickle of bench/isosig_collect.py (bank files beside it)")
+    p.add_argument("--feat", default="base_vel_acc_ph_uxt",
+                   help="feature set: base (1, u, tip, u+, u-) + _vel _acc _ph _uxt _sq")
+    p.add_argument("--grid", action="store_true", help="the gated decision's grid")
+    a = p.parse_args(argv)
+    from str_fault_monitor.core.isolation import healthy_whitening
+    from str_fault_monitor.core.thresholds import load_thresholds
+    d = pathlib.Path(a.data).parent
+    with open(a.data, "rb") as fh:
+        data = pickle.load(fh)
+    mean, A = healthy_whitening(load_thresholds(d / "thresholds.yaml"))
+    names = ["healthy", *FAULTS]          # the column order of R and D (isosig_collect)
+    for key in ("trials", "set1", "set2", "set3", "healthy"):
+        for t in data[key]:
+            t["lasting"] = lasting_series(t, names, mean, A)
+    trials = data["trials"]
+
+    def evaluate(feat, lam, shared, dk):
+        sig = Sig(trials, mean, A, feat, lam, shared)
+        out = {}
+        for s in ("set1", "set2", "set3"):
+            out[s] = [(t["kind"], *sig.run(t, FAULTS, t["lasting"], **dk)) for t in data[s]]
+            out[s + "_lo"] = [(t["kind"], *sig.run(t, [f for f in FAULTS if f != t["kind"]],
+                                                     t["lasting"], **dk)) for t in data[s]]
+        out["healthy"] = [sig.run(t, FAULTS, t["lasting"], **dk)[0] for t in data["healthy"]]
+        loo, klo = [], []
+        for t in trials:
+            s1 = Sig([u for u in trials if u is not t], mean, A, feat, lam, shared)
+            loo.append((t["kind"], *s1.run(t, FAULTS, t["lasting"], **dk)))
+            klo.append((t["kind"], *sig.run(t, [f for f in FAULTS if f != t["kind"]],
+                                             t["lasting"], **dk)))
+        out["loo"], out["klo"] = loo, klo
+        return out
+
+    def line(out, label):
+        parts = [label]
+        for s in ("set2", "set3", "set1"):
+            r, u, w, med, mx = tally(out[s])
+            parts.append(f"{s} {r}/{u}/{w} p50 {fmt(med)} max {fmt(mx)}")
+        lo = out["set2_lo"] + out["set3_lo"]
+        parts.append(f"left out: unknown {sum(d == 'unknown' for _, d, _ in lo)}/{len(lo)}, "
+                     f"healthy {sum(d == 'healthy' for _, d, _ in lo)}")
+        parts.append("healthy forced: fault names "
+                     f"{sum(h not in ('healthy', 'unknown') for h in out['healthy'])}")
+        r, u, w, _, _ = tally(out["loo"])
+        parts.append(f"LOO {r}/{u}/{w}")
+        parts.append(f"committed kind left out unknown "
+                     f"{sum(dd == 'unknown' for _, dd, _ in out['klo'])}/12")
+        return " | ".join(parts)
+
+    print("right / unknown / wrong, decision p50 / max s after the detection (right ones)")
+    for s in ("set2", "set3", "set1"):
+        rows = [(t["kind"], t["today"], None if t["today_s"] is None else t["today_s"] / TS)
+                for t in data[s]]
+        r, u, w, med, mx = tally(rows)
+        print(f"today's isolator {s}: {r}/{u}/{w} p50 {fmt(med)} max {fmt(mx)}")
+    lo = [t["today_left_out"] for s in ("set2", "set3") for t in data[s]]
+    print(f"today's isolator left out: unknown {lo.count('unknown')}/{len(lo)}, healthy "
+          f"{lo.count('healthy')}; committed kind left out unknown "
+          f"{sum(t['today_left_out'] == 'unknown' for t in trials)}/12")
+    sig = Sig(trials, mean, A, a.feat, 1e-3, False)
+    print(f"\n1. the signature alone ({a.feat}), ranking without gates:")
+    print(ranking(sig, data))
+    print(f"\n2. the absolute test on the signature's residual ({a.feat}):")
+    print(absolute_test(sig, data, trials))
+    print(f"\n3. the gated signature decision ({a.feat}; margin in E/2, share of the energy, "
+          f"chi2 scale on the last 8 samples):")
+    grid = (itertools.product((a.feat,), (False, True), (3.0, 6.0, 12.0), (0.3, 0.6),
+                              (3.0, 8.0)) if a.grid else [(a.feat, False, 12.0, 0.3, 8.0)])
+    for feat, shared, margin, share, scale in grid:
+        dk = dict(margin=margin, share=share, scale=scale)
+        print(line(evaluate(feat, 1e-3, shared, dk), f"shared {shared} {dk}"), flush=True)
+    print(f"\n4. today's states-visited evidence (no residual-model test) AND the signature "
+          f"({a.feat}) agreeing:")
+    for m1, m2, share in itertools.product((2.0, 6.0), (0.0, 6.0), (0.0, 0.3)):
+        out = []
+        for s in ("set2", "set3", "set1"):
+            rows = [(t["kind"], *combined(sig, t, FAULTS, names, mean, A, m1, m2, share))
+                    for t in data[s]]
+            r, u, w, med, mx = tally(rows)
+            out.append(f"{s} {r}/{u}/{w} p50 {fmt(med)} max {fmt(mx)}")
+        lo = [combined(sig, t, [f for f in FAULTS if f != t["kind"]], names, mean, A, m1, m2,
+                       share)[0] for s in ("set2", "set3") for t in data[s]]
+        hs = [combined(sig, t, FAULTS, names, mean, A, m1, m2, share)[0]
+              for t in data["healthy"]]
+        klo = [combined(sig, t, [f for f in FAULTS if f != t["kind"]], names, mean, A, m1, m2,
+                        share)[0] for t in trials]
+        print(f"lead {m1}, signature lead {m2}, share {share}: " + " | ".join(out)
+              + f" | left out: unknown {lo.count('unknown')}/80, healthy {lo.count('healthy')}"
+              f" | healthy forced: fault names "
+              f"{sum(h not in ('healthy', 'unknown') for h in hs)} | committed kind left out "
+              f"unknown {klo.count('unknown')}/12", flush=True)
+    return 0
+
+
+def fmt(v):
+    return "-" if v is None else f"{v:.2f}"
+
+
+if __name__ == "__main__":
+    sys.exit(main())
