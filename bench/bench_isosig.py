@@ -67,7 +67,8 @@ def features(t, kind="base"):
 class Sig:
     """Signatures Θ_f (3, p) in whitened units, feature scaling from healthy samples."""
 
-    def __init__(self, trials, mean, A, feat="base_vel", lam=1e-3, shared=False):
+    def __init__(self, trials, mean, A, feat="base_vel", lam=1e-3, shared=False,
+                 cv=False):
         self.mean, self.A, self.feat, self.lam = mean, A, feat, lam
         F0 = np.vstack([features(t, feat)[:t["onset"]] for t in trials])
         F0 = F0[np.all(np.isfinite(F0), axis=1)]
@@ -117,6 +118,34 @@ class Sig:
                 F.append(f[t["onset"] + 1:])
                 Y.append(y[t["onset"] + 1:])
             self.theta[kind] = self._ridge(np.vstack(F), np.vstack(Y))
+        self.ref = {}
+        if cv:
+            self._cross_validate(trials)
+
+    def _cross_validate(self, trials):
+        """Per kind, each of its training trials under the signature fitted on the kind's
+        other trials, over its first 16 post-onset samples: (lowest share of the energy
+        removed, lowest α, highest α) -- what a new trial of that kind looks like."""
+        for kind in list(self.theta):
+            ts = [t for t in trials if t["kind"] == kind]
+            if len(ts) < 2:
+                continue
+            shares, alphas = [], []
+            for t in ts:
+                F, Y = [], []
+                for u in ts:
+                    if u is not t:
+                        f, y = self._fy(u)
+                        F.append(f[u["onset"] + 1:])
+                        Y.append(y[u["onset"] + 1:])
+                th = self._ridge(np.vstack(F), np.vstack(Y))
+                Fe, Ye = evidence_idx(self, dict(t, det=t["onset"]))
+                G = Fe @ th.T
+                sgy = float((G * Ye).sum())
+                a = max(sgy / max(float((G * G).sum()), 1e-12), 0.0)
+                shares.append(a * sgy / float((Ye * Ye).sum()))
+                alphas.append(a)
+            self.ref[kind] = (min(shares), min(alphas), max(alphas))
 
     def _fy(self, t):
         F = (features(t, self.feat) - self.mu) / self.sd
@@ -134,8 +163,11 @@ class Sig:
         return np.linalg.solve(G, F.T @ Y).T             # (3, p)
 
     def run(self, t, kinds, lasting, margin=6.0, share=0.5, window=8, scale=4.0,
-            min_samples=3, final=16):
-        """(decision, samples since detection at the decision) for run t."""
+            min_samples=3, final=16, gain=None, lead_share=0.0, cv=None):
+        """(decision, samples since detection at the decision) for run t.  gain (lo, hi):
+        instead of the chi2 test on the residual, the best kind's α must lie in [lo, hi]
+        and its lead over the next kind be >= lead_share of the energy (the margin in E/2
+        still applies)."""
         from str_fault_monitor.core.isolation import chi2_mean_bound
         det = t["det"]
         if det is None:
@@ -166,8 +198,16 @@ class Sig:
             lead = (E[b] - (E[order[1]] if len(ks) > 1 else 0.0)) / 2.0
             res = Y[-window:] - alpha[b] * G[b, -window:]
             q = float(np.sum(res ** 2)) / (3 * len(res))
-            if (lasting[n - 1] and lead >= margin and E[b] >= share * Syy
-                    and q <= scale * chi2_mean_bound(3 * len(res), 1e-3)):
+            if cv is not None:           # (share scale, gain widening): from the kind's CV
+                sh, lo, hi = self.ref[ks[b]]
+                fits = (E[b] >= cv[0] * sh * Syy and lo / cv[1] <= alpha[b] <= hi * cv[1]
+                        and 2 * lead >= lead_share * Syy)
+            elif gain is None:
+                fits = q <= scale * chi2_mean_bound(3 * len(res), 1e-3)
+            else:
+                fits = (gain[0] <= alpha[b] <= gain[1]
+                        and 2 * lead >= lead_share * Syy)
+            if lasting[n - 1] and lead >= margin and E[b] >= share * Syy and fits:
                 return ks[b], n
             if n == final:
                 return ("unknown" if lasting[n - 1] else "healthy"), n
@@ -315,6 +355,12 @@ def main(argv=None) -> int:
     p.add_argument("--feat", default="base_vel_acc_ph_uxt",
                    help="feature set: base (1, u, tip, u+, u-) + _vel _acc _ph _uxt _sq")
     p.add_argument("--grid", action="store_true", help="the gated decision's grid")
+    p.add_argument("--cv", action="store_true", help="section 3 with the test against "
+                   "each kind's cross-validated share and gain range")
+    p.add_argument("--gain", action="store_true", help="section 3 with the gain-range "
+                   "test instead of the chi2 test")
+    p.add_argument("--extra", type=int, default=0, help="extra training trials per kind "
+                   "(onset at phases 30, 60, 90; isosig_collect) in the signatures")
     a = p.parse_args(argv)
     from str_fault_monitor.core.isolation import healthy_whitening
     from str_fault_monitor.core.thresholds import load_thresholds
@@ -327,9 +373,15 @@ def main(argv=None) -> int:
         for t in data[key]:
             t["lasting"] = lasting_series(t, names, mean, A)
     trials = data["trials"]
+    extra = [t for t in data.get("extra", []) if int(t["name"].rsplit("_", 1)[1])
+             in (390, 420, 450)[:a.extra]]
+    if len(extra) != 4 * a.extra:
+        sys.exit(f"bench_isosig: {a.data}: {len(extra)} extra trials, need {4 * a.extra}")
+    train = trials + extra
 
     def evaluate(feat, lam, shared, dk):
-        sig = Sig(trials, mean, A, feat, lam, shared)
+        cv = dk.get("cv") is not None
+        sig = Sig(train, mean, A, feat, lam, shared, cv)
         out = {}
         for s in ("set1", "set2", "set3"):
             out[s] = [(t["kind"], *sig.run(t, FAULTS, t["lasting"], **dk)) for t in data[s]]
@@ -338,7 +390,7 @@ def main(argv=None) -> int:
         out["healthy"] = [sig.run(t, FAULTS, t["lasting"], **dk)[0] for t in data["healthy"]]
         loo, klo = [], []
         for t in trials:
-            s1 = Sig([u for u in trials if u is not t], mean, A, feat, lam, shared)
+            s1 = Sig([u for u in train if u is not t], mean, A, feat, lam, shared, cv)
             loo.append((t["kind"], *s1.run(t, FAULTS, t["lasting"], **dk)))
             klo.append((t["kind"], *sig.run(t, [f for f in FAULTS if f != t["kind"]],
                                              t["lasting"], **dk)))
@@ -371,17 +423,33 @@ def main(argv=None) -> int:
     print(f"today's isolator left out: unknown {lo.count('unknown')}/{len(lo)}, healthy "
           f"{lo.count('healthy')}; committed kind left out unknown "
           f"{sum(t['today_left_out'] == 'unknown' for t in trials)}/12")
-    sig = Sig(trials, mean, A, a.feat, 1e-3, False)
+    sig = Sig(train, mean, A, a.feat, 1e-3, False)
+    print(f"\nsignatures from the committed trials + {a.extra} extra per kind")
     print(f"\n1. the signature alone ({a.feat}), ranking without gates:")
     print(ranking(sig, data))
     print(f"\n2. the absolute test on the signature's residual ({a.feat}):")
     print(absolute_test(sig, data, trials))
     print(f"\n3. the gated signature decision ({a.feat}; margin in E/2, share of the energy, "
           f"chi2 scale on the last 8 samples):")
-    grid = (itertools.product((a.feat,), (False, True), (3.0, 6.0, 12.0), (0.3, 0.6),
-                              (3.0, 8.0)) if a.grid else [(a.feat, False, 12.0, 0.3, 8.0)])
-    for feat, shared, margin, share, scale in grid:
-        dk = dict(margin=margin, share=share, scale=scale)
+    if a.cv:
+        grid = [(a.feat, False, m, 0.0, ("cv", sc, w), ls) for m, sc, w, ls in
+                itertools.product((3.0, 6.0), (0.7, 0.85, 1.0), (1.2, 1.5), (0.05, 0.1))]
+    elif a.gain:
+        grid = [(a.feat, False, m, s, (lo, hi), ls) for m, s, lo, hi, ls in itertools.product(
+            (3.0, 6.0), (0.6, 0.7), (0.5, 0.7), (1.2, 1.6), (0.05, 0.1))]
+    elif a.grid:
+        grid = [(f, sh, m, s, sc, 0.0) for f, sh, m, s, sc in itertools.product(
+            (a.feat,), (False, True), (3.0, 6.0, 12.0), (0.3, 0.6), (3.0, 8.0))]
+    else:                        # the chi2-test point and the CV-test point of the grids
+        grid = [(a.feat, False, 12.0, 0.3, 8.0, 0.0),
+                (a.feat, False, 6.0, 0.0, ("cv", 0.85, 1.5), 0.1)]
+    for feat, shared, margin, share, test, ls in grid:
+        if isinstance(test, tuple) and test[0] == "cv":
+            dk = dict(margin=margin, share=share, cv=test[1:], lead_share=ls)
+        elif isinstance(test, tuple):
+            dk = dict(margin=margin, share=share, gain=test, lead_share=ls)
+        else:
+            dk = dict(margin=margin, share=share, scale=test)
         print(line(evaluate(feat, 1e-3, shared, dk), f"shared {shared} {dk}"), flush=True)
     print(f"\n4. today's states-visited evidence (no residual-model test) AND the signature "
           f"({a.feat}) agreeing:")

@@ -60,6 +60,25 @@ def scenario(args):
     return rec
 
 
+EXTRA_SEED = 900_000          # extra training trials: apart from every scenario seed
+EXTRA_ONSETS = (390, 420, 450)  # loop phases 30, 60, 90 (the committed trials: phase 0)
+
+
+def extra(args):
+    """An extra training trial of a kind at the bank's place and magnitude, onset at
+    another phase than the committed trials' (as a robot owner would record it)."""
+    from str_driver.simulator import DEFAULT_LOCATION, DEFAULT_MAGNITUDE, Fault, \
+        parse_fault_kind
+    seed, kind, onset = args
+    k = parse_fault_kind(kind)
+    n = onset + 3 * BD.LOOP
+    run = BD.simulate(seed, n, Fault(kind, onset_step=onset, magnitude=DEFAULT_MAGNITUDE[k],
+                                     location=DEFAULT_LOCATION[k]), 0.02)
+    rec = _run_record(np.hstack([run.u, run.tip]), run.step, onset, onset, kind)
+    rec.update(seed=seed, name=f"{kind}_extra_{onset}")
+    return rec
+
+
 def healthy(args):
     seed, start, spread = args
     run = BD.simulate(seed, start + 2 * BD.LOOP, None, spread)
@@ -116,6 +135,9 @@ def main(argv=None) -> int:
             data[f"set{i}"] = pool.map(scenario, [x + (0.02, False) for x in s], chunksize=2)
             print(f"set {i} collected", flush=True)
         data["healthy"] = pool.map(healthy, BI.healthy_runs(10, a.seeds))
+        data["extra"] = pool.map(extra, [(EXTRA_SEED + 10 * i + j, f, o)
+                                         for i, f in enumerate(BI.MODES[1:])
+                                         for j, o in enumerate(EXTRA_ONSETS)])
     with open(out / f"{a.seeds}.pkl", "wb") as fh:
         pickle.dump(data, fh)
     print(f"wrote {out / (a.seeds + '.pkl')}")
