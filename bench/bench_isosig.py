@@ -1,23 +1,78 @@
 """Feasibility experiment: a learned fault SIGNATURE on the healthy model's one-step residual,
-its magnitude estimated online, against today's isolator (docs/isolation.md).
+its magnitude estimated online, against today's isolator (docs/isolation.md).  Not in the
+product: it did not beat today's isolator on every acceptance point (results below).
 
-    python bench/isosig_collect.py --seeds tuning      # once: runs, bank evidence, today's
-    python bench/bench_isosig.py [--data /tmp/isosig/tuning.pkl] [--grid]
+    python bench/isosig_collect.py --seeds tuning      # once (~30 s): runs, bank evidence
+    python bench/bench_isosig.py --extra 3 [--grid | --gain | --cv] [--data PKL]
 
-For each fault kind f, from its committed trials' post-onset samples (onset at step 360),
-a ridge least-squares map  y[k] ~ Θ_f φ[k]  with y[k] = A (r_h[k] - μ) the healthy mode's
-whitened one-step error (tip x y z; A, μ the `fast` profile's healthy whitening, as the
-isolator's) and φ[k] generic features of the previous sample: 1, u1, u2, x, y, z, the
-positive and negative parts of u1 and u2, and the last tip increment (a velocity).  At
-isolation, per kind, the gain α_f >= 0 minimising Σ ||y - α g_f||² (g_f = Θ_f φ) over the
-samples since the detection, and the whitened energy it removes, E_f = α_f Σ g_f·y.
-Decision (from min samples on, final at 16): the kind whose E leads every other kind's by
-a margin, explains a share of the energy, and leaves the last W samples consistent with a
-scaled chi2 bound; at the final sample unknown (lasting change, today's test) or healthy.
+Signature.  For each fault kind f, from its trials' post-onset samples, a ridge
+least-squares map  y[k] ~ Θ_f φ[k]  with y[k] = A (r_h[k] - μ) the healthy mode's whitened
+one-step error (tip x y z; A, μ the `fast` profile's healthy whitening, the isolator's) and
+φ[k] generic features known at k-1 (standardised on pre-onset samples; ``--feat``,
+default base_vel_acc_ph_uxt, 26 columns): 1, u1, u2, x, y, z, the positive and negative
+parts of u1 and u2, the last two tip increments (vel, acc: with them the map is an AR(2)
+and follows the onset's oscillation), the healthy mode's own predicted increment p_h
+(known at k-1; where the healthy model is off its trained states r_h = p_h - Δx, so the
+map can learn where to trust it), the products u_i x tip.  At isolation, per kind, the
+gain α_f >= 0 minimising Σ ||y - α g_f||² (g_f = Θ_f φ) over the samples since the
+detection (recursive sums), and the whitened energy it removes, E_f = α_f Σ g_f·y.
+Sections printed: (1) how often the kind removing most energy is the true one (no gates);
+(2) whether the energy the best kind leaves tells the right kind from a left-out one;
+(3) the gated decision: a kind when the change lasts (today's healthy loop-referenced
+test), E leads the next kind's by a margin (in E/2), and an absolute test holds -- either
+the remaining energy over the last 8 samples within a scaled chi2 bound, or (``--cv``,
+the second default point) the share of energy removed >= a scale x the lowest share, and
+α within the range widened by w, that each of the kind's trials gets from the signature
+fitted on the kind's OTHER trials (first 16 post-onset samples), plus a lead of >= 10 %
+of the energy; at 16 samples unknown (lasting) or healthy; (4) today's states-visited
+evidence without the residual-model test AND the signature naming the same kind.
+``--extra K``: K more training trials per kind (bank's place and magnitude, onset at loop
+phases 30, 60, 90, seeds 900000+; the committed three are all at phase 0).
 
-It prints right / unknown / wrong on sets 1-3, each kind left out (sets 2 and 3), healthy
-runs forced, and on the committed trials leave-one-trial-out and each kind left out,
-beside today's isolator's decision on the same runs.
+Results (right / unknown / wrong of 40; median / max s from the detection to a right
+decision; chi2 test: margin 12, share 0.3, scale 8; CV test: margin 6, scale 0.85, w 1.5;
+"today's AND signature": today's lead 6, signature lead 0, share 0; "3 trials": the
+committed three per kind, "+3": and 3 extra; left out = each kind removed, over its 80
+scenarios of sets 2 and 3; committed kind left out: each kind removed, over its committed
+trials; LOO: leave-one-trial-out on the committed trials, each trial's signature fitted
+without it; today's LOO from docs/isolation.md). Tuning seeds (every choice made here):
+
+| tuning seeds | set 2 | set 3 | set 1 | left out unknown | LOO | committed left out |
+|---|---|---|---|---|---|---|
+| today's isolator | 21/19/0, 1.20 / 1.92 | 21/16/3 | 7/25/8 | 62/80 | 12/12 | 12/12 |
+| chi2 test, 3 trials | 14/23/3 | 20/10/10 | 12/13/15 | 47/80 | 12/12 | 12/12 |
+| chi2 test, +3 | 24/15/1, 1.32 / 1.92 | 27/6/7 | 21/8/11 | 46/80 | 9/12 | 12/12 |
+| CV test, 3 trials | 22/17/1, 0.60 / 1.32 | 27/9/4 | 10/26/4 | 62/80 | 11/12 | 12/12 |
+| CV test, +3 | 32/8/0, 0.48 / 1.92 | 32/4/4 | 23/10/7 | 47/80 | 12/12 | 9/12 |
+| today's AND signature, +3 | 30/10/0, 0.96 / 1.80 | 26/12/2 | 9/24/7 | 58/80 | - | 6/12 |
+
+Judging seeds, run ONCE (all of the default output), + 3 extra trials per kind; the
+today's-isolator row reproduces docs/isolation.md:
+
+| judging seeds | set 2 | set 3 | set 1 | left out unknown | LOO | committed left out |
+|---|---|---|---|---|---|---|
+| today's isolator | 22/18/0, 1.20 / 1.80 | 11/28/1 | 10/20/10 | 71/80 | 12/12 | 12/12 |
+| chi2 test | 27/12/1, 1.32 / 1.92 | 22/13/5 | 21/12/7 | 53/80 | 9/12 | 12/12 |
+| CV test | 33/6/1, 0.48 / 1.80 | 30/9/1 | 24/13/3 | 47/80 | 12/12 | 9/12 |
+| today's AND signature | 31/9/0, 0.84 / 1.56 | 25/15/0 | 13/22/5 | 57/80 | - | 6/12 |
+
+Healthy runs with the isolator forced: 0/10 fault names in every row.
+
+What it says.  The signature RANKS well at any phase once it has seen transients at a few
+phases (judging, + 3 extra: the right kind removes the most energy in 37/40 of set 2, 34
+of set 3, 28 of set 1 after 16 samples, against 32, 24 and 14 right names of today's evidence
+without its residual-model test, docs/isolation.md),
+and decides early (median 0.48 s).  What it cannot do is say `unknown`: a free gain α
+lets another kind's linear map absorb much of a left-out fault's residual, and the
+energy it leaves overlaps the right kind's (section 2: no bound keeps most right winners
+and rejects most left-out ones: judging, bound 1: 60/71 right kept, 40/80 left-out
+winners accepted).  The cross-validated test is the best point found, yet left-out
+unknown falls from 71/80 to 47/80 and a committed weight left out is called `tie` 3/3:
+the tie's map does not carry over between its own trials at other phases (each tie trial
+under the map of the other tie trials: share 0.36-0.43 at phase 0, 0.00-0.13 at phases
+30-90), so its CV reference is near zero and the tie kind accepts nearly anything.
+Without extra trials the signature is no better than today's isolator.  Requiring today's
+evidence to agree keeps 0 wrong on set 2 but the left-out faults are still named.
 """
 
 from __future__ import annotations
