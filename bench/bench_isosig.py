@@ -89,9 +89,14 @@ import numpy as np
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 FAULTS = ("weight", "band", "tie", "motor")
 TS = 0.12
+# A fault's mode is fitted from the SKIP-th sample after the onset on; the evidence starts
+# after the detection, itself at the earliest the first sample after the onset, which
+# carries the onset's step (a whitened energy of 10^3..10^4 on its own, which would
+# dominate a least-squares fit and is never evidence).
+SKIP = 2
 
 
-def features(t, kind="base"):
+def features(t, kind="base", ref=None):
     """φ[k] from X[k-1] and X[k-1] - X[k-2] (NaN for k < 2): (K, p); with "ph" also the
     healthy mode's predicted increment p_h[k] = r_h[k] + x[k] - x[k-1] (known at k-1)."""
     X = t["X"]
@@ -112,6 +117,17 @@ def features(t, kind="base"):
         cols.append((u[:, :, None] * tip[:, None, :]).reshape(K, 6))
     if "sq" in kind:
         cols.append(u ** 2)
+    if "pnxt" in kind:                               # one-sided input x position products
+        for part in (np.maximum(u, 0), np.maximum(-u, 0)):
+            cols.append((part[:, :, None] * tip[:, None, :]).reshape(K, 6))
+    if "rel" in kind:            # the inputs and tip relative to the sample `ref` (the onset
+        r = t["onset"] if ref is None else ref     # in training, the detection live)
+        du = X[:, :2] - X[r, :2]
+        dprev_u = np.full_like(du, np.nan)
+        dprev_u[1:] = du[:-1]
+        dt = np.full((K, 3), np.nan)
+        dt[1:] = X[:-1, 2:5] - X[r, 2:5]
+        cols += [dprev_u, np.maximum(dprev_u, 0), np.maximum(-dprev_u, 0), dt]
     if "ph" in kind:
         ph = np.full((K, 3), np.nan)
         ph[1:] = t["R"][1:, 0, :] + X[1:, 2:5] - X[:-1, 2:5]
@@ -138,10 +154,10 @@ class Sig:
         # part (vel, acc, ph); with `shared` one dynamic map for all kinds and healthy
         self.dyn = np.zeros(p, bool)
         width = {"vel": 3, "acc": 3, "ph": 3}
-        names = [c for c in ("vel", "acc", "uxt", "sq", "ph") if c in feat]
+        names = [c for c in ("vel", "acc", "uxt", "sq", "pnxt", "rel", "ph") if c in feat]
         start = 9
         for c in names:
-            w = width.get(c, 6 if c == "uxt" else 2)
+            w = width.get(c, {"uxt": 6, "sq": 2, "pnxt": 12, "rel": 9}.get(c))
             if c in width:
                 self.dyn[start:start + w] = True
             start += w
@@ -170,8 +186,8 @@ class Sig:
             F, Y = [], []
             for t in ts:
                 f, y = self._fy(t)
-                F.append(f[t["onset"] + 1:])
-                Y.append(y[t["onset"] + 1:])
+                F.append(f[t["onset"] + SKIP:])
+                Y.append(y[t["onset"] + SKIP:])
             self.theta[kind] = self._ridge(np.vstack(F), np.vstack(Y))
         self.ref = {}
         if cv:
@@ -191,10 +207,10 @@ class Sig:
                 for u in ts:
                     if u is not t:
                         f, y = self._fy(u)
-                        F.append(f[u["onset"] + 1:])
-                        Y.append(y[u["onset"] + 1:])
+                        F.append(f[u["onset"] + SKIP:])
+                        Y.append(y[u["onset"] + SKIP:])
                 th = self._ridge(np.vstack(F), np.vstack(Y))
-                Fe, Ye = evidence_idx(self, dict(t, det=t["onset"]))
+                Fe, Ye = evidence_idx(self, dict(t, det=t["onset"] + SKIP - 1))
                 G = Fe @ th.T
                 sgy = float((G * Ye).sum())
                 a = max(sgy / max(float((G * G).sum()), 1e-12), 0.0)
@@ -202,8 +218,8 @@ class Sig:
                 alphas.append(a)
             self.ref[kind] = (min(shares), min(alphas), max(alphas))
 
-    def _fy(self, t):
-        F = (features(t, self.feat) - self.mu) / self.sd
+    def _fy(self, t, ref=None):
+        F = (features(t, self.feat, ref) - self.mu) / self.sd
         y = (t["R"][:, 0, :] - self.mean) @ self.A.T
         if self.base is not None:
             y = y - F[:, self.dyn] @ self.base.T
@@ -227,7 +243,7 @@ class Sig:
         det = t["det"]
         if det is None:
             return "", None
-        F, y = self._fy(t)
+        F, y = self._fy(t, t["det"])
         steps = t["steps"]
         idx = [k for k in range(len(steps)) if steps[k] > det
                and np.all(np.isfinite(F[k])) and np.all(np.isfinite(y[k]))][:final]
@@ -255,7 +271,9 @@ class Sig:
             q = float(np.sum(res ** 2)) / (3 * len(res))
             if cv is not None:           # (share scale, gain widening): from the kind's CV
                 sh, lo, hi = self.ref[ks[b]]
-                fits = (E[b] >= cv[0] * sh * Syy and lo / cv[1] <= alpha[b] <= hi * cv[1]
+                floor = cv[2] if len(cv) > 2 else 0.0
+                fits = (E[b] >= max(cv[0] * sh, floor) * Syy
+                        and lo / cv[1] <= alpha[b] <= hi * cv[1]
                         and 2 * lead >= lead_share * Syy)
             elif gain is None:
                 fits = q <= scale * chi2_mean_bound(3 * len(res), 1e-3)
@@ -294,7 +312,7 @@ def tally(rows):
 
 def evidence_idx(sig, t, final=16):
     """The signature's inputs over the first `final` evidence samples after the detection."""
-    F, y = sig._fy(t)
+    F, y = sig._fy(t, t["det"])
     idx = [k for k in range(len(t["steps"])) if t["steps"][k] > t["det"]
            and np.all(np.isfinite(F[k])) and np.all(np.isfinite(y[k]))][:final]
     return F[idx], y[idx]
@@ -404,6 +422,7 @@ def combined(sig, t, kinds, names, mean, A, m1, m2, share, final=16):
 
 
 def main(argv=None) -> int:
+    global SKIP
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", default="/tmp/isosig/tuning.pkl",
                    help="the pickle of bench/isosig_collect.py (bank files beside it)")
@@ -414,9 +433,12 @@ def main(argv=None) -> int:
                    "each kind's cross-validated share and gain range")
     p.add_argument("--gain", action="store_true", help="section 3 with the gain-range "
                    "test instead of the chi2 test")
+    p.add_argument("--skip", type=int, default=SKIP, help="fit from this sample after the "
+                   "onset on (1: all post-onset samples)")
     p.add_argument("--extra", type=int, default=0, help="extra training trials per kind "
                    "(onset at phases 30, 60, 90; isosig_collect) in the signatures")
     a = p.parse_args(argv)
+    SKIP = a.skip
     from str_fault_monitor.core.isolation import healthy_whitening
     from str_fault_monitor.core.thresholds import load_thresholds
     d = pathlib.Path(a.data).parent
@@ -487,8 +509,9 @@ def main(argv=None) -> int:
     print(f"\n3. the gated signature decision ({a.feat}; margin in E/2, share of the energy, "
           f"chi2 scale on the last 8 samples):")
     if a.cv:
-        grid = [(a.feat, False, m, 0.0, ("cv", sc, w), ls) for m, sc, w, ls in
-                itertools.product((3.0, 6.0), (0.7, 0.85, 1.0), (1.2, 1.5), (0.05, 0.1))]
+        grid = [(a.feat, False, m, 0.0, ("cv", sc, w, fl), ls) for m, sc, w, fl, ls in
+                itertools.product((6.0,), (0.85, 1.0), (1.2, 1.5), (0.0, 0.3, 0.4, 0.5),
+                                  (0.05, 0.1))]
     elif a.gain:
         grid = [(a.feat, False, m, s, (lo, hi), ls) for m, s, lo, hi, ls in itertools.product(
             (3.0, 6.0), (0.6, 0.7), (0.5, 0.7), (1.2, 1.6), (0.05, 0.1))]
@@ -497,7 +520,7 @@ def main(argv=None) -> int:
             (a.feat,), (False, True), (3.0, 6.0, 12.0), (0.3, 0.6), (3.0, 8.0))]
     else:                        # the chi2-test point and the CV-test point of the grids
         grid = [(a.feat, False, 12.0, 0.3, 8.0, 0.0),
-                (a.feat, False, 6.0, 0.0, ("cv", 0.85, 1.5), 0.1)]
+                (a.feat, False, 6.0, 0.0, ("cv", 0.85, 1.2, 0.0), 0.1)]
     for feat, shared, margin, share, test, ls in grid:
         if isinstance(test, tuple) and test[0] == "cv":
             dk = dict(margin=margin, share=share, cv=test[1:], lead_share=ls)
