@@ -66,25 +66,26 @@ Healthy runs with the isolator forced: 0/10 fault names in every row.  (The one 
 `healthy` on the tuning seeds is a false alarm at step 120, before that scenario's onset at
 334; today's isolator names `motor` there.)
 
-What it says.  The signature RANKS well at any phase once it has seen transients at a few
-phases (judging run 2: the right kind removes the most energy in 36/40 of set 2, 35 of
-set 3, 30 of set 1 after 16 samples, against 32, 24 and 14 right names of today's evidence
+What it says. The signature RANKS well at any phase once it has seen transients at a few
+phases (judging run 2: the right kind removes the most energy in 36/40 of set 2, 35 of set
+3, 30 of set 1 after 16 samples, against 32, 24 and 14 right names of today's evidence
 without its residual-model test, docs/isolation.md) and decides early (median 0.48 s); on
 set 1 (other places and magnitudes) it names 22 right and 1 wrong where today's isolator
-names 10 right and 10 wrong.  What it does not do well is say `unknown`: a free gain α lets
+names 10 right and 10 wrong. What it does not do well is say `unknown`: a free gain α lets
 another kind's linear map absorb much of a left-out fault's residual, and the energy it
-leaves overlaps the right kind's (section 2, judging run 2: at bound 1, 59/71 right
-winners kept and 45/80 left-out winners accepted).  The CV test (each kind's new trials
-must be explained as well as its own trials are by the map of its other trials) is the
-best point found: against today's isolator it gains 10-18 right names per set, but keeps
-1 wrong name on set 2 (acceptance: 0), drops left-out `unknown` from 71/80 to 60/80 and
-LOO from 12/12 to 11/12 (motor_trial3: 42 % of the energy, needed 43 %).  The tie's map
-does not carry over between its own trials at other phases (each tie trial under the map
-of the other five: share 0.04-0.4), so its CV reference is near zero; a share floor (0.3-
-0.5) did not change the tuning numbers.  Without extra trials the CV signature keeps
-left-out faults `unknown` (72/80) but names fewer right than today's isolator; with them
-the signature needs 3 more recorded trials per fault (at other loop phases).  Requiring
-today's evidence to agree with the signature keeps 0 wrong on sets 2 and 3 but names the
+leaves overlaps the right kind's (section 2, judging run 2: at bound 1, 59/71 right winners
+kept and 45/80 left-out winners accepted). The CV test (each kind's new trials must be
+explained as well as its own trials are by the map of its other trials) is the best point
+found: against today's isolator it gains 10-18 right names per set, but keeps 1 wrong name
+on set 2 (acceptance: 0), drops left-out `unknown` from 71/80 to 60/80 and LOO from 12/12 to
+11/12 (motor_trial3: 42 % of the energy and α 0.55 where its kind's CV asks 43 % and 0.64).
+The tie's map does not carry over between its own trials at other phases (each tie trial
+under the map of the other five: share 0.53-0.61 at phase 0, 0.04-0.31 at phases 30-90), so
+its CV reference is near zero; a share floor of 0.3 changed nothing on the tuning seeds,
+0.4-0.5 cost 2-3 right names on set 3. Without extra trials the CV signature keeps left-out
+faults `unknown` (tuning: 72/80) but names fewer right than today's isolator; with them the
+signature needs 3 more recorded trials per fault (at other loop phases). Requiring today's
+evidence to agree with the signature keeps 0 wrong on the judging sets 2 and 3 but names the
 left-out faults more often (committed left out 6/12 `unknown`).
 """
 
