@@ -9,7 +9,7 @@ Signature.  For each fault kind f, from its trials' post-onset samples, a ridge
 least-squares map  y[k] ~ Θ_f φ[k]  with y[k] = A (r_h[k] - μ) the healthy mode's whitened
 one-step error (tip x y z; A, μ the `fast` profile's healthy whitening, the isolator's) and
 φ[k] generic features known at k-1 (standardised on pre-onset samples; ``--feat``,
-default base_vel_acc_ph_uxt, 26 columns): 1, u1, u2, x, y, z, the positive and negative
+default base_vel_acc_ph_uxt, 25 columns): 1, u1, u2, x, y, z, the positive and negative
 parts of u1 and u2, the last two tip increments (vel, acc: with them the map is an AR(2)
 and follows the onset's oscillation), the healthy mode's own predicted increment p_h
 (known at k-1; where the healthy model is off its trained states r_h = p_h - Δx, so the
@@ -169,7 +169,7 @@ class Sig:
         self.dyn = np.zeros(p, bool)
         width = {"vel": 3, "acc": 3, "ph": 3}
         names = [c for c in ("vel", "acc", "uxt", "sq", "pnxt", "rel", "ph") if c in feat]
-        start = 9
+        start = 10                   # 1, u (2), tip (3), u+ (2), u- (2)
         for c in names:
             w = width.get(c, {"uxt": 6, "sq": 2, "pnxt": 12, "rel": 9}.get(c))
             if c in width:
