@@ -248,11 +248,15 @@ class Sig:
         return np.linalg.solve(G, F.T @ Y).T             # (3, p)
 
     def run(self, t, kinds, lasting, margin=6.0, share=0.5, window=8, scale=4.0,
-            min_samples=3, final=16, gain=None, lead_share=0.0, cv=None):
+            min_samples=3, final=16, gain=None, lead_share=0.0, cv=None, dl=None,
+            dl_only=False):
         """(decision, samples since detection at the decision) for run t.  gain (lo, hi):
         instead of the chi2 test on the residual, the best kind's α must lie in [lo, hi]
         and its lead over the next kind be >= lead_share of the energy (the margin in E/2
-        still applies)."""
+        still applies).  dl (OK (K, 4) per sample and kind: the kind's DL mode explains
+        the sample by its residual model, share, window): the ranked kind must also be
+        explained on >= share of the last `window` evidence samples; with dl_only that
+        replaces the chi2 / gain / CV test."""
         from str_fault_monitor.core.isolation import chi2_mean_bound
         det = t["det"]
         if det is None:
@@ -294,6 +298,10 @@ class Sig:
             else:
                 fits = (gain[0] <= alpha[b] <= gain[1]
                         and 2 * lead >= lead_share * Syy)
+            if dl is not None:
+                okb = dl[0][idx[max(0, n - dl[2]):n], FAULTS.index(ks[b])]
+                fits_dl = float(okb.sum()) >= dl[1] * len(okb)
+                fits = fits_dl if dl_only else (fits and fits_dl)
             if lasting[n - 1] and lead >= margin and E[b] >= share * Syy and fits:
                 return ks[b], n
             if n == final:
@@ -435,6 +443,77 @@ def combined(sig, t, kinds, names, mean, A, m1, m2, share, final=16):
     return ("unknown" if tod and tod[n_max - 1][1] else "healthy"), n_max
 
 
+def dl_mode(ts, healthy_w):
+    """A DL fault mode learned (Eqs. 3-5, ``train --mode``'s defaults) from the post-onset
+    parts of training trials ts, on the healthy lattice, and its training residual model
+    (mean, whitening Σ^(-1/2)) as ``train --mode --bank`` stores it."""
+    from str_dl_estimator import modes
+    from str_dl_estimator.weights import weights_from_result
+    Xs = [t["X"][t["onset"]:] for t in ts]
+    segs, start = [], 0
+    for x in Xs:
+        segs.append((start, start + len(x)))
+        start += len(x)
+    r = modes.train_mode(np.concatenate(Xs), healthy_w.ts, healthy_w.lattice, segs)
+    w = weights_from_result(r, B=healthy_w.B)
+    res = modes.residual_statistics(w, Xs)
+    cov = np.asarray(res["cov"])
+    return w, np.asarray(res["mean"]), np.linalg.inv(np.linalg.cholesky(cov))
+
+
+def _dl_evidence(job):
+    from str_fault_monitor.offline.isolation import bank_evidence
+    X, steps, ws = job
+    return bank_evidence(X, steps, ws)
+
+
+def dl_collect(data, train, trials, d, tag, jobs=2):
+    """The DL modes learned from `train` (per kind all its trials; for each committed trial
+    also its kind's mode without it, for LOO), their one-step errors R (K, 5, 3) and domain
+    levels D on every run; cached in d / f"{tag}.dl.pkl"."""
+    import multiprocessing as mp
+
+    from str_dl_estimator.weights import load_weights
+    cache = d / f"{tag}.dl.pkl"
+    if cache.exists():
+        with open(cache, "rb") as fh:
+            return pickle.load(fh)
+    hw = load_weights(d / "healthy.npz")
+    full = {f: dl_mode([t for t in train if t["kind"] == f], hw) for f in FAULTS}
+    ws = [hw] + [full[f][0] for f in FAULTS]
+    runs = [(s, i) for s in ("trials", "set1", "set2", "set3", "healthy")
+            for i in range(len(data[s]))]
+    jobs_ = [(data[s][i]["X"], data[s][i]["steps"], ws) for s, i in runs]
+    loo_models = []
+    for t in trials:
+        m = dl_mode([u for u in train if u["kind"] == t["kind"] and u is not t], hw)
+        loo_models.append(m)
+        w2 = list(ws)
+        w2[1 + FAULTS.index(t["kind"])] = m[0]
+        jobs_.append((t["X"], t["steps"], w2))
+    with mp.get_context("fork").Pool(jobs) as pool:
+        ev = pool.map(_dl_evidence, jobs_, chunksize=4)
+    out = {"mean": np.stack([full[f][1] for f in FAULTS]),
+           "white": np.stack([full[f][2] for f in FAULTS]),
+           "loo_mean": [m[1] for m in loo_models], "loo_white": [m[2] for m in loo_models]}
+    for (s, i), e in zip(runs, ev):
+        out[(s, i)] = e
+    for j, e in enumerate(ev[len(runs):]):
+        out[("loo", j)] = e
+    with open(cache, "wb") as fh:
+        pickle.dump(out, fh)
+    return out
+
+
+def dl_ok(R, mean, white, scale, alpha=1e-3):
+    """Per sample and fault kind: the kind's DL mode explains the sample by its own
+    training residual model (today's per-sample test): (K, 4) bool; R (K, 5, 3)."""
+    from str_fault_monitor.core.isolation import chi2_3_quantile
+    z = np.einsum("fij,kfj->kfi", white, R[:, 1:, :] - mean[None])
+    q = np.einsum("kfi,kfi->kf", z, z)
+    return np.where(np.isfinite(q), q <= scale * chi2_3_quantile(alpha), False)
+
+
 def main(argv=None) -> int:
     global SKIP
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -451,6 +530,11 @@ def main(argv=None) -> int:
                    "onset on (1: all post-onset samples)")
     p.add_argument("--extra", type=int, default=0, help="extra training trials per kind "
                    "(onset at phases 30, 60, 90; isosig_collect) in the signatures")
+    p.add_argument("--dl", action="store_true", help="section 5: the signature's ranking "
+                   "gated by the ranked kind's DL mode (learned from the committed + extra "
+                   "trials) and its residual-model test; today's isolator on that bank")
+    p.add_argument("--dl-grid", action="store_true", help="with --dl: the grid, not only "
+                   "the chosen point")
     a = p.parse_args(argv)
     SKIP = a.skip
     from str_fault_monitor.core.isolation import healthy_whitening
@@ -514,6 +598,9 @@ def main(argv=None) -> int:
     print(f"today's isolator left out: unknown {lo.count('unknown')}/{len(lo)}, healthy "
           f"{lo.count('healthy')}; committed kind left out unknown "
           f"{sum(t['today_left_out'] == 'unknown' for t in trials)}/12")
+    if a.dl:
+        return dl_section(a, data, train, trials, mean, A, names, d,
+                          pathlib.Path(a.data).stem + f".extra{a.extra}")
     sig = Sig(train, mean, A, a.feat, 1e-3, False)
     print(f"\nsignatures from the committed trials + {a.extra} extra per kind")
     print(f"\n1. the signature alone ({a.feat}), ranking without gates:")
@@ -564,6 +651,96 @@ def main(argv=None) -> int:
               f"{sum(h not in ('healthy', 'unknown') for h in hs)} | committed kind left out "
               f"unknown {klo.count('unknown')}/12", flush=True)
     return 0
+
+
+def dl_section(a, data, train, trials, mean, A, names, d, tag):
+    """Section 5 (``--dl``): the DL modes learned from the committed + extra trials, today's
+    isolator on that bank, and the signature's ranking gated by the ranked kind's DL mode."""
+    from str_fault_monitor.offline.isolation import isolate_run
+    ev = dl_collect(data, train, trials, d, tag)
+    rm = np.vstack([np.full((1, 3), np.nan), ev["mean"]])
+    rw = np.concatenate([np.full((1, 3, 3), np.nan), ev["white"]])
+
+    def today(t, R, D, kinds, rmean=rm, rwhite=rw):
+        keep = [0] + [1 + FAULTS.index(f) for f in kinds]
+        r = isolate_run([names[j] for j in keep], R[:, keep], t["steps"], t["det"], mean, A,
+                        TS, t["onset"], D[:, keep], residual_mean=rmean[keep],
+                        residual_whitening=rwhite[keep])
+        n = None if r.get("from_detection_s") is None else round(r["from_detection_s"] / TS)
+        return r["decision"], n
+
+    def loo_model(j, t):
+        m, w = rm.copy(), rw.copy()
+        i = 1 + FAULTS.index(t["kind"])
+        m[i], w[i] = ev["loo_mean"][j], ev["loo_white"][j]
+        return m, w
+
+    out = {}
+    for s in ("set1", "set2", "set3"):
+        out[s] = [(t["kind"], *today(t, *ev[(s, i)], FAULTS)) for i, t in enumerate(data[s])]
+        out[s + "_lo"] = [(t["kind"], *today(t, *ev[(s, i)], [f for f in FAULTS
+                                                              if f != t["kind"]]))
+                          for i, t in enumerate(data[s])]
+    out["healthy"] = [today(t, *ev[("healthy", i)], FAULTS)[0]
+                      for i, t in enumerate(data["healthy"])]
+    out["loo"] = [(t["kind"], *today(t, *ev[("loo", j)], FAULTS, *loo_model(j, t)))
+                  for j, t in enumerate(trials)]
+    out["klo"] = [(t["kind"], *today(t, *ev[("trials", j)], [f for f in FAULTS
+                                                            if f != t["kind"]]))
+                  for j, t in enumerate(trials)]
+    print(f"\n5. DL modes from the committed + {a.extra} extra trials per kind")
+    print(dl_line(out, "today's isolator on that bank"), flush=True)
+    if a.dl_grid:
+        grid = list(itertools.product((3.0, 6.0), (0.0, 0.3), (3.5, 8.0), (0.5, 0.7),
+                                      (False, True)))
+    else:
+        grid = [(6.0, 0.0, 3.5, 0.7, False), (6.0, 0.0, 3.5, 0.7, True)]
+    for margin, share, sc, csh, with_cv in grid:
+        dk = dict(margin=margin, share=share, dl_only=not with_cv)
+        if with_cv:
+            dk.update(cv=(0.85, 1.2, 0.0), lead_share=0.1)
+        sig = Sig(train, mean, A, a.feat, 1e-3, False, with_cv)
+
+        def go(sg, t, R, kinds, m=ev["mean"], w=ev["white"]):
+            return sg.run(t, kinds, t["lasting"], dl=(dl_ok(R, m, w, sc), csh, 8), **dk)
+
+        out = {}
+        for s in ("set1", "set2", "set3"):
+            out[s] = [(t["kind"], *go(sig, t, ev[(s, i)][0], FAULTS))
+                      for i, t in enumerate(data[s])]
+            out[s + "_lo"] = [(t["kind"], *go(sig, t, ev[(s, i)][0],
+                                              [f for f in FAULTS if f != t["kind"]]))
+                              for i, t in enumerate(data[s])]
+        out["healthy"] = [go(sig, t, ev[("healthy", i)][0], FAULTS)[0]
+                          for i, t in enumerate(data["healthy"])]
+        loo, klo = [], []
+        for j, t in enumerate(trials):
+            s1 = Sig([u for u in train if u is not t], mean, A, a.feat, 1e-3, False, with_cv)
+            m, w = loo_model(j, t)
+            loo.append((t["kind"], *go(s1, t, ev[("loo", j)][0], FAULTS, m[1:], w[1:])))
+            klo.append((t["kind"], *go(sig, t, ev[("trials", j)][0],
+                                       [f for f in FAULTS if f != t["kind"]])))
+        out["loo"], out["klo"] = loo, klo
+        print(dl_line(out, f"signature gated by DL: margin {margin} share {share} DL scale "
+                           f"{sc} DL share {csh}{' + CV test' if with_cv else ''}"), flush=True)
+    return 0
+
+
+def dl_line(out, label):
+    parts = [label]
+    for s in ("set2", "set3", "set1"):
+        r, u, w, med, mx = tally(out[s])
+        parts.append(f"{s} {r}/{u}/{w} p50 {fmt(med)} max {fmt(mx)}")
+    lo = out["set2_lo"] + out["set3_lo"]
+    parts.append(f"left out: unknown {sum(d == 'unknown' for _, d, _ in lo)}/{len(lo)}, "
+                 f"healthy {sum(d == 'healthy' for _, d, _ in lo)}")
+    parts.append("healthy forced: fault names "
+                 f"{sum(h not in ('healthy', 'unknown') for h in out['healthy'])}")
+    r, u, w, _, _ = tally(out["loo"])
+    parts.append(f"LOO {r}/{u}/{w}")
+    parts.append(f"committed kind left out unknown "
+                 f"{sum(dd == 'unknown' for _, dd, _ in out['klo'])}/12")
+    return " | ".join(parts)
 
 
 def fmt(v):
