@@ -287,11 +287,13 @@ class Sig:
             lead = (E[b] - (E[order[1]] if len(ks) > 1 else 0.0)) / 2.0
             res = Y[-window:] - alpha[b] * G[b, -window:]
             q = float(np.sum(res ** 2)) / (3 * len(res))
-            if cv is not None:           # (share scale, gain widening): from the kind's CV
+            if cv is not None:           # (share scale, gain widening, share floor, upper
+                # gain widening if not the same): from the kind's CV
                 sh, lo, hi = self.ref[ks[b]]
                 floor = cv[2] if len(cv) > 2 else 0.0
                 fits = (E[b] >= max(cv[0] * sh, floor) * Syy
-                        and lo / cv[1] <= alpha[b] <= hi * cv[1]
+                        and lo / cv[1] <= alpha[b]
+                        <= hi * (cv[3] if len(cv) > 3 else cv[1])
                         and 2 * lead >= lead_share * Syy)
             elif gain is None:
                 fits = q <= scale * chi2_mean_bound(3 * len(res), 1e-3)
@@ -533,8 +535,9 @@ def main(argv=None) -> int:
     p.add_argument("--dl", action="store_true", help="section 5: the signature's ranking "
                    "gated by the ranked kind's DL mode (learned from the committed + extra "
                    "trials) and its residual-model test; today's isolator on that bank")
-    p.add_argument("--dl-grid", action="store_true", help="with --dl: the grid, not only "
-                   "the chosen point")
+    p.add_argument("--dl-grid", type=int, default=0, help="with --dl: grid 1 (DL gate "
+                   "alone or with the CV test) or 2 (the CV test's looser points with the DL "
+                   "gate), not only the chosen points")
     a = p.parse_args(argv)
     SKIP = a.skip
     from str_fault_monitor.core.isolation import healthy_whitening
@@ -690,15 +693,23 @@ def dl_section(a, data, train, trials, mean, A, names, d, tag):
                   for j, t in enumerate(trials)]
     print(f"\n5. DL modes from the committed + {a.extra} extra trials per kind")
     print(dl_line(out, "today's isolator on that bank"), flush=True)
-    if a.dl_grid:
-        grid = list(itertools.product((3.0, 6.0), (0.0, 0.3), (3.5, 8.0), (0.5, 0.7),
-                                      (False, True)))
+    # (margin, share, DL scale, DL share, CV (share scale, gain widening) or None, lead)
+    if a.dl_grid == 1:
+        grid = [(m, s, sc, csh, cv, 0.1) for m, s, sc, csh, cv in itertools.product(
+            (3.0, 6.0), (0.0, 0.3), (1.5, 2.5, 3.5), (0.7, 0.9), (None, (0.85, 1.2)))]
+    elif a.dl_grid == 2:
+        grid = [(6.0, 0.0, sc, csh, (cs, w), ls) for cs, w, sc, csh, ls in itertools.product(
+            (0.5, 0.7, 0.85), (1.2, 1.5), (3.5, 8.0), (0.5, 0.7), (0.05, 0.1))]
+    elif a.dl_grid == 3:         # the lower gain bound widened apart from the upper one
+        grid = [(6.0, 0.0, sc, csh, (cs, wl, 0.0, wh), 0.1) for cs, wl, wh, sc, csh in
+                itertools.product((0.5, 0.7), (1.3, 1.5), (1.0, 1.2), (3.5, 8.0), (0.5, 0.7))]
     else:
-        grid = [(6.0, 0.0, 3.5, 0.7, False), (6.0, 0.0, 3.5, 0.7, True)]
-    for margin, share, sc, csh, with_cv in grid:
+        grid = [(6.0, 0.0, 3.5, 0.7, None, 0.1), (6.0, 0.0, 3.5, 0.7, (0.85, 1.2), 0.1)]
+    for margin, share, sc, csh, cvt, ls in grid:
+        with_cv = cvt is not None
         dk = dict(margin=margin, share=share, dl_only=not with_cv)
         if with_cv:
-            dk.update(cv=(0.85, 1.2, 0.0), lead_share=0.1)
+            dk.update(cv=cvt if len(cvt) > 2 else (*cvt, 0.0), lead_share=ls)
         sig = Sig(train, mean, A, a.feat, 1e-3, False, with_cv)
 
         def go(sg, t, R, kinds, m=ev["mean"], w=ev["white"]):
@@ -721,8 +732,11 @@ def dl_section(a, data, train, trials, mean, A, names, d, tag):
             klo.append((t["kind"], *go(sig, t, ev[("trials", j)][0],
                                        [f for f in FAULTS if f != t["kind"]])))
         out["loo"], out["klo"] = loo, klo
+        miss = [t["name"] for t, (k, dd, _) in zip(trials, loo) if dd != k]
         print(dl_line(out, f"signature gated by DL: margin {margin} share {share} DL scale "
-                           f"{sc} DL share {csh}{' + CV test' if with_cv else ''}"), flush=True)
+                           f"{sc} DL share {csh}"
+                           + (f" + CV test {cvt} lead {ls}" if with_cv else ""))
+              + f" | LOO misses {miss}", flush=True)
     return 0
 
 
