@@ -703,11 +703,18 @@ def dl_section(a, data, train, trials, mean, A, names, d, tag):
     elif a.dl_grid == 3:         # the lower gain bound widened apart from the upper one
         grid = [(6.0, 0.0, sc, csh, (cs, wl, 0.0, wh), 0.1) for cs, wl, wh, sc, csh in
                 itertools.product((0.5, 0.7), (1.3, 1.5), (1.0, 1.2), (3.5, 8.0), (0.5, 0.7))]
+    elif a.dl_grid == 4:         # and a later first decision
+        grid = [(6.0, 0.0, sc, csh, (cs, 1.5, 0.0, 1.0), 0.1, ms) for ms, cs, sc, csh in
+                itertools.product((4, 5, 6), (0.5, 0.7), (3.5, 8.0), (0.5, 0.7))]
+    elif a.dl_grid == 5:         # and a larger lead of the ranked kind
+        grid = [(6.0, 0.0, 3.5, csh, (0.5, 1.5, 0.0, 1.0), ls, ms) for ls, csh, ms in
+                itertools.product((0.15, 0.2), (0.5, 0.6, 0.7), (5, 6))]
     else:
         grid = [(6.0, 0.0, 3.5, 0.7, None, 0.1), (6.0, 0.0, 3.5, 0.7, (0.85, 1.2), 0.1)]
-    for margin, share, sc, csh, cvt, ls in grid:
+    for margin, share, sc, csh, cvt, ls, *ms in grid:
         with_cv = cvt is not None
-        dk = dict(margin=margin, share=share, dl_only=not with_cv)
+        dk = dict(margin=margin, share=share, dl_only=not with_cv,
+                  min_samples=ms[0] if ms else 3)
         if with_cv:
             dk.update(cv=cvt if len(cvt) > 2 else (*cvt, 0.0), lead_share=ls)
         sig = Sig(train, mean, A, a.feat, 1e-3, False, with_cv)
@@ -735,7 +742,8 @@ def dl_section(a, data, train, trials, mean, A, names, d, tag):
         miss = [t["name"] for t, (k, dd, _) in zip(trials, loo) if dd != k]
         print(dl_line(out, f"signature gated by DL: margin {margin} share {share} DL scale "
                            f"{sc} DL share {csh}"
-                           + (f" + CV test {cvt} lead {ls}" if with_cv else ""))
+                           + (f" + CV test {cvt} lead {ls}" if with_cv else "")
+                           + f" min samples {dk['min_samples']}")
               + f" | LOO misses {miss}", flush=True)
     return 0
 
