@@ -709,8 +709,9 @@ def dl_section(a, data, train, trials, mean, A, names, d, tag):
     elif a.dl_grid == 5:         # and a larger lead of the ranked kind
         grid = [(6.0, 0.0, 3.5, csh, (0.5, 1.5, 0.0, 1.0), ls, ms) for ls, csh, ms in
                 itertools.product((0.15, 0.2), (0.5, 0.6, 0.7), (5, 6))]
-    else:
-        grid = [(6.0, 0.0, 3.5, 0.7, None, 0.1), (6.0, 0.0, 3.5, 0.7, (0.85, 1.2), 0.1)]
+    else:                        # the DL gate alone, and the chosen point (grid 5)
+        grid = [(6.0, 0.0, 3.5, 0.7, None, 0.1),
+                (6.0, 0.0, 3.5, 0.5, (0.5, 1.5, 0.0, 1.0), 0.15, 5)]
     for margin, share, sc, csh, cvt, ls, *ms in grid:
         with_cv = cvt is not None
         dk = dict(margin=margin, share=share, dl_only=not with_cv,
