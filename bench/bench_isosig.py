@@ -4,6 +4,7 @@ product: it did not beat today's isolator on every acceptance point (results bel
 
     python bench/isosig_collect.py --seeds tuning      # once (~30 s): runs, bank evidence
     python bench/bench_isosig.py --extra 3 [--grid | --gain | --cv] [--data PKL]
+    python bench/bench_isosig.py --extra 3 --dl [--dl-grid 1..5] [--data PKL]   # section 5
 
 Signature.  For each fault kind f, from its trials' post-onset samples, a ridge
 least-squares map  y[k] ~ Θ_f φ[k]  with y[k] = A (r_h[k] - μ) the healthy mode's whitened
@@ -26,6 +27,15 @@ the second default point) the share of energy removed >= a scale x the lowest sh
 fitted on the kind's OTHER trials (first 16 post-onset samples), plus a lead of >= 10 %
 of the energy; at 16 samples unknown (lasting) or healthy; (4) today's states-visited
 evidence without the residual-model test AND the signature naming the same kind.
+(5, ``--dl``) the signature's ranking gated by an absolute DL test: the DL mode of every
+kind learned (``train --mode``'s defaults) from the committed three + the 3 extra trials
+(so it has seen the onset transient at four phases), its training residual model (mean,
+covariance, as ``train --mode --bank`` stores it) from those six; the ranked kind needs,
+beside the signature's margin, lead and (optionally) CV test, its DL mode to explain
+>= a share of the last 8 evidence samples by today's per-sample residual-model test
+(whitened squared error <= DL scale x the chi2(3) 0.999 quantile); also today's isolator
+on that six-trial bank.  LOO there refits both the signature and the trial's kind's DL mode
+(and its residual model) without the trial; the DL modes are cached beside the pickle.
 ``--extra K``: K more training trials per kind (bank's place and magnitude, onset at loop
 phases 30, 60, 90, seeds 900000+; the committed three are all at phase 0).
 
@@ -61,6 +71,68 @@ named) led to --skip 2 and w 1.2, chosen on the tuning seeds, so run 2 is not bl
 | run 2: **CV test** | 32/7/1, 0.48 / 1.80 | 29/10/1 | 22/17/1 | 60/80 | 11/12 | 12/12 |
 | run 2: chi2 test | 25/13/2, 1.20 / 1.92 | 20/16/4 | 21/11/8 | 54/80 | 8/12 | 11/12 |
 | run 2: today's AND signature | 30/10/0, 0.84 / 1.56 | 25/15/0 | 13/23/4 | 56/80 | - | 6/12 |
+
+Section 5 (``--dl``): the signature (+3) gated by the ranked kind's DL mode learned from
+the committed + 3 extra trials.  DL gate: scale, share of the last 8 samples; CV test as
+above (share scale, widening of the lower gain bound, of the upper one), lead >= a share of
+the energy; margin 6 and no energy share floor unless said.  About 170 points were run on
+the tuning seeds (``--dl-grid 1`` .. ``6``: margin 3 / 6, share 0 / 0.3, DL scale 1.5-8,
+DL share 0.5-0.9, with and without the CV test, CV share scale 0.5-0.85, gain widening
+1.2-1.5, lead 0.05-0.2, first decision at 3-6 samples; grid 6: a kind whose own CV share
+is below 0.1 or 0.3 is never named -- that is the tie, CV share 0.04); the rows below are
+the ones that show the trade-off, and the chosen point (bold), fixed before the judging
+run.  "DL a/b":
+DL scale a, share b; "CV c/l/h": CV share scale c, lower gain bound / l, upper x h; lead
+("ld") 0.1 and first decision at sample ("n0") 3 unless said; the chosen point C = DL
+3.5/0.5, CV 0.5/1.5/1.0, ld 0.15, n0 5 (``--dl`` without a grid runs it):
+
+| tuning seeds | set 2 | set 3 | set 1 | left out | LOO | committed left out |
+|---|---|---|---|---|---|---|
+| today's isolator | 21/19/0, 1.20 / 1.92 | 21/16/3 | 7/25/8 | 62/80 | 12/12 | 12/12 |
+| today's, DL 3 + 3 trials | 24/16/0, 1.08 / 1.92 | 19/18/3 | 12/20/8 | 58/80 | 12/12 | 11/12 |
+| DL 3.5/0.7 alone | 25/7/8, 0.60 / 1.92 | 32/1/7 | 25/1/14 | 26/80 | 12/12 | 6/12 |
+| DL 1.5/0.9 alone, share 0.3 | 15/23/2, 0.84 / 1.68 | 22/11/7 | 16/12/12 | 52/80 | 3/12 | 11/12 |
+| DL 3.5/0.7, CV 0.85/1.2/1.2 | 24/16/0, 1.08 / 1.92 | 29/9/2 | 17/18/5 | 67/80 | 11/12 | 12/12 |
+| DL 3.5/0.5, CV 0.5/1.2/1.2 | 30/10/0, 1.08 / 1.92 | 33/5/2 | 17/17/6 | 65/80 | 11/12 | 12/12 |
+| DL 3.5/0.5, CV 0.5/1.5/1.5 | 30/10/0, 1.08 / 1.92 | 33/4/3 | 19/13/8 | 57/80 | 12/12 | 12/12 |
+| DL 3.5/0.5, CV 0.5/1.5/1.0 | 30/10/0, 1.20 / 1.92 | 34/4/2 | 18/14/8 | 60/80 | 12/12 | 12/12 |
+| DL 3.5/0.7, CV .5/1.5/1, n0 6 | 23/17/0, 1.08 / 1.92 | 31/8/1 | 16/16/8 | 62/80 | 12/12 | 12/12 |
+| **chosen: C** | 25/15/0, 1.20 / 1.92 | 27/12/1 | 16/19/5 | 66/80 | 12/12 | 12/12 |
+| C with ld 0.2 | 24/16/0, 1.20 / 1.92 | 18/21/1 | 15/20/5 | 68/80 | 11/12 | 12/12 |
+| C, tie refused (weak CV) | 23/17/0, 1.20 / 1.92 | 23/16/1 | 10/26/4 | 68/80 | 9/12 | 12/12 |
+
+On the tuning seeds the chosen point beats today's isolator on every point asked (set 2
+25 vs 21 right, 0 wrong; set 3 27 vs 21 right, 1 vs 3 wrong; left-out `unknown` 66 vs 62
+of 80; LOO 12/12, committed left out 12/12, healthy forced 0/10), but not on the decision
+time (median 1.20 s, as today's).  It was then run ONCE on the judging seeds (the THIRD
+judging run of this script; blind: nothing was changed after it):
+
+| judging seeds, run 3 | set 2 | set 3 | set 1 | left out | LOO | committed left out |
+|---|---|---|---|---|---|---|
+| today's isolator | 22/18/0, 1.20 / 1.80 | 11/28/1 | 10/20/10 | 71/80 | 12/12 | 12/12 |
+| today's, DL 3 + 3 trials | 26/14/0, 1.20 / 1.92 | 22/17/1 | 8/23/9 | 55/80 | 12/12 | 11/12 |
+| DL 3.5/0.7 alone | 30/4/6, 1.08 / 1.92 | 31/4/5 | 24/5/11 | 28/80 | 12/12 | 6/12 |
+| **chosen: C** | 21/19/0, 0.72 / 1.92 | 23/16/1 | 18/18/4 | 67/80 | 12/12 | 12/12 |
+
+What section 5 says.  The gate does not carry over from the tuning to the judging seeds:
+on the judging seeds the chosen point names one right fewer than today's isolator on set 2
+(21 vs 22, both 0 wrong) and says `unknown` for fewer left-out faults (67 vs 71 of 80;
+8 of the 13 named are a left-out motor called `weight`), though it names twice as many
+right on set 3 (23 vs 11, 1 wrong each) and more right with fewer wrong on set 1 (18/4 vs
+10/10), and decides earlier (median 0.72 vs 1.20 s; the brief asks <= 0.6).  The tuning
+margin (set 2 +4, left out +4) is small beside what ~170 grid points on 40 set-2 and 80
+left-out scenarios can pick up by chance, and the neighbouring tuning points trade right
+names on set 2 against left-out `unknown`s nearly one for one (lead 0.1 / 0.15 / 0.2:
+30 / 25 / 24 right, 60 / 66 / 68 unknown).  Refusing the tie (its map does not carry
+over between its trials, CV share 0.04) cannot keep LOO: the tie's own trials go
+`unknown` (9/12).  The DL mode alone is no refusal test once it has
+seen transients at other phases: the six-trial residual model is broader (its covariance's
+geometric-mean variance 1.7-2.3 x the three-trial one per kind), and the fault modes fit
+the healthy-like part of the orbit right after the detection, so a left-out kind's
+neighbour passes it (DL gate alone: left out 26-28/80).  What refuses left-out kinds is
+still the signature's CV test and lead; the DL gate only adds a few.  Retraining today's
+isolator on the six-trial bank names more right on sets 2 and 3 but loses left-out
+`unknown` (judging 55/80) and one committed left-out trial.
 
 Healthy runs with the isolator forced: 0/10 fault names in every row.  (The one left-out
 `healthy` on the tuning seeds is a false alarm at step 120, before that scenario's onset at
@@ -291,7 +363,8 @@ class Sig:
                 # gain widening if not the same): from the kind's CV
                 sh, lo, hi = self.ref[ks[b]]
                 floor = cv[2] if len(cv) > 2 else 0.0
-                fits = (E[b] >= max(cv[0] * sh, floor) * Syy
+                weak = cv[4] if len(cv) > 4 else -1.0   # refuse a kind whose own CV
+                fits = (sh > weak and E[b] >= max(cv[0] * sh, floor) * Syy  # share is weak
                         and lo / cv[1] <= alpha[b]
                         <= hi * (cv[3] if len(cv) > 3 else cv[1])
                         and 2 * lead >= lead_share * Syy)
@@ -709,6 +782,9 @@ def dl_section(a, data, train, trials, mean, A, names, d, tag):
     elif a.dl_grid == 5:         # and a larger lead of the ranked kind
         grid = [(6.0, 0.0, 3.5, csh, (0.5, 1.5, 0.0, 1.0), ls, ms) for ls, csh, ms in
                 itertools.product((0.15, 0.2), (0.5, 0.6, 0.7), (5, 6))]
+    elif a.dl_grid == 6:         # the chosen point, kinds with a weak CV share refused
+        grid = [(6.0, 0.0, 3.5, 0.5, (0.5, 1.5, fl, 1.0, weak), ls, 5)
+                for ls, fl, weak in itertools.product((0.1, 0.15), (0.0, 0.3), (0.1, 0.3))]
     else:                        # the DL gate alone, and the chosen point (grid 5)
         grid = [(6.0, 0.0, 3.5, 0.7, None, 0.1),
                 (6.0, 0.0, 3.5, 0.5, (0.5, 1.5, 0.0, 1.0), 0.15, 5)]
