@@ -35,7 +35,8 @@ beside the signature's margin, lead and (optionally) CV test, its DL mode to exp
 >= a share of the last 8 evidence samples by today's per-sample residual-model test
 (whitened squared error <= DL scale x the chi2(3) 0.999 quantile); also today's isolator
 on that six-trial bank.  LOO there refits both the signature and the trial's kind's DL mode
-(and its residual model) without the trial; the DL modes are cached beside the pickle.
+(and its residual model) without the trial; the DL modes' evidence is cached beside the pickle
+(``<seeds>.extra3.dl.pkl``; delete it after re-collecting).
 ``--extra K``: K more training trials per kind (bank's place and magnitude, onset at loop
 phases 30, 60, 90, seeds 900000+; the committed three are all at phase 0).
 
