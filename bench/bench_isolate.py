@@ -355,7 +355,7 @@ def cost(mode_paths, runs: int = 3, compare: str | None = None, global_paths=())
              f"per process, median of {runs} processes per install, interleaved, one BLAS "
              f"thread (load average {min(load):.2f}..{max(load):.2f}):",
              "| install | single mode (Estimator) ms per sample | bank of five (EstimatorBank "
-             "+ Isolator) ms per sample | bank memory / five single-mode estimators |",
+             "+ ARXBank + Isolator) ms per sample | bank memory / five single-mode estimators |",
              "|---|---|---|---|"]
     med = {}
     for name, rs in res.items():
@@ -482,6 +482,9 @@ def main(argv=None) -> int:
         sets = scenario_sets(a.scenarios, a.seeds)
         chosen = [int(v) for v in a.sets.split(",") if v]
         kw = {} if a.margin is None else {"margin": a.margin}
+        bank_words = ("" if a.global_trials is None else
+                      f" (global models from the committed + {a.global_trials} simulated "
+                      "trials per fault)")
         everything = []
         with mp.get_context("fork").Pool(a.jobs, initializer=_init,
                                          initargs=(w, th, bank, kw)) as pool:
@@ -491,7 +494,8 @@ def main(argv=None) -> int:
                 everything += [r for r in rows if i in (2, 3)]
                 print(f"\nset {SET_TITLES[i - 1]} ({a.seeds} seeds {SEEDS[a.seeds]['sets'][i - 1]}+"
                       f"); {len(rows)} scenarios, +-2 % trial spread, onset at a random phase; "
-                      f"bank = healthy + the committed faults; isolator {kw or 'defaults'}:")
+                      f"bank = healthy + the committed faults{bank_words}; isolator "
+                      f"{kw or 'defaults'}:")
                 print(summarise(rows))
                 print("\nconfusion matrix (isolator; rows = truth, columns = decision):\n")
                 print(confusion(rows))
