@@ -55,7 +55,7 @@ MODES = ("healthy", "weight", "band", "tie", "motor")
 _CTX = {}
 
 
-def _init(w_path, th_path, bank_path, iso_kw=None, names=MODES):
+def init_worker(w_path, th_path, bank_path, iso_kw=None, names=MODES):
     from str_dl_estimator import modes
     from str_fault_monitor.core.isolation import healthy_whitening
     from str_fault_monitor.core.thresholds import load_thresholds
@@ -73,7 +73,7 @@ def _init(w_path, th_path, bank_path, iso_kw=None, names=MODES):
     _CTX["names"] = list(names)
 
 
-def _evidence(X, steps):
+def evidence(X, steps):
     """R, D (the DL modes) and G (the global models, None without) of one run."""
     from str_fault_monitor.offline.isolation import bank_evidence, global_evidence
     R, D = bank_evidence(X, steps, _CTX["w"])
@@ -81,10 +81,23 @@ def _evidence(X, steps):
     return R, D, G
 
 
-def _isolate(R, D, G, steps, det, onset, names, keep=None):
+def isolator_kw(override=None) -> dict:
+    """The isolator's keyword arguments of the worker's bank (residual and global models),
+    with `override` (parameter name -> value) on top."""
+    return {**_CTX["kw"], **(override or {})}
+
+
+def healthy_noise() -> tuple:
+    """The healthy whitening (μ, A) of the worker's thresholds."""
+    return _CTX["white"]
+
+
+def isolate(R, D, G, steps, det, onset, names, keep=None, override=None):
+    """isolate_run over one run's evidence with the worker's bank; keep: the mode columns
+    kept (a kind left out), override: isolator parameters changed."""
     from str_fault_monitor.offline.isolation import isolate_run
     mean, A = _CTX["white"]
-    kw = dict(_CTX["kw"])
+    kw = isolator_kw(override)
     if keep is not None:
         R, D, names = R[:, keep], D[:, keep], [names[j] for j in keep]
         G = None if G is None else G[:, keep]
@@ -107,11 +120,11 @@ def scenario_task(args):
     events = BD.detect(run.u, run.tip, run.step)
     det = next((e[2] for e in events if e[0] == "DETECTED"), None)
     X = np.hstack([run.u, run.tip])
-    R, D, G = _evidence(X, run.step)
+    R, D, G = evidence(X, run.step)
     names = _CTX["names"]
-    r = _isolate(R, D, G, run.step, det, onset, names)
+    r = isolate(R, D, G, run.step, det, onset, names)
     keep = [j for j, m in enumerate(names) if mode_kind(m) != kind]
-    lo = _isolate(R, D, G, run.step, det, onset, names, keep)
+    lo = isolate(R, D, G, run.step, det, onset, names, keep)
     r.update(kind=kind, magnitude=mag, location=loc, left_out=lo["decision"],
              left_out_plain=lo["plain_final"])
     return r
@@ -122,8 +135,8 @@ def healthy_task(args):
     seed, start, spread = args
     run = BD.simulate(seed, start + 2 * BD.LOOP, None, spread)
     X = np.hstack([run.u, run.tip])
-    R, D, G = _evidence(X, run.step)
-    r = _isolate(R, D, G, run.step, start, None, _CTX["names"])
+    R, D, G = evidence(X, run.step)
+    r = isolate(R, D, G, run.step, start, None, _CTX["names"])
     return {"seed": seed, "start": start, "decision": r["decision"],
             "plain": r["plain_final"]}
 
@@ -176,6 +189,33 @@ def global_modes(tmp: str, bank: str, extra: int) -> list:
         modes.add_global(bank, f, p, modes.global_residual_statistics(m, segs))
         paths.append(p)
     return paths
+
+
+def make_bank(tmp: str) -> tuple:
+    """(healthy weights, thresholds path, bank path, the DL modes' weight paths) in tmp:
+    `train` on bags/healthy_train and the four fault modes (train --mode) from their three
+    committed trials each; the thresholds file is written by :func:`calibrate`."""
+    from str_dl_estimator import modes
+    train = ROOT / "install/str_dl_estimator/lib/str_dl_estimator/train"
+    w, th = f"{tmp}/healthy.npz", f"{tmp}/thresholds.yaml"
+    subprocess.run([str(train), str(BAGS / "healthy_train"), "-o", w], check=True,
+                   capture_output=True)
+    paths, bank = [w], f"{tmp}/bank.json"
+    for f in MODES[1:]:
+        out = f"{tmp}/{f}.npz"
+        subprocess.run([str(train), *(str(BAGS / f"{f}_trial{u}") for u in (1, 2, 3)),
+                        "--mode", f, "--lattice-from", w, "--bank", bank, "-o", out],
+                       check=True, capture_output=True)
+        paths.append(out)
+    modes.add_mode(bank, modes.HEALTHY, w)
+    return w, th, bank, paths
+
+
+def calibrate(w: str, th: str) -> None:
+    """`calibrate` (healthy-only, bench_detect's calibration runs) of weights w into th."""
+    cal = ROOT / "install/str_fault_monitor/lib/str_fault_monitor/calibrate"
+    subprocess.run([str(cal), "--weights", w, *map(str, BD.CAL), "-o", th], check=True,
+                   capture_output=True)
 
 
 def bank_condition_scenarios(count, seed0, rng, spread_mag: float):
@@ -454,22 +494,8 @@ def main(argv=None) -> int:
         print(json.dumps(cost_times(a.cost_worker, global_paths=a.cost_global)))
         return 0
     t0 = time.time()
-    lib = ROOT / "install"
-    train = lib / "str_dl_estimator/lib/str_dl_estimator/train"
-    cal = lib / "str_fault_monitor/lib/str_fault_monitor/calibrate"
     with tempfile.TemporaryDirectory() as tmp:
-        w, th = f"{tmp}/healthy.npz", f"{tmp}/thresholds.yaml"
-        subprocess.run([str(train), str(BAGS / "healthy_train"), "-o", w], check=True,
-                       capture_output=True)
-        paths, bank = [w], f"{tmp}/bank.json"
-        for f in MODES[1:]:
-            out = f"{tmp}/{f}.npz"
-            subprocess.run([str(train), *(str(BAGS / f"{f}_trial{u}") for u in (1, 2, 3)),
-                            "--mode", f, "--lattice-from", w, "--bank", bank, "-o", out],
-                           check=True, capture_output=True)
-            paths.append(out)
-        from str_dl_estimator import modes
-        modes.add_mode(bank, modes.HEALTHY, w)
+        w, th, bank, paths = make_bank(tmp)
         gpaths = []
         if a.global_trials is not None:
             gpaths = global_modes(tmp, bank, a.global_trials)
@@ -477,8 +503,7 @@ def main(argv=None) -> int:
             print(cost(paths, a.cost_runs, a.compare_install, gpaths), flush=True)
         if a.cost_only:
             return 0
-        subprocess.run([str(cal), "--weights", w, *map(str, BD.CAL), "-o", th], check=True,
-                       capture_output=True)
+        calibrate(w, th)
         sets = scenario_sets(a.scenarios, a.seeds)
         chosen = [int(v) for v in a.sets.split(",") if v]
         kw = {} if a.margin is None else {"margin": a.margin}
@@ -486,7 +511,7 @@ def main(argv=None) -> int:
                       f" (global models from the committed + {a.global_trials} simulated "
                       "trials per fault)")
         everything = []
-        with mp.get_context("fork").Pool(a.jobs, initializer=_init,
+        with mp.get_context("fork").Pool(a.jobs, initializer=init_worker,
                                          initargs=(w, th, bank, kw)) as pool:
             for i in chosen:
                 rows = pool.map(scenario_task, [x + (0.02, False) for x in sets[i - 1]],

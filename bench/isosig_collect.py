@@ -41,9 +41,9 @@ def _run_record(X, steps, det, onset, kind):
     from str_fault_monitor.offline.isolation import bank_evidence
     R, D = bank_evidence(X, steps, BI._CTX["w"])
     names = BI._CTX["names"]
-    today = BI._isolate(R, D, steps, det, onset, names)
+    today = BI.isolate(R, D, None, steps, det, onset, names)
     keep = [j for j, m in enumerate(names) if kind is None or mode_kind(m) != kind]
-    lo = BI._isolate(R, D, steps, det, onset, names, keep)
+    lo = BI.isolate(R, D, None, steps, det, onset, names, keep)
     return {"X": X, "steps": np.asarray(steps), "det": det, "onset": onset, "R": R, "D": D,
             "kind": kind, "today": today["decision"],
             "today_s": today.get("from_detection_s"), "today_left_out": lo["decision"]}
@@ -127,7 +127,7 @@ def main(argv=None) -> int:
                        check=True, capture_output=True)
     sets = BI.scenario_sets(a.scenarios, a.seeds)
     data = {}
-    with mp.get_context("fork").Pool(a.jobs, initializer=BI._init,
+    with mp.get_context("fork").Pool(a.jobs, initializer=BI.init_worker,
                                      initargs=(str(w), str(th), str(bank), {})) as pool:
         data["trials"] = pool.map(trial, [f"{f}_trial{u}" for f in BI.MODES[1:]
                                           for u in (1, 2, 3)])

@@ -432,37 +432,47 @@ class Isolator:
         n = self._n
         return self._global_sh / (3 * n) > chi2_mean_bound(3 * n, self.healthy_alpha)
 
-    def _global_agrees(self, b: int) -> bool:
-        """The global evidence names fault mode b too (module docstring)."""
+    def _global_tests(self, b: int) -> dict:
+        """The global evidence's tests of fault mode b (module docstring), each a bool."""
         G, h = self._global, self.healthy_index
         Gf = G[self._faults]
         i = int(np.flatnonzero(self._faults == b)[0])
         rivals = Gf[self._other[i]]
         lead = float(rivals.min() - Gf[i]) if rivals.size else math.inf
         n = len(self._global_ok)
-        explains = sum(ok[b] for ok in self._global_ok) >= self.consistency_share * n
-        return (int(np.argmin(Gf)) == i and lead >= self.global_margin
-                and G[b] + self.global_healthy_margin <= G[h] and explains
-                and self._global_lasting())
+        return {"global_lead": bool(int(np.argmin(Gf)) == i and lead >= self.global_margin),
+                "global_healthy_lead": bool(G[b] + self.global_healthy_margin <= G[h]),
+                "global_explains": bool(sum(ok[b] for ok in self._global_ok)
+                                        >= self.consistency_share * n),
+                "global_lasting": bool(self._global_lasting())}
 
-    def _candidate(self) -> tuple[int, bool]:
-        """(best fault mode or -1, whether it is a decidable answer now)."""
-        if self._faults.size == 0:
-            return -1, False
+    def conditions(self) -> tuple[int, dict]:
+        """(best fault mode b by the DL evidence or -1, {test name: holds}): every test a
+        fault decision for b needs now besides ``min_samples`` (module docstring).  With
+        global models: ``margin`` (b leads every other kind by the margin in Λ),
+        ``below_healthy`` (Λ_b <= Λ_healthy) and the global tests ``global_lead``,
+        ``global_healthy_lead``, ``global_explains``, ``global_lasting``; without:
+        ``lasting``, ``margin``, ``below_healthy``, ``domain``, ``explains``.  (-1, {}) before
+        the first sample of evidence."""
+        if self._faults.size == 0 or self._n == 0:
+            return -1, {}
         L = self._scores[self._faults]
         i = int(np.argmin(L))
         rivals = L[self._other[i]]
         lead = float(rivals.min() - L[i]) if rivals.size else math.inf
         b = int(self._faults[i])
+        dl = {"margin": lead >= self.margin,
+              "below_healthy": bool(self._scores[b] <= self._scores[self.healthy_index])}
         if self.has_global:          # global models: their tests replace the orbit-bound ones
-            ok = (lead >= self.margin and self._scores[b] <= self._scores[self.healthy_index]
-                  and self._global_agrees(b))
-            return b, ok
-        ok = (self._lasting() and lead >= self.margin
-              and self._scores[b] <= self._scores[self.healthy_index]
-              and self._in_domain[b] >= self.domain_share * self._n
-              and (self.residual_mean is None or self._explains(b)))
-        return b, ok
+            return b, {**dl, **self._global_tests(b)}
+        return b, {"lasting": self._lasting(), **dl,
+                   "domain": bool(self._in_domain[b] >= self.domain_share * self._n),
+                   "explains": self.residual_mean is None or self._explains(b)}
+
+    def _candidate(self) -> tuple[int, bool]:
+        """(best fault mode or -1, whether it is a decidable answer now)."""
+        b, tests = self.conditions()
+        return b, b >= 0 and all(tests.values())
 
     def _explains(self, b: int) -> bool:
         """Mode b's own residual model holds on >= consistency_share of the samples (all
