@@ -196,8 +196,8 @@ def parse_try(text: str) -> dict:
         k, _, v = item.partition("=")
         if not v:
             raise SystemExit(f"isolate_time: --try {text!r}: NAME=VALUE expected")
-        out[k.strip()] = int(v) if k.strip() in ("min_samples", "consistency_window",
-                                                   "final_samples") else float(v)
+        ints = ("min_samples", "consistency_window", "global_window", "final_samples")
+        out[k.strip()] = int(v) if k.strip() in ints else float(v)
     return out
 
 

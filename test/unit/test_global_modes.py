@@ -210,3 +210,59 @@ def test_committed_trials_with_global_modes_loo_and_each_kind_left_out(model):
             left_out[bag.name] = decide(rest, [mode(g, (1, 2, 3)) for g in rest], bag)
     assert all(d == n.split("_")[0] for n, d in in_bank.items()), in_bank      # 12/12
     assert set(left_out.values()) == {"unknown"}, left_out                      # 12/12
+
+
+def test_with_global_models_the_dl_lead_is_global_dl_margin_and_the_window_global_window():
+    # the DL margin of the DL-only isolator does not apply with global models, its own does
+    assert _run("a", "a", margin=1e6)[-1].decision == "a"
+    assert _run("a", "a", global_dl_margin=1e6)[-1].decision == I.UNKNOWN
+    # the first 10 samples after the detection off every global model alike (the leads
+    # stay): over all samples (window 0) the named mode never explains 70 % within 30
+    # samples; over the last 5 it does once the transient is past
+    R, D = _series("a", NAMES, 240, 300)
+    G = _global_series("a", 240, 300)
+    G[241:251, :, 2] += 20.0
+    M = len(NAMES)
+    got = {}
+    for window in (0, 5):
+        iso = I.Isolator(NAMES, np.zeros(3), np.eye(3), global_mean=np.zeros((M, 3)),
+                         global_whitening=np.tile(np.eye(3), (M, 1, 1)),
+                         global_logdet=np.zeros(M), global_window=window, final_samples=30)
+        got[window] = [s for s in I.isolate_series(iso, np.arange(300), R, 240, D, G)
+                       if s is not None][-1]
+    assert got[0].decision == I.UNKNOWN
+    assert got[5].decision == "a" and got[5].decided_step > 250
+    M = len(NAMES)
+    kw = dict(global_mean=np.zeros((M, 3)), global_whitening=np.tile(np.eye(3), (M, 1, 1)),
+              global_logdet=np.zeros(M))
+    with pytest.raises(ValueError, match="global_window"):
+        I.Isolator(NAMES, np.zeros(3), np.eye(3), global_window=-1, **kw)
+    with pytest.raises(ValueError, match="global_dl_margin"):
+        I.Isolator(NAMES, np.zeros(3), np.eye(3), global_dl_margin=0.0, **kw)
+
+
+def test_conditions_are_the_tests_the_decision_needs():
+    """conditions() names every test of a fault decision; the decision is taken at the
+    first sample (from min_samples on) where all of them hold, for the DL's best mode."""
+    R, D = _series("a", NAMES, 240, 300)
+    G = _global_series("a", 240, 300)
+    M = len(NAMES)
+    iso = I.Isolator(NAMES, np.zeros(3), np.eye(3), global_mean=np.zeros((M, 3)),
+                     global_whitening=np.tile(np.eye(3), (M, 1, 1)),
+                     global_logdet=np.zeros(M))
+    assert iso.conditions() == (-1, {})
+    first = None
+    for k in range(300):
+        if k == 240:
+            iso.detect(k)
+        s = iso.update(k, R[k], D[k], G[k])
+        if s is None or s.final or s.samples == 0:
+            continue
+        b, tests = iso.conditions()
+        assert set(tests) == {"margin", "below_healthy", "global_lead", "global_healthy_lead",
+                              "global_explains", "global_lasting"}
+        if first is None and s.samples >= iso.min_samples and all(tests.values()):
+            first = (s.samples, NAMES[b])
+        if s.decision and s.decided_step == k:
+            assert first == (s.samples, "a")
+    assert first is not None

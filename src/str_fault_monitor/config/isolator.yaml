@@ -22,6 +22,8 @@
     global_margin: 10.0       # (start) global models: log-likelihood lead of the named kind
     global_healthy_margin: 10.0  # (start) ... and over the healthy global model
     global_scale: 2.0         # (start) factor on the chi2(3) bound the global model must meet
+    global_window: 5          # (start) ... on consistency_share of the last 5 samples (0: all)
+    global_dl_margin: 5.0     # (start) with global models: the DL score lead (margin: without)
     healthy_alpha: 0.001      # (start) chi2 tail: the change did not last (healthy, final)
     min_samples: 3            # (start) samples of evidence before a decision
     final_samples: 0          # (start) final after this many samples (0: not given)

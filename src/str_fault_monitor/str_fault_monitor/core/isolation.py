@@ -51,14 +51,14 @@ g_m[k] its one-step error (tip axes).  Whitened by the mode's own training resid
     G_m[n] = Σ_{j<=n} ½ (||z_m[j]||² + log det Σ_m)                                  (2)
 
 ranks the modes by a generalised likelihood ratio.  A fault kind is then named when the
-DL evidence above leads with b (margin, Λ_b <= Λ_healthy) **and** the global evidence
-agrees: b leads every mode of another kind by ``global_margin`` in G and the healthy mode
-by ``global_healthy_margin``, b's global model explains the data (||z_b||² <=
-``global_scale`` x the chi2(3) (1 - ``consistency_alpha``) quantile on at least
-``consistency_share`` of the last ``consistency_window`` samples: it replaces the DL
-residual-model and domain tests, which only hold on the trained orbit), and the healthy
-global model's error says the change lasts (Σ ||z_h||² / (3 n) above the chi2(3n) (1 -
-``healthy_alpha``) bound).  At ``final_samples``: ``healthy`` only if neither the DL
+DL evidence above leads with b (by ``global_dl_margin`` over every other kind, Λ_b <=
+Λ_healthy) **and** the global evidence agrees: b leads every mode of another kind by
+``global_margin`` in G and the healthy mode by ``global_healthy_margin``, b's global model
+explains the data (||z_b||² <= ``global_scale`` x the chi2(3) (1 - ``consistency_alpha``)
+quantile on at least ``consistency_share`` of the last ``global_window`` samples: it
+replaces the DL residual-model and domain tests, which only hold on the trained orbit),
+and the healthy global model's error says the change lasts (Σ ||z_h||² / (3 n) above the
+chi2(3n) (1 - ``healthy_alpha``) bound).  At ``final_samples``: ``healthy`` only if neither the DL
 loop-referenced error nor the healthy global model says the change lasts.
 
 A decision, once taken, is kept; it is ``final`` after ``final_samples``, and from then on
@@ -92,6 +92,8 @@ DEFAULT_CONSISTENCY_SCALE = 3.5   # allowance for another trial than the trainin
 DEFAULT_GLOBAL_MARGIN = 10.0      # G lead (Eq. 2) of the named kind over every other kind
 DEFAULT_GLOBAL_HEALTHY_MARGIN = 10.0  # ... and over the healthy global mode
 DEFAULT_GLOBAL_SCALE = 2.0        # the named mode's global model explains the data
+DEFAULT_GLOBAL_WINDOW = 5         # ... on consistency_share of the last 5 samples
+DEFAULT_GLOBAL_DL_MARGIN = 5.0    # with global models, the DL lead (Λ) over every other kind
 KIND_SEPARATOR = "__"            # mode weight__light is of kind weight
 DEFAULT_MIN_SAMPLES = 3
 DEFAULT_FINAL_SAMPLES = 16       # 1.92 s at Ts = 0.12 s: final within 2 s of detection
@@ -229,6 +231,8 @@ class Isolator:
     global_margin: float = DEFAULT_GLOBAL_MARGIN
     global_healthy_margin: float = DEFAULT_GLOBAL_HEALTHY_MARGIN
     global_scale: float = DEFAULT_GLOBAL_SCALE
+    global_window: int = DEFAULT_GLOBAL_WINDOW
+    global_dl_margin: float = DEFAULT_GLOBAL_DL_MARGIN
 
     def __post_init__(self):
         self.names = tuple(self.names)
@@ -286,10 +290,13 @@ class Isolator:
             self.global_whitening = np.asarray(self.global_whitening,
                                                dtype=np.float64).reshape(M, 3, 3)
             self.global_logdet = np.asarray(self.global_logdet, dtype=np.float64).reshape(M)
-        for name in ("global_margin", "global_scale"):
+        for name in ("global_margin", "global_scale", "global_dl_margin"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"isolator: {name} must be > 0, got {v!r}")
+        if int(self.global_window) < 0:
+            raise ValueError(f"isolator: global_window must be >= 0, got "
+                             f"{self.global_window!r}")
         if not (math.isfinite(self.global_healthy_margin) and self.global_healthy_margin >= 0):
             raise ValueError(f"isolator: global_healthy_margin must be >= 0, got "
                              f"{self.global_healthy_margin!r}")
@@ -320,7 +327,7 @@ class Isolator:
         self._consistent = np.zeros(M)
         self._recent_ok = deque(maxlen=self.consistency_window or None)
         self._global = np.zeros(M)                 # G_m, Eq. 2
-        self._global_ok = deque(maxlen=self.consistency_window or None)
+        self._global_ok = deque(maxlen=self.global_window or None)
         self._global_sh = 0.0                      # Σ ||z_healthy||² of the global models
         self._sdd = 0.0
         self._n = 0
@@ -449,10 +456,11 @@ class Isolator:
     def conditions(self) -> tuple[int, dict]:
         """(best fault mode b by the DL evidence or -1, {test name: holds}): every test a
         fault decision for b needs now besides ``min_samples`` (module docstring).  With
-        global models: ``margin`` (b leads every other kind by the margin in Λ),
+        global models: ``margin`` (b leads every other kind by ``global_dl_margin`` in Λ),
         ``below_healthy`` (Λ_b <= Λ_healthy) and the global tests ``global_lead``,
         ``global_healthy_lead``, ``global_explains``, ``global_lasting``; without:
-        ``lasting``, ``margin``, ``below_healthy``, ``domain``, ``explains``.  (-1, {}) before
+        ``lasting``, ``margin`` (by ``margin``), ``below_healthy``, ``domain``, ``explains``.
+        (-1, {}) before
         the first sample of evidence."""
         if self._faults.size == 0 or self._n == 0:
             return -1, {}
@@ -461,11 +469,12 @@ class Isolator:
         rivals = L[self._other[i]]
         lead = float(rivals.min() - L[i]) if rivals.size else math.inf
         b = int(self._faults[i])
-        dl = {"margin": lead >= self.margin,
-              "below_healthy": bool(self._scores[b] <= self._scores[self.healthy_index])}
+        below = bool(self._scores[b] <= self._scores[self.healthy_index])
         if self.has_global:          # global models: their tests replace the orbit-bound ones
-            return b, {**dl, **self._global_tests(b)}
-        return b, {"lasting": self._lasting(), **dl,
+            return b, {"margin": lead >= self.global_dl_margin, "below_healthy": below,
+                       **self._global_tests(b)}
+        return b, {"lasting": self._lasting(), "margin": lead >= self.margin,
+                   "below_healthy": below,
                    "domain": bool(self._in_domain[b] >= self.domain_share * self._n),
                    "explains": self.residual_mean is None or self._explains(b)}
 

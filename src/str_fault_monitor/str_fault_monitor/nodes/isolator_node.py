@@ -103,6 +103,15 @@ class IsolatorNode(ManagedNode):
                                         'factor on the chi2(3) bound of a sample the named '
                                         'mode\'s global model explains', min_value=0.01,
                                         max_value=1e6),
+            global_window=declare(self, 'global_window', isolation.DEFAULT_GLOBAL_WINDOW,
+                                  'the share the global model must explain is over the '
+                                  'last this many samples (0: all since the detection)',
+                                  min_value=0, max_value=10000),
+            global_dl_margin=declare_number(self, 'global_dl_margin',
+                                            isolation.DEFAULT_GLOBAL_DL_MARGIN, 'with global '
+                                            'models: score lead of the named kind in the DL '
+                                            'evidence over the other kinds (margin: without)',
+                                            min_value=0.01, max_value=1e6),
             healthy_alpha=declare_number(self, 'healthy_alpha', isolation.DEFAULT_HEALTHY_ALPHA,
                                          'chi2 tail probability for "healthy explains it"',
                                          min_value=1e-9, max_value=0.49),
