@@ -6,9 +6,10 @@ Trains the bank exactly as bench/bench_isolate.py (healthy + the four committed 
 three onset-360 trials each), then stores per run (the committed trials, scenario sets 1-3
 of the chosen seeds, the healthy runs with a forced start): the states X, steps, the
 monitor's first detection, the onset, the bank's one-step errors R (K, M, 3) and domain
-levels D (K, M), and today's isolator decision with the whole bank and with the run's own
-kind left out; and the extra training trials (3 per kind at the bank's place and magnitude,
-onset at loop phases 30, 60, 90, seeds 900000+, the same for every seed choice).  One pickle
+levels D (K, M), and the DL-only isolator's decision (no global modes: the baseline
+bench_isosig.py calls "today's") with the whole bank and with the run's own kind left
+out; and the extra training trials (3 per kind at the bank's place and magnitude, onset at loop
+phases 30, 60, 90, seeds 900000+, the same for every seed choice).  One pickle
 per seed choice under DIR (the bank and thresholds beside it, trained once).
 """
 
