@@ -22,6 +22,7 @@ import os
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from str_dl_estimator import modes
+from str_dl_estimator.arx import ARXBank
 from str_dl_estimator.estimator import EstimatorBank
 from str_driver.managed import ACTIVE, PAUSED_TEXT, ManagedNode
 from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_FAULT, QOS_LATCHED_LAST, QOS_STREAM,
@@ -46,6 +47,8 @@ TIME_TEXT = {  # what each of isolation.TIME_CONSTANTS counts (parameter descrip
     'consistency_window': 'the consistency share is over the last this many samples (0: '
                           'all since the detection)',
     'replay_samples': 'samples kept to replay when str/fault arrives late',
+    'global_window': 'with global models: the share the global model must explain is over '
+                     'the last this many samples (0: all since the detection)',
 }
 STALE_PROFILE = INPUT_STALE
 OK, WARN, ERROR = 0, 1, 2
@@ -94,6 +97,24 @@ class IsolatorNode(ManagedNode):
                                              isolation.DEFAULT_CONSISTENCY_SHARE, 'share of '
                                              'the samples the named mode must explain',
                                              min_value=0.0, max_value=1.0),
+            global_margin=declare_number(self, 'global_margin',
+                                         isolation.DEFAULT_GLOBAL_MARGIN, 'global models '
+                                         '(bank entries\' global): log-likelihood lead of the '
+                                         'named kind over every other kind', min_value=0.01,
+                                         max_value=1e6),
+            global_healthy_margin=declare_number(self, 'global_healthy_margin',
+                                                 isolation.DEFAULT_GLOBAL_HEALTHY_MARGIN,
+                                                 '... and over the healthy global model',
+                                                 min_value=0.0, max_value=1e6),
+            global_scale=declare_number(self, 'global_scale', isolation.DEFAULT_GLOBAL_SCALE,
+                                        'factor on the chi2(3) bound of a sample the named '
+                                        'mode\'s global model explains', min_value=0.01,
+                                        max_value=1e6),
+            global_dl_margin=declare_number(self, 'global_dl_margin',
+                                            isolation.DEFAULT_GLOBAL_DL_MARGIN, 'with global '
+                                            'models: score lead of the named kind in the DL '
+                                            'evidence over the other kinds (margin: without)',
+                                            min_value=0.01, max_value=1e6),
             healthy_alpha=declare_number(self, 'healthy_alpha', isolation.DEFAULT_HEALTHY_ALPHA,
                                          'chi2 tail probability for "healthy explains it"',
                                          min_value=1e-9, max_value=0.49))
@@ -125,6 +146,7 @@ class IsolatorNode(ManagedNode):
         refuse_changes_of(self, {'bank', 'thresholds', 'whitening_profile', 'hardware_id',
                                  'final_samples', 'final_s', *kw, *self.time_given})
         self.bank = self.iso = self.est = None        # set by configure
+        self.gest = None
         self.last_step = None
         self.state = None
         self.samples = 0
@@ -155,14 +177,17 @@ class IsolatorNode(ManagedNode):
             counts = isolation.time_constants_of(self.time_given, ts)
             rm, rw = self.bank.residual_model([n for n in self.bank.names
                                                if n != modes.HEALTHY])
+            models, gm, gw, gl = self.bank.global_models()
+            gkw = dict(global_mean=gm, global_whitening=gw, global_logdet=gl) if models else {}
             self.iso = isolation.Isolator(self.bank.names, mean, A,
                                           healthy_index=self.bank.index(modes.HEALTHY),
                                           residual_mean=rm, residual_whitening=rw,
-                                          final_samples=final, **counts, **kw)
+                                          final_samples=final, **counts, **gkw, **kw)
         except ValueError as exc:
             raise ParameterError(str(exc)) from None
         self.event_file = (bank_path, '')
         self.est = EstimatorBank(list(self.bank.weights))
+        self.gest = ARXBank(models) if models else None   # the global models, per sample
         self.last_step = None
         self.state = None
         self.samples = 0
@@ -177,7 +202,8 @@ class IsolatorNode(ManagedNode):
                                f'reference_delay {iso.reference_delay}, min_samples '
                                f'{iso.min_samples}, consistency_window '
                                f'{iso.consistency_window}, replay_samples '
-                               f'{iso.replay_samples} samples')
+                               f'{iso.replay_samples}, global_window {iso.global_window} '
+                               'samples')
 
     def cleanup_node(self):
         if self.pub is not None:
@@ -186,6 +212,7 @@ class IsolatorNode(ManagedNode):
             self.destroy_subscription(sub)
         self.pub, self._subs = None, []
         self.bank = self.iso = self.est = self.state = None
+        self.gest = None
 
     def event_step(self) -> int:
         return -1 if self.last_step is None else int(self.last_step)
@@ -198,6 +225,8 @@ class IsolatorNode(ManagedNode):
         step = int(msg.step)
         if breaks(self.last_step, step):
             self.est.reset()                 # a new segment, as the estimator node
+            if self.gest is not None:
+                self.gest.reset()
         self.last_step = step
         x = np.array([msg.u1, msg.u2, msg.tip.x, msg.tip.y, msg.tip.z], dtype=float)
         try:
@@ -208,7 +237,11 @@ class IsolatorNode(ManagedNode):
         self.samples += 1
         R = out.one_step_error[:, TIP] if out.one_step_valid else np.full((self.bank_m, 3),
                                                                            np.nan)
-        st = self.iso.update(step, R, self.est.domain_level())
+        G = None
+        if self.gest is not None:
+            g, valid = self.gest.update(x)
+            G = g[:, TIP] if valid else np.full((self.bank_m, 3), np.nan)
+        st = self.iso.update(step, R, self.est.domain_level(), G)
         if st is not None:
             self._publish(st, msg.header)
 

@@ -1,0 +1,268 @@
+"""Global modes (docs/isolation.md): the isolator's second evidence, each mode's global
+(ARX, generic features) one-step error -- on synthetic errors the isolator names a kind
+only where the DL and the global evidence agree and the named mode's global model explains
+the data; the bank's ``global`` entries written by ``train --model arx --arx-features
+generic --mode NAME --bank`` and checked by the loader; ``global_evidence`` over a run with
+a gap equals the per-sample face the node runs."""
+
+import json
+import subprocess
+
+import numpy as np
+import pytest
+from conftest import BAGS, executable
+from offline_data import train_tie_bank
+from str_dl_estimator import arx, modes
+from str_driver import bagio
+from str_fault_monitor.core import isolation as I
+from str_fault_monitor.offline.isolation import global_evidence
+
+from test_isolation import NAMES, _series
+
+GDELTA = {"a": np.array([3.0, 0.0, 0.0]), "b": np.array([0.0, 3.0, 0.0])}   # noise sd 1
+
+
+def _global_series(truth, detect=240, K=300, seed=1, scale=1.0):
+    """Global one-step errors: noise of sd 1 for the mode that predicts the data; after
+    `detect` the data move by scale x GDELTA[truth] (mode m predicts GDELTA[m])."""
+    rng = np.random.default_rng(seed)
+    G = np.empty((K, len(NAMES), 3))
+    for k in range(K):
+        x = rng.normal(0, 1, 3) + (scale * GDELTA[truth] if k > detect and truth in GDELTA
+                                   else 0.0)
+        for j, m in enumerate(NAMES):
+            G[k, j] = x - GDELTA.get(m, 0.0)
+    return G
+
+
+def _run(dl_truth, global_truth, detect=240, K=300, gscale=1.0, **kw):
+    R, D = _series(dl_truth, NAMES, detect, K)
+    G = _global_series(global_truth, detect, K, scale=gscale)
+    M = len(NAMES)
+    iso = I.Isolator(NAMES, np.zeros(3), np.eye(3), global_mean=np.zeros((M, 3)),
+                     global_whitening=np.tile(np.eye(3), (M, 1, 1)),
+                     global_logdet=np.zeros(M), **kw)
+    return [s for s in I.isolate_series(iso, np.arange(K), R, detect, D, G) if s is not None]
+
+
+@pytest.mark.parametrize("truth", ["a", "b"])
+def test_agreeing_evidence_names_the_kind(truth):
+    states = _run(truth, truth)
+    assert states[-1].decision == truth and states[-1].final
+
+
+def test_disagreeing_evidence_is_unknown_not_a_name():
+    assert _run("a", "b")[-1].decision == I.UNKNOWN
+
+
+def test_a_global_model_that_does_not_explain_the_data_is_unknown():
+    # the global data move 4 x as far as mode a predicts: a leads every other mode but
+    # misses each sample by more than its own residual model allows
+    assert _run("a", "a", gscale=4.0)[-1].decision == I.UNKNOWN
+    assert _run("a", "a", gscale=4.0, global_scale=20.0)[-1].decision == "a"
+
+
+def test_alarm_without_change_is_healthy_with_global_models():
+    assert _run("healthy", "healthy")[-1].decision == "healthy"
+
+
+def test_global_models_need_their_errors_and_sane_parameters():
+    M = len(NAMES)
+    kw = dict(global_mean=np.zeros((M, 3)), global_whitening=np.tile(np.eye(3), (M, 1, 1)),
+              global_logdet=np.zeros(M))
+    iso = I.Isolator(NAMES, np.zeros(3), np.eye(3), **kw)
+    with pytest.raises(ValueError, match="update needs g"):
+        iso.update(0, np.zeros((M, 3)))
+    with pytest.raises(ValueError, match="go together"):
+        I.Isolator(NAMES, np.zeros(3), np.eye(3), global_mean=np.zeros((M, 3)))
+    with pytest.raises(ValueError, match="global_margin"):
+        I.Isolator(NAMES, np.zeros(3), np.eye(3), global_margin=0.0, **kw)
+
+
+def _train(*args):
+    return subprocess.run([str(executable("str_dl_estimator", "train")), *map(str, args)],
+                          capture_output=True, text=True)
+
+
+def test_train_adds_global_models_to_the_bank_and_the_loader_checks_them(model, tmp_path):
+    weights, _ = model
+    train_tie_bank(tmp_path, weights)
+    bank = tmp_path / "bank.json"
+    modes.add_mode(bank, "healthy", weights)
+    p = _train(BAGS / "tie_trial1", "--model", "arx", "--mode", "tie", "--bank", bank,
+               "-o", tmp_path / "g.npz")
+    assert p.returncode == 2 and "--arx-features generic" in p.stderr.strip().splitlines()[-1]
+    p = _train(BAGS / "tie_trial1", "--model", "arx", "--arx-features", "generic", "--mode",
+               "tie", "--bank", bank, "-o", tmp_path / "tie_global.npz")
+    assert p.returncode == 0, p.stderr
+    b = modes.load_bank(bank)
+    g = b.globals[b.index("tie")]
+    assert g[0].features == "generic" and g[0].provenance.n_samples == 360   # post-onset
+    with pytest.raises(modes.ModeBankError, match="mode 'healthy': no field 'global'"):
+        b.global_models()
+    p = _train(BAGS / "healthy_train", "--model", "arx", "--arx-features", "generic",
+               "--mode", "healthy", "--from-step", "0", "--bank", bank, "-o",
+               tmp_path / "healthy_global.npz")
+    assert p.returncode == 0, p.stderr
+    models, mean, white, logdet = modes.load_bank(bank).global_models()
+    assert len(models) == 2 and white.shape == (2, 3, 3) and np.all(np.isfinite(logdet))
+    res = json.loads(bank.read_text())["modes"][1]["global"]["residual"]
+    np.testing.assert_allclose(white[1] @ np.array(res["cov"]) @ white[1].T, np.eye(3),
+                               atol=1e-9)
+    # a changed global model file, a global model of the wrong features: one line each
+    data = json.loads(bank.read_text())
+    for m in data["modes"]:
+        m["weights"] = str(tmp_path / m["weights"])
+        m["global"]["model"] = str(tmp_path / m["global"]["model"])
+    bad = tmp_path / "bad" / "bank.json"
+    bad.parent.mkdir()
+    data["modes"][1]["global"]["sha256"] = "0" * 64
+    bad.write_text(json.dumps(data))
+    with pytest.raises(modes.ModeBankError, match="mode 'tie': field 'global': .* changed"):
+        modes.load_bank(bad)
+    plain = tmp_path / "plain.npz"
+    arx.save_arx(plain, arx.fit_arx([bagio.read_states(BAGS / "tie_trial1").X], 0.12))
+    data["modes"][1]["global"].update(model=str(plain), sha256=None)
+    data["modes"][1]["global"].pop("sha256")
+    bad.write_text(json.dumps(data))
+    with pytest.raises(modes.ModeBankError, match="features 'delays'"):
+        modes.load_bank(bad)
+    with pytest.raises(modes.ModeBankError, match="no mode 'band'"):
+        modes.add_global(bank, "band", tmp_path / "tie_global.npz", res)
+
+
+def test_global_evidence_over_a_gap_equals_the_per_sample_face():
+    s = bagio.read_states(BAGS / "tie_trial1")
+    X = s.X[300:420]
+    steps = np.concatenate([np.arange(300, 360), np.arange(370, 430)])   # a gap
+    m = arx.fit_arx([s.X[360:]], 0.12, delays=3, ridge=1e-6, features="generic")
+    G = global_evidence(X, steps, [m, m])
+    est = arx.ARXEstimator(m)
+    for k in range(len(X)):
+        if k == 60:
+            est.reset()                            # the node resets at the gap
+        o = est.update(X[k])
+        want = o.one_step_error[2:5] if o.one_step_valid else np.full(3, np.nan)
+        np.testing.assert_allclose(G[k, 0], want, rtol=1e-10, atol=1e-15)
+        np.testing.assert_array_equal(G[k, 0], G[k, 1])
+    assert np.isnan(G[0]).all() and np.isnan(G[60]).all() and np.isfinite(G[61]).all()
+
+
+def test_committed_trials_with_global_modes_loo_and_each_kind_left_out(model):
+    """The committed protocol with global modes: each trial isolated with its kind's DL and
+    global mode learned from the OTHER two trials (the global one plus the bench's 3 extra
+    simulated trials per fault), then with its kind left out of the bank."""
+    import sys
+    from conftest import ROOT
+    from str_dl_estimator.weights import load_weights
+    from str_fault_monitor.core.isolation import healthy_whitening
+    from str_fault_monitor.core.thresholds import load_thresholds
+    from str_fault_monitor.offline import isolation as OI
+    sys.path.insert(0, str(ROOT / "bench"))
+    import bench_isolate
+
+    weights, thresholds = model
+    hw, th = load_weights(weights), load_thresholds(thresholds)
+    mean, A = healthy_whitening(th)
+    faults = ("weight", "band", "tie", "motor")
+
+    def post(bag):
+        s = bagio.read_states(bag)
+        onset, _ = bagio.fault_onset(bagio.read_fault_injections(bag))
+        return s.X[modes.post_onset_start(s.step, onset, None, bag):]
+
+    def fit(segs):
+        m = arx.fit_arx(segs, hw.ts, 3, 1, 1e-6, features="generic")
+        r = modes.global_residual_statistics(m, segs)
+        return m, (np.array(r["mean"]), np.array(r["cov"]))
+
+    extra = {f: bench_isolate.extra_trials(f, 3) for f in faults}
+    healthy_global = fit([bagio.read_states(BAGS / "healthy_train").X])
+    cache = {}
+
+    def mode(f, trials):
+        if (f, trials) not in cache:
+            d = OI.learn_mode([BAGS / f"{f}_trial{u}" for u in trials], hw)
+            g = fit([post(BAGS / f"{f}_trial{u}") for u in trials] + extra[f])
+            cache[f, trials] = (d[0], (np.array(d[1]["mean"]), np.array(d[1]["cov"])), g)
+        return cache[f, trials]
+
+    def decide(kinds, learned, bag):
+        names = ("healthy", *kinds)
+        b = modes.ModeBank(names, (hw, *(m[0] for m in learned)), "",
+                           (None, *(m[1] for m in learned)),
+                           (healthy_global, *(m[2] for m in learned)))
+        s = bagio.read_states(bag)
+        det, _ = OI.first_detection(bag, hw, th)
+        R, D = OI.bank_evidence(s.X, s.step, b.weights)
+        G = OI.global_evidence(s.X, s.step, b.global_models()[0])
+        return OI.isolate_run(list(names), R, s.step, det, mean, A, hw.ts, None, D, G,
+                              **OI.residual_kw(b), **OI.global_kw(b))["decision"]
+
+    in_bank, left_out = {}, {}
+    for f in faults:
+        for t in (1, 2, 3):
+            bag = BAGS / f"{f}_trial{t}"
+            others = tuple(u for u in (1, 2, 3) if u != t)
+            in_bank[bag.name] = decide(faults, [mode(g, others if g == f else (1, 2, 3))
+                                                for g in faults], bag)
+            rest = tuple(g for g in faults if g != f)
+            left_out[bag.name] = decide(rest, [mode(g, (1, 2, 3)) for g in rest], bag)
+    assert all(d == n.split("_")[0] for n, d in in_bank.items()), in_bank      # 12/12
+    assert set(left_out.values()) == {"unknown"}, left_out                      # 12/12
+
+
+def test_with_global_models_the_dl_lead_is_global_dl_margin_and_the_window_global_window():
+    # the DL margin of the DL-only isolator does not apply with global models, its own does
+    assert _run("a", "a", margin=1e6)[-1].decision == "a"
+    assert _run("a", "a", global_dl_margin=1e6)[-1].decision == I.UNKNOWN
+    # the first 10 samples after the detection off every global model alike (the leads
+    # stay): over all samples (window 0) the named mode never explains 70 % within 30
+    # samples; over the last 5 it does once the transient is past
+    R, D = _series("a", NAMES, 240, 300)
+    G = _global_series("a", 240, 300)
+    G[241:251, :, 2] += 20.0
+    M = len(NAMES)
+    got = {}
+    for window in (0, 5):
+        iso = I.Isolator(NAMES, np.zeros(3), np.eye(3), global_mean=np.zeros((M, 3)),
+                         global_whitening=np.tile(np.eye(3), (M, 1, 1)),
+                         global_logdet=np.zeros(M), global_window=window, final_samples=30)
+        got[window] = [s for s in I.isolate_series(iso, np.arange(300), R, 240, D, G)
+                       if s is not None][-1]
+    assert got[0].decision == I.UNKNOWN
+    assert got[5].decision == "a" and got[5].decided_step > 250
+    M = len(NAMES)
+    kw = dict(global_mean=np.zeros((M, 3)), global_whitening=np.tile(np.eye(3), (M, 1, 1)),
+              global_logdet=np.zeros(M))
+    with pytest.raises(ValueError, match="global_window"):
+        I.Isolator(NAMES, np.zeros(3), np.eye(3), global_window=-1, **kw)
+    with pytest.raises(ValueError, match="global_dl_margin"):
+        I.Isolator(NAMES, np.zeros(3), np.eye(3), global_dl_margin=0.0, **kw)
+
+
+def test_conditions_are_the_tests_the_decision_needs():
+    """conditions() names every test of a fault decision; the decision is taken at the
+    first sample (from min_samples on) where all of them hold, for the DL's best mode."""
+    R, D = _series("a", NAMES, 240, 300)
+    G = _global_series("a", 240, 300)
+    M = len(NAMES)
+    iso = I.Isolator(NAMES, np.zeros(3), np.eye(3), global_mean=np.zeros((M, 3)),
+                     global_whitening=np.tile(np.eye(3), (M, 1, 1)),
+                     global_logdet=np.zeros(M))
+    assert iso.conditions() == (-1, {})
+    first = None
+    for k in range(300):
+        if k == 240:
+            iso.detect(k)
+        s = iso.update(k, R[k], D[k], G[k])
+        if s is None or s.final or s.samples == 0:
+            continue
+        b, tests = iso.conditions()
+        assert set(tests) == {"margin", "below_healthy", "global_lead", "global_healthy_lead",
+                              "global_explains", "global_lasting"}
+        if first is None and s.samples >= iso.min_samples and all(tests.values()):
+            first = (s.samples, NAMES[b])
+        if s.decision and s.decided_step == k:
+            assert first == (s.samples, "a")
+    assert first is not None
