@@ -161,7 +161,29 @@ def extra_trials(kind: str, count: int) -> list:
     return out
 
 
-def global_modes(tmp: str, bank: str, extra: int) -> list:
+# Trials at other magnitudes (--magnitude-trials): seeds apart from extra_trials'.
+MAGNITUDE_SEED = 950_000
+
+
+def magnitude_trials(kind: str, factors, per: int) -> list:
+    """`per` trials of the fault at each magnitude factor x its default (capped at the
+    kind's largest accepted magnitude), default place, onsets at `per` evenly spaced loop
+    phases; each three loops from its onset (the post-onset rows (n, 5))."""
+    from str_driver.simulator import DEFAULT_MAGNITUDE, MAX_MAGNITUDE, Fault, parse_fault_kind
+    k = parse_fault_kind(kind)
+    out = []
+    for j, f in enumerate(factors):
+        mag = min(DEFAULT_MAGNITUDE[k] * f, MAX_MAGNITUDE[k])
+        for i in range(per):
+            onset = 3 * BD.LOOP + (2 * i + 1) * BD.LOOP // (2 * per)
+            run = BD.simulate(MAGNITUDE_SEED + 1000 * MODES.index(kind) + 100 * j + i,
+                              onset + 3 * BD.LOOP,
+                              Fault(kind, onset_step=onset, magnitude=mag), 0.02)
+            out.append(np.hstack([run.u, run.tip])[onset:])
+    return out
+
+
+def global_modes(tmp: str, bank: str, extra: int, factors=(), per: int = 0) -> list:
     """Every mode's global model (ARX, generic features) added to the bank: healthy from
     bags/healthy_train (train --model arx --mode healthy --from-step 0 --bank), each fault
     from the post-onset part of its committed trials plus `extra` simulated ones."""
@@ -183,12 +205,78 @@ def global_modes(tmp: str, bank: str, extra: int) -> list:
             onset, _ = bagio.fault_onset(bagio.read_fault_injections(b))
             segs.append(s.X[modes.post_onset_start(s.step, onset, None, b):])
         segs += extra_trials(f, extra)
+        if factors:
+            segs += magnitude_trials(f, factors, per)
         m = arx.fit_arx(segs, ts, GLOBAL_DELAYS, 1, GLOBAL_RIDGE, features="generic")
         p = f"{tmp}/{f}_global.npz"
         arx.save_arx(p, m)
         modes.add_global(bank, f, p, modes.global_residual_statistics(m, segs))
         paths.append(p)
     return paths
+
+
+MAGNITUDE_TAG = "mag"
+
+
+def magnitude_bags(tmp: str, kind: str, factors, per: int) -> list:
+    """Bags (``simulate``) of `per` trials of the fault at each magnitude factor x its
+    default (capped at the kind's largest), default place, onsets at `per` evenly spaced
+    phases of the fourth loop, each three loops and more after its onset."""
+    from str_driver.simulator import DEFAULT_MAGNITUDE, MAX_MAGNITUDE, parse_fault_kind
+    sim = ROOT / "install/str_driver/lib/str_driver/simulate"
+    k = parse_fault_kind(kind)
+    out = []
+    for j, f in enumerate(factors):
+        mag = min(DEFAULT_MAGNITUDE[k] * f, MAX_MAGNITUDE[k])
+        for i in range(per):
+            onset = 3 * BD.LOOP + (2 * i + 1) * BD.LOOP // (2 * per)
+            b = f"{tmp}/{kind}_mag{j}_{i}"
+            subprocess.run([str(sim), "-o", b, "--seed",
+                            str(MAGNITUDE_SEED + 1000 * MODES.index(kind) + 100 * j + i),
+                            "--loops", "7", "--fault", kind, "--onset", str(onset),
+                            "--magnitude", repr(mag)], check=True, capture_output=True)
+            out.append(b)
+    return out
+
+
+def magnitude_modes(tmp: str, w: str, bank: str, factors, per: int, dl: bool) -> list:
+    """A second mode KIND__mag of every fault kind, its global model fitted on `per` trials
+    at each magnitude factor.  Its DL part: with `dl`, learned (train --mode) from those
+    trials' bags; else the kind's own DL mode (the same weights and residual model).
+    Returns the new modes' names."""
+    import json
+
+    from str_dl_estimator import arx, modes
+    from str_driver import bagio
+    train = ROOT / "install/str_dl_estimator/lib/str_dl_estimator/train"
+    ts = modes.load_bank(bank).weights[0].ts
+    entries = {m["name"]: m for m in json.loads(pathlib.Path(bank).read_text())["modes"]}
+    names = []
+    for f in MODES[1:]:
+        name = f"{f}__{MAGNITUDE_TAG}"
+        if dl:
+            bags = magnitude_bags(tmp, f, factors, per)
+            r = subprocess.run([str(train), *bags, "--mode", name, "--lattice-from", w,
+                                "--bank", bank, "--ts", repr(ts), "-o", f"{tmp}/{name}.npz"],
+                               capture_output=True, text=True)
+            if r.returncode:
+                sys.exit(f"bench_isolate: train --mode {name}: {r.stderr.strip()[-400:]}")
+            segs = []
+            for b in bags:
+                st = bagio.read_states(b)
+                onset, _ = bagio.fault_onset(bagio.read_fault_injections(b))
+                segs.append(st.X[modes.post_onset_start(st.step, onset, None, b):])
+        else:
+            e = entries[f]
+            modes.add_mode(bank, name, pathlib.Path(bank).parent / e["weights"],
+                           e.get("residual"))
+            segs = magnitude_trials(f, factors, per)
+        m = arx.fit_arx(segs, ts, GLOBAL_DELAYS, 1, GLOBAL_RIDGE, features="generic")
+        p = f"{tmp}/{name}_global.npz"
+        arx.save_arx(p, m)
+        modes.add_global(bank, name, p, modes.global_residual_statistics(m, segs))
+        names.append(name)
+    return names
 
 
 def make_bank(tmp: str) -> tuple:
@@ -486,6 +574,16 @@ def main(argv=None) -> int:
     p.add_argument("--global-trials", type=int, default=3, metavar="N",
                    help="global modes from the committed trials plus N extra simulated "
                    "trials per fault (default 3)")
+    p.add_argument("--magnitude-trials", default="", metavar="F[,F...]",
+                   help="the global modes also from trials at these factors x the default "
+                   "magnitude (capped at the kind's largest), --magnitude-phases each")
+    p.add_argument("--magnitude-phases", type=int, default=2, metavar="N",
+                   help="trials per magnitude factor, onsets at N evenly spaced phases")
+    p.add_argument("--magnitude-modes", default="", metavar="F[,F...]",
+                   help="a second mode KIND__mag per fault kind: the kind's DL mode, a global "
+                   "model from --magnitude-phases trials at each of these factors")
+    p.add_argument("--magnitude-dl", action="store_true",
+                   help="the KIND__mag modes' DL part learned from their trials too")
     p.add_argument("--no-global", dest="global_trials", action="store_const", const=None,
                    help="DL modes only (the isolator without global models)")
     a = p.parse_args(argv)
@@ -498,7 +596,13 @@ def main(argv=None) -> int:
         w, th, bank, paths = make_bank(tmp)
         gpaths = []
         if a.global_trials is not None:
-            gpaths = global_modes(tmp, bank, a.global_trials)
+            factors = [float(v) for v in a.magnitude_trials.split(",") if v]
+            gpaths = global_modes(tmp, bank, a.global_trials, factors, a.magnitude_phases)
+        names = MODES
+        if a.magnitude_modes:
+            names = MODES + tuple(magnitude_modes(
+                tmp, w, bank, [float(v) for v in a.magnitude_modes.split(",")],
+                a.magnitude_phases, a.magnitude_dl))
         if not a.no_cost:
             print(cost(paths, a.cost_runs, a.compare_install, gpaths), flush=True)
         if a.cost_only:
@@ -509,10 +613,12 @@ def main(argv=None) -> int:
         kw = {} if a.margin is None else {"margin": a.margin}
         bank_words = ("" if a.global_trials is None else
                       f" (global models from the committed + {a.global_trials} simulated "
-                      "trials per fault)")
+                      "trials per fault" + (f" + {a.magnitude_phases} per magnitude factor "
+                                            f"{a.magnitude_trials}" if a.magnitude_trials
+                                            else "") + ")")
         everything = []
         with mp.get_context("fork").Pool(a.jobs, initializer=init_worker,
-                                         initargs=(w, th, bank, kw)) as pool:
+                                         initargs=(w, th, bank, kw, names)) as pool:
             for i in chosen:
                 rows = pool.map(scenario_task, [x + (0.02, False) for x in sets[i - 1]],
                                 chunksize=2)

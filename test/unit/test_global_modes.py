@@ -62,6 +62,34 @@ def test_a_global_model_that_does_not_explain_the_data_is_unknown():
     assert _run("a", "a", gscale=4.0, global_scale=20.0)[-1].decision == "a"
 
 
+def test_the_kind_is_tested_with_its_best_fitting_global_model():
+    # two modes of kind a (magnitudes): the DL evidence leads with a, the data move 5 x as
+    # far as mode a's global model predicts, as far as a__big's: a__big's global model is
+    # the one tested, so the kind is named (with a alone it would be unknown)
+    names, K, detect = ("healthy", "a", "a__big", "b"), 300, 240
+    pred = {"a": np.array([3.0, 0.0, 0.0]), "a__big": np.array([15.0, 0.0, 0.0]),
+            "b": np.array([0.0, 3.0, 0.0])}
+    R, D = _series("a", names, detect, K)
+    rng = np.random.default_rng(2)
+    G = np.empty((K, len(names), 3))
+    for k in range(K):
+        x = rng.normal(0, 1, 3) + (pred["a__big"] if k > detect else 0.0)
+        for j, m in enumerate(names):
+            G[k, j] = x - pred.get(m, 0.0)
+    M = len(names)
+
+    def final(cols):
+        iso = I.Isolator(tuple(names[j] for j in cols), np.zeros(3), np.eye(3),
+                         global_mean=np.zeros((len(cols), 3)),
+                         global_whitening=np.tile(np.eye(3), (len(cols), 1, 1)),
+                         global_logdet=np.zeros(len(cols)))
+        return [s for s in I.isolate_series(iso, np.arange(K), R[:, cols], detect,
+                                             D[:, cols], G[:, cols]) if s is not None][-1]
+
+    assert final(list(range(M))).decision == "a"
+    assert final([0, 1, 3]).decision == I.UNKNOWN
+
+
 def test_alarm_without_change_is_healthy_with_global_models():
     assert _run("healthy", "healthy")[-1].decision == "healthy"
 

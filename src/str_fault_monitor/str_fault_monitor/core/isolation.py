@@ -471,6 +471,10 @@ class Isolator:
         b = int(self._faults[i])
         below = bool(self._scores[b] <= self._scores[self.healthy_index])
         if self.has_global:          # global models: their tests replace the orbit-bound ones
+            # the DL evidence picks the kind; of that kind's modes (magnitudes, places) the
+            # one whose global model fits best is tested, so the decision is on the kind
+            same = self._faults[~self._other[i]]
+            b = int(same[np.argmin(self._global[same])])
             return b, {"margin": lead >= self.global_dl_margin, "below_healthy": below,
                        **self._global_tests(b)}
         return b, {"lasting": self._lasting(), "margin": lead >= self.margin,
