@@ -4,6 +4,8 @@ random fault scenarios, and the cost of a bank of five modes beside a single mod
     python bench/bench_isolate.py [--scenarios 40] [--sets 1,2,3] [--seeds judging|tuning]
                                   [--healthy 10] [--jobs 2] [--cost-only | --no-cost]
                                   [--cost-runs 3] [--compare-install DIR] [--margin M]
+                                  [--magnitude-trials F,.. | --magnitude-modes F,..
+                                  [--magnitude-dl]] [--magnitude-phases N]
 
 Model as a user makes it: `train` on bags/healthy_train, `calibrate` (healthy-only, the
 `fast` profile), the four fault modes learned (train --mode) from the post-onset part of
@@ -15,6 +17,13 @@ location; 2 = the bank's own conditions (default location and magnitude) on new 
 the time from detection to the decision, the confusion matrix and the time distribution;
 then each kind left out of the bank over its scenarios of sets 2 and 3 (the same samples,
 its mode's columns removed), and healthy runs with the isolator forced to start.
+
+Magnitudes (an experiment; docs/isolation.md "What limits the global modes" has the table):
+``--magnitude-trials F[,F]`` merges ``--magnitude-phases N`` simulated trials per factor
+(x the default magnitude, capped at the kind's largest) into each kind's global model;
+``--magnitude-modes F[,F]`` adds a second mode KIND__mag per kind, its global model from
+those trials and its DL part the kind's own DL mode, or with ``--magnitude-dl`` learned
+from the same trials (bags written by ``simulate``).
 
 Seeds (``SEEDS``): ``judging`` (default) are the held-out sets the stated numbers are
 measured on; ``tuning`` the sets the isolator's parameters were chosen on.  Both are apart
