@@ -23,7 +23,8 @@ Magnitudes (an experiment; docs/isolation.md "What limits the global modes" has 
 (x the default magnitude, capped at the kind's largest) into each kind's global model;
 ``--magnitude-modes F[,F]`` adds a second mode KIND__mag per kind, its global model from
 those trials and its DL part the kind's own DL mode, or with ``--magnitude-dl`` learned
-from the same trials (bags written by ``simulate``).
+from the same trials (bags written by ``simulate``); ``--magnitude-trials`` with
+``--magnitude-dl`` also learns each kind's DL mode from those bags, then its committed trials.
 
 Seeds (``SEEDS``): ``judging`` (default) are the held-out sets the stated numbers are
 measured on; ``tuning`` the sets the isolator's parameters were chosen on.  Both are apart
@@ -288,10 +289,11 @@ def magnitude_modes(tmp: str, w: str, bank: str, factors, per: int, dl: bool) ->
     return names
 
 
-def make_bank(tmp: str) -> tuple:
+def make_bank(tmp: str, factors=(), per: int = 0) -> tuple:
     """(healthy weights, thresholds path, bank path, the DL modes' weight paths) in tmp:
     `train` on bags/healthy_train and the four fault modes (train --mode) from their three
-    committed trials each; the thresholds file is written by :func:`calibrate`."""
+    committed trials each (with `factors`: after :func:`magnitude_bags`' trials, the
+    committed ones last); the thresholds file is written by :func:`calibrate`."""
     from str_dl_estimator import modes
     train = ROOT / "install/str_dl_estimator/lib/str_dl_estimator/train"
     w, th = f"{tmp}/healthy.npz", f"{tmp}/thresholds.yaml"
@@ -300,9 +302,11 @@ def make_bank(tmp: str) -> tuple:
     paths, bank = [w], f"{tmp}/bank.json"
     for f in MODES[1:]:
         out = f"{tmp}/{f}.npz"
-        subprocess.run([str(train), *(str(BAGS / f"{f}_trial{u}") for u in (1, 2, 3)),
-                        "--mode", f, "--lattice-from", w, "--bank", bank, "-o", out],
-                       check=True, capture_output=True)
+        extra = magnitude_bags(tmp, f, factors, per) if factors else []
+        subprocess.run([str(train), *extra, *(str(BAGS / f"{f}_trial{u}") for u in (1, 2, 3)),
+                        "--mode", f, "--lattice-from", w, "--bank", bank,
+                        *(["--ts", "0.12"] if extra else []),   # simulate's stamps: 0.119999..
+                        "-o", out], check=True, capture_output=True)
         paths.append(out)
     modes.add_mode(bank, modes.HEALTHY, w)
     return w, th, bank, paths
@@ -592,7 +596,9 @@ def main(argv=None) -> int:
                    help="a second mode KIND__mag per fault kind: the kind's DL mode, a global "
                    "model from --magnitude-phases trials at each of these factors")
     p.add_argument("--magnitude-dl", action="store_true",
-                   help="the KIND__mag modes' DL part learned from their trials too")
+                   help="the DL modes learned from the magnitude trials too: the KIND__mag "
+                   "modes' from theirs; with --magnitude-trials each kind's DL mode from "
+                   "them and then its committed trials")
     p.add_argument("--no-global", dest="global_trials", action="store_const", const=None,
                    help="DL modes only (the isolator without global models)")
     a = p.parse_args(argv)
@@ -602,10 +608,11 @@ def main(argv=None) -> int:
         return 0
     t0 = time.time()
     with tempfile.TemporaryDirectory() as tmp:
-        w, th, bank, paths = make_bank(tmp)
+        factors = [float(v) for v in a.magnitude_trials.split(",") if v]
+        w, th, bank, paths = make_bank(tmp, factors if a.magnitude_dl else (),
+                                       a.magnitude_phases)
         gpaths = []
         if a.global_trials is not None:
-            factors = [float(v) for v in a.magnitude_trials.split(",") if v]
             gpaths = global_modes(tmp, bank, a.global_trials, factors, a.magnitude_phases)
         names = MODES
         if a.magnitude_modes:
