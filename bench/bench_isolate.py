@@ -4,6 +4,8 @@ random fault scenarios, and the cost of a bank of five modes beside a single mod
     python bench/bench_isolate.py [--scenarios 40] [--sets 1,2,3] [--seeds judging|tuning]
                                   [--healthy 10] [--jobs 2] [--cost-only | --no-cost]
                                   [--cost-runs 3] [--compare-install DIR] [--margin M]
+                                  [--magnitude-trials F,.. | --magnitude-modes F,..
+                                  [--magnitude-dl]] [--magnitude-phases N]
 
 Model as a user makes it: `train` on bags/healthy_train, `calibrate` (healthy-only, the
 `fast` profile), the four fault modes learned (train --mode) from the post-onset part of
@@ -15,6 +17,14 @@ location; 2 = the bank's own conditions (default location and magnitude) on new 
 the time from detection to the decision, the confusion matrix and the time distribution;
 then each kind left out of the bank over its scenarios of sets 2 and 3 (the same samples,
 its mode's columns removed), and healthy runs with the isolator forced to start.
+
+Magnitudes (an experiment; docs/isolation.md "What limits the global modes" has the table):
+``--magnitude-trials F[,F]`` merges ``--magnitude-phases N`` simulated trials per factor
+(x the default magnitude, capped at the kind's largest) into each kind's global model;
+``--magnitude-modes F[,F]`` adds a second mode KIND__mag per kind, its global model from
+those trials and its DL part the kind's own DL mode, or with ``--magnitude-dl`` learned
+from the same trials (bags written by ``simulate``); ``--magnitude-trials`` with
+``--magnitude-dl`` also learns each kind's DL mode from those bags, then its committed trials.
 
 Seeds (``SEEDS``): ``judging`` (default) are the held-out sets the stated numbers are
 measured on; ``tuning`` the sets the isolator's parameters were chosen on.  Both are apart
@@ -161,7 +171,29 @@ def extra_trials(kind: str, count: int) -> list:
     return out
 
 
-def global_modes(tmp: str, bank: str, extra: int) -> list:
+# Trials at other magnitudes (--magnitude-trials): seeds apart from extra_trials'.
+MAGNITUDE_SEED = 950_000
+
+
+def magnitude_trials(kind: str, factors, per: int) -> list:
+    """`per` trials of the fault at each magnitude factor x its default (capped at the
+    kind's largest accepted magnitude), default place, onsets at `per` evenly spaced loop
+    phases; each three loops from its onset (the post-onset rows (n, 5))."""
+    from str_driver.simulator import DEFAULT_MAGNITUDE, MAX_MAGNITUDE, Fault, parse_fault_kind
+    k = parse_fault_kind(kind)
+    out = []
+    for j, f in enumerate(factors):
+        mag = min(DEFAULT_MAGNITUDE[k] * f, MAX_MAGNITUDE[k])
+        for i in range(per):
+            onset = 3 * BD.LOOP + (2 * i + 1) * BD.LOOP // (2 * per)
+            run = BD.simulate(MAGNITUDE_SEED + 1000 * MODES.index(kind) + 100 * j + i,
+                              onset + 3 * BD.LOOP,
+                              Fault(kind, onset_step=onset, magnitude=mag), 0.02)
+            out.append(np.hstack([run.u, run.tip])[onset:])
+    return out
+
+
+def global_modes(tmp: str, bank: str, extra: int, factors=(), per: int = 0) -> list:
     """Every mode's global model (ARX, generic features) added to the bank: healthy from
     bags/healthy_train (train --model arx --mode healthy --from-step 0 --bank), each fault
     from the post-onset part of its committed trials plus `extra` simulated ones."""
@@ -183,6 +215,8 @@ def global_modes(tmp: str, bank: str, extra: int) -> list:
             onset, _ = bagio.fault_onset(bagio.read_fault_injections(b))
             segs.append(s.X[modes.post_onset_start(s.step, onset, None, b):])
         segs += extra_trials(f, extra)
+        if factors:
+            segs += magnitude_trials(f, factors, per)
         m = arx.fit_arx(segs, ts, GLOBAL_DELAYS, 1, GLOBAL_RIDGE, features="generic")
         p = f"{tmp}/{f}_global.npz"
         arx.save_arx(p, m)
@@ -191,10 +225,75 @@ def global_modes(tmp: str, bank: str, extra: int) -> list:
     return paths
 
 
-def make_bank(tmp: str) -> tuple:
+MAGNITUDE_TAG = "mag"
+
+
+def magnitude_bags(tmp: str, kind: str, factors, per: int) -> list:
+    """Bags (``simulate``) of `per` trials of the fault at each magnitude factor x its
+    default (capped at the kind's largest), default place, onsets at `per` evenly spaced
+    phases of the fourth loop, each three loops and more after its onset."""
+    from str_driver.simulator import DEFAULT_MAGNITUDE, MAX_MAGNITUDE, parse_fault_kind
+    sim = ROOT / "install/str_driver/lib/str_driver/simulate"
+    k = parse_fault_kind(kind)
+    out = []
+    for j, f in enumerate(factors):
+        mag = min(DEFAULT_MAGNITUDE[k] * f, MAX_MAGNITUDE[k])
+        for i in range(per):
+            onset = 3 * BD.LOOP + (2 * i + 1) * BD.LOOP // (2 * per)
+            b = f"{tmp}/{kind}_mag{j}_{i}"
+            subprocess.run([str(sim), "-o", b, "--seed",
+                            str(MAGNITUDE_SEED + 1000 * MODES.index(kind) + 100 * j + i),
+                            "--loops", "7", "--fault", kind, "--onset", str(onset),
+                            "--magnitude", repr(mag)], check=True, capture_output=True)
+            out.append(b)
+    return out
+
+
+def magnitude_modes(tmp: str, w: str, bank: str, factors, per: int, dl: bool) -> list:
+    """A second mode KIND__mag of every fault kind, its global model fitted on `per` trials
+    at each magnitude factor.  Its DL part: with `dl`, learned (train --mode) from those
+    trials' bags; else the kind's own DL mode (the same weights and residual model).
+    Returns the new modes' names."""
+    import json
+
+    from str_dl_estimator import arx, modes
+    from str_driver import bagio
+    train = ROOT / "install/str_dl_estimator/lib/str_dl_estimator/train"
+    ts = modes.load_bank(bank).weights[0].ts
+    entries = {m["name"]: m for m in json.loads(pathlib.Path(bank).read_text())["modes"]}
+    names = []
+    for f in MODES[1:]:
+        name = f"{f}__{MAGNITUDE_TAG}"
+        if dl:
+            bags = magnitude_bags(tmp, f, factors, per)
+            r = subprocess.run([str(train), *bags, "--mode", name, "--lattice-from", w,
+                                "--bank", bank, "--ts", repr(ts), "-o", f"{tmp}/{name}.npz"],
+                               capture_output=True, text=True)
+            if r.returncode:
+                sys.exit(f"bench_isolate: train --mode {name}: {r.stderr.strip()[-400:]}")
+            segs = []
+            for b in bags:
+                st = bagio.read_states(b)
+                onset, _ = bagio.fault_onset(bagio.read_fault_injections(b))
+                segs.append(st.X[modes.post_onset_start(st.step, onset, None, b):])
+        else:
+            e = entries[f]
+            modes.add_mode(bank, name, pathlib.Path(bank).parent / e["weights"],
+                           e.get("residual"))
+            segs = magnitude_trials(f, factors, per)
+        m = arx.fit_arx(segs, ts, GLOBAL_DELAYS, 1, GLOBAL_RIDGE, features="generic")
+        p = f"{tmp}/{name}_global.npz"
+        arx.save_arx(p, m)
+        modes.add_global(bank, name, p, modes.global_residual_statistics(m, segs))
+        names.append(name)
+    return names
+
+
+def make_bank(tmp: str, factors=(), per: int = 0) -> tuple:
     """(healthy weights, thresholds path, bank path, the DL modes' weight paths) in tmp:
     `train` on bags/healthy_train and the four fault modes (train --mode) from their three
-    committed trials each; the thresholds file is written by :func:`calibrate`."""
+    committed trials each (with `factors`: after :func:`magnitude_bags`' trials, the
+    committed ones last); the thresholds file is written by :func:`calibrate`."""
     from str_dl_estimator import modes
     train = ROOT / "install/str_dl_estimator/lib/str_dl_estimator/train"
     w, th = f"{tmp}/healthy.npz", f"{tmp}/thresholds.yaml"
@@ -203,9 +302,11 @@ def make_bank(tmp: str) -> tuple:
     paths, bank = [w], f"{tmp}/bank.json"
     for f in MODES[1:]:
         out = f"{tmp}/{f}.npz"
-        subprocess.run([str(train), *(str(BAGS / f"{f}_trial{u}") for u in (1, 2, 3)),
-                        "--mode", f, "--lattice-from", w, "--bank", bank, "-o", out],
-                       check=True, capture_output=True)
+        extra = magnitude_bags(tmp, f, factors, per) if factors else []
+        subprocess.run([str(train), *extra, *(str(BAGS / f"{f}_trial{u}") for u in (1, 2, 3)),
+                        "--mode", f, "--lattice-from", w, "--bank", bank,
+                        *(["--ts", "0.12"] if extra else []),   # simulate's stamps: 0.119999..
+                        "-o", out], check=True, capture_output=True)
         paths.append(out)
     modes.add_mode(bank, modes.HEALTHY, w)
     return w, th, bank, paths
@@ -486,6 +587,18 @@ def main(argv=None) -> int:
     p.add_argument("--global-trials", type=int, default=3, metavar="N",
                    help="global modes from the committed trials plus N extra simulated "
                    "trials per fault (default 3)")
+    p.add_argument("--magnitude-trials", default="", metavar="F[,F...]",
+                   help="the global modes also from trials at these factors x the default "
+                   "magnitude (capped at the kind's largest), --magnitude-phases each")
+    p.add_argument("--magnitude-phases", type=int, default=2, metavar="N",
+                   help="trials per magnitude factor, onsets at N evenly spaced phases")
+    p.add_argument("--magnitude-modes", default="", metavar="F[,F...]",
+                   help="a second mode KIND__mag per fault kind: the kind's DL mode, a global "
+                   "model from --magnitude-phases trials at each of these factors")
+    p.add_argument("--magnitude-dl", action="store_true",
+                   help="the DL modes learned from the magnitude trials too: the KIND__mag "
+                   "modes' from theirs; with --magnitude-trials each kind's DL mode from "
+                   "them and then its committed trials")
     p.add_argument("--no-global", dest="global_trials", action="store_const", const=None,
                    help="DL modes only (the isolator without global models)")
     a = p.parse_args(argv)
@@ -495,10 +608,17 @@ def main(argv=None) -> int:
         return 0
     t0 = time.time()
     with tempfile.TemporaryDirectory() as tmp:
-        w, th, bank, paths = make_bank(tmp)
+        factors = [float(v) for v in a.magnitude_trials.split(",") if v]
+        w, th, bank, paths = make_bank(tmp, factors if a.magnitude_dl else (),
+                                       a.magnitude_phases)
         gpaths = []
         if a.global_trials is not None:
-            gpaths = global_modes(tmp, bank, a.global_trials)
+            gpaths = global_modes(tmp, bank, a.global_trials, factors, a.magnitude_phases)
+        names = MODES
+        if a.magnitude_modes:
+            names = MODES + tuple(magnitude_modes(
+                tmp, w, bank, [float(v) for v in a.magnitude_modes.split(",")],
+                a.magnitude_phases, a.magnitude_dl))
         if not a.no_cost:
             print(cost(paths, a.cost_runs, a.compare_install, gpaths), flush=True)
         if a.cost_only:
@@ -509,10 +629,12 @@ def main(argv=None) -> int:
         kw = {} if a.margin is None else {"margin": a.margin}
         bank_words = ("" if a.global_trials is None else
                       f" (global models from the committed + {a.global_trials} simulated "
-                      "trials per fault)")
+                      "trials per fault" + (f" + {a.magnitude_phases} per magnitude factor "
+                                            f"{a.magnitude_trials}" if a.magnitude_trials
+                                            else "") + ")")
         everything = []
         with mp.get_context("fork").Pool(a.jobs, initializer=init_worker,
-                                         initargs=(w, th, bank, kw)) as pool:
+                                         initargs=(w, th, bank, kw, names)) as pool:
             for i in chosen:
                 rows = pool.map(scenario_task, [x + (0.02, False) for x in sets[i - 1]],
                                 chunksize=2)
