@@ -262,3 +262,25 @@ def test_mode_window_in_seconds(tmp_path, capsys, healthy):
     assert json.loads(out)['window']['zero_based'] == [190, 199]   # 200 post-onset samples
     code, _, err = run_cli(capsys, bag, *mode, '--window-s', 1.2, '--window', '1:10')
     assert code == 2 and '--window and --window-s: give one of them' in one_error_line(err)
+
+
+def test_mode_takes_the_ts_of_the_model_it_joins(tmp_path, capsys, healthy):
+    """A mode's bags stamped a few ppm off the healthy model's period (another clock, float
+    stamps) join its bank; 0.1 % or more apart is one line naming both periods."""
+    bag = write_states(tmp_path / 'short', healthy.X[:300])
+    code, _, err = run_cli(capsys, bag, '-o', tmp_path / 'h.npz', '--window-s', 2.4)
+    assert code == 0, err
+    bank = tmp_path / 'bank.json'
+    mode = ['--mode', 'weight', '--lattice-from', tmp_path / 'h.npz', '--from-step', 100,
+            '--window-s', 1.2, '--bank', bank, '--json']
+    off = write_states(tmp_path / 'off', healthy.X[:300], ts=0.12 * (1 - 1e-6))
+    code, out, err = run_cli(capsys, off, *mode, '-o', tmp_path / 'm.npz')
+    assert code == 0, err
+    s = json.loads(out)
+    assert s['sample_period_s'] == 0.12 and 'taken as --lattice-from' in s['sample_period_source']
+    assert load_weights(tmp_path / 'm.npz').ts == load_weights(tmp_path / 'h.npz').ts
+    far = write_states(tmp_path / 'far', healthy.X[:300], ts=0.125)
+    code, _, err = run_cli(capsys, far, *mode, '-o', tmp_path / 'm2.npz')
+    line = one_error_line(err)
+    assert code == 2 and 'sample period of 0.125 s' in line and 'ts 0.12 s' in line
+    assert not (tmp_path / 'm2.npz').exists()

@@ -388,6 +388,33 @@ def prepare_mode_training(args, series, needs_lattice: bool = True):
     return cut, lattice
 
 
+def reference_ts(args):
+    """(ts, where) of the model a mode joins -- the --lattice-from weights, else the bank's
+    mode of that name (a global model joins its DL mode), else its first mode -- or None
+    (no --mode, or nothing to join yet).  A mode's bags stamped by another clock give a
+    period a few parts per million off that ts; ``train`` takes the reference's ts then
+    (within the 0.1 % it allows between bags), so the mode joins the bank."""
+    if args.mode is None:
+        return None
+    if args.lattice_from is not None:
+        try:
+            return load_weights(args.lattice_from).ts, f"--lattice-from {args.lattice_from}"
+        except WeightsError as exc:
+            raise ModeBankError(f"--lattice-from: {exc}") from None
+    if args.bank is None or not Path(args.bank).exists():
+        return None
+    entries = _read_index(Path(args.bank))["modes"]
+    entry = next((m for m in entries if m.get("name") == args.mode),
+                 entries[0] if entries else None)
+    if entry is None or "weights" not in entry:
+        return None
+    wp = Path(args.bank).parent / str(entry["weights"])
+    try:
+        return load_weights(wp).ts, f"{args.bank} (mode {entry.get('name')!r})"
+    except WeightsError as exc:
+        raise ModeBankError(f"{args.bank}: mode {entry.get('name')!r}: {exc}") from None
+
+
 def finish_mode_training(args, out_path, w=None, parts=()) -> None:
     """With --bank: add the trained mode ``w`` (written to out_path) with its residual
     statistics on its training parts (the gap-free post-onset samples it learned from)."""

@@ -29,7 +29,8 @@ the concatenated index simply omits the missing steps).
 
 Sample period.  ``--ts`` or, by default, the median stamp difference per step of the bags
 (rounded to the stamps' 1 ns resolution); bags whose periods differ by more than 0.1 % are
-refused (pass --ts).
+refused (pass --ts).  A mode (--mode) takes the ts of the model it joins (--lattice-from,
+else its bank) when its stamps agree with it within that 0.1 %, and is refused beyond.
 
 Summary.  Identifier error over the last loop (the last 120 samples = one reference loop;
 e = xhat - x, per axis x, y, z: mean |e| and RMS in mm) and the estimator's error (Eq. 6,
@@ -280,6 +281,19 @@ def _sample_period(series, ts_arg):
     return round(periods[0] * 1e9) / 1e9, 'stamps'
 
 
+def _joined_ts(ts, source, ref):
+    """A mode's ts from its bags' stamps, made the reference's (the model it joins) when
+    they agree within the 0.1 % allowed between bags; farther apart: refused."""
+    if ref is None or source != 'stamps':
+        return ts, source
+    ref_ts, where = ref
+    if abs(ts - ref_ts) > 1e-3 * ref_ts:
+        raise TrainError(f'the bags\' stamps give a sample period of {ts:.9g} s, the mode '
+                         f'joins {where} at ts {ref_ts:g} s (more than 0.1 % apart); '
+                         f'record the mode at that period, or pass --ts {ref_ts:g}')
+    return ref_ts, f'stamps ({ts:.9g} s), taken as {where}\'s ts'
+
+
 def _axis_stats(err_m) -> dict:
     e = np.asarray(err_m, dtype=np.float64) * 1e3          # m -> mm
     if e.shape[0] == 0:
@@ -353,6 +367,7 @@ def run(args, bar: Progress) -> dict:
     series, mode_lattice = modes.prepare_mode_training(args, series,
                                                        needs_lattice=args.model == 'dl')
     ts, ts_source = _sample_period(series, args.ts)
+    ts, ts_source = _joined_ts(ts, ts_source, modes.reference_ts(args))
     _check_B(args.B, ts, n)
     if args.model != 'dl':
         return _run_linear(args, series, gaps, ts, ts_source, out, t_start)
