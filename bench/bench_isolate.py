@@ -179,18 +179,26 @@ def magnitude_trials(kind: str, factors, per: int) -> list:
     """`per` trials of the fault at each magnitude factor x its default (capped at the
     kind's largest accepted magnitude), default place, onsets at `per` evenly spaced loop
     phases; each three loops from its onset (the post-onset rows (n, 5))."""
-    from str_driver.simulator import DEFAULT_MAGNITUDE, MAX_MAGNITUDE, Fault, parse_fault_kind
-    k = parse_fault_kind(kind)
+    from str_driver.simulator import Fault
     out = []
+    for seed, onset, mag, _ in magnitude_schedule(kind, factors, per):
+        run = BD.simulate(seed, onset + 3 * BD.LOOP,
+                          Fault(kind, onset_step=onset, magnitude=mag), 0.02)
+        out.append(np.hstack([run.u, run.tip])[onset:])
+    return out
+
+
+def magnitude_schedule(kind: str, factors, per: int):
+    """(seed, onset, magnitude, tag) of each magnitude trial: `per` per factor x the kind's
+    default magnitude (capped at its largest), onsets at `per` evenly spaced phases of the
+    fourth loop; one schedule for the in-memory trials and the bags."""
+    from str_driver.simulator import DEFAULT_MAGNITUDE, MAX_MAGNITUDE, parse_fault_kind
+    k = parse_fault_kind(kind)
     for j, f in enumerate(factors):
         mag = min(DEFAULT_MAGNITUDE[k] * f, MAX_MAGNITUDE[k])
         for i in range(per):
-            onset = 3 * BD.LOOP + (2 * i + 1) * BD.LOOP // (2 * per)
-            run = BD.simulate(MAGNITUDE_SEED + 1000 * MODES.index(kind) + 100 * j + i,
-                              onset + 3 * BD.LOOP,
-                              Fault(kind, onset_step=onset, magnitude=mag), 0.02)
-            out.append(np.hstack([run.u, run.tip])[onset:])
-    return out
+            yield (MAGNITUDE_SEED + 1000 * MODES.index(kind) + 100 * j + i,
+                   3 * BD.LOOP + (2 * i + 1) * BD.LOOP // (2 * per), mag, f"{j}_{i}")
 
 
 def global_modes(tmp: str, bank: str, extra: int, factors=(), per: int = 0) -> list:
@@ -232,20 +240,14 @@ def magnitude_bags(tmp: str, kind: str, factors, per: int) -> list:
     """Bags (``simulate``) of `per` trials of the fault at each magnitude factor x its
     default (capped at the kind's largest), default place, onsets at `per` evenly spaced
     phases of the fourth loop, each three loops and more after its onset."""
-    from str_driver.simulator import DEFAULT_MAGNITUDE, MAX_MAGNITUDE, parse_fault_kind
     sim = ROOT / "install/str_driver/lib/str_driver/simulate"
-    k = parse_fault_kind(kind)
     out = []
-    for j, f in enumerate(factors):
-        mag = min(DEFAULT_MAGNITUDE[k] * f, MAX_MAGNITUDE[k])
-        for i in range(per):
-            onset = 3 * BD.LOOP + (2 * i + 1) * BD.LOOP // (2 * per)
-            b = f"{tmp}/{kind}_mag{j}_{i}"
-            subprocess.run([str(sim), "-o", b, "--seed",
-                            str(MAGNITUDE_SEED + 1000 * MODES.index(kind) + 100 * j + i),
-                            "--loops", "7", "--fault", kind, "--onset", str(onset),
-                            "--magnitude", repr(mag)], check=True, capture_output=True)
-            out.append(b)
+    for seed, onset, mag, tag in magnitude_schedule(kind, factors, per):
+        b = f"{tmp}/{kind}_mag{tag}"
+        subprocess.run([str(sim), "-o", b, "--seed", str(seed), "--loops", "7",
+                        "--fault", kind, "--onset", str(onset), "--magnitude", repr(mag)],
+                       check=True, capture_output=True)
+        out.append(b)
     return out
 
 

@@ -250,15 +250,8 @@ def load_bank(path) -> ModeBank:
         if name in names:
             raise ModeBankError(f"{path}: mode {name!r} appears twice")
         wp = path.parent / str(e["weights"])
-        if not wp.is_file():
-            raise ModeBankError(f"{path}: mode {name!r}: weights file {wp} is missing")
-        if "sha256" in e and sha256_path(wp) != e["sha256"]:
-            raise ModeBankError(f"{path}: mode {name!r}: {wp} changed since it was added "
-                                f"(SHA-256 differs); re-add the mode")
-        try:
-            w = load_weights(wp)
-        except WeightsError as exc:
-            raise ModeBankError(f"{path}: mode {name!r}: {exc}") from None
+        w = _load_checked(f"{path}: mode {name!r}", f"weights file {wp} is missing", wp,
+                          e.get("sha256"), "re-add the mode", load_weights)
         if weights and not w.lattice.same_as(weights[0].lattice):
             raise ModeBankError(f"{path}: mode {name!r}: {wp} is on another lattice than "
                                 f"mode {names[0]!r}; train modes with --lattice-from the "
@@ -277,21 +270,28 @@ def load_bank(path) -> ModeBank:
                     tuple(globals_) if any(g is not None for g in globals_) else ())
 
 
+def _load_checked(where: str, missing: str, p: Path, sha256, fix: str, load):
+    """The file a bank entry names, loaded with ``load``: missing, changed since it was
+    added (its SHA-256), or refused by its loader -- each one ModeBankError line."""
+    if not p.is_file():
+        raise ModeBankError(f"{where}: {missing}")
+    if sha256 is not None and sha256_path(p) != sha256:
+        raise ModeBankError(f"{where}: {p} changed since it was added (SHA-256 differs); "
+                            f"{fix}")
+    try:
+        return load(p)
+    except WeightsError as exc:
+        raise ModeBankError(f"{where}: {exc}") from None
+
+
 def _load_global(path: Path, name: str, g, ts: float):
     """(ARXModel, (mean, cov)) of a bank entry's ``global``, or ModeBankError."""
     where = f"{path}: mode {name!r}: field 'global'"
     if not isinstance(g, dict) or not {"model", "residual"} <= set(g):
         raise ModeBankError(f"{where} needs 'model' and 'residual'")
     mp = path.parent / str(g["model"])
-    if not mp.is_file():
-        raise ModeBankError(f"{where}: model file {mp} is missing")
-    if "sha256" in g and sha256_path(mp) != g["sha256"]:
-        raise ModeBankError(f"{where}: {mp} changed since it was added (SHA-256 differs); "
-                            f"re-add it")
-    try:
-        m = arx.load_arx(mp)
-    except WeightsError as exc:
-        raise ModeBankError(f"{where}: {exc}") from None
+    m = _load_checked(where, f"model file {mp} is missing", mp, g.get("sha256"), "re-add it",
+                      arx.load_arx)
     if m.features != "generic":
         raise ModeBankError(f"{where}: {mp} has features {m.features!r}; a global mode is "
                             f"an ARX model with --arx-features generic")
