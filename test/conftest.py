@@ -26,6 +26,12 @@ INSTALL = ROOT / 'install'
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 if 'STR_TEST_DOMAIN_ID' in os.environ:
     os.environ['ROS_DOMAIN_ID'] = os.environ['STR_TEST_DOMAIN_ID']
+    _d = os.environ['STR_TEST_DOMAIN_ID']
+    if not (_d.isdigit() and int(_d) <= 101):
+        # above 101 the domain's Fast DDS ports (7400 + 250 d + ...) lie in Linux's
+        # ephemeral range, where any process's outgoing socket may take them
+        raise pytest.UsageError(f'STR_TEST_DOMAIN_ID={_d}: give a domain 0..101 (above '
+                                f'101 its DDS ports fall in the ephemeral port range)')
 else:
     # 80..99: inside 0..101, where Fast DDS ports stay below Linux's ephemeral range
     os.environ['ROS_DOMAIN_ID'] = str(80 + os.getpid() % 20)
