@@ -179,26 +179,54 @@ def magnitude_trials(kind: str, factors, per: int) -> list:
     """`per` trials of the fault at each magnitude factor x its default (capped at the
     kind's largest accepted magnitude), default place, onsets at `per` evenly spaced loop
     phases; each three loops from its onset (the post-onset rows (n, 5))."""
+    return schedule_trials(kind, magnitude_schedule(kind, factors, per))
+
+
+def schedule_trials(kind: str, schedule) -> list:
+    """The post-onset rows (n, 5) of each trial (seed, onset, magnitude, place, tag) of
+    `schedule`, three loops from its onset, +-2 % trial spread."""
     from str_driver.simulator import Fault
     out = []
-    for seed, onset, mag, _ in magnitude_schedule(kind, factors, per):
+    for seed, onset, mag, loc, _ in schedule:
         run = BD.simulate(seed, onset + 3 * BD.LOOP,
-                          Fault(kind, onset_step=onset, magnitude=mag), 0.02)
+                          Fault(kind, onset_step=onset, magnitude=mag, location=loc), 0.02)
         out.append(np.hstack([run.u, run.tip])[onset:])
     return out
 
 
 def magnitude_schedule(kind: str, factors, per: int):
-    """(seed, onset, magnitude, tag) of each magnitude trial: `per` per factor x the kind's
-    default magnitude (capped at its largest), onsets at `per` evenly spaced phases of the
-    fourth loop; one schedule for the in-memory trials and the bags."""
+    """(seed, onset, magnitude, place, tag) of each magnitude trial: `per` per factor x the
+    kind's default magnitude (capped at its largest), default place (None), onsets at `per`
+    evenly spaced phases of the fourth loop; one schedule for the in-memory trials and the
+    bags."""
     from str_driver.simulator import DEFAULT_MAGNITUDE, MAX_MAGNITUDE, parse_fault_kind
     k = parse_fault_kind(kind)
     for j, f in enumerate(factors):
         mag = min(DEFAULT_MAGNITUDE[k] * f, MAX_MAGNITUDE[k])
         for i in range(per):
             yield (MAGNITUDE_SEED + 1000 * MODES.index(kind) + 100 * j + i,
-                   3 * BD.LOOP + (2 * i + 1) * BD.LOOP // (2 * per), mag, f"{j}_{i}")
+                   3 * BD.LOOP + (2 * i + 1) * BD.LOOP // (2 * per), mag, None,
+                   f"mag{j}_{i}")
+
+
+# Trials at other places (--place-modes): seeds apart from the magnitude trials'.
+PLACE_SEED = 970_000
+
+
+def places(kind: str) -> list:
+    """The places of bench_detect's range for the kind (set 1's) other than its default
+    (the committed trials')."""
+    from str_driver.simulator import DEFAULT_LOCATION, parse_fault_kind
+    lo, hi = BD.MAGNITUDES[kind][1]
+    return [q for q in range(lo, hi + 1) if q != DEFAULT_LOCATION[parse_fault_kind(kind)]]
+
+
+def place_schedule(kind: str, place: int, per: int):
+    """(seed, onset, magnitude, place, tag) of each trial at `place`: `per` at the kind's
+    default magnitude (None), onsets at `per` evenly spaced phases of the fourth loop."""
+    for i in range(per):
+        yield (PLACE_SEED + 1000 * MODES.index(kind) + 100 * place + i,
+               3 * BD.LOOP + (2 * i + 1) * BD.LOOP // (2 * per), None, place, f"p{place}_{i}")
 
 
 def global_modes(tmp: str, bank: str, extra: int, factors=(), per: int = 0) -> list:
@@ -236,59 +264,99 @@ def global_modes(tmp: str, bank: str, extra: int, factors=(), per: int = 0) -> l
 MAGNITUDE_TAG = "mag"
 
 
-def magnitude_bags(tmp: str, kind: str, factors, per: int) -> list:
-    """Bags (``simulate``) of `per` trials of the fault at each magnitude factor x its
-    default (capped at the kind's largest), default place, onsets at `per` evenly spaced
-    phases of the fourth loop, each three loops and more after its onset."""
+def schedule_bags(tmp: str, kind: str, schedule) -> list:
+    """Bags (``simulate``) of each trial (seed, onset, magnitude, place, tag) of `schedule`
+    (None: the default), each three loops and more after its onset."""
     sim = ROOT / "install/str_driver/lib/str_driver/simulate"
     out = []
-    for seed, onset, mag, tag in magnitude_schedule(kind, factors, per):
-        b = f"{tmp}/{kind}_mag{tag}"
+    for seed, onset, mag, loc, tag in schedule:
+        b = f"{tmp}/{kind}_{tag}"
         subprocess.run([str(sim), "-o", b, "--seed", str(seed), "--loops", "7",
-                        "--fault", kind, "--onset", str(onset), "--magnitude", repr(mag)],
+                        "--fault", kind, "--onset", str(onset),
+                        *([] if mag is None else ["--magnitude", repr(mag)]),
+                        *([] if loc is None else ["--location", str(loc)])],
                        check=True, capture_output=True)
         out.append(b)
     return out
 
 
+def magnitude_bags(tmp: str, kind: str, factors, per: int) -> list:
+    """Bags of `per` trials of the fault at each magnitude factor x its default (capped at
+    the kind's largest), default place, onsets at `per` evenly spaced phases of the fourth
+    loop (:func:`magnitude_schedule`)."""
+    return schedule_bags(tmp, kind, magnitude_schedule(kind, factors, per))
+
+
 def magnitude_modes(tmp: str, w: str, bank: str, factors, per: int, dl: bool) -> list:
     """A second mode KIND__mag of every fault kind, its global model fitted on `per` trials
-    at each magnitude factor.  Its DL part: with `dl`, learned (train --mode) from those
-    trials' bags; else the kind's own DL mode (the same weights and residual model).
-    Returns the new modes' names."""
+    at each magnitude factor (:func:`extra_mode`).  Returns the new modes' names."""
+    from str_fault_monitor.core.isolation import KIND_SEPARATOR as SEP
+    return [extra_mode(tmp, w, bank, f, f"{f}{SEP}{MAGNITUDE_TAG}",
+                       list(magnitude_schedule(f, factors, per)), dl) for f in MODES[1:]]
+
+
+def place_modes(tmp: str, w: str, bank: str, per: int, dl_kinds=(), kinds=None) -> list:
+    """A mode KIND__pN per fault kind and place N of `kinds` (kind -> places; None: every
+    kind at every place of set 1's range other than the default), its global model fitted on
+    `per` trials there at the default magnitude, its DL part learned from them for the kinds
+    of `dl_kinds` (:func:`extra_mode`).  Returns the new modes' names."""
+    from str_fault_monitor.core.isolation import KIND_SEPARATOR as SEP
+    kinds = kinds or {f: places(f) for f in MODES[1:]}
+    return [extra_mode(tmp, w, bank, f, f"{f}{SEP}p{q}", list(place_schedule(f, q, per)),
+                       f in dl_kinds) for f, qs in kinds.items() for q in qs]
+
+
+def parse_place_kinds(text: str) -> dict:
+    """``KIND[:N:N..],..`` -> {kind: places}: a kind alone is every other place of set 1's
+    range; ValueError naming the item for an unknown kind or a place outside that range."""
+    out = {}
+    for item in (v for v in text.split(",") if v):
+        kind, *qs = item.split(":")
+        if kind not in MODES[1:]:
+            raise ValueError(f"unknown fault kind {kind!r} in {item!r}")
+        try:
+            qs = [int(q) for q in qs] or places(kind)
+        except ValueError:
+            raise ValueError(f"place not an integer in {item!r}") from None
+        bad = [q for q in qs if q not in places(kind)]
+        if bad:
+            raise ValueError(f"{kind} place {bad[0]} in {item!r} is not one of "
+                             f"{places(kind)} (set 1's range without the default)")
+        out[kind] = qs
+    return out
+
+
+def extra_mode(tmp: str, w: str, bank: str, kind: str, name: str, schedule, dl: bool) -> str:
+    """The mode `name` of `kind` added to the bank, its global model fitted on the trials of
+    `schedule`.  Its DL part: with `dl`, learned (train --mode) from those trials' bags;
+    else the kind's own DL mode (the same weights and residual model)."""
     import json
 
     from str_dl_estimator import arx, modes
     from str_driver import bagio
     train = ROOT / "install/str_dl_estimator/lib/str_dl_estimator/train"
     ts = modes.load_bank(bank).weights[0].ts
-    entries = {m["name"]: m for m in json.loads(pathlib.Path(bank).read_text())["modes"]}
-    names = []
-    for f in MODES[1:]:
-        name = f"{f}__{MAGNITUDE_TAG}"
-        if dl:
-            bags = magnitude_bags(tmp, f, factors, per)
-            r = subprocess.run([str(train), *bags, "--mode", name, "--lattice-from", w,
-                                "--bank", bank, "--ts", repr(ts), "-o", f"{tmp}/{name}.npz"],
-                               capture_output=True, text=True)
-            if r.returncode:
-                sys.exit(f"bench_isolate: train --mode {name}: {r.stderr.strip()[-400:]}")
-            segs = []
-            for b in bags:
-                st = bagio.read_states(b)
-                onset, _ = bagio.fault_onset(bagio.read_fault_injections(b))
-                segs.append(st.X[modes.post_onset_start(st.step, onset, None, b):])
-        else:
-            e = entries[f]
-            modes.add_mode(bank, name, pathlib.Path(bank).parent / e["weights"],
-                           e.get("residual"))
-            segs = magnitude_trials(f, factors, per)
-        m = arx.fit_arx(segs, ts, GLOBAL_DELAYS, 1, GLOBAL_RIDGE, features="generic")
-        p = f"{tmp}/{name}_global.npz"
-        arx.save_arx(p, m)
-        modes.add_global(bank, name, p, modes.global_residual_statistics(m, segs))
-        names.append(name)
-    return names
+    if dl:
+        bags = schedule_bags(tmp, kind, schedule)
+        r = subprocess.run([str(train), *bags, "--mode", name, "--lattice-from", w,
+                            "--bank", bank, "--ts", repr(ts), "-o", f"{tmp}/{name}.npz"],
+                           capture_output=True, text=True)
+        if r.returncode:
+            sys.exit(f"bench_isolate: train --mode {name}: {r.stderr.strip()[-400:]}")
+        segs = []
+        for b in bags:
+            st = bagio.read_states(b)
+            onset, _ = bagio.fault_onset(bagio.read_fault_injections(b))
+            segs.append(st.X[modes.post_onset_start(st.step, onset, None, b):])
+    else:
+        e = {m["name"]: m for m in json.loads(pathlib.Path(bank).read_text())["modes"]}[kind]
+        modes.add_mode(bank, name, pathlib.Path(bank).parent / e["weights"], e.get("residual"))
+        segs = schedule_trials(kind, schedule)
+    m = arx.fit_arx(segs, ts, GLOBAL_DELAYS, 1, GLOBAL_RIDGE, features="generic")
+    p = f"{tmp}/{name}_global.npz"
+    arx.save_arx(p, m)
+    modes.add_global(bank, name, p, modes.global_residual_statistics(m, segs))
+    return name
 
 
 def make_bank(tmp: str, factors=(), per: int = 0) -> tuple:
@@ -601,6 +669,18 @@ def main(argv=None) -> int:
                    help="the DL modes learned from the magnitude trials too: the KIND__mag "
                    "modes' from theirs; with --magnitude-trials each kind's DL mode from "
                    "them and then its committed trials")
+    p.add_argument("--place-modes", action="store_true",
+                   help="a mode KIND__pN per fault kind and place N of set 1's range other "
+                   "than the default: the kind's DL mode, a global model from --place-trials "
+                   "trials at that place (default magnitude)")
+    p.add_argument("--place-trials", type=int, default=2, metavar="N",
+                   help="trials per place, onsets at N evenly spaced phases (default 2)")
+    p.add_argument("--place-dl", default="", metavar="KIND[,KIND...]",
+                   help="these kinds' KIND__pN modes with their DL part learned from their "
+                   "trials' bags ('all': every kind's); the others' the kind's DL mode")
+    p.add_argument("--place-kinds", default=",".join(MODES[1:]), metavar="KIND[,KIND...]",
+                   help="the kinds given KIND__pN modes, each optionally with its places "
+                   "(tie:2:4; default all four at every other place of set 1's range)")
     p.add_argument("--no-global", dest="global_trials", action="store_const", const=None,
                    help="DL modes only (the isolator without global models)")
     a = p.parse_args(argv)
@@ -608,6 +688,16 @@ def main(argv=None) -> int:
         import json
         print(json.dumps(cost_times(a.cost_worker, global_paths=a.cost_global)))
         return 0
+    place_dl = MODES[1:] if a.place_dl == "all" else [k for k in a.place_dl.split(",") if k]
+    try:
+        place_kinds = parse_place_kinds(a.place_kinds)
+    except ValueError as e:
+        p.error(f"--place-kinds: {e}")
+    for k in place_dl:
+        if k not in MODES[1:]:
+            p.error(f"--place-dl: unknown fault kind {k!r}")
+    if a.global_trials is None and a.place_modes:
+        p.error("--place-modes needs the global models (not with --no-global)")
     t0 = time.time()
     with tempfile.TemporaryDirectory() as tmp:
         factors = [float(v) for v in a.magnitude_trials.split(",") if v]
@@ -621,6 +711,9 @@ def main(argv=None) -> int:
             names = MODES + tuple(magnitude_modes(
                 tmp, w, bank, [float(v) for v in a.magnitude_modes.split(",")],
                 a.magnitude_phases, a.magnitude_dl))
+        if a.place_modes:
+            names = names + tuple(place_modes(tmp, w, bank, a.place_trials, place_dl,
+                                              place_kinds))
         if not a.no_cost:
             print(cost(paths, a.cost_runs, a.compare_install, gpaths), flush=True)
         if a.cost_only:
@@ -633,7 +726,10 @@ def main(argv=None) -> int:
                       f" (global models from the committed + {a.global_trials} simulated "
                       "trials per fault" + (f" + {a.magnitude_phases} per magnitude factor "
                                             f"{a.magnitude_trials}" if a.magnitude_trials
-                                            else "") + ")")
+                                            else "")
+                      + (f" + {a.place_trials} per other place of "
+                         f"{a.place_kinds}, KIND__pN modes, DL part learned for "
+                         f"{','.join(place_dl) or 'none'}" if a.place_modes else "") + ")")
         everything = []
         with mp.get_context("fork").Pool(a.jobs, initializer=init_worker,
                                          initargs=(w, th, bank, kw, names)) as pool:
