@@ -6,6 +6,8 @@ random fault scenarios, and the cost of a bank of five modes beside a single mod
                                   [--cost-runs 3] [--compare-install DIR] [--margin M]
                                   [--magnitude-trials F,.. | --magnitude-modes F,..
                                   [--magnitude-dl]] [--magnitude-phases N]
+                                  [--place-modes [--place-trials N] [--place-dl KIND,..|all]
+                                  [--place-kinds KIND[:N:N..],..]]
 
 Model as a user makes it: `train` on bags/healthy_train, `calibrate` (healthy-only, the
 `fast` profile), the four fault modes learned (train --mode) from the post-onset part of
@@ -25,6 +27,13 @@ Magnitudes (an experiment; docs/isolation.md "What limits the global modes" has 
 those trials and its DL part the kind's own DL mode, or with ``--magnitude-dl`` learned
 from the same trials (bags written by ``simulate``); ``--magnitude-trials`` with
 ``--magnitude-dl`` also learns each kind's DL mode from those bags, then its committed trials.
+
+Places (an experiment; the "Places" paragraph there has the table): ``--place-modes`` adds
+a mode KIND__pN per fault kind and place N of set 1's range other than the default (weight
+4, 5; band 3, 5, 6; tie 2, 4, 5; motor 1, 2, 4), its global model from ``--place-trials N``
+simulated trials there (default magnitude, onsets at N evenly spaced phases, seeds
+970000+), its DL part the kind's own DL mode or, for the kinds of ``--place-dl``, learned
+(train --mode) from those trials' bags; ``--place-kinds`` limits the kinds and places.
 
 Seeds (``SEEDS``): ``judging`` (default) are the held-out sets the stated numbers are
 measured on; ``tuning`` the sets the isolator's parameters were chosen on.  Both are apart
