@@ -98,11 +98,17 @@ def test_live_isolation_equals_offline_at_other_phases(kind, seed, onset, model,
     if kind != 'band' and not os.environ.get('STR_ISOLATION_ALL_TRIALS'):
         pytest.skip('one scenario by default; STR_ISOLATION_ALL_TRIALS=1 runs all four')
     weights, _ = model
+    bag = _phase_bag(kind, seed, onset, tmp_path)
+    _live_equals_offline(_bank(tmp_path, weights, None), bag, model, tmp_path)
+
+
+def _phase_bag(kind, seed, onset, tmp_path):
+    """`simulate`'s bag of the fault with its onset at ``onset``, two loops after it."""
     bag = tmp_path / f'{kind}_{seed}'
     subprocess.run([str(executable('str_driver', 'simulate')), '-o', str(bag), '--seed',
                     str(seed), '--loops', str((onset + 240 + 119) // 120), '--fault', kind,
                     '--onset', str(onset)], check=True, capture_output=True)
-    _live_equals_offline(_bank(tmp_path, weights, None), bag, model, tmp_path)
+    return bag
 
 
 @pytest.mark.parametrize('kind, seed, onset', PHASE_SCENARIOS)
@@ -111,10 +117,7 @@ def test_live_isolation_with_global_modes_equals_offline(kind, seed, onset, mode
     if kind != 'tie' and not os.environ.get('STR_ISOLATION_ALL_TRIALS'):
         pytest.skip('one scenario by default; STR_ISOLATION_ALL_TRIALS=1 runs all four')
     weights, _ = model
-    bag = tmp_path / f'{kind}_{seed}'
-    subprocess.run([str(executable('str_driver', 'simulate')), '-o', str(bag), '--seed',
-                    str(seed), '--loops', str((onset + 240 + 119) // 120), '--fault', kind,
-                    '--onset', str(onset)], check=True, capture_output=True)
+    bag = _phase_bag(kind, seed, onset, tmp_path)
     _live_equals_offline(_bank(tmp_path, weights, None, with_global=True), bag, model,
                          tmp_path)
 

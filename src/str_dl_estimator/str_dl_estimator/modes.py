@@ -173,13 +173,7 @@ def residual_statistics(w, parts) -> dict:
             out = bank.update(x)
             if out.one_step_valid:
                 rows.append(out.one_step_error[0, RESIDUAL_AXES])
-    R = np.asarray(rows).reshape(-1, 3)
-    R = R[np.all(np.isfinite(R), axis=1)]
-    if R.shape[0] < MIN_RESIDUAL_SAMPLES:
-        raise ModeBankError(f"a mode's residual statistics need at least "
-                            f"{MIN_RESIDUAL_SAMPLES} samples, got {R.shape[0]}")
-    return {"mean": R.mean(axis=0).tolist(), "cov": np.cov(R, rowvar=False).tolist(),
-            "samples": int(R.shape[0])}
+    return _residual_summary(np.asarray(rows).reshape(-1, 3), "a mode")
 
 
 def global_residual_statistics(model, parts) -> dict:
@@ -189,9 +183,15 @@ def global_residual_statistics(model, parts) -> dict:
     est = arx.ARXEstimator(model)
     R = np.concatenate([est.series(np.asarray(X, dtype=np.float64)).one_step_error[1:]
                         for X in parts if len(X) >= 2] or [np.zeros((0, 5))])[:, RESIDUAL_AXES]
+    return _residual_summary(R, "a global model")
+
+
+def _residual_summary(R, what: str) -> dict:
+    """{mean, cov, samples} of the finite rows of R (n, 3), as a bank stores a residual
+    model; too few rows is one ModeBankError line naming ``what``."""
     R = R[np.all(np.isfinite(R), axis=1)]
     if R.shape[0] < MIN_RESIDUAL_SAMPLES:
-        raise ModeBankError(f"a global model's residual statistics need at least "
+        raise ModeBankError(f"{what}'s residual statistics need at least "
                             f"{MIN_RESIDUAL_SAMPLES} samples, got {R.shape[0]}")
     return {"mean": R.mean(axis=0).tolist(), "cov": np.cov(R, rowvar=False).tolist(),
             "samples": int(R.shape[0])}
