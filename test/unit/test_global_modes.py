@@ -57,9 +57,35 @@ def test_disagreeing_evidence_is_unknown_not_a_name():
 
 def test_a_global_model_that_does_not_explain_the_data_is_unknown():
     # the global data move 4 x as far as mode a predicts: a leads every other mode but
-    # misses each sample by more than its own residual model allows
+    # leaves (9/12)² = 56 % of the healthy global model's error energy unexplained (the
+    # default test allows 30 %), and misses each sample by more than its own residual
+    # model allows (the chi2 window test, global_unexplained 0)
     assert _run("a", "a", gscale=4.0)[-1].decision == I.UNKNOWN
-    assert _run("a", "a", gscale=4.0, global_scale=20.0)[-1].decision == "a"
+    assert _run("a", "a", gscale=4.0, global_unexplained=0.6)[-1].decision == "a"
+    assert _run("a", "a", gscale=4.0, global_unexplained=0.0)[-1].decision == I.UNKNOWN
+    assert _run("a", "a", gscale=4.0, global_unexplained=0.0,
+                global_scale=20.0)[-1].decision == "a"
+    # moving 1.5 x as far: a leaves (1.5/4.5)² = 11 %, named by default
+    assert _run("a", "a", gscale=1.5)[-1].decision == "a"
+
+
+def test_the_lead_weighs_the_global_evidence_by_global_weight():
+    # the DL lead of a over b at the final sample, without the global evidence
+    base = _run("a", "a", global_weight=0.0, global_dl_margin=1e-3)[-1]
+    dl_lead = base.scores[NAMES.index("b")] - base.scores[NAMES.index("a")]
+    assert base.decision == "a" and dl_lead > 0
+    # a margin above the DL lead alone: unknown without the global evidence, named with it
+    # (the global evidence leads with a by hundreds; 0.05 of it is more than the gap)
+    tight = dict(global_dl_margin=dl_lead + 1.0)
+    assert _run("a", "a", global_weight=0.0, **tight)[-1].decision == I.UNKNOWN
+    assert _run("a", "a", global_weight=0.05, **tight)[-1].decision == "a"
+    M = len(NAMES)
+    kw = dict(global_mean=np.zeros((M, 3)), global_whitening=np.tile(np.eye(3), (M, 1, 1)),
+              global_logdet=np.zeros(M))
+    for name in ("global_weight", "global_unexplained"):
+        for bad in (-0.1, float("nan"), float("inf")):
+            with pytest.raises(ValueError, match=name):
+                I.Isolator(NAMES, np.zeros(3), np.eye(3), **{name: bad}, **kw)
 
 
 def test_the_kind_is_tested_with_its_best_fitting_global_model():
@@ -244,9 +270,10 @@ def test_with_global_models_the_dl_lead_is_global_dl_margin_and_the_window_globa
     # the DL margin of the DL-only isolator does not apply with global models, its own does
     assert _run("a", "a", margin=1e6)[-1].decision == "a"
     assert _run("a", "a", global_dl_margin=1e6)[-1].decision == I.UNKNOWN
-    # the first 10 samples after the detection off every global model alike (the leads
-    # stay): over all samples (window 0) the named mode never explains 70 % within 30
-    # samples; over the last 5 it does once the transient is past
+    # the chi2 window test (global_unexplained 0): the first 10 samples after the
+    # detection off every global model alike (the leads stay): over all samples (window 0)
+    # the named mode never explains 70 % within 30 samples; over the last 5 it does once
+    # the transient is past
     R, D = _series("a", NAMES, 240, 300)
     G = _global_series("a", 240, 300)
     G[241:251, :, 2] += 20.0
@@ -255,7 +282,8 @@ def test_with_global_models_the_dl_lead_is_global_dl_margin_and_the_window_globa
     for window in (0, 5):
         iso = I.Isolator(NAMES, np.zeros(3), np.eye(3), global_mean=np.zeros((M, 3)),
                          global_whitening=np.tile(np.eye(3), (M, 1, 1)),
-                         global_logdet=np.zeros(M), global_window=window, final_samples=30)
+                         global_logdet=np.zeros(M), global_window=window, final_samples=30,
+                         global_unexplained=0.0)
         got[window] = [s for s in I.isolate_series(iso, np.arange(300), R, 240, D, G)
                        if s is not None][-1]
     assert got[0].decision == I.UNKNOWN

@@ -22,10 +22,12 @@
     consistency_window_s: -1.0  # (start) the same in s (bank ts), never both; neither: 0.96 s (8 at 0.12 s)
     global_margin: 10.0       # (start) global models: log-likelihood lead of the named kind
     global_healthy_margin: 10.0  # (start) ... and over the healthy global model
-    global_scale: 2.0         # (start) factor on the chi2(3) bound the global model must meet
+    global_scale: 2.0         # (start) with global_unexplained 0: factor on the chi2(3) bound the global model must meet
     global_window: -1         # (start) ... on consistency_share of the last this many samples (0: all; -1: not given)
     global_window_s: -1.0     # (start) the same in s (bank ts), never both; neither: 0.6 s (5 at 0.12 s)
-    global_dl_margin: 5.0     # (start) with global models: the DL score lead (margin: without)
+    global_dl_margin: 5.0     # (start) with global models: the score lead, DL + global_weight x global (margin: without)
+    global_weight: 0.05       # (start) weight of the global log-likelihood in that lead (0: DL alone)
+    global_unexplained: 0.3   # (start) named global model leaves <= this share of the healthy one's error energy (0: chi2 window test)
     healthy_alpha: 0.001      # (start) chi2 tail: the change did not last (healthy, final)
     min_samples: 0            # (start) samples of evidence before a decision (0: not given)
     min_s: 0.0                # (start) the same in s (bank ts), never both; neither: 0.36 s (3 at 0.12 s)

@@ -93,7 +93,10 @@ DEFAULT_GLOBAL_MARGIN = 10.0      # G lead (Eq. 2) of the named kind over every 
 DEFAULT_GLOBAL_HEALTHY_MARGIN = 10.0  # ... and over the healthy global mode
 DEFAULT_GLOBAL_SCALE = 2.0        # the named mode's global model explains the data
 DEFAULT_GLOBAL_WINDOW = 5         # ... on consistency_share of the last 5 samples
-DEFAULT_GLOBAL_DL_MARGIN = 5.0    # with global models, the DL lead (Λ) over every other kind
+DEFAULT_GLOBAL_DL_MARGIN = 5.0    # with global models, the lead (Λ + w G) over every other kind
+DEFAULT_GLOBAL_WEIGHT = 0.05      # w: the global evidence's weight in that lead (0: Λ alone)
+DEFAULT_GLOBAL_UNEXPLAINED = 0.3   # the named global model leaves <= 30 % of the healthy
+                                   # global model's error energy (0: the chi2 window test)
 KIND_SEPARATOR = "__"            # mode weight__light is of kind weight
 DEFAULT_MIN_SAMPLES = 3
 DEFAULT_FINAL_SAMPLES = 16       # 1.92 s at Ts = 0.12 s: final within 2 s of detection
@@ -259,6 +262,8 @@ class Isolator:
     global_scale: float = DEFAULT_GLOBAL_SCALE
     global_window: int = DEFAULT_GLOBAL_WINDOW
     global_dl_margin: float = DEFAULT_GLOBAL_DL_MARGIN
+    global_weight: float = DEFAULT_GLOBAL_WEIGHT
+    global_unexplained: float = DEFAULT_GLOBAL_UNEXPLAINED
 
     def __post_init__(self):
         self.names = tuple(self.names)
@@ -323,6 +328,10 @@ class Isolator:
         if int(self.global_window) < 0:
             raise ValueError(f"isolator: global_window must be >= 0, got "
                              f"{self.global_window!r}")
+        for name in ("global_weight", "global_unexplained"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"isolator: {name} must be >= 0, got {v!r}")
         if not (math.isfinite(self.global_healthy_margin) and self.global_healthy_margin >= 0):
             raise ValueError(f"isolator: global_healthy_margin must be >= 0, got "
                              f"{self.global_healthy_margin!r}")
@@ -355,6 +364,7 @@ class Isolator:
         self._global = np.zeros(M)                 # G_m, Eq. 2
         self._global_ok = deque(maxlen=self.global_window or None)
         self._global_sh = 0.0                      # Σ ||z_healthy||² of the global models
+        self._global_energy = np.zeros(M)          # Σ ||A_h (g_m - μ_m)||², Eq. 3
         self._sdd = 0.0
         self._n = 0
         self._decision, self._conf, self._decided_step, self._final = "", 0.0, -1, False
@@ -435,6 +445,8 @@ class Isolator:
                 self._global += 0.5 * (zg2 + self.global_logdet)
                 self._global_ok.append(zg2 <= self._global_bound)
                 self._global_sh += float(zg2[self.healthy_index])
+                za = (g - self.global_mean) @ self.global_whitening[self.healthy_index].T
+                self._global_energy += np.einsum("mi,mi->m", za, za)
             h = self.healthy_index
             z = r @ self.whitening.T                                   # (M, 3)
             e2 = np.einsum("mi,mi->m", z, z)
@@ -472,11 +484,15 @@ class Isolator:
         i = int(np.flatnonzero(self._faults == b)[0])
         rivals = Gf[self._other[i]]
         lead = float(rivals.min() - Gf[i]) if rivals.size else math.inf
-        n = len(self._global_ok)
+        if self.global_unexplained > 0:        # Eq. 3: the share of the healthy global
+            E = self._global_energy            # model's error energy b leaves unexplained
+            explains = bool(E[h] > 0 and E[b] <= self.global_unexplained * E[h])
+        else:                                  # per sample, over the last global_window
+            n = len(self._global_ok)
+            explains = bool(sum(ok[b] for ok in self._global_ok) >= self.consistency_share * n)
         return {"global_lead": bool(int(np.argmin(Gf)) == i and lead >= self.global_margin),
                 "global_healthy_lead": bool(G[b] + self.global_healthy_margin <= G[h]),
-                "global_explains": bool(sum(ok[b] for ok in self._global_ok)
-                                        >= self.consistency_share * n),
+                "global_explains": explains,
                 "global_lasting": bool(self._global_lasting())}
 
     def conditions(self) -> tuple[int, dict]:
@@ -491,6 +507,8 @@ class Isolator:
         if self._faults.size == 0 or self._n == 0:
             return -1, {}
         L = self._scores[self._faults]
+        if self.has_global:          # the lead of Eq. 1 and Eq. 2 together: Λ + w G
+            L = L + self.global_weight * self._global[self._faults]
         i = int(np.argmin(L))
         rivals = L[self._other[i]]
         lead = float(rivals.min() - L[i]) if rivals.size else math.inf

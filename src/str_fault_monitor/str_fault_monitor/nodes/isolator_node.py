@@ -113,8 +113,22 @@ class IsolatorNode(ManagedNode):
             global_dl_margin=declare_number(self, 'global_dl_margin',
                                             isolation.DEFAULT_GLOBAL_DL_MARGIN, 'with global '
                                             'models: score lead of the named kind in the DL '
-                                            'evidence over the other kinds (margin: without)',
+                                            'evidence (with global_weight) over the other '
+                                            'kinds (margin: without)',
                                             min_value=0.01, max_value=1e6),
+            global_weight=declare_number(self, 'global_weight',
+                                         isolation.DEFAULT_GLOBAL_WEIGHT, 'with global '
+                                         'models: weight w of the global evidence in that '
+                                         'lead (score + w x global log-likelihood; 0: the DL '
+                                         'score alone)', min_value=0.0, max_value=1e3),
+            global_unexplained=declare_number(self, 'global_unexplained',
+                                              isolation.DEFAULT_GLOBAL_UNEXPLAINED, 'with '
+                                              'global models: largest share of the healthy '
+                                              'global model\'s error energy since the '
+                                              'detection the named mode\'s global model may '
+                                              'leave unexplained (0: the per-sample chi2 test '
+                                              'of global_scale over global_window instead)',
+                                              min_value=0.0, max_value=10.0),
             healthy_alpha=declare_number(self, 'healthy_alpha', isolation.DEFAULT_HEALTHY_ALPHA,
                                          'chi2 tail probability for "healthy explains it"',
                                          min_value=1e-9, max_value=0.49))
