@@ -50,16 +50,24 @@ g_m[k] its one-step error (tip axes).  Whitened by the mode's own training resid
 
     G_m[n] = Σ_{j<=n} ½ (||z_m[j]||² + log det Σ_m)                                  (2)
 
-ranks the modes by a generalised likelihood ratio.  A fault kind is then named when the
-DL evidence above leads with b (by ``global_dl_margin`` over every other kind, Λ_b <=
-Λ_healthy) **and** the global evidence agrees: b leads every mode of another kind by
-``global_margin`` in G and the healthy mode by ``global_healthy_margin``, b's global model
-explains the data (||z_b||² <= ``global_scale`` x the chi2(3) (1 - ``consistency_alpha``)
-quantile on at least ``consistency_share`` of the last ``global_window`` samples: it
-replaces the DL residual-model and domain tests, which only hold on the trained orbit),
-and the healthy global model's error says the change lasts (Σ ||z_h||² / (3 n) above the
-chi2(3n) (1 - ``healthy_alpha``) bound).  At ``final_samples``: ``healthy`` only if neither the DL
-loop-referenced error nor the healthy global model says the change lasts.
+ranks the modes by a generalised likelihood ratio, and with A_h the healthy global model's
+whitening
+
+    ρ_m[n] = Σ_{j<=n} ||A_h (g_m[j] - μ_m)||² / Σ_{j<=n} ||A_h (g_healthy[j] - μ_healthy)||²   (3)
+
+is the share of the healthy global model's error energy since the detection (the fault's
+deviation) that mode m's global model leaves unexplained.  A fault kind is then named when
+the evidence leads with b (Λ + ``global_weight`` G by ``global_dl_margin`` over every
+other kind, Λ_b <= Λ_healthy) **and** the global evidence agrees: b leads every mode of
+another kind by ``global_margin`` in G and the healthy mode by ``global_healthy_margin``,
+b's global model explains the data (ρ_b <= ``global_unexplained``; with
+``global_unexplained`` 0 instead ||z_b||² <= ``global_scale`` x the chi2(3) (1 -
+``consistency_alpha``) quantile on at least ``consistency_share`` of the last
+``global_window`` samples: either replaces the DL residual-model and domain tests, which
+only hold on the trained orbit), and the healthy global model's error says the change
+lasts (Σ ||z_h||² / (3 n) above the chi2(3n) (1 - ``healthy_alpha``) bound).  At
+``final_samples``: ``healthy`` only if neither the DL loop-referenced error nor the healthy
+global model says the change lasts.
 
 A decision, once taken, is kept; it is ``final`` after ``final_samples``, and from then on
 the state (scores included) no longer changes.
@@ -498,7 +506,8 @@ class Isolator:
     def conditions(self) -> tuple[int, dict]:
         """(best fault mode b by the DL evidence or -1, {test name: holds}): every test a
         fault decision for b needs now besides ``min_samples`` (module docstring).  With
-        global models: ``margin`` (b leads every other kind by ``global_dl_margin`` in Λ),
+        global models: ``margin`` (b leads every other kind by ``global_dl_margin`` in Λ +
+        ``global_weight`` G, b the best by that score),
         ``below_healthy`` (Λ_b <= Λ_healthy) and the global tests ``global_lead``,
         ``global_healthy_lead``, ``global_explains``, ``global_lasting``; without:
         ``lasting``, ``margin`` (by ``margin``), ``below_healthy``, ``domain``, ``explains``.
