@@ -561,12 +561,19 @@ def cost(mode_paths, runs: int = 3, compare: str | None = None, global_paths=())
         targets[compare] = compare
     res = {k: [] for k in targets}
     load = []
+    with_global = {k: bool(global_paths) for k in targets}
     for _ in range(runs):                          # interleaved: both see the same load
         for name, inst in targets.items():
-            extra = [] if inst or not global_paths else ["--cost-global", *map(str, global_paths)]
+            extra = ["--cost-global", *map(str, global_paths)] if with_global[name] else []
             cmd = installs.python(inst, __file__, "--cost-worker", *map(str, mode_paths), *extra)
             load.append(os.getloadavg()[0])
             p = subprocess.run(cmd, capture_output=True, text=True)
+            if p.returncode != 0 and inst and extra and "--cost-global" in p.stderr:
+                # an install from before the global models: its bank without them
+                with_global[name] = False
+                p = subprocess.run(installs.python(inst, __file__, "--cost-worker",
+                                                   *map(str, mode_paths)),
+                                   capture_output=True, text=True)
             if p.returncode != 0:
                 sys.exit(f"bench_isolate: cost with {name} failed: {p.stderr[-800:]}")
             res[name].append(json.loads(p.stdout.strip().splitlines()[-1]))
@@ -585,7 +592,9 @@ def cost(mode_paths, runs: int = 3, compare: str | None = None, global_paths=())
         med[name] = (t1, t5, mem)
         r1 = ", ".join(f"{r['t1']:.3f}" for r in rs)
         r5 = ", ".join(f"{r['t5']:.3f}" for r in rs)
-        lines.append(f"| {name} | {t1:.3f} (runs {r1}) | {t5:.3f} (runs {r5}) | {mem:.2f} |")
+        label = name if with_global[name] or not global_paths else \
+            f"{name} (its bank without global models)"
+        lines.append(f"| {label} | {t1:.3f} (runs {r1}) | {t5:.3f} (runs {r5}) | {mem:.2f} |")
     t1, t5, mem = med["this install"]
     from results import record
     base = {k: v for k, v in med.items() if k != "this install"}
