@@ -77,9 +77,13 @@ def _healthy(args):
                 R=R, D=D, G=G)
 
 
-def _committed(w, th):
-    """The committed trials' evidence for leave-one-trial-out and each kind left out: per
-    case the bank's names, R, D, G and the isolator's residual / global arguments."""
+def committed_cases(w, th) -> list:
+    """The committed trials' evidence for leave-one-trial-out and each kind left out (the
+    protocol of test_global_modes.py, which runs these cases): per trial ("in") its kind's
+    DL and global mode learned from the OTHER two trials (the global one plus the 3 extra
+    simulated trials per fault), the other kinds' from all three; then ("out") the bank
+    without its kind.  Per case: tag, kind, bag name, the bank's names, R, D, G, steps,
+    the detection step and the isolator's residual / global arguments."""
     from str_dl_estimator import arx, modes
     from str_dl_estimator.weights import load_weights
     from str_driver import bagio
@@ -124,7 +128,8 @@ def _committed(w, th):
                                    (healthy_global, *(m[2] for m in ms)))
                 R, D = OI.bank_evidence(s.X, s.step, b.weights)
                 G = OI.global_evidence(s.X, s.step, b.global_models()[0])
-                cases.append(dict(tag=tag, kind=f, names=list(names), R=R, D=D, G=G,
+                cases.append(dict(tag=tag, kind=f, bag=bag.name, names=list(names), R=R, D=D,
+                                  G=G,
                                   steps=s.step, det=det,
                                   kw={**OI.residual_kw(b), **OI.global_kw(b)}))
     return cases
@@ -145,7 +150,7 @@ def collect(seeds: str, healthy: int, jobs: int) -> dict:
         ctx = dict(kw=BI.isolator_kw(), white=BI.healthy_noise(), names=list(BI.MODES),
                    ts=BD.W.ts)
         return dict(version=CACHE_VERSION, seeds=seeds, rows=rows, ctx=ctx,
-                    committed=_committed(w, th))
+                    committed=committed_cases(w, th))
 
 
 # ------------------------------------------------------------------------- replaying

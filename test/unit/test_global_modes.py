@@ -203,9 +203,10 @@ def test_global_evidence_over_a_gap_equals_the_per_sample_face():
 
 
 def test_committed_trials_with_global_modes_loo_and_each_kind_left_out(model):
-    """The committed protocol with global modes: each trial isolated with its kind's DL and
-    global mode learned from the OTHER two trials (the global one plus the bench's 3 extra
-    simulated trials per fault), then with its kind left out of the bank."""
+    """The committed protocol with global modes (``bench/isolate_grid.committed_cases``):
+    each trial isolated with its kind's DL and global mode learned from the OTHER two trials
+    (the global one plus the bench's 3 extra simulated trials per fault), then with its kind
+    left out of the bank; decided by the product's offline path."""
     import sys
     from conftest import ROOT
     from str_dl_estimator.weights import load_weights
@@ -213,55 +214,17 @@ def test_committed_trials_with_global_modes_loo_and_each_kind_left_out(model):
     from str_fault_monitor.core.thresholds import load_thresholds
     from str_fault_monitor.offline import isolation as OI
     sys.path.insert(0, str(ROOT / "bench"))
-    import bench_isolate
+    import isolate_grid
 
     weights, thresholds = model
     hw, th = load_weights(weights), load_thresholds(thresholds)
     mean, A = healthy_whitening(th)
-    faults = ("weight", "band", "tie", "motor")
-
-    def post(bag):
-        s = bagio.read_states(bag)
-        onset, _ = bagio.fault_onset(bagio.read_fault_injections(bag))
-        return s.X[modes.post_onset_start(s.step, onset, None, bag):]
-
-    def fit(segs):
-        m = arx.fit_arx(segs, hw.ts, 3, 1, 1e-6, features="generic")
-        r = modes.global_residual_statistics(m, segs)
-        return m, (np.array(r["mean"]), np.array(r["cov"]))
-
-    extra = {f: bench_isolate.extra_trials(f, 3) for f in faults}
-    healthy_global = fit([bagio.read_states(BAGS / "healthy_train").X])
-    cache = {}
-
-    def mode(f, trials):
-        if (f, trials) not in cache:
-            d = OI.learn_mode([BAGS / f"{f}_trial{u}" for u in trials], hw)
-            g = fit([post(BAGS / f"{f}_trial{u}") for u in trials] + extra[f])
-            cache[f, trials] = (d[0], (np.array(d[1]["mean"]), np.array(d[1]["cov"])), g)
-        return cache[f, trials]
-
-    def decide(kinds, learned, bag):
-        names = ("healthy", *kinds)
-        b = modes.ModeBank(names, (hw, *(m[0] for m in learned)), "",
-                           (None, *(m[1] for m in learned)),
-                           (healthy_global, *(m[2] for m in learned)))
-        s = bagio.read_states(bag)
-        det, _ = OI.first_detection(bag, hw, th)
-        R, D = OI.bank_evidence(s.X, s.step, b.weights)
-        G = OI.global_evidence(s.X, s.step, b.global_models()[0])
-        return OI.isolate_run(list(names), R, s.step, det, mean, A, hw.ts, None, D, G,
-                              **OI.residual_kw(b), **OI.global_kw(b))["decision"]
-
     in_bank, left_out = {}, {}
-    for f in faults:
-        for t in (1, 2, 3):
-            bag = BAGS / f"{f}_trial{t}"
-            others = tuple(u for u in (1, 2, 3) if u != t)
-            in_bank[bag.name] = decide(faults, [mode(g, others if g == f else (1, 2, 3))
-                                                for g in faults], bag)
-            rest = tuple(g for g in faults if g != f)
-            left_out[bag.name] = decide(rest, [mode(g, (1, 2, 3)) for g in rest], bag)
+    for c in isolate_grid.committed_cases(weights, thresholds):
+        d = OI.isolate_run(c["names"], c["R"], c["steps"], c["det"], mean, A, hw.ts, None,
+                           c["D"], c["G"], **c["kw"])["decision"]
+        (in_bank if c["tag"] == "in" else left_out)[c["bag"]] = d
+    assert len(in_bank) == len(left_out) == 12
     assert all(d == n.split("_")[0] for n, d in in_bank.items()), in_bank      # 12/12
     assert set(left_out.values()) == {"unknown"}, left_out                      # 12/12
 
