@@ -127,18 +127,23 @@ def isolate(R, D, G, steps, det, onset, names, keep=None, override=None):
     return isolate_run(list(names), R, steps, det, mean, A, BD.W.ts, onset, D, G, **kw)
 
 
+def fault_run(seed, kind, mag, loc, onset, spread=0.02):
+    """One fault scenario simulated to two loops after its onset and its monitor's first
+    DETECTED step (None: not detected) -> (run, X (K, 5) u1 u2 x y z, detection step)."""
+    from str_driver.simulator import Fault
+    run = BD.simulate(seed, onset + 2 * BD.LOOP,
+                      Fault(kind, onset_step=onset, magnitude=mag, location=loc), spread)
+    events = BD.detect(run.u, run.tip, run.step)
+    det = next((e[2] for e in events if e[0] == "DETECTED"), None)
+    return run, np.hstack([run.u, run.tip]), det
+
+
 def scenario_task(args):
     """One fault scenario: the isolator with the whole bank, and with the scenario's own
     kind left out of it (the same samples, the other modes' columns)."""
     from str_fault_monitor.core.isolation import mode_kind
-    from str_driver.simulator import Fault
     seed, kind, mag, loc, onset, spread, drift = args
-    n = onset + 2 * BD.LOOP
-    run = BD.simulate(seed, n, Fault(kind, onset_step=onset, magnitude=mag, location=loc),
-                       spread)
-    events = BD.detect(run.u, run.tip, run.step)
-    det = next((e[2] for e in events if e[0] == "DETECTED"), None)
-    X = np.hstack([run.u, run.tip])
+    run, X, det = fault_run(seed, kind, mag, loc, onset, spread)
     R, D, G = evidence(X, run.step)
     names = _CTX["names"]
     r = isolate(R, D, G, run.step, det, onset, names)

@@ -649,22 +649,6 @@ def main(argv=None) -> int:
         out["loo"], out["klo"] = loo, klo
         return out
 
-    def line(out, label):
-        parts = [label]
-        for s in ("set2", "set3", "set1"):
-            r, u, w, med, mx = tally(out[s])
-            parts.append(f"{s} {r}/{u}/{w} p50 {fmt(med)} max {fmt(mx)}")
-        lo = out["set2_lo"] + out["set3_lo"]
-        parts.append(f"left out: unknown {sum(d == 'unknown' for _, d, _ in lo)}/{len(lo)}, "
-                     f"healthy {sum(d == 'healthy' for _, d, _ in lo)}")
-        parts.append("healthy forced: fault names "
-                     f"{sum(h not in ('healthy', 'unknown') for h in out['healthy'])}")
-        r, u, w, _, _ = tally(out["loo"])
-        parts.append(f"LOO {r}/{u}/{w}")
-        parts.append(f"committed kind left out unknown "
-                     f"{sum(dd == 'unknown' for _, dd, _ in out['klo'])}/12")
-        return " | ".join(parts)
-
     print("right / unknown / wrong, decision p50 / max s after the detection (right ones)")
     for s in ("set2", "set3", "set1"):
         rows = [(t["kind"], t["today"], None if t["today_s"] is None else t["today_s"] / TS)
@@ -706,7 +690,7 @@ def main(argv=None) -> int:
             dk = dict(margin=margin, share=share, gain=test, lead_share=ls)
         else:
             dk = dict(margin=margin, share=share, scale=test)
-        print(line(evaluate(feat, 1e-3, shared, dk), f"shared {shared} {dk}"), flush=True)
+        print(dl_line(evaluate(feat, 1e-3, shared, dk), f"shared {shared} {dk}"), flush=True)
     print(f"\n4. today's states-visited evidence (no residual-model test) AND the signature "
           f"({a.feat}) agreeing:")
     for m1, m2, share in itertools.product((2.0, 6.0), (0.0, 6.0), (0.0, 0.3)):

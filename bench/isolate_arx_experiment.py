@@ -140,22 +140,6 @@ def _post_onset(bag):
     return s.X[modes.post_onset_start(s.step, onset, None, bag):]
 
 
-EXTRA_SEED = 900_000          # extra recorded trials: apart from every bench seed
-
-
-def extra_trials(kind, count):
-    """`count` more trials of the fault at its default magnitude and place, the onsets at
-    evenly spaced phases of the loop (the committed ones are at phase 0); post-onset rows."""
-    from str_driver.simulator import Fault
-    out = []
-    for i in range(count):
-        onset = 3 * BD.LOOP + (i + 1) * BD.LOOP // (count + 1)
-        run = BD.simulate(EXTRA_SEED + 100 * MODES.index(kind) + i, onset + 3 * BD.LOOP,
-                          Fault(kind, onset_step=onset), 0.02)
-        out.append(np.hstack([run.u, run.tip])[onset:])
-    return out
-
-
 def build_modes(delays, kind, ridge, names=MODES, trials=(1, 2, 3), extra=0):
     from str_driver import bagio
     out = {}
@@ -164,7 +148,7 @@ def build_modes(delays, kind, ridge, names=MODES, trials=(1, 2, 3), extra=0):
             segs = [bagio.read_states(BAGS / "healthy_train").X]
         else:
             segs = [_post_onset(BAGS / f"{m}_trial{t}") for t in trials]
-            segs += extra_trials(m, extra) if extra else []
+            segs += BI.extra_trials(m, extra) if extra else []   # the product bench's
         out[m] = GlobalMode(segs, delays, kind, ridge)
     return out
 
@@ -290,14 +274,8 @@ def _init(w_path, th_path, cfg, bank_path=None):
 
 
 def scenario_task(args):
-    from str_driver.simulator import Fault
     seed, kind, mag, loc, onset, spread, drift = args
-    n = onset + 2 * BD.LOOP
-    run = BD.simulate(seed, n, Fault(kind, onset_step=onset, magnitude=mag, location=loc),
-                      spread)
-    events = BD.detect(run.u, run.tip, run.step)
-    det = next((e[2] for e in events if e[0] == "DETECTED"), None)
-    X = np.hstack([run.u, run.tip])
+    run, X, det = BI.fault_run(seed, kind, mag, loc, onset, spread)
     gm = _CTX["gm"]
     R = {m: gm[m].one_step(X) for m in MODES}
     out = {"kind": kind, "mag": mag, "loc": loc, "onset": onset, "det": det}

@@ -56,13 +56,8 @@ CACHE_VERSION = 1
 
 # ------------------------------------------------------------------------- collecting
 def _scenario(args):
-    from str_driver.simulator import Fault
     seed, kind, mag, loc, onset, set_no = args
-    run = BD.simulate(seed, onset + 2 * BD.LOOP,
-                      Fault(kind, onset_step=onset, magnitude=mag, location=loc), 0.02)
-    events = BD.detect(run.u, run.tip, run.step)
-    det = next((e[2] for e in events if e[0] == "DETECTED"), None)
-    X = np.hstack([run.u, run.tip])
+    run, X, det = BI.fault_run(seed, kind, mag, loc, onset)
     R, D, G = BI.evidence(X, run.step)
     return dict(set=set_no, seed=seed, kind=kind, magnitude=mag, location=loc, onset=onset,
                 det=det, X=X, steps=run.step, R=R, D=D, G=G)

@@ -50,13 +50,9 @@ import bench_isolate as BI                         # noqa: E402
 
 def scenario_evidence(args):
     """One scenario of bench_isolate's sets: the run's evidence (R, D, G), steps, detection."""
-    from str_driver.simulator import Fault
     seed, kind, mag, loc, onset = args
-    run = BD.simulate(seed, onset + 2 * BD.LOOP,
-                      Fault(kind, onset_step=onset, magnitude=mag, location=loc), 0.02)
-    events = BD.detect(run.u, run.tip, run.step)
-    det = next((e[2] for e in events if e[0] == "DETECTED"), None)
-    R, D, G = BI.evidence(np.hstack([run.u, run.tip]), run.step)
+    run, X, det = BI.fault_run(seed, kind, mag, loc, onset)
+    R, D, G = BI.evidence(X, run.step)
     return {"kind": kind, "seed": seed, "onset": onset, "det": det, "steps": run.step,
             "R": R, "D": D, "G": G}
 

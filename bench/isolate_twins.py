@@ -97,10 +97,7 @@ def twin_task(args):
     """The closest scenario of another kind to one scenario, over both windows."""
     seed, kind, mag, loc, onset, window, long = args
     n = onset + 2 * BD.LOOP
-    from str_driver.simulator import Fault
-    run = BD.simulate(seed, n, Fault(kind, onset_step=onset, magnitude=mag, location=loc), 0.02)
-    events = BD.detect(run.u, run.tip, run.step)
-    det = next((e[2] for e in events if e[0] == "DETECTED"), None)
+    run, X, det = BI.fault_run(seed, kind, mag, loc, onset)
     row = {"seed": seed, "kind": kind, "magnitude": mag, "location": loc, "onset": onset,
            "detection": det}
     if det is None:
@@ -108,7 +105,7 @@ def twin_task(args):
     if det < onset:                     # a false alarm before the fault: nothing to isolate
         row["before_onset"] = True
         return row
-    row.update(fidelity(np.hstack([run.u, run.tip]), run.step, det, kind, window))
+    row.update(fidelity(X, run.step, det, kind, window))
     end = min(n, det + 1 + max(window, long))
     tip = run.tip[:end]
     row["healthy_d"] = separation(tip, _tip(seed, end), det, window)

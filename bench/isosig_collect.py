@@ -51,14 +51,9 @@ def _run_record(X, steps, det, onset, kind):
 
 
 def scenario(args):
-    from str_driver.simulator import Fault
     seed, kind, mag, loc, onset, spread, _ = args
-    n = onset + 2 * BD.LOOP
-    run = BD.simulate(seed, n, Fault(kind, onset_step=onset, magnitude=mag, location=loc),
-                      spread)
-    events = BD.detect(run.u, run.tip, run.step)
-    det = next((e[2] for e in events if e[0] == "DETECTED"), None)
-    rec = _run_record(np.hstack([run.u, run.tip]), run.step, det, onset, kind)
+    run, X, det = BI.fault_run(seed, kind, mag, loc, onset, spread)
+    rec = _run_record(X, run.step, det, onset, kind)
     rec.update(seed=seed, magnitude=mag, location=loc)
     return rec
 
