@@ -20,6 +20,11 @@ from str_fault_monitor.offline.isolation import global_evidence
 from test_isolation import NAMES, _series
 
 GDELTA = {"a": np.array([3.0, 0.0, 0.0]), "b": np.array([0.0, 3.0, 0.0])}   # noise sd 1
+# the rule before magnitudes, the offset rival and the global path (core.isolation Eq. 4,
+# 5): the tests of the DL-led rule's parts run with it, on constant deviations (which a
+# constant offset explains as well as any mode: the new rule leaves those unknown)
+PREVIOUS = dict(global_magnitude_max=0.0, global_kind_ratio=0.0, global_offset_ratio=0.0,
+                global_path_offset_ratio=0.0)
 
 
 def _global_series(truth, detect=240, K=300, seed=1, scale=1.0):
@@ -41,7 +46,7 @@ def _run(dl_truth, global_truth, detect=240, K=300, gscale=1.0, **kw):
     M = len(NAMES)
     iso = I.Isolator(NAMES, np.zeros(3), np.eye(3), global_mean=np.zeros((M, 3)),
                      global_whitening=np.tile(np.eye(3), (M, 1, 1)),
-                     global_logdet=np.zeros(M), **kw)
+                     global_logdet=np.zeros(M), **{**PREVIOUS, **kw})
     return [s for s in I.isolate_series(iso, np.arange(K), R, detect, D, G) if s is not None]
 
 
@@ -108,7 +113,7 @@ def test_the_kind_is_tested_with_its_best_fitting_global_model():
         iso = I.Isolator(tuple(names[j] for j in cols), np.zeros(3), np.eye(3),
                          global_mean=np.zeros((len(cols), 3)),
                          global_whitening=np.tile(np.eye(3), (len(cols), 1, 1)),
-                         global_logdet=np.zeros(len(cols)))
+                         global_logdet=np.zeros(len(cols)), **PREVIOUS)
         return [s for s in I.isolate_series(iso, np.arange(K), R[:, cols], detect,
                                              D[:, cols], G[:, cols]) if s is not None][-1]
 
@@ -246,7 +251,7 @@ def test_with_global_models_the_dl_lead_is_global_dl_margin_and_the_window_globa
         iso = I.Isolator(NAMES, np.zeros(3), np.eye(3), global_mean=np.zeros((M, 3)),
                          global_whitening=np.tile(np.eye(3), (M, 1, 1)),
                          global_logdet=np.zeros(M), global_window=window, final_samples=30,
-                         global_unexplained=0.0)
+                         global_unexplained=0.0, **PREVIOUS)
         got[window] = [s for s in I.isolate_series(iso, np.arange(300), R, 240, D, G)
                        if s is not None][-1]
     assert got[0].decision == I.UNKNOWN
@@ -268,7 +273,7 @@ def test_conditions_are_the_tests_the_decision_needs():
     M = len(NAMES)
     iso = I.Isolator(NAMES, np.zeros(3), np.eye(3), global_mean=np.zeros((M, 3)),
                      global_whitening=np.tile(np.eye(3), (M, 1, 1)),
-                     global_logdet=np.zeros(M))
+                     global_logdet=np.zeros(M), **PREVIOUS)
     assert iso.conditions() == (-1, {})
     first = None
     for k in range(300):
@@ -285,3 +290,158 @@ def test_conditions_are_the_tests_the_decision_needs():
         if s.decision and s.decided_step == k:
             assert first == (s.samples, "a")
     assert first is not None
+
+
+# ---------------------------------------------------- magnitudes, offset rival, global path
+SDELTA = {"a": np.array([10.0, 0.0, 0.0]), "b": np.array([0.0, 10.0, 0.0])}   # noise sd 1
+
+
+def _shaped(dl_truth, global_truth, gscale=1.0, constant=False, detect=240, K=300, seed=3,
+            **kw):
+    """States of the isolator over a run whose global errors after `detect` move by
+    gscale x s[k] SDELTA[global_truth], s[k] = 1 + sin(0.9 k) (a deviation with a shape, as
+    a fault's depends on the arm's state; 1 with `constant`); mode m predicts s[k]
+    SDELTA[m]; the DL evidence as ``_series(dl_truth)``."""
+    R, D = _series(dl_truth, NAMES, detect, K)
+    rng = np.random.default_rng(seed)
+    G = np.empty((K, len(NAMES), 3))
+    for k in range(K):
+        sk = 1.0 if constant else 1.0 + np.sin(0.9 * k)
+        x = rng.normal(0, 1, 3) + (gscale * sk * SDELTA[global_truth]
+                                   if k > detect and global_truth in SDELTA else 0.0)
+        for j, m in enumerate(NAMES):
+            G[k, j] = x - sk * SDELTA.get(m, 0.0)
+    M = len(NAMES)
+    iso = I.Isolator(NAMES, np.zeros(3), np.eye(3), global_mean=np.zeros((M, 3)),
+                     global_whitening=np.tile(np.eye(3), (M, 1, 1)),
+                     global_logdet=np.zeros(M), **kw)
+    return iso, [s for s in I.isolate_series(iso, np.arange(K), R, detect, D, G)
+                 if s is not None]
+
+
+@pytest.mark.parametrize("gscale", [0.3, 3.0])
+def test_a_mode_explains_its_fault_at_another_magnitude(gscale):
+    # the data move 0.3 x or 3 x as far as mode a predicts (with the shape a predicts):
+    # at its trained magnitude a leaves (0.7/0.3)² or (2/3)² of the deviation, unknown
+    # before; fitted (θ = 0.3, 3) it leaves the noise, named
+    iso, states = _shaped("a", "a", gscale)
+    assert states[-1].decision == "a"
+    rho, theta = iso.unexplained()
+    assert rho[NAMES.index("a")] < 0.3 and theta[NAMES.index("a")] == pytest.approx(gscale,
+                                                                                   rel=0.1)
+    assert _shaped("a", "a", gscale, **PREVIOUS)[1][-1].decision == I.UNKNOWN
+    # the magnitude is bounded: 3 x fits with θ_max 3, not with θ_max 1.5
+    if gscale > 1:
+        assert _shaped("a", "a", gscale, global_magnitude_max=1.0)[1][-1].decision == \
+            I.UNKNOWN
+
+
+def test_a_constant_offset_is_not_named_a_fault():
+    # a mode predicting a constant deviation explains no more than a constant offset of
+    # the healthy model's error does (ρ_b ≈ ρ_0): unknown, named without the offset tests
+    assert _shaped("a", "a", constant=True)[1][-1].decision == I.UNKNOWN
+    off = dict(global_offset_ratio=0.0, global_path_offset_ratio=0.0)
+    assert _shaped("a", "a", constant=True, **off)[1][-1].decision == "a"
+
+
+def test_the_global_path_names_what_the_dl_evidence_does_not_see():
+    # the DL evidence sees no fault (every DL mode alike), the global models see b: named
+    # on the global path, from global_path_min_samples on; without the path unknown
+    iso, states = _shaped("healthy", "b", global_path_min_samples=5)
+    s = states[-1]
+    assert s.decision == "b" and s.final
+    assert s.decided_step - s.detection_step >= 5
+    b, tests = iso.conditions()
+    assert NAMES[b] == "b" and set(tests) == {"global_path_samples", "global_explains",
+                                             "global_lasting", "kind_ratio", "offset"}
+    assert _shaped("healthy", "b", global_path_offset_ratio=0.0)[1][-1].decision == \
+        I.UNKNOWN
+    # nothing lasting: healthy, with or without the path
+    assert _shaped("healthy", "healthy")[1][-1].decision == "healthy"
+
+
+def test_kind_ratio_refuses_a_mode_no_better_than_another_kind():
+    # the data move along a + b: each of a, b at its best magnitude leaves half the
+    # deviation (ρ ≈ 0.5 > 0.3 anyway); with global_unexplained 0.6 the lead test decides:
+    # a is not 0.7 x better than b, unknown; without kind_ratio a name (the DL evidence
+    # leads with a)
+    R, D = _series("a", NAMES, 240, 300)
+    rng = np.random.default_rng(4)
+    G = np.empty((300, len(NAMES), 3))
+    for k in range(300):
+        sk = 1.0 + np.sin(0.9 * k)
+        x = rng.normal(0, 1, 3) + (sk * (SDELTA["a"] + SDELTA["b"]) if k > 240 else 0.0)
+        for j, m in enumerate(NAMES):
+            G[k, j] = x - sk * SDELTA.get(m, 0.0)
+    M = len(NAMES)
+
+    def decide(**kw):
+        iso = I.Isolator(NAMES, np.zeros(3), np.eye(3), global_mean=np.zeros((M, 3)),
+                         global_whitening=np.tile(np.eye(3), (M, 1, 1)),
+                         global_logdet=np.zeros(M), global_unexplained=0.6, **kw)
+        return [s for s in I.isolate_series(iso, np.arange(300), R, 240, D, G)
+                if s is not None][-1].decision
+
+    assert decide() == I.UNKNOWN
+    assert decide(global_kind_ratio=0.0, global_offset_ratio=0.0,
+                  global_path_offset_ratio=0.0) == "a"
+
+
+def test_unexplained_share_is_the_minimum_over_the_magnitude_and_offset_the_mean():
+    iso, _ = _shaped("a", "a", 2.0, final_samples=40)
+    n = iso._g_n
+    assert n == 40
+    rho, theta = iso.unexplained()
+    # brute force over θ on the same samples (the healthy global model predicts 0, mode m
+    # s[k] SDELTA[m]: a = x, a + θ d_m = x - θ s[k] SDELTA[m])
+    rng = np.random.default_rng(3)
+    A = []
+    for k in range(300):
+        sk = 1.0 + np.sin(0.9 * k)
+        x = rng.normal(0, 1, 3) + (2.0 * sk * SDELTA["a"] if k > 240 else 0.0)
+        if 240 < k <= 280:
+            A.append((x, [sk * SDELTA.get(m, np.zeros(3)) for m in NAMES]))
+    a = np.array([x for x, _ in A])
+    for j, m in enumerate(NAMES):
+        P = np.array([p[j] for _, p in A])
+        grid = np.linspace(0, iso.global_magnitude_max, 3001)
+        share = [((a - t * P) ** 2).sum() / (a ** 2).sum() for t in grid]
+        assert rho[j] == pytest.approx(min(share), abs=1e-5)
+    assert iso.offset_share() == pytest.approx(((a - a.mean(0)) ** 2).sum() / (a ** 2).sum())
+    M = len(NAMES)
+    kw = dict(global_mean=np.zeros((M, 3)), global_whitening=np.tile(np.eye(3), (M, 1, 1)),
+              global_logdet=np.zeros(M))
+    for name, bad in (("global_magnitude_max", -1.0), ("global_magnitude_max", float("nan")),
+                      ("global_kind_ratio", 1.5), ("global_offset_ratio", -0.1),
+                      ("global_path_offset_ratio", float("inf")),
+                      ("global_path_min_samples", 0), ("global_path_min_samples", 2.5)):
+        with pytest.raises(ValueError, match=name):
+            I.Isolator(NAMES, np.zeros(3), np.eye(3), **{name: bad}, **kw)
+
+
+def test_modes_sharing_a_dl_part_run_one_estimator(model, tmp_path):
+    """A KIND__pN mode added with its kind's weights file (a global model of its own, the
+    DL part shared) is loaded once and run once; its evidence columns equal its kind's."""
+    from str_dl_estimator.estimator import EstimatorBank, distinct_weights
+    from str_fault_monitor.offline.isolation import bank_evidence
+    weights, _ = model
+    train_tie_bank(tmp_path, weights)
+    bank = tmp_path / "bank.json"
+    modes.add_mode(bank, "healthy", weights)
+    modes.add_mode(bank, "tie__p2", tmp_path / "tie.npz")
+    b = modes.load_bank(bank)
+    t, p2, h = (b.index(n) for n in ("tie", "tie__p2", "healthy"))
+    assert b.weights[t] is b.weights[p2] and b.weights[h] is not b.weights[t]
+    unique, col = distinct_weights(b.weights)
+    assert len(unique) == 2 and col[t] == col[p2] != col[h]
+    s = bagio.read_states(BAGS / "tie_trial1")
+    X, steps = s.X[300:420], s.step[300:420]
+    R, D = bank_evidence(X, steps, b.weights)
+    # the same numbers as a bank running every mode's estimator of its own
+    est = EstimatorBank(list(b.weights))
+    for k in range(len(X)):
+        out = est.update(X[k])
+        np.testing.assert_array_equal(D[k], est.domain_level())
+        if out.one_step_valid:
+            np.testing.assert_array_equal(R[k], out.one_step_error[:, I.TIP])
+    np.testing.assert_array_equal(R[:, t], R[:, p2])

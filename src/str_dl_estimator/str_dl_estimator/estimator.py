@@ -69,6 +69,19 @@ class SeriesResult(NamedTuple):
     one_step_error: np.ndarray | None = None   # same shape as error; row 0 is zeros
 
 
+def distinct_weights(weights) -> tuple[list, np.ndarray]:
+    """(the distinct weight objects of ``weights`` in first-seen order, (M,) the index of
+    each entry among them): modes that share a DL part (a bank's KIND__pN modes, loaded
+    once by ``modes.load_bank``) run one estimator, its outputs indexed per mode."""
+    unique, index, seen = [], [], {}
+    for w in weights:
+        if id(w) not in seen:
+            seen[id(w)] = len(unique)
+            unique.append(w)
+        index.append(seen[id(w)])
+    return unique, np.asarray(index, dtype=np.intp)
+
+
 class EstimatorBank:
     """Eq. 6 (stable form) for M weight sets side by side on the same samples.
 

@@ -243,6 +243,14 @@ def load_bank(path) -> ModeBank:
     path = Path(path)
     data = _read_index(path)
     names, weights, residuals, globals_ = [], [], [], []
+    loaded = {}                  # one DLWeights per file: modes sharing a DL part share it
+
+    def load_shared(p: Path):
+        key = p.resolve()
+        if key not in loaded:
+            loaded[key] = load_weights(p)
+        return loaded[key]
+
     for i, e in enumerate(data["modes"]):
         if not isinstance(e, dict) or not {"name", "weights"} <= set(e):
             raise ModeBankError(f"{path}: modes[{i}] needs 'name' and 'weights'")
@@ -251,7 +259,7 @@ def load_bank(path) -> ModeBank:
             raise ModeBankError(f"{path}: mode {name!r} appears twice")
         wp = path.parent / str(e["weights"])
         w = _load_checked(f"{path}: mode {name!r}", f"weights file {wp} is missing", wp,
-                          e.get("sha256"), "re-add the mode", load_weights)
+                          e.get("sha256"), "re-add the mode", load_shared)
         if weights and not w.lattice.same_as(weights[0].lattice):
             raise ModeBankError(f"{path}: mode {name!r}: {wp} is on another lattice than "
                                 f"mode {names[0]!r}; train modes with --lattice-from the "

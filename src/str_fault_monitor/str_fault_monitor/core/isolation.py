@@ -69,6 +69,30 @@ lasts (Σ ||z_h||² / (3 n) above the chi2(3n) (1 - ``healthy_alpha``) bound).  
 ``final_samples``: ``healthy`` only if neither the DL loop-referenced error nor the healthy
 global model says the change lasts.
 
+**Magnitudes, a generic rival, and the global path.**  A mode's global model was trained
+at one magnitude; the fault at hand may be weaker or stronger.  With a = A_h (g_healthy -
+μ_healthy) and d_m = A_h ((g_m - μ_m) - (g_healthy - μ_healthy)) (what mode m predicts
+beyond the healthy model), mode m at magnitude θ predicts a + θ d_m, and
+
+    ρ_m = min over θ in [0, θ_max] of Σ ||a + θ d_m||² / Σ ||a||²                      (4)
+
+(θ_max = ``global_magnitude_max``; closed form from Σ a·d_m and Σ d_m·d_m; θ_max 0 keeps
+θ = 1, Eq. 3) replaces Eq. 3 in the tests.  A fault kind absent from the bank is often
+explained in part by some mode at some magnitude; what a named mode must also beat is a
+generic change with no shape, a constant offset of the healthy model's error:
+
+    ρ_0 = Σ ||a - ā||² / Σ ||a||²,   ā the mean of a since the detection               (5)
+
+With ``global_kind_ratio`` r > 0, the named mode b needs ρ_b <= r x every mode of another
+kind (``kind_ratio``), with ``global_offset_ratio`` κ > 0 ρ_b <= κ ρ_0 (``offset``).  When
+the DL-led tests above do not all hold, the **global path** (``global_path_offset_ratio``
+κ_g > 0) may name the kind of the fault mode with the smallest ρ on the global evidence
+alone: from ``global_path_min_samples`` on, with ρ_b <= ``global_unexplained``,
+``kind_ratio``, ρ_b <= κ_g ρ_0 and the healthy global model's lasting change.  It names
+faults at places and magnitudes the DL modes never saw (their DL evidence is off their
+orbit there), the offset test keeping a left-out kind ``unknown``.  The four parameters 0
+give the rule without them.
+
 A decision, once taken, is kept; it is ``final`` after ``final_samples``, and from then on
 the state (scores included) no longer changes.
 
@@ -105,6 +129,13 @@ DEFAULT_GLOBAL_DL_MARGIN = 5.0    # with global models, the lead (Λ + w G) over
 DEFAULT_GLOBAL_WEIGHT = 0.05      # w: the global evidence's weight in that lead (0: Λ alone)
 DEFAULT_GLOBAL_UNEXPLAINED = 0.3   # the named global model leaves <= 30 % of the healthy
                                    # global model's error energy (0: the chi2 window test)
+DEFAULT_GLOBAL_MAGNITUDE_MAX = 3.0  # Eq. 3 with each mode's magnitude θ in [0, 3] fitted per
+                                    # episode (0: θ = 1, the mode as trained)
+DEFAULT_GLOBAL_KIND_RATIO = 0.7    # the named mode's ρ <= 0.7 x every other kind's (0: no test)
+DEFAULT_GLOBAL_OFFSET_RATIO = 0.7  # ... and <= 0.7 x the share a constant offset leaves (0: no
+                                   # test)
+DEFAULT_GLOBAL_PATH_OFFSET_RATIO = 0.4  # the global path's offset test (0: no global path)
+DEFAULT_GLOBAL_PATH_MIN_SAMPLES = 4     # the global path decides from 4 samples on
 KIND_SEPARATOR = "__"            # mode weight__light is of kind weight
 DEFAULT_MIN_SAMPLES = 3
 DEFAULT_FINAL_SAMPLES = 16       # 1.92 s at Ts = 0.12 s: final within 2 s of detection
@@ -129,6 +160,7 @@ TIME_CONSTANTS = (
     ("consistency_window", "consistency_window_s", DEFAULT_CONSISTENCY_WINDOW, 0, 10000),
     ("replay_samples", "replay_s", DEFAULT_REPLAY_SAMPLES, 0, 100000),
     ("global_window", "global_window_s", DEFAULT_GLOBAL_WINDOW, 0, 10000),
+    ("global_path_min_samples", "global_path_min_s", DEFAULT_GLOBAL_PATH_MIN_SAMPLES, 1, 10000),
 )
 
 
@@ -272,6 +304,11 @@ class Isolator:
     global_dl_margin: float = DEFAULT_GLOBAL_DL_MARGIN
     global_weight: float = DEFAULT_GLOBAL_WEIGHT
     global_unexplained: float = DEFAULT_GLOBAL_UNEXPLAINED
+    global_magnitude_max: float = DEFAULT_GLOBAL_MAGNITUDE_MAX
+    global_kind_ratio: float = DEFAULT_GLOBAL_KIND_RATIO
+    global_offset_ratio: float = DEFAULT_GLOBAL_OFFSET_RATIO
+    global_path_offset_ratio: float = DEFAULT_GLOBAL_PATH_OFFSET_RATIO
+    global_path_min_samples: int = DEFAULT_GLOBAL_PATH_MIN_SAMPLES
 
     def __post_init__(self):
         self.names = tuple(self.names)
@@ -336,10 +373,18 @@ class Isolator:
         if int(self.global_window) < 0:
             raise ValueError(f"isolator: global_window must be >= 0, got "
                              f"{self.global_window!r}")
-        for name in ("global_weight", "global_unexplained"):
+        for name in ("global_weight", "global_unexplained", "global_magnitude_max"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"isolator: {name} must be >= 0, got {v!r}")
+        for name in ("global_kind_ratio", "global_offset_ratio", "global_path_offset_ratio"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0 <= v <= 1):
+                raise ValueError(f"isolator: {name} must be in [0, 1] (0: no test), got {v!r}")
+        v = self.global_path_min_samples
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            raise ValueError(f"isolator: global_path_min_samples must be an integer >= 1, got "
+                             f"{v!r}")
         if not (math.isfinite(self.global_healthy_margin) and self.global_healthy_margin >= 0):
             raise ValueError(f"isolator: global_healthy_margin must be >= 0, got "
                              f"{self.global_healthy_margin!r}")
@@ -373,6 +418,10 @@ class Isolator:
         self._global_ok = deque(maxlen=self.global_window or None)
         self._global_sh = 0.0                      # Σ ||z_healthy||² of the global models
         self._global_energy = np.zeros(M)          # Σ ||A_h (g_m - μ_m)||², Eq. 3
+        # Eq. 3 with magnitudes (Eq. 4) and the offset share (Eq. 5): with a = A_h (g_h -
+        # μ_h) and d_m = A_h ((g_m - μ_m) - (g_h - μ_h)), Σ a·a, Σ a, Σ a·d_m, Σ d_m·d_m
+        self._g_aa, self._g_a, self._g_n = 0.0, np.zeros(3), 0
+        self._g_ad, self._g_dd = np.zeros(M), np.zeros(M)
         self._sdd = 0.0
         self._n = 0
         self._decision, self._conf, self._decided_step, self._final = "", 0.0, -1, False
@@ -455,6 +504,13 @@ class Isolator:
                 self._global_sh += float(zg2[self.healthy_index])
                 za = (g - self.global_mean) @ self.global_whitening[self.healthy_index].T
                 self._global_energy += np.einsum("mi,mi->m", za, za)
+                a = za[self.healthy_index]
+                d = za - a
+                self._g_aa += float(a @ a)
+                self._g_a += a
+                self._g_n += 1
+                self._g_ad += d @ a
+                self._g_dd += np.einsum("mi,mi->m", d, d)
             h = self.healthy_index
             z = r @ self.whitening.T                                   # (M, 3)
             e2 = np.einsum("mi,mi->m", z, z)
@@ -485,23 +541,69 @@ class Isolator:
         n = self._n
         return self._global_sh / (3 * n) > chi2_mean_bound(3 * n, self.healthy_alpha)
 
-    def _global_tests(self, b: int) -> dict:
-        """The global evidence's tests of fault mode b (module docstring), each a bool."""
+    def unexplained(self) -> tuple[np.ndarray, np.ndarray]:
+        """(ρ (M,), θ (M,)): the share of the healthy global model's error energy since the
+        detection each mode's global model leaves unexplained (Eq. 3), with its magnitude θ_m
+        in [0, ``global_magnitude_max``] fitted (Eq. 4; θ_m = 1 with a maximum of 0); ones
+        before any global evidence."""
+        M = len(self.names)
+        if self._g_aa <= 0:
+            return np.ones(M), np.ones(M)
+        if self.global_magnitude_max == 0:
+            return self._global_energy / self._g_aa, np.ones(M)
+        dd = self._g_dd
+        theta = np.where(dd > 0, -self._g_ad / np.where(dd > 0, dd, 1.0), 0.0)
+        theta = np.clip(theta, 0.0, self.global_magnitude_max)
+        E = self._g_aa + 2.0 * theta * self._g_ad + theta * theta * dd
+        return np.maximum(E, 0.0) / self._g_aa, theta
+
+    def offset_share(self) -> float:
+        """ρ_0 (Eq. 5): the share of the healthy global model's error energy since the
+        detection that a constant offset (its mean) leaves unexplained; 1 before any."""
+        if self._g_aa <= 0 or self._g_n == 0:
+            return 1.0
+        return max(1.0 - float(self._g_a @ self._g_a) / (self._g_n * self._g_aa), 0.0)
+
+    def _global_tests(self, b: int, offset_ratio: float) -> dict:
+        """The global evidence's tests of fault mode b (module docstring), each a bool;
+        ``offset_ratio``: the offset test's factor (0: none)."""
         G, h = self._global, self.healthy_index
         Gf = G[self._faults]
         i = int(np.flatnonzero(self._faults == b)[0])
         rivals = Gf[self._other[i]]
         lead = float(rivals.min() - Gf[i]) if rivals.size else math.inf
-        if self.global_unexplained > 0:        # Eq. 3: the share of the healthy global
-            E = self._global_energy            # model's error energy b leaves unexplained
-            explains = bool(E[h] > 0 and E[b] <= self.global_unexplained * E[h])
+        rho = self.unexplained()[0]
+        if self.global_unexplained > 0:        # Eq. 3 (4): the share of the healthy global
+            if self.global_magnitude_max == 0:   # model's error energy b leaves unexplained
+                E = self._global_energy
+                explains = bool(E[h] > 0 and E[b] <= self.global_unexplained * E[h])
+            else:
+                explains = bool(self._g_aa > 0 and rho[b] <= self.global_unexplained)
         else:                                  # per sample, over the last global_window
             n = len(self._global_ok)
             explains = bool(sum(ok[b] for ok in self._global_ok) >= self.consistency_share * n)
-        return {"global_lead": bool(int(np.argmin(Gf)) == i and lead >= self.global_margin),
-                "global_healthy_lead": bool(G[b] + self.global_healthy_margin <= G[h]),
-                "global_explains": explains,
-                "global_lasting": bool(self._global_lasting())}
+        tests = {"global_lead": bool(int(np.argmin(Gf)) == i and lead >= self.global_margin),
+                 "global_healthy_lead": bool(G[b] + self.global_healthy_margin <= G[h]),
+                 "global_explains": explains,
+                 "global_lasting": bool(self._global_lasting())}
+        if self.global_kind_ratio > 0:         # b's kind explains clearly more than any other
+            others = self._faults[self._other[i]]
+            tests["kind_ratio"] = bool(others.size == 0 or
+                                       rho[b] <= self.global_kind_ratio * rho[others].min())
+        if offset_ratio > 0:                   # ... and than a constant offset (Eq. 5)
+            tests["offset"] = bool(self._g_aa > 0 and
+                                   rho[b] <= offset_ratio * self.offset_share())
+        return tests
+
+    def _global_path(self) -> tuple[int, dict]:
+        """(fault mode b with the smallest ρ, its tests) of the global path: named on the
+        global evidence alone (Eq. 3-5) from ``global_path_min_samples`` on."""
+        rho = self.unexplained()[0]
+        b = int(self._faults[np.argmin(rho[self._faults])])
+        t = self._global_tests(b, self.global_path_offset_ratio)
+        keep = ("global_explains", "global_lasting", "kind_ratio", "offset")
+        return b, {"global_path_samples": self._n >= self.global_path_min_samples,
+                   **{k: t[k] for k in keep if k in t}}
 
     def conditions(self) -> tuple[int, dict]:
         """(best fault mode b by the DL evidence or -1, {test name: holds}): every test a
@@ -509,10 +611,14 @@ class Isolator:
         global models: ``margin`` (b leads every other kind by ``global_dl_margin`` in Λ +
         ``global_weight`` G, b the best by that score),
         ``below_healthy`` (Λ_b <= Λ_healthy) and the global tests ``global_lead``,
-        ``global_healthy_lead``, ``global_explains``, ``global_lasting``; without:
-        ``lasting``, ``margin`` (by ``margin``), ``below_healthy``, ``domain``, ``explains``.
-        (-1, {}) before
-        the first sample of evidence."""
+        ``global_healthy_lead``, ``global_explains``, ``global_lasting``, with
+        ``global_kind_ratio`` > 0 ``kind_ratio`` and with ``global_offset_ratio`` > 0
+        ``offset``; when these do not all hold and the global path is on
+        (``global_path_offset_ratio`` > 0), the global path's mode and tests instead
+        (``global_path_samples``, ``global_explains``, ``global_lasting``, ``kind_ratio``,
+        ``offset``); without global models: ``lasting``, ``margin`` (by ``margin``),
+        ``below_healthy``, ``domain``, ``explains``.  (-1, {}) before the first sample of
+        evidence."""
         if self._faults.size == 0 or self._n == 0:
             return -1, {}
         L = self._scores[self._faults]
@@ -528,8 +634,11 @@ class Isolator:
             # one whose global model fits best is tested, so the decision is on the kind
             same = self._faults[~self._other[i]]
             b = int(same[np.argmin(self._global[same])])
-            return b, {"margin": lead >= self.global_dl_margin, "below_healthy": below,
-                       **self._global_tests(b)}
+            tests = {"margin": lead >= self.global_dl_margin, "below_healthy": below,
+                     **self._global_tests(b, self.global_offset_ratio)}
+            if self.global_path_offset_ratio > 0 and not all(tests.values()):
+                return self._global_path()
+            return b, tests
         return b, {"lasting": self._lasting(), "margin": lead >= self.margin,
                    "below_healthy": below,
                    "domain": bool(self._in_domain[b] >= self.domain_share * self._n),

@@ -23,7 +23,7 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from str_dl_estimator import modes
 from str_dl_estimator.arx import ARXBank
-from str_dl_estimator.estimator import EstimatorBank
+from str_dl_estimator.estimator import EstimatorBank, distinct_weights
 from str_driver.managed import ACTIVE, PAUSED_TEXT, ManagedNode
 from str_driver.rosutil import (QOS_DIAGNOSTICS, QOS_FAULT, QOS_LATCHED_LAST, QOS_STREAM,
                                 ParameterError,
@@ -49,6 +49,8 @@ TIME_TEXT = {  # what each of isolation.TIME_CONSTANTS counts (parameter descrip
     'replay_samples': 'samples kept to replay when str/fault arrives late',
     'global_window': 'with global models: the share the global model must explain is over '
                      'the last this many samples (0: all since the detection)',
+    'global_path_min_samples': 'with global models: samples of evidence before the global '
+                               'path may decide',
 }
 STALE_PROFILE = INPUT_STALE
 OK, WARN, ERROR = 0, 1, 2
@@ -129,6 +131,28 @@ class IsolatorNode(ManagedNode):
                                               'leave unexplained (0: the per-sample chi2 test '
                                               'of global_scale over global_window instead)',
                                               min_value=0.0, max_value=10.0),
+            global_magnitude_max=declare_number(self, 'global_magnitude_max',
+                                                isolation.DEFAULT_GLOBAL_MAGNITUDE_MAX, 'with '
+                                                'global models: largest magnitude, x the '
+                                                'trained, a mode\'s global model is fitted '
+                                                'at per episode (0: as trained)',
+                                                min_value=0.0, max_value=1e3),
+            global_kind_ratio=declare_number(self, 'global_kind_ratio',
+                                             isolation.DEFAULT_GLOBAL_KIND_RATIO, 'with global '
+                                             'models: the named mode leaves at most this '
+                                             'share x what any mode of another kind leaves '
+                                             'unexplained (0: no test)',
+                                             min_value=0.0, max_value=1.0),
+            global_offset_ratio=declare_number(self, 'global_offset_ratio',
+                                               isolation.DEFAULT_GLOBAL_OFFSET_RATIO, 'with '
+                                               'global models: ... and at most this share x '
+                                               'what a constant offset leaves (0: no test)',
+                                               min_value=0.0, max_value=1.0),
+            global_path_offset_ratio=declare_number(
+                self, 'global_path_offset_ratio', isolation.DEFAULT_GLOBAL_PATH_OFFSET_RATIO,
+                'with global models: the offset factor of the global path, which names a '
+                'kind on the global evidence alone when the DL-led tests fail (0: no global '
+                'path)', min_value=0.0, max_value=1.0),
             healthy_alpha=declare_number(self, 'healthy_alpha', isolation.DEFAULT_HEALTHY_ALPHA,
                                          'chi2 tail probability for "healthy explains it"',
                                          min_value=1e-9, max_value=0.49))
@@ -200,7 +224,8 @@ class IsolatorNode(ManagedNode):
         except ValueError as exc:
             raise ParameterError(str(exc)) from None
         self.event_file = (bank_path, '')
-        self.est = EstimatorBank(list(self.bank.weights))
+        unique, self.cols = distinct_weights(self.bank.weights)   # shared DL parts: once
+        self.est = EstimatorBank(unique)
         self.gest = ARXBank(models) if models else None   # the global models, per sample
         self.last_step = None
         self.state = None
@@ -249,13 +274,13 @@ class IsolatorNode(ManagedNode):
             self.get_logger().warn(f'step {step}: sample ignored ({exc})')
             return
         self.samples += 1
-        R = out.one_step_error[:, TIP] if out.one_step_valid else np.full((self.bank_m, 3),
-                                                                           np.nan)
+        R = out.one_step_error[self.cols][:, TIP] if out.one_step_valid else \
+            np.full((self.bank_m, 3), np.nan)
         G = None
         if self.gest is not None:
             g, valid = self.gest.update(x)
             G = g[:, TIP] if valid else np.full((self.bank_m, 3), np.nan)
-        st = self.iso.update(step, R, self.est.domain_level(), G)
+        st = self.iso.update(step, R, self.est.domain_level()[self.cols], G)
         if st is not None:
             self._publish(st, msg.header)
 

@@ -15,7 +15,7 @@ import os
 
 import numpy as np
 from str_dl_estimator import arx, modes
-from str_dl_estimator.estimator import EstimatorBank
+from str_dl_estimator.estimator import EstimatorBank, distinct_weights
 from str_dl_estimator.weights import DLWeights, weights_from_result
 from str_driver import bagio
 from str_driver.segments import segments
@@ -36,13 +36,14 @@ def bank_evidence(X, steps, weights) -> tuple[np.ndarray, np.ndarray]:
     K = X.shape[0]
     R = np.full((K, len(weights), 3), np.nan)
     D = np.zeros((K, len(weights)))
+    unique, col = distinct_weights(weights)    # modes sharing a DL part: one estimator
     for a, b in segments(steps) or [(0, K)]:
-        bank = EstimatorBank(list(weights))
+        bank = EstimatorBank(unique)
         for k in range(a, b):
             out = bank.update(X[k])
-            D[k] = bank.domain_level()
+            D[k] = bank.domain_level()[col]
             if out.one_step_valid:
-                R[k] = out.one_step_error[:, isolation.TIP]
+                R[k] = out.one_step_error[col][:, isolation.TIP]
     return R, D
 
 
