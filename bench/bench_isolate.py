@@ -6,8 +6,8 @@ random fault scenarios, and the cost of a bank of five modes beside a single mod
                                   [--cost-runs 3] [--compare-install DIR] [--margin M]
                                   [--magnitude-trials F,.. | --magnitude-modes F,..
                                   [--magnitude-dl]] [--magnitude-phases N]
-                                  [--place-modes [--place-trials N] [--place-dl KIND,..|all]
-                                  [--place-kinds KIND[:N:N..],..]]
+                                  [--no-place-modes | [--place-trials N]
+                                  [--place-dl KIND,..|all] [--place-kinds KIND[:N:N..],..]]
 
 Model as a user makes it: `train` on bags/healthy_train, `calibrate` (healthy-only, the
 `fast` profile), the four fault modes learned (train --mode) from the post-onset part of
@@ -28,12 +28,14 @@ those trials and its DL part the kind's own DL mode, or with ``--magnitude-dl`` 
 from the same trials (bags written by ``simulate``); ``--magnitude-trials`` with
 ``--magnitude-dl`` also learns each kind's DL mode from those bags, then its committed trials.
 
-Places (an experiment; the "Places" paragraph there has the table): ``--place-modes`` adds
+Places (the bank of the stated trials, docs/isolation.md "Trials to record"): the bank has
 a mode KIND__pN per fault kind and place N of set 1's range other than the default (weight
 4, 5; band 3, 5, 6; tie 2, 4, 5; motor 1, 2, 4), its global model from ``--place-trials N``
-simulated trials there (default magnitude, onsets at N evenly spaced phases, seeds
-970000+), its DL part the kind's own DL mode or, for the kinds of ``--place-dl``, learned
-(train --mode) from those trials' bags; ``--place-kinds`` limits the kinds and places.
+(2) simulated trials there (default magnitude, onsets at N evenly spaced phases, seeds
+970000+), its DL part the kind's own DL mode (one estimator for both) or, for the kinds of
+``--place-dl`` (an experiment), learned (train --mode) from those trials' bags;
+``--place-kinds`` limits the kinds and places, ``--no-place-modes`` leaves them out (the
+bank before; with ``--no-global`` they are left out too).
 
 Seeds (``SEEDS``): ``judging`` (default) are the held-out sets the stated numbers are
 measured on; ``tuning`` the sets the isolator's parameters were chosen on.  Both are apart
@@ -484,10 +486,13 @@ def left_out(rows) -> str:
 
 
 def cost_times(mode_paths, samples: int = 720, bag=BAGS / "motor_trial1",
-               global_paths=()) -> dict:
+               global_paths=(), place_globals=()) -> dict:
     """In this process (whatever packages it imports): ms per sample, best of 3 passes, of
     Estimator.update with the healthy mode alone and of EstimatorBank.update with the
-    five modes + Isolator.update; memory traced at construction."""
+    five modes + Isolator.update; memory traced at construction.  With ``place_globals``
+    ((NAME, global model path) of each KIND__pN mode) also the whole bank of the stated
+    trials: its modes' DL parts (one estimator per distinct weights where this install
+    shares them), every global model, the isolator over all modes ("tall", "mall")."""
     import tracemalloc
 
     from str_dl_estimator.estimator import Estimator, EstimatorBank
@@ -552,11 +557,51 @@ def cost_times(mode_paths, samples: int = 720, bag=BAGS / "motor_trial1",
     bank.reset()
     t5 = per_sample(lambda k: (restart() if k == 0 else None, step5(k)))
     lat = ws[0].lattice
-    return {"t1": t1, "t5": t5, "m1": m1, "m5": m5, "lattice": f"{lat.m}^{lat.n} = {lat.N}",
-            "samples": len(X)}
+    out = {"t1": t1, "t5": t5, "m1": m1, "m5": m5, "lattice": f"{lat.m}^{lat.n} = {lat.N}",
+           "samples": len(X)}
+    if place_globals and gest is not None:
+        out.update(_cost_all(ws, X, global_paths, place_globals, isolation, per_sample))
+    return out
 
 
-def cost(mode_paths, runs: int = 3, compare: str | None = None, global_paths=()) -> str:
+def _cost_all(ws, X, global_paths, place_globals, isolation, per_sample) -> dict:
+    """ms per sample and M of the whole bank (cost_times' ``place_globals``)."""
+    from str_dl_estimator.arx import ARXBank, load_arx
+    from str_dl_estimator.estimator import EstimatorBank
+    try:
+        from str_dl_estimator.estimator import distinct_weights
+    except ImportError:                  # an install before shared DL parts: one each
+        def distinct_weights(w):
+            return list(w), np.arange(len(w))
+    names = MODES + tuple(n for n, _ in place_globals)
+    wall = [ws[MODES.index(n.split("__")[0])] for n in names]
+    unique, col = distinct_weights(wall)
+    bank = EstimatorBank(unique)
+    gest = ARXBank([load_arx(p) for p in (*global_paths, *(q for _, q in place_globals))])
+    M = len(names)
+    iso = isolation.Isolator(names, np.zeros(3), np.eye(3), residual_mean=np.zeros((M, 3)),
+                             residual_whitening=np.tile(np.eye(3), (M, 1, 1)),
+                             global_mean=np.zeros((M, 3)),
+                             global_whitening=np.tile(np.eye(3), (M, 1, 1)),
+                             global_logdet=np.zeros(M))
+
+    def step(k):
+        if k == 0:
+            iso.reset()
+            gest.reset()
+        o = bank.update(X[k])
+        r = o.one_step_error[col][:, 2:5] if o.one_step_valid else np.full((M, 3), np.nan)
+        g, valid = gest.update(X[k])
+        iso.update(k, r, bank.domain_level()[col], g[:, 2:5] if valid else
+                   np.full((M, 3), np.nan))
+        if k == 400:
+            iso.detect(k)
+    bank.reset()
+    return {"tall": per_sample(step), "mall": M, "dl_all": len(unique)}
+
+
+def cost(mode_paths, runs: int = 3, compare: str | None = None, global_paths=(),
+         place_globals=()) -> str:
     """The cost table: ``runs`` child processes per install, this install's alternating with
     ``compare``'s (that checkout's own scripts/env.sh), medians of their best-of-3 figures."""
     import json
@@ -570,6 +615,8 @@ def cost(mode_paths, runs: int = 3, compare: str | None = None, global_paths=())
     for _ in range(runs):                          # interleaved: both see the same load
         for name, inst in targets.items():
             extra = ["--cost-global", *map(str, global_paths)] if with_global[name] else []
+            if extra and place_globals:
+                extra += ["--cost-places", *(f"{n}={q}" for n, q in place_globals)]
             cmd = installs.python(inst, __file__, "--cost-worker", *map(str, mode_paths), *extra)
             load.append(os.getloadavg()[0])
             p = subprocess.run(cmd, capture_output=True, text=True)
@@ -600,6 +647,13 @@ def cost(mode_paths, runs: int = 3, compare: str | None = None, global_paths=())
         label = name if with_global[name] or not global_paths else \
             f"{name} (its bank without global models)"
         lines.append(f"| {label} | {t1:.3f} (runs {r1}) | {t5:.3f} (runs {r5}) | {mem:.2f} |")
+    for name, rs in res.items():        # the whole bank of the stated trials, if run
+        if all("tall" in r for r in rs):
+            ta = statistics.median(r["tall"] for r in rs)
+            runs_all = ", ".join(f"{r['tall']:.3f}" for r in rs)
+            lines.append(f"| {name}: the bank of the stated trials, {rs[0]['mall']} modes "
+                         f"({rs[0]['dl_all']} DL estimators, {rs[0]['mall']} global models, "
+                         f"the isolator) | | {ta:.3f} (runs {runs_all}) | |")
     t1, t5, mem = med["this install"]
     from results import record
     base = {k: v for k, v in med.items() if k != "this install"}
@@ -622,6 +676,15 @@ def cost(mode_paths, runs: int = 3, compare: str | None = None, global_paths=())
                  f"{'PASS' if t5 <= 0.15 and mem <= 1.5 else 'FAIL'}")
     lines.append(f"TARGET <= 0.1 ms per mode per sample ({t5 / len(MODES):.3f}; one Estimator "
                  f"{t1:.3f}) -> {'PASS' if t5 / len(MODES) <= 0.1 else 'FAIL'}")
+    mine = res["this install"]
+    if all("tall" in r for r in mine):
+        ta, ma = statistics.median(r["tall"] for r in mine), mine[0]["mall"]
+        record("bench_isolate", f"bank of the stated trials ({ma} modes) per sample", ta, "ms",
+               baseline=t1, baseline_label="one Estimator, healthy mode", conditions=where,
+               target="<= 0.1 ms per mode", passed=ta / ma <= 0.1, load=(min(load), max(load)))
+        lines.append(f"TARGET <= 0.1 ms per mode per sample, the bank of the stated trials "
+                     f"({ta / ma:.3f} = {ta:.3f} / {ma}) -> "
+                     f"{'PASS' if ta / ma <= 0.1 else 'FAIL'}")
     return "\n".join(lines)
 
 
@@ -675,6 +738,8 @@ def main(argv=None) -> int:
     p.add_argument("--cost-worker", nargs=len(MODES), metavar="NPZ", help=argparse.SUPPRESS)
     p.add_argument("--cost-global", nargs=len(MODES), metavar="NPZ", default=(),
                    help=argparse.SUPPRESS)
+    p.add_argument("--cost-places", nargs="*", metavar="NAME=NPZ", default=(),
+                   help=argparse.SUPPRESS)
     p.add_argument("--margin", type=float, default=None, help="isolator margin (default: "
                    "the isolator's)")
     p.add_argument("--global-trials", type=int, default=3, metavar="N",
@@ -692,10 +757,11 @@ def main(argv=None) -> int:
                    help="the DL modes learned from the magnitude trials too: the KIND__mag "
                    "modes' from theirs; with --magnitude-trials each kind's DL mode from "
                    "them and then its committed trials")
-    p.add_argument("--place-modes", action="store_true",
+    p.add_argument("--place-modes", action=argparse.BooleanOptionalAction, default=None,
                    help="a mode KIND__pN per fault kind and place N of set 1's range other "
                    "than the default: the kind's DL mode, a global model from --place-trials "
-                   "trials at that place (default magnitude)")
+                   "trials at that place (default magnitude); on by default with global "
+                   "models (the bank of the stated trials), --no-place-modes: without")
     p.add_argument("--place-trials", type=int, default=2, metavar="N",
                    help="trials per place, onsets at N evenly spaced phases (default 2)")
     p.add_argument("--place-dl", default="", metavar="KIND[,KIND...]",
@@ -709,7 +775,8 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     if a.cost_worker:
         import json
-        print(json.dumps(cost_times(a.cost_worker, global_paths=a.cost_global)))
+        print(json.dumps(cost_times(a.cost_worker, global_paths=a.cost_global,
+                                    place_globals=[v.split("=", 1) for v in a.cost_places])))
         return 0
     place_dl = MODES[1:] if a.place_dl == "all" else [k for k in a.place_dl.split(",") if k]
     try:
@@ -721,6 +788,8 @@ def main(argv=None) -> int:
             p.error(f"--place-dl: unknown fault kind {k!r}")
     if a.global_trials is None and a.place_modes:
         p.error("--place-modes needs the global models (not with --no-global)")
+    if a.place_modes is None:
+        a.place_modes = a.global_trials is not None
     t0 = time.time()
     with tempfile.TemporaryDirectory() as tmp:
         factors = [float(v) for v in a.magnitude_trials.split(",") if v]
@@ -738,7 +807,8 @@ def main(argv=None) -> int:
             names = names + tuple(place_modes(tmp, w, bank, a.place_trials, place_dl,
                                               place_kinds))
         if not a.no_cost:
-            print(cost(paths, a.cost_runs, a.compare_install, gpaths), flush=True)
+            pg = [(n, f"{tmp}/{n}_global.npz") for n in names if n not in MODES and gpaths]
+            print(cost(paths, a.cost_runs, a.compare_install, gpaths, pg), flush=True)
         if a.cost_only:
             return 0
         calibrate(w, th)

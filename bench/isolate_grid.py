@@ -4,20 +4,22 @@ once and cached, then the product's Isolator replayed over it with parameters ch
     python bench/isolate_grid.py [--seeds tuning] [--cache out/isolate_cache_tuning.pkl]
                                  [--healthy 60] [--jobs 2] [--grid KEY=V1,V2 ...]
                                  [--global-features generic|relative-tip]
+                                 [--place-trials 2] [--global-trials 3]
 
 The first run (or ``--refresh``) makes the bank as bench_isolate does (``train`` +
 ``calibrate``, the four committed fault modes, global models from the committed + 3
-simulated trials per fault), simulates the three scenario sets and ``--healthy`` runs with
-the isolator forced to start, and stores per run the DL evidence (R, D), the global models'
-errors (G) and the detection step; also the evidence of the committed trials for
-leave-one-trial-out and each kind left out (``test_global_modes.py``'s protocol).  Each
-grid point then replays ``core.isolation.Isolator`` (the object the node runs) with the
-parameters of the point on top of the bank's, and prints one line: sets 1 / 2 / 3 right /
-unknown / wrong and the median seconds from the detection to a right decision; each kind
-left out over sets 2 and 3 (`unknown` of 80, and per kind); healthy runs given a fault
-name; the committed trials' leave-one-trial-out and kind-left-out counts (of 12).  The
-first line is the isolator's defaults.  A point reproduces bench_isolate's counts on the
-same seeds (same bank, same evidence).
+simulated trials per fault, a KIND__pN mode per other place from ``--place-trials`` 2
+simulated trials there; 0: none, cached apart), simulates the three scenario sets and
+``--healthy`` runs with the isolator forced to start, and stores per run the DL evidence
+(R, D), the global models' errors (G) and the detection step; also the evidence of the
+committed trials for leave-one-trial-out and each kind left out (``test_global_modes.py``'s
+protocol). Each grid point then replays ``core.isolation.Isolator`` (the object the node
+runs) with the parameters of the point on top of the bank's, and prints one line: sets 1 /
+2 / 3 right / unknown / wrong and the median seconds from the detection to a right
+decision; each kind left out over sets 2 and 3 (`unknown` of 80, and per kind); healthy
+runs given a fault name; the committed trials' leave-one-trial-out and kind-left-out counts
+(of 12). The first line is the isolator's defaults. A point reproduces bench_isolate's
+counts on the same seeds (same bank, same evidence).
 
 ``--global-features relative-tip`` (an experiment; docs/isolation.md "What limits the
 global modes"): every fault's global model refitted (isolate_arx_experiment's fit) with
@@ -51,7 +53,10 @@ import bench_detect as BD                          # noqa: E402
 import bench_isolate as BI                         # noqa: E402
 
 TIP = slice(2, 5)
-CACHE_VERSION = 1
+CACHE_VERSION = 2
+PLACE_TRIALS = 2          # the bench's bank: trials per other place (KIND__pN modes)
+GLOBAL_TRIALS = 3         # ... and extra trials per fault at its default place
+SEP = "__"                # core.isolation.KIND_SEPARATOR
 
 
 # ------------------------------------------------------------------------- collecting
@@ -72,13 +77,16 @@ def _healthy(args):
                 R=R, D=D, G=G)
 
 
-def committed_cases(w, th) -> list:
+def committed_cases(w, th, place_trials: int = PLACE_TRIALS,
+                    global_trials: int = GLOBAL_TRIALS) -> list:
     """The committed trials' evidence for leave-one-trial-out and each kind left out (the
     protocol of test_global_modes.py, which runs these cases): per trial ("in") its kind's
     DL and global mode learned from the OTHER two trials (the global one plus the 3 extra
-    simulated trials per fault), the other kinds' from all three; then ("out") the bank
-    without its kind.  Per case: tag, kind, bag name, the bank's names, R, D, G, steps,
-    the detection step and the isolator's residual / global arguments."""
+    simulated trials per fault), the other kinds' from all three, and each kind's KIND__pN
+    modes (the bench's ``place_trials`` simulated trials per other place, the kind's DL
+    part; none with 0); then ("out") the bank without its kind.  Per case: tag, kind, bag
+    name, the bank's names, R, D, G, steps, the detection step and the isolator's residual
+    / global arguments."""
     from str_dl_estimator import arx, modes
     from str_dl_estimator.weights import load_weights
     from str_driver import bagio
@@ -97,8 +105,10 @@ def committed_cases(w, th) -> list:
         r = modes.global_residual_statistics(m, segs)
         return m, (np.array(r["mean"]), np.array(r["cov"]))
 
-    extra = {f: BI.extra_trials(f, 3) for f in faults}
+    extra = {f: BI.extra_trials(f, global_trials) for f in faults}
     healthy_global = fit([bagio.read_states(BI.BAGS / "healthy_train").X])
+    placed = {f: [(f"{f}{SEP}p{q}", fit(BI.schedule_trials(f, list(BI.place_schedule(
+        f, q, place_trials))))) for q in BI.places(f)] if place_trials else [] for f in faults}
     learned = {}
 
     def mode(f, trials):
@@ -117,7 +127,11 @@ def committed_cases(w, th) -> list:
             others = tuple(u for u in (1, 2, 3) if u != t)
             for tag, kinds in (("in", faults), ("out", tuple(g for g in faults if g != f))):
                 ms = [mode(g, others if g == f else (1, 2, 3)) for g in kinds]
-                names = ("healthy", *kinds)
+                ps = []                 # KIND__pN: the kind's DL part, its own global model
+                for m, g in zip(ms, kinds):
+                    ps += [(n, (m[0], m[1], gm)) for n, gm in placed[g]]
+                names = ("healthy", *kinds, *(n for n, _ in ps))
+                ms = ms + [m for _, m in ps]
                 b = modes.ModeBank(names, (hw, *(m[0] for m in ms)), "",
                                    (None, *(m[1] for m in ms)),
                                    (healthy_global, *(m[2] for m in ms)))
@@ -130,22 +144,26 @@ def committed_cases(w, th) -> list:
     return cases
 
 
-def collect(seeds: str, healthy: int, jobs: int) -> dict:
+def collect(seeds: str, healthy: int, jobs: int, place_trials: int = PLACE_TRIALS,
+            global_trials: int = GLOBAL_TRIALS) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         w, th, bank, _ = BI.make_bank(tmp)
-        BI.global_modes(tmp, bank, 3)
+        BI.global_modes(tmp, bank, global_trials)
+        names = BI.MODES + (tuple(BI.place_modes(tmp, w, bank, place_trials))
+                            if place_trials else ())
         BI.calibrate(w, th)
         sets = BI.scenario_sets(40, seeds)
         tasks = [x + (i + 1,) for i, s in enumerate(sets) for x in s]
         with mp.get_context("fork").Pool(jobs, initializer=BI.init_worker,
-                                         initargs=(w, th, bank)) as pool:
+                                         initargs=(w, th, bank, None, names)) as pool:
             rows = pool.map(_scenario, tasks, chunksize=2)
             rows += pool.map(_healthy, BI.healthy_runs(healthy, seeds))
-        BI.init_worker(w, th, bank)
-        ctx = dict(kw=BI.isolator_kw(), white=BI.healthy_noise(), names=list(BI.MODES),
+        BI.init_worker(w, th, bank, None, names)
+        ctx = dict(kw=BI.isolator_kw(), white=BI.healthy_noise(), names=list(names),
                    ts=BD.W.ts)
-        return dict(version=CACHE_VERSION, seeds=seeds, rows=rows, ctx=ctx,
-                    committed=committed_cases(w, th))
+        return dict(version=CACHE_VERSION, seeds=seeds, place_trials=place_trials,
+                    global_trials=global_trials, rows=rows, ctx=ctx,
+                    committed=committed_cases(w, th, place_trials, global_trials))
 
 
 # ------------------------------------------------------------------------- replaying
@@ -289,6 +307,12 @@ def main(argv=None) -> int:
                    help="isolator parameters (core.isolation.Isolator fields)")
     p.add_argument("--global-features", choices=("generic", "relative-tip"),
                    default="generic")
+    p.add_argument("--place-trials", type=int, default=PLACE_TRIALS, metavar="N",
+                   help="the bank's KIND__pN modes from N trials per other place (0: none, "
+                   "the bank before them; when the cache is made)")
+    p.add_argument("--global-trials", type=int, default=GLOBAL_TRIALS, metavar="N",
+                   help="the global models from the committed + N simulated trials per fault "
+                   "at its default place (when the cache is made)")
     a = p.parse_args(argv)
     try:
         points = parse_grid(a.grid)
@@ -300,22 +324,29 @@ def main(argv=None) -> int:
         for k in pt:
             if k not in fields:
                 p.error(f"--grid: {k!r} is not an Isolator parameter")
-    path = pathlib.Path(a.cache or ROOT / "out" / f"isolate_cache_{a.seeds}.pkl")
+    tag = ("" if a.place_trials == PLACE_TRIALS else f"_places{a.place_trials}") + \
+        ("" if a.global_trials == GLOBAL_TRIALS else f"_extra{a.global_trials}")
+    path = pathlib.Path(a.cache or ROOT / "out" / f"isolate_cache_{a.seeds}{tag}.pkl")
     t0 = time.time()
     cache = None
     if path.exists() and not a.refresh:
         with open(path, "rb") as f:
             cache = pickle.load(f)
-        if cache.get("version") != CACHE_VERSION or cache.get("seeds") != a.seeds:
-            print(f"{path}: another version or seeds; recomputing")
+        if cache.get("version") != CACHE_VERSION or cache.get("seeds") != a.seeds or \
+                cache.get("place_trials") != a.place_trials or \
+                cache.get("global_trials", GLOBAL_TRIALS) != a.global_trials:
+            print(f"{path}: another version, seeds or places; recomputing")
             cache = None
     if cache is None:
-        cache = collect(a.seeds, a.healthy, a.jobs)
+        cache = collect(a.seeds, a.healthy, a.jobs, a.place_trials, a.global_trials)
         path.parent.mkdir(parents=True, exist_ok=True)
         with open(path, "wb") as f:
             pickle.dump(cache, f)
         print(f"evidence cached in {path} ({time.time() - t0:.0f} s)")
     if a.global_features == "relative-tip":
+        if cache.get("place_trials"):
+            p.error("--global-features relative-tip refits the bank of five: with "
+                    "--place-trials 0")
         cache = relative_tip(cache)
         print("global models with the tip relative to the episode's first sample (no "
               "committed-trial check: their bank is the product's)")

@@ -24,7 +24,7 @@ GDELTA = {"a": np.array([3.0, 0.0, 0.0]), "b": np.array([0.0, 3.0, 0.0])}   # no
 # 5): the tests of the DL-led rule's parts run with it, on constant deviations (which a
 # constant offset explains as well as any mode: the new rule leaves those unknown)
 PREVIOUS = dict(global_magnitude_max=0.0, global_kind_ratio=0.0, global_offset_ratio=0.0,
-                global_path_offset_ratio=0.0)
+                global_path_offset_ratio=0.0, global_unexplained=0.3)
 
 
 def _global_series(truth, detect=240, K=300, seed=1, scale=1.0):
@@ -63,7 +63,7 @@ def test_disagreeing_evidence_is_unknown_not_a_name():
 def test_a_global_model_that_does_not_explain_the_data_is_unknown():
     # the global data move 4 x as far as mode a predicts: a leads every other mode but
     # leaves (9/12)² = 56 % of the healthy global model's error energy unexplained (the
-    # default test allows 30 %), and misses each sample by more than its own residual
+    # previous rule's test allows 30 %), and misses each sample by more than its own residual
     # model allows (the chi2 window test, global_unexplained 0)
     assert _run("a", "a", gscale=4.0)[-1].decision == I.UNKNOWN
     assert _run("a", "a", gscale=4.0, global_unexplained=0.6)[-1].decision == "a"
@@ -251,7 +251,7 @@ def test_with_global_models_the_dl_lead_is_global_dl_margin_and_the_window_globa
         iso = I.Isolator(NAMES, np.zeros(3), np.eye(3), global_mean=np.zeros((M, 3)),
                          global_whitening=np.tile(np.eye(3), (M, 1, 1)),
                          global_logdet=np.zeros(M), global_window=window, final_samples=30,
-                         global_unexplained=0.0, **PREVIOUS)
+                         **{**PREVIOUS, "global_unexplained": 0.0})
         got[window] = [s for s in I.isolate_series(iso, np.arange(300), R, 240, D, G)
                        if s is not None][-1]
     assert got[0].decision == I.UNKNOWN
@@ -362,7 +362,7 @@ def test_the_global_path_names_what_the_dl_evidence_does_not_see():
 
 def test_kind_ratio_refuses_a_mode_no_better_than_another_kind():
     # the data move along a + b: each of a, b at its best magnitude leaves half the
-    # deviation (ρ ≈ 0.5 > 0.3 anyway); with global_unexplained 0.6 the lead test decides:
+    # deviation (ρ ≈ 0.5 > 0.4 anyway); with global_unexplained 0.6 the lead test decides:
     # a is not 0.7 x better than b, unknown; without kind_ratio a name (the DL evidence
     # leads with a)
     R, D = _series("a", NAMES, 240, 300)

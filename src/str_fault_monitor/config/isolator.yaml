@@ -27,7 +27,7 @@
     global_window_s: -1.0     # (start) the same in s (bank ts), never both; neither: 0.6 s (5 at 0.12 s)
     global_dl_margin: 5.0     # (start) with global models: the score lead, DL + global_weight x global (margin: without)
     global_weight: 0.05       # (start) weight of the global log-likelihood in that lead (0: DL alone)
-    global_unexplained: 0.3   # (start) named global model leaves <= this share of the healthy one's error energy (0: chi2 window test)
+    global_unexplained: 0.4   # (start) named global model leaves <= this share of the healthy one's error energy (0: chi2 window test)
     global_magnitude_max: 3.0  # (start) each mode's global model fitted at a magnitude in [0, this] x trained (0: as trained)
     global_kind_ratio: 0.7    # (start) named mode leaves <= this x what every other kind's leaves (0: no test)
     global_offset_ratio: 0.7  # (start) ... and <= this x what a constant offset leaves (0: no test)

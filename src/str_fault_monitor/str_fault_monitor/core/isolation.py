@@ -127,7 +127,7 @@ DEFAULT_GLOBAL_SCALE = 2.0        # the named mode's global model explains the d
 DEFAULT_GLOBAL_WINDOW = 5         # ... on consistency_share of the last 5 samples
 DEFAULT_GLOBAL_DL_MARGIN = 5.0    # with global models, the lead (Λ + w G) over every other kind
 DEFAULT_GLOBAL_WEIGHT = 0.05      # w: the global evidence's weight in that lead (0: Λ alone)
-DEFAULT_GLOBAL_UNEXPLAINED = 0.3   # the named global model leaves <= 30 % of the healthy
+DEFAULT_GLOBAL_UNEXPLAINED = 0.4   # the named global model leaves <= 40 % of the healthy
                                    # global model's error energy (0: the chi2 window test)
 DEFAULT_GLOBAL_MAGNITUDE_MAX = 3.0  # Eq. 3 with each mode's magnitude θ in [0, 3] fitted per
                                     # episode (0: θ = 1, the mode as trained)
