@@ -445,3 +445,33 @@ def test_modes_sharing_a_dl_part_run_one_estimator(model, tmp_path):
         if out.one_step_valid:
             np.testing.assert_array_equal(R[k], out.one_step_error[:, I.TIP])
     np.testing.assert_array_equal(R[:, t], R[:, p2])
+
+
+def test_train_dl_of_adds_a_mode_sharing_a_dl_part(model, tmp_path):
+    """``train --model arx --mode tie__p2 --dl-of tie --bank`` adds tie__p2 with tie's
+    weights and residual model and its own global model; misuse is one line, exit 2."""
+    weights, _ = model
+    train_tie_bank(tmp_path, weights)
+    bank = tmp_path / "bank.json"
+    modes.add_mode(bank, "healthy", weights)
+    arx_args = ("--model", "arx", "--arx-features", "generic")
+    p = _train(BAGS / "tie_trial2", *arx_args, "--mode", "tie__p2", "--dl-of", "tie",
+               "--bank", bank, "-o", tmp_path / "tie_p2_global.npz")
+    assert p.returncode == 0, p.stderr
+    entries = {m["name"]: m for m in json.loads(bank.read_text())["modes"]}
+    assert entries["tie__p2"]["weights"] == entries["tie"]["weights"]
+    assert entries["tie__p2"]["residual"] == entries["tie"]["residual"]
+    assert "global" in entries["tie__p2"] and "global" not in entries["tie"]
+    b = modes.load_bank(bank)
+    assert b.weights[b.index("tie__p2")] is b.weights[b.index("tie")]
+    for args, msg in (
+            (("--mode", "tie__p4", "--dl-of", "band", "--bank", bank, *arx_args),
+             "has no mode 'band'"),
+            (("--mode", "tie__p4", "--dl-of", "tie", *arx_args), "--dl-of needs --bank"),
+            (("--dl-of", "tie", *arx_args), "--dl-of needs --mode"),
+            (("--mode", "tie__p4", "--dl-of", "tie", "--bank", bank, "--lattice-from",
+              weights), "goes with --model arx"),
+            (("--mode", "tie", "--dl-of", "tie", "--bank", bank, *arx_args), "the mode itself")):
+        p = _train(BAGS / "tie_trial2", *args, "-o", tmp_path / "x.npz")
+        assert p.returncode == 2 and msg in p.stderr.strip().splitlines()[-1], (args, p.stderr)
+    assert json.loads(bank.read_text())["modes"] == list(entries.values())   # untouched

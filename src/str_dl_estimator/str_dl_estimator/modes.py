@@ -329,6 +329,34 @@ def add_mode(bank_path, name: str, weights_path, residual: dict | None = None) -
     load_bank(bank_path)                   # never leave an index the loader rejects
 
 
+def check_dl_of(bank_path, name: str, of: str, dl: bool = False) -> None:
+    """``train --dl-of OF`` can be done: a global (ARX) mode NAME, a bank that has mode
+    OF, NAME another mode; else one ModeBankError line."""
+    check_name(of)
+    if dl:
+        raise ModeBankError("--dl-of MODE shares MODE's DL part: it goes with --model arx "
+                            "--arx-features generic (the new mode's global model)")
+    if bank_path is None:
+        raise ModeBankError("--dl-of needs --bank (the bank whose mode's DL part is shared)")
+    if of == name:
+        raise ModeBankError(f"--dl-of {of}: the mode itself; name the mode whose DL part "
+                            f"{name} shares")
+    names = [m.get("name") for m in _read_index(Path(bank_path))["modes"]] \
+        if Path(bank_path).exists() else []
+    if of not in names:
+        raise ModeBankError(f"--dl-of {of}: {bank_path} has no mode {of!r} (modes: "
+                            f"{', '.join(map(str, names)) or 'none'})")
+
+
+def share_dl(bank_path, name: str, of: str) -> None:
+    """Add (or replace) mode `name` with the DL part of the bank's mode `of`: its weights
+    file and residual model (``modes.load_bank`` loads the file once for both)."""
+    bank_path = Path(bank_path)
+    check_dl_of(bank_path, name, of)
+    entry = next(m for m in _read_index(bank_path)["modes"] if m.get("name") == of)
+    add_mode(bank_path, name, bank_path.parent / str(entry["weights"]), entry.get("residual"))
+
+
 def add_global(bank_path, name: str, model_path, residual: dict) -> None:
     """Give mode `name` of the bank (already there) the global model at model_path with
     its training residual statistics (:func:`global_residual_statistics`)."""
@@ -338,7 +366,8 @@ def add_global(bank_path, name: str, model_path, residual: dict) -> None:
     entry = next((m for m in data["modes"] if m.get("name") == name), None)
     if entry is None:
         raise ModeBankError(f"{bank_path}: no mode {name!r} to give a global model; add the "
-                            f"mode first (train --mode {name} --bank, or modes.add_mode)")
+                            f"mode first (train --mode {name} --bank), or share another "
+                            f"mode's DL part (train --model arx --mode {name} --dl-of MODE)")
     rel = os.path.relpath(model_path.resolve(), bank_path.resolve().parent)
     entry["global"] = {"model": rel, "sha256": sha256_path(model_path), "residual": residual}
     from str_driver.fsutil import atomic_write
@@ -363,17 +392,24 @@ def add_train_arguments(p) -> None:
                         'share one lattice, so S(x) is evaluated once for all)')
     g.add_argument('--bank', metavar='BANK.json', default=None,
                    help='mode bank index to add the trained mode to (created when missing)')
+    g.add_argument('--dl-of', metavar='MODE', default=None,
+                   help='with --model arx --mode NAME --bank: add NAME to the bank with the DL '
+                        'part of its mode MODE (weights and residual model; one estimator '
+                        'runs both), then this global model -- e.g. tie__p2, a tie at sphere '
+                        '2, from trials there, sharing tie\'s DL mode (docs/isolation.md)')
 
 
 def prepare_mode_training(args, series, needs_lattice: bool = True):
     """(series cut to the post-onset part, lattice) for --mode, or (series, None); a
     global (ARX) mode needs no lattice (``needs_lattice`` False: lattice None)."""
     if args.mode is None:
-        for opt in ('from_step', 'lattice_from', 'bank'):
-            if getattr(args, opt) is not None:
+        for opt in ('from_step', 'lattice_from', 'bank', 'dl_of'):
+            if getattr(args, opt, None) is not None:
                 raise ModeBankError(f"--{opt.replace('_', '-')} needs --mode NAME")
         return series, None
     check_name(args.mode)
+    if getattr(args, 'dl_of', None) is not None:
+        check_dl_of(args.bank, args.mode, args.dl_of, needs_lattice)
     lattice = None
     if needs_lattice and args.lattice_from is None:
         raise ModeBankError("--mode needs --lattice-from HEALTHY.npz (a bank's modes share "

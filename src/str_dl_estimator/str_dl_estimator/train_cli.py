@@ -525,6 +525,8 @@ def _run_linear(args, series, gaps, ts, ts_source, out, t_start) -> dict:
     except OSError as exc:
         raise TrainError(f'{out}: cannot write the model file ({exc.strerror or exc})') from None
     if args.model == 'arx' and args.mode is not None and args.bank is not None:
+        if args.dl_of is not None:          # the new mode shares that mode's DL part
+            modes.share_dl(args.bank, args.mode, args.dl_of)
         modes.add_global(args.bank, args.mode, out, modes.global_residual_statistics(m, segs))
     summary = {
         'model': args.model,
