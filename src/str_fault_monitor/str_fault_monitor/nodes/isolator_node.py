@@ -52,6 +52,76 @@ TIME_TEXT = {  # what each of isolation.TIME_CONSTANTS counts (parameter descrip
     'global_path_min_samples': 'with global models: samples of evidence before the global '
                                'path may decide',
 }
+# The isolator's number parameters (core.isolation.Isolator fields): name, default,
+# description, range.
+NUMBERS = (
+    ('margin', isolation.DEFAULT_MARGIN,
+     'score lead the best fault kind must have over every other fault kind',
+     0.1, 1e6),
+    ('residual_scale', isolation.DEFAULT_RESIDUAL_SCALE,
+     'whitened squared one-step error where the score bends to a log',
+     0.001, 1e6),
+    ('domain_penalty', isolation.DEFAULT_DOMAIN_PENALTY,
+     "score of a sample outside a mode's trained domain",
+     0.0, 1e3),
+    ('domain_level', isolation.DEFAULT_DOMAIN_LEVEL,
+     "share of the training activation mass from which a state is in a mode's domain",
+     0.01, 10.0),
+    ('domain_share', isolation.DEFAULT_DOMAIN_SHARE,
+     'share of the samples the decided mode must have been in its domain',
+     0.0, 1.0),
+    ('consistency_alpha', isolation.DEFAULT_CONSISTENCY_ALPHA,
+     'chi2(3) tail of a sample the named mode explains (its own training residual model)',
+     1e-12, 0.49),
+    ('consistency_scale', isolation.DEFAULT_CONSISTENCY_SCALE,
+     'factor on that chi2(3) bound: another trial than the training ones',
+     0.01, 1e6),
+    ('consistency_share', isolation.DEFAULT_CONSISTENCY_SHARE,
+     'share of the samples the named mode must explain',
+     0.0, 1.0),
+    ('global_margin', isolation.DEFAULT_GLOBAL_MARGIN,
+     "global models (bank entries' global): log-likelihood lead of the named kind over "
+     'every other kind',
+     0.01, 1e6),
+    ('global_healthy_margin', isolation.DEFAULT_GLOBAL_HEALTHY_MARGIN,
+     '... and over the healthy global model',
+     0.0, 1e6),
+    ('global_scale', isolation.DEFAULT_GLOBAL_SCALE,
+     "factor on the chi2(3) bound of a sample the named mode's global model explains",
+     0.01, 1e6),
+    ('global_dl_margin', isolation.DEFAULT_GLOBAL_DL_MARGIN,
+     'with global models: score lead of the named kind in the DL evidence (with '
+     'global_weight) over the other kinds (margin: without)',
+     0.01, 1e6),
+    ('global_weight', isolation.DEFAULT_GLOBAL_WEIGHT,
+     'with global models: weight w of the global evidence in that lead (score + w x '
+     'global log-likelihood; 0: the DL score alone)',
+     0.0, 1e3),
+    ('global_unexplained', isolation.DEFAULT_GLOBAL_UNEXPLAINED,
+     "with global models: largest share of the healthy global model's error energy since "
+     "the detection the named mode's global model may leave unexplained (0: the per- "
+     'sample chi2 test of global_scale over global_window instead)',
+     0.0, 10.0),
+    ('global_magnitude_max', isolation.DEFAULT_GLOBAL_MAGNITUDE_MAX,
+     "with global models: largest magnitude, x the trained, a mode's global model is "
+     'fitted at per episode (0: as trained)',
+     0.0, 1e3),
+    ('global_kind_ratio', isolation.DEFAULT_GLOBAL_KIND_RATIO,
+     'with global models: the named mode leaves at most this share x what any mode of '
+     'another kind leaves unexplained (0: no test)',
+     0.0, 1.0),
+    ('global_offset_ratio', isolation.DEFAULT_GLOBAL_OFFSET_RATIO,
+     'with global models: ... and at most this share x what a constant offset leaves (0: '
+     'no test)',
+     0.0, 1.0),
+    ('global_path_offset_ratio', isolation.DEFAULT_GLOBAL_PATH_OFFSET_RATIO,
+     'with global models: the offset factor of the global path, which names a kind on '
+     'the global evidence alone when the DL-led tests fail (0: no global path)',
+     0.0, 1.0),
+    ('healthy_alpha', isolation.DEFAULT_HEALTHY_ALPHA,
+     'chi2 tail probability for "healthy explains it"',
+     1e-09, 0.49),
+)
 STALE_PROFILE = INPUT_STALE
 OK, WARN, ERROR = 0, 1, 2
 
@@ -67,95 +137,9 @@ class IsolatorNode(ManagedNode):
         self.whitening_profile = declare(self, 'whitening_profile', WHITENING_PROFILE,
                                          'sequential profile whose healthy mean/whitening '
                                          'normalise the evidence')
-        self.iso_kw = kw = dict(
-            margin=declare_number(self, 'margin', isolation.DEFAULT_MARGIN, 'score lead the '
-                                  'best fault kind must have over every other fault kind',
-                                  min_value=0.1, max_value=1e6),
-            residual_scale=declare_number(self, 'residual_scale',
-                                          isolation.DEFAULT_RESIDUAL_SCALE, 'whitened squared '
-                                          'one-step error where the score bends to a log',
-                                          min_value=1e-3, max_value=1e6),
-            domain_penalty=declare_number(self, 'domain_penalty',
-                                          isolation.DEFAULT_DOMAIN_PENALTY, 'score of a sample '
-                                          'outside a mode\'s trained domain', min_value=0.0,
-                                          max_value=1e3),
-            domain_level=declare_number(self, 'domain_level', isolation.DEFAULT_DOMAIN_LEVEL,
-                                        'share of the training activation mass from which a '
-                                        'state is in a mode\'s domain', min_value=0.01,
-                                        max_value=10.0),
-            domain_share=declare_number(self, 'domain_share', isolation.DEFAULT_DOMAIN_SHARE,
-                                        'share of the samples the decided mode must have been '
-                                        'in its domain', min_value=0.0, max_value=1.0),
-            consistency_alpha=declare_number(self, 'consistency_alpha',
-                                             isolation.DEFAULT_CONSISTENCY_ALPHA, 'chi2(3) '
-                                             'tail of a sample the named mode explains (its '
-                                             'own training residual model)',
-                                             min_value=1e-12, max_value=0.49),
-            consistency_scale=declare_number(self, 'consistency_scale',
-                                             isolation.DEFAULT_CONSISTENCY_SCALE, 'factor on '
-                                             'that chi2(3) bound: another trial than the '
-                                             'training ones', min_value=0.01, max_value=1e6),
-            consistency_share=declare_number(self, 'consistency_share',
-                                             isolation.DEFAULT_CONSISTENCY_SHARE, 'share of '
-                                             'the samples the named mode must explain',
-                                             min_value=0.0, max_value=1.0),
-            global_margin=declare_number(self, 'global_margin',
-                                         isolation.DEFAULT_GLOBAL_MARGIN, 'global models '
-                                         '(bank entries\' global): log-likelihood lead of the '
-                                         'named kind over every other kind', min_value=0.01,
-                                         max_value=1e6),
-            global_healthy_margin=declare_number(self, 'global_healthy_margin',
-                                                 isolation.DEFAULT_GLOBAL_HEALTHY_MARGIN,
-                                                 '... and over the healthy global model',
-                                                 min_value=0.0, max_value=1e6),
-            global_scale=declare_number(self, 'global_scale', isolation.DEFAULT_GLOBAL_SCALE,
-                                        'factor on the chi2(3) bound of a sample the named '
-                                        'mode\'s global model explains', min_value=0.01,
-                                        max_value=1e6),
-            global_dl_margin=declare_number(self, 'global_dl_margin',
-                                            isolation.DEFAULT_GLOBAL_DL_MARGIN, 'with global '
-                                            'models: score lead of the named kind in the DL '
-                                            'evidence (with global_weight) over the other '
-                                            'kinds (margin: without)',
-                                            min_value=0.01, max_value=1e6),
-            global_weight=declare_number(self, 'global_weight',
-                                         isolation.DEFAULT_GLOBAL_WEIGHT, 'with global '
-                                         'models: weight w of the global evidence in that '
-                                         'lead (score + w x global log-likelihood; 0: the DL '
-                                         'score alone)', min_value=0.0, max_value=1e3),
-            global_unexplained=declare_number(self, 'global_unexplained',
-                                              isolation.DEFAULT_GLOBAL_UNEXPLAINED, 'with '
-                                              'global models: largest share of the healthy '
-                                              'global model\'s error energy since the '
-                                              'detection the named mode\'s global model may '
-                                              'leave unexplained (0: the per-sample chi2 test '
-                                              'of global_scale over global_window instead)',
-                                              min_value=0.0, max_value=10.0),
-            global_magnitude_max=declare_number(self, 'global_magnitude_max',
-                                                isolation.DEFAULT_GLOBAL_MAGNITUDE_MAX, 'with '
-                                                'global models: largest magnitude, x the '
-                                                'trained, a mode\'s global model is fitted '
-                                                'at per episode (0: as trained)',
-                                                min_value=0.0, max_value=1e3),
-            global_kind_ratio=declare_number(self, 'global_kind_ratio',
-                                             isolation.DEFAULT_GLOBAL_KIND_RATIO, 'with global '
-                                             'models: the named mode leaves at most this '
-                                             'share x what any mode of another kind leaves '
-                                             'unexplained (0: no test)',
-                                             min_value=0.0, max_value=1.0),
-            global_offset_ratio=declare_number(self, 'global_offset_ratio',
-                                               isolation.DEFAULT_GLOBAL_OFFSET_RATIO, 'with '
-                                               'global models: ... and at most this share x '
-                                               'what a constant offset leaves (0: no test)',
-                                               min_value=0.0, max_value=1.0),
-            global_path_offset_ratio=declare_number(
-                self, 'global_path_offset_ratio', isolation.DEFAULT_GLOBAL_PATH_OFFSET_RATIO,
-                'with global models: the offset factor of the global path, which names a '
-                'kind on the global evidence alone when the DL-led tests fail (0: no global '
-                'path)', min_value=0.0, max_value=1.0),
-            healthy_alpha=declare_number(self, 'healthy_alpha', isolation.DEFAULT_HEALTHY_ALPHA,
-                                         'chi2 tail probability for "healthy explains it"',
-                                         min_value=1e-9, max_value=0.49))
+        self.iso_kw = kw = {name: declare_number(self, name, default, text, min_value=lo,
+                                                max_value=hi)
+                           for name, default, text, lo, hi in NUMBERS}
         # the time constants (isolation.TIME_CONSTANTS), in samples or in seconds, counted at
         # configure with the bank's ts; the "not given" value is 0 where 0 samples is not a
         # valid count, -1 where it is
