@@ -156,30 +156,34 @@ def test_mode_window_in_seconds():
 
 def test_isolator_time_constants_in_samples_or_seconds():
     """The isolator's loop_length, reference_delay, min_samples, consistency_window,
-    replay_samples and global_window: samples or seconds (bank ts), never both; neither:
-    the shipped counts at 0.12 s, the same seconds at another ts."""
+    replay_samples, global_window and global_path_min_samples: samples or seconds (bank
+    ts), never both; neither: the shipped counts at 0.12 s, the same seconds at another
+    ts."""
     from str_fault_monitor.core import isolation as iso
     shipped = {"loop_length": iso.DEFAULT_LOOP_LENGTH,
                "reference_delay": iso.DEFAULT_REFERENCE_DELAY,
                "min_samples": iso.DEFAULT_MIN_SAMPLES,
                "consistency_window": iso.DEFAULT_CONSISTENCY_WINDOW,
                "replay_samples": iso.DEFAULT_REPLAY_SAMPLES,
-               "global_window": iso.DEFAULT_GLOBAL_WINDOW}
+               "global_window": iso.DEFAULT_GLOBAL_WINDOW,
+               "global_path_min_samples": iso.DEFAULT_GLOBAL_PATH_MIN_SAMPLES}
     assert iso.time_constants_of({}, 0.12) == shipped == {
         "loop_length": 120, "reference_delay": 10, "min_samples": 3, "consistency_window": 8,
-        "replay_samples": 100, "global_window": 5}
+        "replay_samples": 100, "global_window": 5, "global_path_min_samples": 4}
     assert iso.time_constants_of({}, 0.01) == {k: 12 * v for k, v in shipped.items()}
     given = {"loop_period_s": 2.4, "reference_delay_s": 0.0, "min_s": 0.5,
-             "consistency_window_s": 1.0, "replay_s": 1.2, "global_window_s": 0.7}
+             "consistency_window_s": 1.0, "replay_s": 1.2, "global_window_s": 0.7,
+             "global_path_min_s": 0.6}
     assert iso.time_constants_of(given, 0.1) == {
         "loop_length": 24, "reference_delay": 0, "min_samples": 5, "consistency_window": 10,
-        "replay_samples": 12, "global_window": 7}
+        "replay_samples": 12, "global_window": 7, "global_path_min_samples": 6}
     assert iso.time_constants_of({"loop_length": 60, "replay_samples": 0}, 0.12) == {
         **shipped, "loop_length": 60, "replay_samples": 0}
     # and an Isolator takes them as they are
     counts = iso.time_constants_of(given, 0.1)
     made = iso.Isolator(("healthy",), [0, 0, 0], [[1, 0, 0], [0, 1, 0], [0, 0, 1]], **counts)
-    assert (made.loop_length, made.min_samples, made.replay_samples) == (24, 5, 12)
+    assert (made.loop_length, made.min_samples, made.replay_samples,
+            made.global_path_min_samples) == (24, 5, 12, 6)
     with pytest.raises(ValueError, match="min_samples and min_s: give one of them"):
         iso.time_constants_of({"min_samples": 3, "min_s": 0.36}, 0.12)
     with pytest.raises(ValueError, match=r"loop_period_s = 0.1 s at ts 0.12 s is 1 sample"):
