@@ -129,7 +129,7 @@ DEFAULT_GLOBAL_DL_MARGIN = 5.0    # with global models, the lead (Λ + w G) over
 DEFAULT_GLOBAL_WEIGHT = 0.05      # w: the global evidence's weight in that lead (0: Λ alone)
 DEFAULT_GLOBAL_UNEXPLAINED = 0.4   # the named global model leaves <= 40 % of the healthy
                                    # global model's error energy (0: the chi2 window test)
-DEFAULT_GLOBAL_MAGNITUDE_MAX = 3.0  # Eq. 3 with each mode's magnitude θ in [0, 3] fitted per
+DEFAULT_GLOBAL_MAGNITUDE_MAX = 3.0  # Eq. 4: each mode's magnitude θ in [0, 3] fitted per
                                     # episode (0: θ = 1, the mode as trained)
 DEFAULT_GLOBAL_KIND_RATIO = 0.7    # the named mode's ρ <= 0.7 x every other kind's (0: no test)
 DEFAULT_GLOBAL_OFFSET_RATIO = 0.7  # ... and <= 0.7 x the share a constant offset leaves (0: no
@@ -417,9 +417,9 @@ class Isolator:
         self._global = np.zeros(M)                 # G_m, Eq. 2
         self._global_ok = deque(maxlen=self.global_window or None)
         self._global_sh = 0.0                      # Σ ||z_healthy||² of the global models
-        self._global_energy = np.zeros(M)          # Σ ||A_h (g_m - μ_m)||², Eq. 3
-        # Eq. 3 with magnitudes (Eq. 4) and the offset share (Eq. 5): with a = A_h (g_h -
-        # μ_h) and d_m = A_h ((g_m - μ_m) - (g_h - μ_h)), Σ a·a, Σ a, Σ a·d_m, Σ d_m·d_m
+        # Eq. 3 (θ = 1), Eq. 4 (θ fitted) and Eq. 5 (the offset share) from four sums: with
+        # a = A_h (g_h - μ_h) and d_m = A_h ((g_m - μ_m) - (g_h - μ_h)), Σ a·a, Σ a,
+        # Σ a·d_m, Σ d_m·d_m (Σ ||A_h (g_m - μ_m)||² = Σ a·a + 2 Σ a·d_m + Σ d_m·d_m)
         self._g_aa, self._g_a, self._g_n = 0.0, np.zeros(3), 0
         self._g_ad, self._g_dd = np.zeros(M), np.zeros(M)
         self._sdd = 0.0
@@ -503,7 +503,6 @@ class Isolator:
                 self._global_ok.append(zg2 <= self._global_bound)
                 self._global_sh += float(zg2[self.healthy_index])
                 za = (g - self.global_mean) @ self.global_whitening[self.healthy_index].T
-                self._global_energy += np.einsum("mi,mi->m", za, za)
                 a = za[self.healthy_index]
                 d = za - a
                 self._g_aa += float(a @ a)
@@ -549,11 +548,12 @@ class Isolator:
         M = len(self.names)
         if self._g_aa <= 0:
             return np.ones(M), np.ones(M)
-        if self.global_magnitude_max == 0:
-            return self._global_energy / self._g_aa, np.ones(M)
         dd = self._g_dd
-        theta = np.where(dd > 0, -self._g_ad / np.where(dd > 0, dd, 1.0), 0.0)
-        theta = np.clip(theta, 0.0, self.global_magnitude_max)
+        if self.global_magnitude_max == 0:
+            theta = np.ones(M)
+        else:
+            theta = np.where(dd > 0, -self._g_ad / np.where(dd > 0, dd, 1.0), 0.0)
+            theta = np.clip(theta, 0.0, self.global_magnitude_max)
         E = self._g_aa + 2.0 * theta * self._g_ad + theta * theta * dd
         return np.maximum(E, 0.0) / self._g_aa, theta
 
@@ -574,11 +574,8 @@ class Isolator:
         lead = float(rivals.min() - Gf[i]) if rivals.size else math.inf
         rho = self.unexplained()[0]
         if self.global_unexplained > 0:        # Eq. 3 (4): the share of the healthy global
-            if self.global_magnitude_max == 0:   # model's error energy b leaves unexplained
-                E = self._global_energy
-                explains = bool(E[h] > 0 and E[b] <= self.global_unexplained * E[h])
-            else:
-                explains = bool(self._g_aa > 0 and rho[b] <= self.global_unexplained)
+            # model's error energy b leaves unexplained
+            explains = bool(self._g_aa > 0 and rho[b] <= self.global_unexplained)
         else:                                  # per sample, over the last global_window
             n = len(self._global_ok)
             explains = bool(sum(ok[b] for ok in self._global_ok) >= self.consistency_share * n)
