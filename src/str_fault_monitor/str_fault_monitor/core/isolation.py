@@ -564,15 +564,15 @@ class Isolator:
             return 1.0
         return max(1.0 - float(self._g_a @ self._g_a) / (self._g_n * self._g_aa), 0.0)
 
-    def _global_tests(self, b: int, offset_ratio: float) -> dict:
+    def _global_tests(self, b: int, offset_ratio: float, rho: np.ndarray) -> dict:
         """The global evidence's tests of fault mode b (module docstring), each a bool;
-        ``offset_ratio``: the offset test's factor (0: none)."""
+        ``offset_ratio``: the offset test's factor (0: none); ``rho``: ``unexplained()[0]``
+        (computed once per sample by the caller)."""
         G, h = self._global, self.healthy_index
         Gf = G[self._faults]
         i = int(np.flatnonzero(self._faults == b)[0])
         rivals = Gf[self._other[i]]
         lead = float(rivals.min() - Gf[i]) if rivals.size else math.inf
-        rho = self.unexplained()[0]
         if self.global_unexplained > 0:        # Eq. 3 (4): the share of the healthy global
             # model's error energy b leaves unexplained
             explains = bool(self._g_aa > 0 and rho[b] <= self.global_unexplained)
@@ -592,12 +592,11 @@ class Isolator:
                                    rho[b] <= offset_ratio * self.offset_share())
         return tests
 
-    def _global_path(self) -> tuple[int, dict]:
+    def _global_path(self, rho: np.ndarray) -> tuple[int, dict]:
         """(fault mode b with the smallest ρ, its tests) of the global path: named on the
         global evidence alone (Eq. 3-5) from ``global_path_min_samples`` on."""
-        rho = self.unexplained()[0]
         b = int(self._faults[np.argmin(rho[self._faults])])
-        t = self._global_tests(b, self.global_path_offset_ratio)
+        t = self._global_tests(b, self.global_path_offset_ratio, rho)
         keep = ("global_explains", "global_lasting", "kind_ratio", "offset")
         return b, {"global_path_samples": self._n >= self.global_path_min_samples,
                    **{k: t[k] for k in keep if k in t}}
@@ -631,10 +630,11 @@ class Isolator:
             # one whose global model fits best is tested, so the decision is on the kind
             same = self._faults[~self._other[i]]
             b = int(same[np.argmin(self._global[same])])
+            rho = self.unexplained()[0]
             tests = {"margin": lead >= self.global_dl_margin, "below_healthy": below,
-                     **self._global_tests(b, self.global_offset_ratio)}
+                     **self._global_tests(b, self.global_offset_ratio, rho)}
             if self.global_path_offset_ratio > 0 and not all(tests.values()):
-                return self._global_path()
+                return self._global_path(rho)
             return b, tests
         return b, {"lasting": self._lasting(), "margin": lead >= self.margin,
                    "below_healthy": below,
