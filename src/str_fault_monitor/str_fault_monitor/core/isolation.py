@@ -102,6 +102,7 @@ residual) since the detection -- the ACC 2023 bank, reported beside it.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -230,9 +231,11 @@ def healthy_whitening(thresholds, profile: str = WHITENING_PROFILE) -> tuple[np.
     return np.array(st.mean), np.array(st.whitening)
 
 
+@functools.lru_cache(maxsize=4096)
 def chi2_mean_bound(dof: int, alpha: float) -> float:
     """Upper (1 - alpha) quantile of chi2(dof) / dof (Wilson-Hilferty; within 1 % of the
-    exact quantile for dof >= 9 and alpha >= 1e-4)."""
+    exact quantile for dof >= 9 and alpha >= 1e-4).  Cached: the isolator asks for the same
+    (3 n, alpha) after every sample of evidence, up to three times (a bisection each)."""
     # standard normal quantile by bisection on erfc (no scipy needed)
     lo, hi = 0.0, 10.0
     for _ in range(80):
